@@ -1,0 +1,22 @@
+# The two commands of a fresh machine: `make demo` (the whole pipeline on the built-in simulator)
+# and `make test` (the test suite). Both create .venv and install what is missing first.
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup demo test lint bench clean
+
+setup:
+	@VENV=$(VENV) ./scripts/setup.sh dev,dask
+
+demo: setup
+	$(BIN)/neucov demo
+
+test: setup
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+lint: setup
+	$(BIN)/ruff check neucov flows tests benchmarks
+	$(BIN)/ruff format --check neucov flows tests benchmarks
+
+clean:
+	rm -rf data mlruns mlflow.db .pytest_cache

@@ -1,0 +1,172 @@
+"""The one configuration tree of neucov (pydantic, extra="forbid").
+
+Profiles live in data_catalog.yaml under ``profiles:``; `load_config(profile, overrides)` builds a
+validated tree from one. Only factories read this tree; library functions take plain numbers.
+`result_hash()` hashes exactly the parameters that change a result, so a covariance row records
+which settings produced it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from neucov.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SimConfig(_Section):
+    """Built-in LiDAR simulator: world, drive, sensor and IMU noise."""
+
+    seed: int = 0
+    n_scans: int = Field(100, ge=2)
+    scan_rate_hz: float = Field(10.0, gt=0)
+    speed_mps: float = Field(8.0, gt=0)
+    n_beams: int = Field(64, ge=1)
+    n_azimuth: int = Field(2000, ge=8)
+    range_noise_m: float = Field(0.02, ge=0)
+    dropout: float = Field(0.05, ge=0, lt=1)
+    imu_accel_noise_mps2: float = Field(0.05, ge=0)
+    imu_gyro_noise_radps: float = Field(0.002, ge=0)
+    imu_accel_bias_mps2: float = Field(0.02, ge=0)
+    imu_gyro_bias_radps: float = Field(0.0005, ge=0)
+
+
+class LocalMapConfig(_Section):
+    """Local map of a reference scan (paper: 20 previous, 10 next, 1 m map, 0.1 m scan)."""
+
+    n_prev: int = Field(20, ge=0)
+    n_next: int = Field(10, ge=0)
+    map_voxel_m: float = Field(1.0, gt=0)
+    scan_voxel_m: float = Field(0.1, gt=0)
+    normal_radius_m: float = Field(3.0, gt=0)
+    normal_max_nn: int = Field(30, ge=3)
+    edge_policy: Literal["skip", "partial"] = "skip"
+
+
+class PerturbationConfig(_Section):
+    """Initial-pose perturbation xi ~ N(0, diag(sigma^2)), twist order [x, y, z, roll, pitch, yaw]."""
+
+    n_trials: int = Field(1000, ge=2)
+    sigma_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    sigma_deg: tuple[float, float, float] = (5.0, 5.0, 5.0)
+
+    @field_validator("sigma_m", "sigma_deg")
+    @classmethod
+    def _non_negative(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if any(s < 0 for s in v):
+            raise ValueError(f"standard deviations must be >= 0, got {v}")
+        return v
+
+
+class IcpConfig(_Section):
+    """Point-to-plane ICP (the reference is Open3D's registration_icp)."""
+
+    engine: Literal["open3d", "fast"] = "open3d"
+    max_correspondence_m: float = Field(2.0, gt=0)
+    max_iterations: int = Field(30, ge=1)
+    relative_fitness: float = Field(1e-6, ge=0)
+    relative_rmse: float = Field(1e-6, ge=0)
+
+
+class SplitConfig(_Section):
+    """Random disjoint train/validation/test selection of reference scans (paper counts)."""
+
+    seed: int = 0
+    n_train: int = Field(10_000, ge=0)
+    n_val: int = Field(2_500, ge=0)
+    n_test: int = Field(5_000, ge=0)
+
+
+class GenerationConfig(_Section):
+    """How the dataset job runs (does not change results, so not hashed)."""
+
+    shard_size: int = Field(8, ge=1)
+    task_runner: Literal["threads", "processes", "dask", "ray", "sequential"] = "processes"
+    max_workers: int = Field(2, ge=1)
+    dask_address: str | None = None
+    ray_address: str | None = None
+    retries: int = Field(2, ge=0)
+    retry_delay_s: float = Field(2.0, ge=0)
+    icp_threads: int = Field(1, ge=1)
+    store_trials: bool = True
+
+
+class NeucovConfig(_Section):
+    """Root of the configuration tree."""
+
+    profile: str = "default"
+    seed: int = 0
+    sim: SimConfig = SimConfig()
+    local_map: LocalMapConfig = LocalMapConfig()
+    perturbation: PerturbationConfig = PerturbationConfig()
+    icp: IcpConfig = IcpConfig()
+    split: SplitConfig = SplitConfig()
+    generation: GenerationConfig = GenerationConfig()
+
+    def result_hash(self) -> str:
+        """16 hex digits over the parameters that change a covariance (engine excluded: the
+        engine is its own column so two engines' rows for the same settings can be compared)."""
+        relevant = {
+            "seed": self.seed,
+            "local_map": self.local_map.model_dump(mode="json"),
+            "perturbation": self.perturbation.model_dump(mode="json"),
+            "icp": self.icp.model_dump(mode="json", exclude={"engine"}),
+        }
+        return stable_hash(relevant)
+
+    def to_json(self) -> str:
+        return self.model_dump_json()
+
+
+def stable_hash(obj: Any) -> str:
+    """Hash of a JSON-serialisable object, independent of key order and of the Python process."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def deep_update(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_update(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """Turn ["icp.max_iterations=10", "perturbation.n_trials=50"] into a nested dict (YAML values)."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. icp.max_iterations=10")
+        key, raw = item.split("=", 1)
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def build_config(values: dict[str, Any]) -> NeucovConfig:
+    """Validate a nested dict; an invalid value is rejected with the dotted name of its field."""
+    from pydantic import ValidationError
+
+    try:
+        return NeucovConfig.model_validate(values)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+        raise ConfigError("invalid configuration:\n  " + "\n  ".join(lines)) from None

@@ -1,0 +1,78 @@
+"""What every ICP engine takes and returns.
+
+Frames: the scan points are in the scan's own LiDAR frame; the map points and normals are in the
+map frame (for a local map, the frame of the reference scan). A pose T_map_scan moves scan points
+into the map frame: p_map = R p_scan + t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class IcpParams:
+    """Point-to-plane ICP settings, identical in meaning to Open3D's registration_icp.
+
+    max_correspondence_m : a scan point pairs with its nearest map point only within this distance.
+    max_iterations : iteration limit (Open3D ICPConvergenceCriteria.max_iteration).
+    relative_fitness, relative_rmse : stop when both change by less than these between iterations.
+    """
+
+    max_correspondence_m: float = 2.0
+    max_iterations: int = 30
+    relative_fitness: float = 1e-6
+    relative_rmse: float = 1e-6
+
+
+@dataclass(frozen=True)
+class IcpProblem:
+    """One scan against one map, shared by all trials.
+
+    scan_points : (N, 3) float64, scan frame, already down-sampled.
+    map_points : (M, 3) float64, map frame.
+    map_normals : (M, 3) float64 unit normals of the map points.
+    """
+
+    scan_points: np.ndarray
+    map_points: np.ndarray
+    map_normals: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("scan_points", "map_points", "map_normals"):
+            a = getattr(self, name)
+            if a.ndim != 2 or a.shape[1] != 3:
+                raise ValueError(f"IcpProblem.{name}: expected shape (K, 3), got {a.shape}")
+        if len(self.map_points) != len(self.map_normals):
+            raise ValueError(
+                f"IcpProblem: {len(self.map_points)} map points but {len(self.map_normals)} normals"
+            )
+
+
+@dataclass(frozen=True)
+class IcpBatchResult:
+    """Results of n trials.
+
+    T_map_scan : (n, 4, 4) final poses.
+    fitness : (n,) inlier correspondences / scan points, at the final pose.
+    inlier_rmse : (n,) metres, RMS point-to-point distance of the inliers (Open3D's definition).
+    iterations : (n,) int, ICP iterations run.
+    """
+
+    T_map_scan: np.ndarray
+    fitness: np.ndarray
+    inlier_rmse: np.ndarray
+    iterations: np.ndarray
+
+
+class IcpEngine(Protocol):
+    """An engine registers a batch of initial poses of one problem."""
+
+    name: str
+
+    def register(self, problem: IcpProblem, T_map_scan_init: np.ndarray) -> IcpBatchResult:
+        """T_map_scan_init : (n, 4, 4) initial poses; returns the n results in the same order."""
+        ...
