@@ -51,7 +51,7 @@ class LocalMapConfig(_Section):
 
 
 class PerturbationConfig(_Section):
-    """Initial-pose perturbation xi ~ N(0, diag(sigma^2)), twist order [x, y, z, roll, pitch, yaw]."""
+    """Initial-pose perturbation xi ~ N(0, diag(sigma^2)); order x, y, z, roll, pitch, yaw."""
 
     n_trials: int = Field(1000, ge=2)
     sigma_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -142,7 +142,7 @@ def deep_update(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """Turn ["icp.max_iterations=10", "perturbation.n_trials=50"] into a nested dict (YAML values)."""
+    """["icp.max_iterations=10", "perturbation.n_trials=50"] -> nested dict of YAML values."""
     import yaml
 
     out: dict[str, Any] = {}

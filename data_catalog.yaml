@@ -1,0 +1,101 @@
+# neucov data catalog: every stage reads and writes through these names; no stage hard-codes a path.
+#
+# Interpolation: ${data_root} is $NEUCOV_DATA_ROOT, else the folder `data/` beside this file;
+# ${env:NAME} and ${env:NAME,default} read the environment. Credentials never live here: name the
+# environment variable that holds them. Relative paths resolve against the folder of this file.
+# Parameters live apart from the datasets, under `profiles:`.
+
+datasets:
+  sim:
+    type: kitti_odometry
+    path: ${data_root}/sim
+    sequences: ["00"]
+    description: >-
+      Sequences written by the built-in LiDAR simulator (`neucov simulate`), in the KITTI odometry
+      layout with SemanticKITTI labels and OXTS-format IMU records; the embedded default data.
+  kitti:
+    type: kitti_odometry
+    path: ${env:NEUCOV_KITTI_ROOT,/data/kitti/odometry/dataset}
+    oxts_root: ${env:NEUCOV_KITTI_RAW_ROOT,}
+    sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10"]
+    description: >-
+      Real KITTI odometry (velodyne/*.bin, poses/XX.txt, calib.txt, times.txt; SemanticKITTI
+      labels/ when present). oxts_root points at KITTI raw (<date>/<date>_drive_NNNN_sync/oxts)
+      for the IMU; sequence 03's raw drive is not public.
+  covariances:
+    type: parquet_table
+    path: ${data_root}/tables/covariances
+    partitioning: [sequence]
+    description: One row per reference scan, the Monte Carlo covariance Y and its statistics.
+  trials:
+    type: parquet_table
+    path: ${data_root}/tables/trials
+    partitioning: [sequence]
+    description: One row per ICP trial (initial perturbation, final error, fitness, iterations).
+  failures:
+    type: parquet_table
+    path: ${data_root}/tables/failures
+    partitioning: [sequence]
+    description: One row per scan that could not be processed (stage, error type, message).
+  predictions:
+    type: parquet_table
+    path: ${data_root}/tables/predictions
+    partitioning: [sequence]
+    description: One row per (model, scan), the predicted covariance.
+  kf_results:
+    type: parquet_table
+    path: ${data_root}/tables/kf_results
+    partitioning: [sequence]
+    description: One row per (sequence, strategy) of the Kalman filter evaluation (ADE, FDE, NEES).
+  checkpoints:
+    type: folder
+    path: ${data_root}/checkpoints
+    description: Training checkpoints, one folder per run.
+  reports:
+    type: folder
+    path: ${data_root}/reports
+    description: Plots and summaries written by the pipeline.
+  tracking:
+    type: mlflow_tracking
+    uri: ${env:MLFLOW_TRACKING_URI,sqlite:///${data_root}/mlflow.db}
+    artifact_location: ${data_root}/mlartifacts
+    description: MLflow tracking server or database (SQLite by default).
+  covariance_model:
+    type: mlflow_model
+    name: neucov-covariance
+    alias: champion
+    description: Registered covariance model; the alias `champion` marks the best validation KL.
+  prefect:
+    type: prefect_settings
+    api_url: ${env:PREFECT_API_URL,}
+    work_pool: neucov-pool
+    description: Prefect API (empty = a temporary local server per run) and the work pool.
+
+profiles:
+  # Every value the paper gives (../shared/DESIGN.md).
+  paper:
+    seed: 0
+    local_map: {n_prev: 20, n_next: 10, map_voxel_m: 1.0, scan_voxel_m: 0.1, edge_policy: skip}
+    perturbation: {n_trials: 1000, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
+    icp: {engine: open3d, max_correspondence_m: 2.0, max_iterations: 30,
+          relative_fitness: 1.0e-6, relative_rmse: 1.0e-6}
+    split: {seed: 0, n_train: 10000, n_val: 2500, n_test: 5000}
+    generation: {shard_size: 16, task_runner: processes, max_workers: 2}
+  # Small enough that the whole pipeline runs in minutes on a 2-core machine.
+  demo:
+    seed: 0
+    sim: {seed: 0, n_scans: 100, n_azimuth: 1024}
+    local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.2, edge_policy: partial}
+    perturbation: {n_trials: 100, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
+    icp: {engine: open3d, max_correspondence_m: 2.0, max_iterations: 30}
+    split: {seed: 0, n_train: 60, n_val: 15, n_test: 25}
+    generation: {shard_size: 10, task_runner: processes, max_workers: 2}
+  # Tiny runs for the test suite.
+  test:
+    seed: 0
+    sim: {seed: 0, n_scans: 30, n_azimuth: 512, n_beams: 32}
+    local_map: {n_prev: 4, n_next: 2, map_voxel_m: 1.0, scan_voxel_m: 0.5, edge_policy: partial}
+    perturbation: {n_trials: 8}
+    icp: {engine: open3d, max_correspondence_m: 2.0, max_iterations: 20}
+    split: {seed: 0, n_train: 12, n_val: 4, n_test: 6}
+    generation: {shard_size: 6, task_runner: sequential, max_workers: 1, retries: 0}

@@ -1,0 +1,167 @@
+"""The data catalog: named datasets (inputs, tables, models, tracking) and parameter profiles.
+
+Modelled on a Kedro catalog. `Catalog.load()` finds data_catalog.yaml (an explicit path, else
+$NEUCOV_CATALOG, else ./data_catalog.yaml, else the one shipped beside the package), interpolates
+``${data_root}`` and ``${env:NAME,default}``, and answers by name: `path("covariances")`,
+`open_sequence("sim", "00")`, `config("demo")`, `tracking_uri`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from neucov.config import NeucovConfig, build_config, deep_update
+from neucov.errors import ConfigError
+
+_VAR = re.compile(r"\$\{([^${}]+)\}")
+_SHIPPED = Path(__file__).resolve().parent.parent / "data_catalog.yaml"
+
+DATASET_TYPES = {
+    "kitti_odometry",
+    "parquet_table",
+    "folder",
+    "mlflow_tracking",
+    "mlflow_model",
+    "prefect_settings",
+}
+
+
+@dataclass(frozen=True)
+class CatalogEntry:
+    """One named dataset. `options` holds the type-specific keys (path, uri, sequences, ...)."""
+
+    name: str
+    type: str
+    description: str = ""
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        value = self.options.get(key, default)
+        return default if value == "" else value
+
+
+def _interpolate(value: Any, variables: dict[str, str]) -> Any:
+    if isinstance(value, dict):
+        return {k: _interpolate(v, variables) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_interpolate(v, variables) for v in value]
+    if not isinstance(value, str):
+        return value
+
+    def repl(match: re.Match[str]) -> str:
+        expr = match.group(1).strip()
+        if expr.startswith("env:"):
+            name, _, default = expr[4:].partition(",")
+            return os.environ.get(name.strip(), default.strip())
+        if expr in variables:
+            return variables[expr]
+        raise ConfigError(f"data catalog: unknown variable ${{{expr}}} in {value!r}")
+
+    # Innermost first, so ${env:A,${data_root}/x} works.
+    previous = None
+    while previous != value:
+        previous, value = value, _VAR.sub(repl, value)
+    return value
+
+
+class Catalog:
+    """Named datasets and parameter profiles read from a data_catalog.yaml."""
+
+    def __init__(self, path: Path, entries: dict[str, CatalogEntry], profiles: dict[str, Any]):
+        self.file = path
+        self.entries = entries
+        self.profiles = profiles
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, data_root: str | Path | None = None) -> Catalog:
+        path = Path(path or os.environ.get("NEUCOV_CATALOG") or _default_catalog_path())
+        if not path.is_file():
+            raise ConfigError(f"data catalog not found: {path}")
+        raw = yaml.safe_load(path.read_text()) or {}
+        base = path.resolve().parent
+        root = data_root or os.environ.get("NEUCOV_DATA_ROOT") or base / "data"
+        variables = {"data_root": str(Path(root).resolve())}
+        entries: dict[str, CatalogEntry] = {}
+        for name, spec in (raw.get("datasets") or {}).items():
+            spec = _interpolate(dict(spec), variables)
+            kind = spec.pop("type", None)
+            if kind not in DATASET_TYPES:
+                raise ConfigError(
+                    f"{path}: dataset {name!r} has type {kind!r}; expected one of "
+                    f"{sorted(DATASET_TYPES)}"
+                )
+            for key in ("path", "artifact_location", "oxts_root"):
+                if spec.get(key):
+                    p = Path(spec[key]).expanduser()
+                    spec[key] = str(p if p.is_absolute() else (base / p).resolve())
+            entries[name] = CatalogEntry(name, kind, spec.pop("description", ""), spec)
+        return cls(path, entries, raw.get("profiles") or {})
+
+    # -- datasets ---------------------------------------------------------------------------
+
+    def entry(self, name: str) -> CatalogEntry:
+        try:
+            return self.entries[name]
+        except KeyError:
+            raise ConfigError(
+                f"{self.file}: no dataset named {name!r}; known: {sorted(self.entries)}"
+            ) from None
+
+    def path(self, name: str) -> Path:
+        entry = self.entry(name)
+        if not entry.get("path"):
+            raise ConfigError(f"{self.file}: dataset {name!r} ({entry.type}) has no path")
+        return Path(entry.get("path"))
+
+    def sequence_datasets(self) -> list[str]:
+        return [n for n, e in self.entries.items() if e.type == "kitti_odometry"]
+
+    def sequences(self, name: str) -> list[str]:
+        """Sequences of a dataset: those the catalog lists, else those present on disk."""
+        entry = self.entry(name)
+        listed = [str(s) for s in entry.get("sequences") or []]
+        on_disk = sorted(p.name for p in (self.path(name) / "sequences").glob("*") if p.is_dir())
+        return [s for s in listed if s in on_disk] or on_disk
+
+    def open_sequence(self, name: str, sequence: str):
+        """A SequenceReader for one sequence of a kitti_odometry dataset."""
+        from neucov.datasets import open_sequence
+
+        entry = self.entry(name)
+        if entry.type != "kitti_odometry":
+            raise ConfigError(f"dataset {name!r} is a {entry.type}, not a sequence dataset")
+        kwargs = {"oxts_root": entry.get("oxts_root")} if entry.get("oxts_root") else {}
+        return open_sequence(entry.get("reader", entry.type), self.path(name), sequence, **kwargs)
+
+    @property
+    def tracking_uri(self) -> str:
+        return str(self.entry("tracking").get("uri"))
+
+    @property
+    def artifact_location(self) -> str | None:
+        return self.entry("tracking").get("artifact_location")
+
+    # -- parameters -------------------------------------------------------------------------
+
+    def config(
+        self, profile: str = "paper", overrides: dict[str, Any] | None = None
+    ) -> NeucovConfig:
+        """The validated configuration of a profile, with optional nested overrides."""
+        if profile not in self.profiles:
+            raise ConfigError(
+                f"{self.file}: no profile named {profile!r}; known: {sorted(self.profiles)}"
+            )
+        values = deep_update(dict(self.profiles[profile]), overrides or {})
+        values["profile"] = profile
+        return build_config(values)
+
+
+def _default_catalog_path() -> Path:
+    local = Path.cwd() / "data_catalog.yaml"
+    return local if local.is_file() else _SHIPPED

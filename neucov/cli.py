@@ -1,0 +1,290 @@
+"""The `neucov` command line. Library errors become a red message and exit code 2 here only.
+
+Every command reads datasets and parameters through the data catalog (--catalog, --data-root,
+--profile, --set section.key=value).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from neucov.errors import NeucovError
+
+app = typer.Typer(
+    no_args_is_help=True,
+    help="neucov: Monte Carlo ICP covariance datasets, learned covariances, Kalman evaluation.",
+    pretty_exceptions_enable=False,
+)
+schedule_app = typer.Typer(no_args_is_help=True, help="Serve flows as scheduled deployments.")
+app.add_typer(schedule_app, name="schedule")
+console = Console(stderr=True)
+out = Console()
+
+
+class _State:
+    catalog_path: Path | None = None
+    data_root: Path | None = None
+
+
+state = _State()
+
+ProfileOpt = Annotated[
+    str, typer.Option("--profile", "-p", help="Parameter profile of the catalog.")
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a parameter, e.g. --set perturbation.n_trials=50."),
+]
+
+
+def _catalog():
+    from neucov.catalog import Catalog
+
+    return Catalog.load(state.catalog_path, state.data_root)
+
+
+def _config(profile: str, overrides: list[str] | None):
+    from neucov.config import parse_overrides
+
+    return _catalog().config(profile, parse_overrides(overrides or []))
+
+
+def handle_errors(fn):
+    """Turn neucov's own errors into a clear message and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except NeucovError as exc:
+            console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _version_callback(value: bool) -> None:
+    if not value:
+        return
+    import importlib
+
+    import neucov
+
+    out.print(f"neucov {neucov.__version__} (Python {sys.version.split()[0]})")
+    ok = True
+    for mod in ("open3d", "torch", "duckdb", "pyarrow", "prefect", "mlflow"):
+        try:
+            m = importlib.import_module(mod)
+            extra = ""
+            if mod == "torch":
+                extra = f" (CUDA {'available' if m.cuda.is_available() else 'not available'})"
+            out.print(f"  {mod} {getattr(m, '__version__', '?')}{extra}")
+        except Exception as exc:  # report every broken dependency, not only the first
+            ok = False
+            out.print(f"  [red]{mod}: cannot import ({type(exc).__name__}: {exc})[/]")
+    raise typer.Exit(0 if ok else 1)
+
+
+@app.callback()
+def main(
+    catalog: Annotated[
+        Path | None, typer.Option("--catalog", help="data_catalog.yaml to use.")
+    ] = None,
+    data_root: Annotated[
+        Path | None, typer.Option("--data-root", help="Root of ${data_root} in the catalog.")
+    ] = None,
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_version_callback,
+            is_eager=True,
+            help="Print versions and check that Open3D, torch and duckdb import.",
+        ),
+    ] = False,
+) -> None:
+    state.catalog_path = catalog
+    state.data_root = data_root
+
+
+# -- simulate ---------------------------------------------------------------------------------
+
+
+@app.command()
+@handle_errors
+def simulate(
+    sequence: Annotated[str, typer.Option(help="Sequence name to write.")] = "00",
+    dataset: Annotated[str, typer.Option(help="Catalog dataset to write into.")] = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+) -> None:
+    """Simulate a drive with the built-in HDL-64E simulator, in the KITTI odometry layout."""
+    from rich.progress import Progress
+
+    from neucov.sim import simulate_sequence
+
+    cfg = _config(profile, overrides)
+    root = _catalog().path(dataset)
+    with Progress(console=console) as progress:
+        task = progress.add_task(f"simulating sequence {sequence}", total=cfg.sim.n_scans)
+
+        def tick(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=total)
+
+        result = simulate_sequence(root, sequence, progress=tick, **cfg.sim.model_dump())
+    segs = ", ".join(f"{k}: {len(v)}" for k, v in result.segments.items())
+    out.print(
+        f"wrote {result.n_scans} scans to {root}/sequences/{sequence} "
+        f"in {result.seconds:.1f} s ({segs})"
+    )
+
+
+# -- info -------------------------------------------------------------------------------------
+
+
+@app.command()
+@handle_errors
+def info(
+    name: Annotated[str | None, typer.Argument(help="A catalog dataset or table name.")] = None,
+    sequence: Annotated[str | None, typer.Option(help="Sequence of a sequence dataset.")] = None,
+) -> None:
+    """What the catalog names, what a sequence holds, or what a table holds."""
+    from rich.table import Table
+
+    catalog = _catalog()
+    if name is None:
+        table = Table("name", "type", "location", "description", title=str(catalog.file))
+        for entry in catalog.entries.values():
+            loc = entry.get("path") or entry.get("uri") or entry.get("name") or ""
+            table.add_row(entry.name, entry.type, str(loc), entry.description[:70])
+        out.print(table)
+        out.print(f"profiles: {', '.join(catalog.profiles)}")
+        return
+    entry = catalog.entry(name)
+    if entry.type == "kitti_odometry":
+        sequences = [sequence] if sequence else catalog.sequences(name)
+        table = Table("sequence", "poses", "scans", "labels", "imu", "duration s", title=name)
+        for seq in sequences:
+            reader = catalog.open_sequence(name, seq)
+            frames = list(reader.frames)
+            n_scans = sum(reader.has_scan(f) for f in frames)
+            labels = (
+                reader.labels(frames[0]) is not None
+                if n_scans and reader.has_scan(frames[0])
+                else False
+            )
+            imu = reader.imu()
+            times = reader.times_s
+            table.add_row(
+                seq,
+                str(len(frames)),
+                str(n_scans),
+                "yes" if labels else "no",
+                imu.source if imu is not None else "none",
+                f"{times[-1] - times[0]:.1f}" if len(times) else "-",
+            )
+        out.print(table)
+    elif entry.type == "parquet_table":
+        from neucov.sql import catalog_tables, connect
+
+        con = connect(catalog_tables(catalog))
+        extra = ", count(DISTINCT config_hash) AS config_hashes" if name != "predictions" else ""
+        _print_arrow(
+            con.sql(
+                f"SELECT sequence, count(*) AS rows{extra} FROM {name} GROUP BY sequence ORDER BY 1"
+            ).to_arrow_table(),
+            title=name,
+        )
+    else:
+        out.print(entry)
+
+
+# -- sql --------------------------------------------------------------------------------------
+
+
+def _print_arrow(table, title: str | None = None, max_rows: int = 200) -> None:
+    from rich.table import Table
+
+    view = Table(*table.column_names, title=title)
+    for row in table.slice(0, max_rows).to_pylist():
+        view.add_row(*(_fmt(v) for v in row.values()))
+    out.print(view)
+    if table.num_rows > max_rows:
+        out.print(f"... {table.num_rows - max_rows} more rows (use --format csv)")
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return "" if value is None else str(value)
+
+
+@app.command("sql")
+@handle_errors
+def sql_command(
+    query: Annotated[str, typer.Argument(help="A DuckDB SELECT over the table views.")],
+    fmt: Annotated[
+        str, typer.Option("--format", "-f", help="table, csv, json or parquet.")
+    ] = "table",
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Write to a file.")] = None,
+) -> None:
+    """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB)."""
+    import duckdb
+
+    from neucov.errors import ConfigError
+    from neucov.sql import catalog_tables, connect
+
+    con = connect(catalog_tables(_catalog()))
+    try:
+        result = con.sql(query)
+    except duckdb.Error as exc:
+        raise ConfigError(f"SQL error: {exc}") from None
+    if result is None:
+        raise ConfigError("the statement returned no rows; `neucov sql` runs queries (SELECT)")
+    table = result.to_arrow_table()
+    if fmt == "table":
+        _print_arrow(table)
+        return
+    if fmt not in ("csv", "json", "parquet"):
+        raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
+    if fmt == "parquet":
+        if output is None:
+            raise ConfigError("--format parquet needs --output FILE")
+        import pyarrow.parquet as pq
+
+        pq.write_table(table, output)
+        return
+    con.register("_result", table)
+    text = _render_text(con, fmt)
+    if output:
+        output.write_text(text)
+    else:
+        sys.stdout.write(text)
+
+
+def _render_text(con, fmt: str) -> str:
+    import csv
+    import io
+    import json
+
+    rows = con.sql("SELECT * FROM _result").fetchall()
+    cols = [d[0] for d in con.sql("SELECT * FROM _result").description]
+    if fmt == "json":
+        return json.dumps([dict(zip(cols, r, strict=True)) for r in rows], default=str) + "\n"
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(cols)
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,84 @@
+"""SQL over the covariance tables with DuckDB.
+
+`connect(tables)` opens an in-memory DuckDB with one read-only view per table (the names of
+neucov.tables.SCHEMAS), reading the hive-partitioned Parquet files; list columns are cast back to
+fixed arrays (cov -> DOUBLE[36]). A table without files yet is an empty view with the right
+columns, so queries never fail for lack of data.
+
+Macros (indices are 0-based, axes in the paper's order x, y, z, roll, pitch, yaw):
+
+    cov_at(c, i, j)     element (i, j) of a row-major 6x6 covariance
+    cov_el(c, 'x', 'yaw')   the same by axis name
+    axis_index('yaw')   5
+    cov_diag(c)         the 6 variances
+    cov_trace(c)        their sum
+    cov_std(c, i)       standard deviation along axis i (metres or radians)
+    cov_std_axes(c)     the 6 standard deviations
+    cov_matrix(c)       the 6x6 matrix as a list of 6 rows
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+
+from neucov.tables import ARRAY_COLUMNS, SCHEMAS, partition_files
+
+AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+
+MACROS = [
+    "CREATE MACRO cov_at(c, i, j) AS c[i * 6 + j + 1]",
+    "CREATE MACRO axis_index(a) AS CASE lower(a) "
+    + " ".join(f"WHEN '{a}' THEN {i}" for i, a in enumerate(AXES))
+    + " END",
+    "CREATE MACRO cov_el(c, a, b) AS cov_at(c, axis_index(a), axis_index(b))",
+    "CREATE MACRO cov_diag(c) AS list_transform(range(6), lambda i: c[i * 7 + 1])",
+    "CREATE MACRO cov_trace(c) AS list_sum(cov_diag(c))",
+    "CREATE MACRO cov_std(c, i) AS sqrt(greatest(cov_at(c, i, i), 0))",
+    "CREATE MACRO cov_std_axes(c) AS list_transform(cov_diag(c), lambda v: sqrt(greatest(v, 0)))",
+    "CREATE MACRO cov_matrix(c) AS "
+    "list_transform(range(6), lambda i: list_transform(range(6), lambda j: c[i * 6 + j + 1]))",
+]
+
+
+def _quote(path: Path) -> str:
+    return "'" + str(path).replace("'", "''") + "'"
+
+
+def connect(tables: dict[str, Path]) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with a view per table root and the macros above."""
+    con = duckdb.connect(":memory:")
+    for sql in MACROS:
+        con.execute(sql)
+    for name, root in tables.items():
+        casts = ", ".join(
+            f"{col}::DOUBLE[{n}] AS {col}" for col, n in ARRAY_COLUMNS.get(name, {}).items()
+        )
+        replace = f" REPLACE ({casts})" if casts else ""
+        if partition_files(root):
+            source = (
+                f"read_parquet({_quote(Path(root) / 'sequence=*' / '*.parquet')}, "
+                "hive_partitioning = true, hive_types = {'sequence': 'VARCHAR'}, "
+                "union_by_name = true)"
+            )
+        else:
+            empty = SCHEMAS[name].empty_table().append_column("sequence", pa.array([], pa.string()))
+            con.register(f"_empty_{name}", empty)
+            source = f"_empty_{name}"
+        con.execute(f"CREATE VIEW {name} AS SELECT *{replace} FROM {source}")
+    return con
+
+
+def catalog_tables(catalog) -> dict[str, Path]:
+    """Table roots of the catalog's parquet_table entries that neucov knows the schema of."""
+    return {
+        name: catalog.path(name)
+        for name, entry in catalog.entries.items()
+        if entry.type == "parquet_table" and name in SCHEMAS
+    }
+
+
+def query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
+    return con.sql(sql).to_arrow_table()

@@ -1,0 +1,119 @@
+"""Parquet tables (schemas, atomic writes, resume bookkeeping) and the DuckDB SQL layer."""
+
+import datetime as dt
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from neucov import tables
+from neucov.errors import DataError
+from neucov.sql import connect
+
+
+def _cov_row(frame, cov, config_hash="h1", engine="open3d"):
+    row = {f.name: None for f in tables.SCHEMAS["covariances"]}
+    row.update(
+        frame=frame,
+        split="train",
+        n_trials=10,
+        cov=cov,
+        mean=np.arange(6.0),
+        cov_centered=cov,
+        cov_hessian=2 * cov,
+        cov_censi=3 * cov,
+        n_scan_points=100,
+        n_map_points=50,
+        n_map_scans=30,
+        edge_policy="skip",
+        partial_map=False,
+        frac_off=0.1,
+        mean_fitness=0.9,
+        mean_inlier_rmse=0.05,
+        mean_iterations=12.0,
+        engine=engine,
+        config_hash=config_hash,
+        seconds=1.5,
+        created_at=dt.datetime.now(dt.UTC),
+    )
+    return row
+
+
+def _random_cov(rng):
+    a = rng.normal(size=(6, 6))
+    return a @ a.T + 1e-3 * np.eye(6)
+
+
+def test_round_trip_and_macros_match_numpy(tmp_path):
+    rng = np.random.default_rng(0)
+    covs = {f: _random_cov(rng) for f in range(5)}
+    root = tmp_path / "covariances"
+    table = tables.to_table("covariances", [_cov_row(f, c) for f, c in covs.items()])
+    path = tables.write_partition_file(root, "07", "shard-a", table, {"config_hash": "h1"})
+    assert path.name == "shard-a.parquet" and tables.file_metadata(path)["config_hash"] == "h1"
+    assert not list(root.rglob("*.tmp"))
+    # The partition value comes from the folder and stays a string ("07", not 7).
+    con = connect({"covariances": root})
+    got = con.sql(
+        "SELECT sequence, frame, cov_at(cov, 0, 5) AS c05, cov_el(cov, 'yaw', 'x') AS c50,"
+        " cov_trace(cov) AS tr, cov_std(cov, 2) AS s2, cov_std_axes(cov) AS sd,"
+        " cov_matrix(cov) AS m, typeof(cov) AS t FROM covariances ORDER BY frame"
+    ).fetchall()
+    for seq, frame, c05, c50, tr, s2, sd, m, t in got:
+        c = covs[frame]
+        assert seq == "07" and t == "DOUBLE[36]"
+        assert c05 == pytest.approx(c[0, 5]) and c50 == pytest.approx(c[5, 0])
+        assert tr == pytest.approx(np.trace(c)) and s2 == pytest.approx(np.sqrt(c[2, 2]))
+        np.testing.assert_allclose(sd, np.sqrt(np.diag(c)))
+        np.testing.assert_allclose(np.array(m), c)
+
+
+def test_wrong_array_length_is_named(tmp_path):
+    row = _cov_row(0, np.eye(6))
+    row["mean"] = np.zeros(5)
+    with pytest.raises(DataError, match="column mean has 5 values, expected 6"):
+        tables.to_table("covariances", [row])
+
+
+def test_done_frames_respects_hash_and_engine(tmp_path):
+    root = tmp_path / "covariances"
+    tables.write_partition_file(
+        root,
+        "00",
+        "a",
+        tables.to_table("covariances", [_cov_row(1, np.eye(6)), _cov_row(2, np.eye(6))]),
+        {},
+    )
+    tables.write_partition_file(
+        root,
+        "00",
+        "b",
+        tables.to_table("covariances", [_cov_row(3, np.eye(6), config_hash="h2")]),
+        {},
+    )
+    assert tables.done_frames(root, "00", "h1", "open3d") == {1, 2}
+    assert tables.done_frames(root, "00", "h2", "open3d") == {3}
+    assert tables.done_frames(root, "00", "h1", "fast") == set()
+    assert tables.done_frames(root, "01", "h1", "open3d") == set()
+
+
+def test_empty_tables_are_queryable(tmp_path):
+    con = connect({name: tmp_path / name for name in tables.SCHEMAS})
+    for name in tables.SCHEMAS:
+        assert con.sql(f"SELECT count(*) FROM {name}").fetchall() == [(0,)]
+    cols = [c[0] for c in con.sql("DESCRIBE covariances").fetchall()]
+    assert {"sequence", "frame", "cov", "split", "engine"} <= set(cols)
+
+
+def test_temporary_files_are_invisible(tmp_path):
+    root = tmp_path / "covariances"
+    tables.write_partition_file(
+        root, "00", "a", tables.to_table("covariances", [_cov_row(1, np.eye(6))]), {}
+    )
+    # What a killed writer leaves behind: a half-written file under a temporary name.
+    (root / "sequence=00" / ".b.1234.tmp").write_bytes(b"PAR1 half")
+    assert [p.name for p in tables.partition_files(root)] == ["a.parquet"]
+    con = connect({"covariances": root})
+    assert con.sql("SELECT count(*) FROM covariances").fetchall() == [(1,)]
+    assert tables.cleanup_temporary(root, min_age_s=0) == 1
+    assert pq.read_table(root / "sequence=00" / "a.parquet").num_rows == 1
