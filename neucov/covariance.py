@@ -1,0 +1,197 @@
+"""From Monte Carlo ICP trials to the paper's covariance Y, and how to compare two covariances.
+
+Error convention: the trial error is the right-perturbation twist xi_err = log(T_gt^-1 T_hat), so
+T_hat = T_gt exp(xi_err) and the error lives in the scan frame. Twist order [u; omega]: metres,
+then radians (axis-angle).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from neucov.errors import NeucovError
+from neucov.lie import se3_inv, se3_log
+
+#: is_psd tolerance: an eigenvalue counts as negative below -PSD_RTOL * max|eigenvalue|.
+PSD_RTOL = 1e-10
+
+
+@dataclass(frozen=True)
+class CovarianceEstimate:
+    """The covariance of one reference scan, estimated from n trials.
+
+    cov : (6, 6) the paper's Y = 1/(n-1) sum_i xi_i xi_i^T (uncentred), [u; omega] order.
+    mean : (6,) mean trial error.
+    cov_centered : (6, 6) the sample covariance about the mean (np.cov).
+    n_trials : number of trials n.
+    frac_off : fraction of trials whose translation error exceeds off_m or whose rotation error
+        exceeds off_deg (ICP ended in a wrong minimum).
+    mean_fitness : mean Open3D fitness (inlier fraction) of the final poses.
+    mean_iterations : mean ICP iterations per trial.
+    """
+
+    cov: np.ndarray
+    mean: np.ndarray
+    cov_centered: np.ndarray
+    n_trials: int
+    frac_off: float
+    mean_fitness: float
+    mean_iterations: float
+
+
+def trial_errors(T_gt: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
+    """Errors of the ICP results, xi_err = log(T_gt^-1 T_hat).
+
+    Parameters
+    ----------
+    T_gt : (4, 4) ground-truth T_map_scan (the identity for a local map in scan k's frame).
+    T_hat : (n, 4, 4) ICP results T_map_scan.
+
+    Returns
+    -------
+    (n, 6) twists [u (m); omega (rad)] in the scan frame.
+    """
+    T_gt = np.asarray(T_gt, dtype=np.float64)
+    T_hat = np.asarray(T_hat, dtype=np.float64)
+    if T_gt.shape != (4, 4):
+        raise ValueError(f"trial_errors: T_gt must be (4, 4), got {T_gt.shape}")
+    if T_hat.ndim != 3 or T_hat.shape[1:] != (4, 4):
+        raise ValueError(f"trial_errors: T_hat must be (n, 4, 4), got {T_hat.shape}")
+    return se3_log(se3_inv(T_gt)[None] @ T_hat)
+
+
+def estimate_covariance(
+    xi_err: np.ndarray,
+    fitness: np.ndarray,
+    iterations: np.ndarray,
+    off_m: float = 0.5,
+    off_deg: float = 2.0,
+) -> CovarianceEstimate:
+    """The paper's covariance and the statistics stored with it.
+
+    Parameters
+    ----------
+    xi_err : (n, 6) trial errors [u (m); omega (rad)], n >= 2.
+    fitness : (n,) final fitness of each trial.
+    iterations : (n,) ICP iterations of each trial.
+    off_m, off_deg : a trial is "off" when |u| > off_m or |omega| > off_deg (degrees).
+    """
+    xi = np.asarray(xi_err, dtype=np.float64)
+    if xi.ndim != 2 or xi.shape[1] != 6:
+        raise ValueError(f"estimate_covariance: xi_err must be (n, 6), got {xi.shape}")
+    n = len(xi)
+    if n < 2:
+        raise NeucovError(f"estimate_covariance: need at least 2 trials, got {n}")
+    if not np.all(np.isfinite(xi)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(xi), axis=1))[0])
+        raise NeucovError(f"estimate_covariance: trial {bad} has a non-finite error {xi[bad]}")
+    fitness = np.asarray(fitness, dtype=np.float64)
+    iterations = np.asarray(iterations, dtype=np.float64)
+    if fitness.shape != (n,) or iterations.shape != (n,):
+        raise ValueError(
+            f"estimate_covariance: fitness {fitness.shape} and iterations {iterations.shape} "
+            f"must both be ({n},)"
+        )
+    cov = xi.T @ xi / (n - 1)
+    off = (np.linalg.norm(xi[:, :3], axis=1) > off_m) | (
+        np.linalg.norm(xi[:, 3:], axis=1) > np.deg2rad(off_deg)
+    )
+    return CovarianceEstimate(
+        cov=0.5 * (cov + cov.T),
+        mean=xi.mean(axis=0),
+        cov_centered=np.cov(xi, rowvar=False),
+        n_trials=n,
+        frac_off=float(off.mean()),
+        mean_fitness=float(fitness.mean()),
+        mean_iterations=float(iterations.mean()),
+    )
+
+
+def _cholesky(Y: np.ndarray, name: str) -> np.ndarray:
+    try:
+        return np.linalg.cholesky(Y)
+    except np.linalg.LinAlgError:
+        flat = Y.reshape(-1, Y.shape[-2], Y.shape[-1])
+        bad = [i for i, y in enumerate(flat) if not _is_pd_single(y)]
+        first = bad[0] if bad else 0
+        eig = np.linalg.eigvalsh(0.5 * (flat[first] + flat[first].T))
+        raise NeucovError(
+            f"kl_gaussian: {name} is not positive definite at flat index {first} "
+            f"({len(bad)} of {len(flat)} bad); eigenvalues {eig}"
+        ) from None
+
+
+def _is_pd_single(y: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(y)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def kl_gaussian(Y_p: np.ndarray, Y_q: np.ndarray) -> np.ndarray:
+    """KL(N(0, Y_p) || N(0, Y_q)), batched over leading dimensions.
+
+    KL = 1/2 (tr(Y_q^-1 Y_p) - d + ln det Y_q - ln det Y_p), computed from Cholesky factors
+    L_p, L_q: tr(Y_q^-1 Y_p) = ||L_q^-1 L_p||_F^2 and ln det Y = 2 sum ln diag L, which stays
+    accurate for the very anisotropic covariances of ICP (eigenvalues from 1e-12 to 1e-1).
+
+    Parameters
+    ----------
+    Y_p, Y_q : (..., d, d) symmetric positive definite; leading dimensions broadcast.
+
+    Returns
+    -------
+    (...) KL divergence in nats (a float array; 0-d for single matrices).
+
+    Raises
+    ------
+    NeucovError : when a matrix is not positive definite (Cholesky fails).
+    """
+    Y_p = np.asarray(Y_p, dtype=np.float64)
+    Y_q = np.asarray(Y_q, dtype=np.float64)
+    if Y_p.ndim < 2 or Y_p.shape[-1] != Y_p.shape[-2] or Y_q.shape[-2:] != Y_p.shape[-2:]:
+        raise ValueError(
+            f"kl_gaussian: expected (..., d, d) matrices of one size, got {Y_p.shape} and "
+            f"{Y_q.shape}"
+        )
+    d = Y_p.shape[-1]
+    L_p = _cholesky(Y_p, "Y_p")
+    L_q = _cholesky(Y_q, "Y_q")
+    L_p, L_q = np.broadcast_arrays(L_p, L_q)
+    # L_q is triangular; a general solve on d x d blocks is as accurate and batches in numpy.
+    M = np.linalg.solve(L_q, L_p)
+    trace = np.sum(M * M, axis=(-2, -1))
+    logdet_p = 2.0 * np.sum(np.log(np.diagonal(L_p, axis1=-2, axis2=-1)), axis=-1)
+    logdet_q = 2.0 * np.sum(np.log(np.diagonal(L_q, axis1=-2, axis2=-1)), axis=-1)
+    return 0.5 * (trace - d + logdet_q - logdet_p)
+
+
+def is_psd(Y: np.ndarray, rtol: float = PSD_RTOL, sym_rtol: float = 1e-9) -> np.ndarray:
+    """Whether each matrix is symmetric positive semi-definite, within tolerances.
+
+    Parameters
+    ----------
+    Y : (..., d, d).
+    rtol : eigenvalues down to -rtol * max|eigenvalue| count as zero.
+    sym_rtol : |Y - Y^T| may reach sym_rtol * max|Y|.
+
+    Returns
+    -------
+    (...) bool.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    scale = np.max(np.abs(Y), axis=(-2, -1))
+    sym = np.max(np.abs(Y - np.swapaxes(Y, -1, -2)), axis=(-2, -1)) <= sym_rtol * scale
+    eig = np.linalg.eigvalsh(0.5 * (Y + np.swapaxes(Y, -1, -2)))
+    lim = rtol * np.max(np.abs(eig), axis=-1)
+    return sym & (eig[..., 0] >= -lim)
+
+
+def is_pd(Y: np.ndarray) -> np.ndarray:
+    """Whether each matrix of (..., d, d) is positive definite (its Cholesky factor exists)."""
+    Y = np.asarray(Y, dtype=np.float64)
+    flat = Y.reshape(-1, Y.shape[-2], Y.shape[-1])
+    return np.array([_is_pd_single(y) for y in flat], dtype=bool).reshape(Y.shape[:-2])

@@ -1,0 +1,191 @@
+"""The local map of a reference scan k: its neighbouring scans, merged, reduced, with normals.
+
+The map is expressed in scan k's own LiDAR frame ("map frame" = reference LiDAR frame): a point
+p_j of scan j lands at p_k = T_world_velo[k]^-1 T_world_velo[j] p_j. Why: the Monte Carlo trials
+start ICP from T = exp(xi) T_gt, and exp(xi) rotates about the origin of the frame the poses are
+written in. In scan k's frame the origin is the sensor, so a 5 deg perturbation turns the scan
+about the sensor, as the paper intends; in the world frame the origin can be hundreds of metres
+away and the same 5 deg would also shift the scan by tens of metres. With this choice the
+ground-truth pose of the scan in the map is T_gt = I, and coordinates stay small (no loss of
+float precision far from the world origin).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from neucov.errors import ConfigError, DataError
+from neucov.lie import se3_inv
+
+EDGE_POLICIES = ("skip", "partial")
+
+
+@dataclass(frozen=True)
+class LocalMap:
+    """A local map in the frame of its reference scan.
+
+    reference_frame : k, the scan the map is built for (never part of the map).
+    points : (M, 3) float64 metres, in scan k's LiDAR frame, voxel centroids.
+    normals : (M, 3) float64 unit normals, oriented towards scan k's sensor (the origin).
+    frames_used : the frames merged into the map, ascending.
+    n_scans_used : len(frames_used).
+    edge_policy : "skip" or "partial", how the frames were chosen near a sequence's ends.
+    partial : True when fewer frames than requested were available.
+    n_default_normals : map points with fewer than 3 points (themselves included) within the
+        normal radius; Open3D cannot fit a plane there and sets the normal to +z (then flipped
+        towards the sensor), so these normals are arbitrary.
+    """
+
+    reference_frame: int
+    points: np.ndarray
+    normals: np.ndarray
+    frames_used: tuple[int, ...]
+    n_scans_used: int
+    edge_policy: str
+    partial: bool
+    n_default_normals: int
+
+
+def _as_points(points: np.ndarray, what: str) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{what}: expected points of shape (N, 3), got {points.shape}")
+    return points
+
+
+def voxel_down_sample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Open3D's voxel_down_sample: one point per occupied voxel, the centroid of its points.
+
+    Open3D anchors the grid at the cloud's minimum corner, so the result depends on the frame
+    the points are given in; the pipeline always reduces in the map frame (scan k's frame).
+
+    Parameters
+    ----------
+    points : (N, 3) float64 metres.
+    voxel_m : voxel edge length in metres, > 0.
+
+    Returns
+    -------
+    (K, 3) float64 voxel centroids, K <= N.
+    """
+    import open3d as o3d
+
+    points = _as_points(points, "voxel_down_sample")
+    if not voxel_m > 0:
+        raise ValueError(f"voxel_down_sample: voxel_m must be > 0, got {voxel_m}")
+    if len(points) == 0:
+        return points.copy()
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(cloud.voxel_down_sample(voxel_m).points, dtype=np.float64)
+
+
+def local_map_frames(
+    k: int,
+    available_frames: Iterable[int],
+    n_prev: int,
+    n_next: int,
+    edge_policy: str,
+) -> list[int] | None:
+    """The frames whose scans form the local map of frame k: k-n_prev..k-1 and k+1..k+n_next.
+
+    Parameters
+    ----------
+    k : reference frame (never returned).
+    available_frames : frames that have both a scan and a pose.
+    n_prev, n_next : the paper's x = 20 previous and y = 10 next scans.
+    edge_policy : "skip": None unless every requested frame is available (near a sequence's
+        ends, or around a missing scan, the frame is skipped, as the paper's fixed-size maps
+        imply); "partial": the requested frames that are available, or None when there are none.
+
+    Returns
+    -------
+    Ascending frame indices, or None when frame k gets no map.
+    """
+    if edge_policy not in EDGE_POLICIES:
+        raise ConfigError(
+            f"local_map_frames: edge_policy must be one of {EDGE_POLICIES}, got {edge_policy!r}"
+        )
+    if n_prev < 0 or n_next < 0:
+        raise ConfigError(f"local_map_frames: n_prev {n_prev} and n_next {n_next} must be >= 0")
+    available = set(int(f) for f in available_frames)
+    wanted = [f for f in range(k - n_prev, k + n_next + 1) if f != k]
+    present = [f for f in wanted if f in available]
+    if edge_policy == "skip" and len(present) < len(wanted):
+        return None
+    return present or None
+
+
+def build_local_map(
+    k: int,
+    scans_velo: Mapping[int, np.ndarray],
+    T_world_velo: Mapping[int, np.ndarray],
+    frames: Sequence[int],
+    map_voxel_m: float,
+    normal_radius_m: float,
+    normal_max_nn: int,
+    *,
+    edge_policy: str = "skip",
+    n_requested: int | None = None,
+) -> LocalMap:
+    """Merge the scans of `frames` in scan k's frame, voxel-down-sample, estimate normals.
+
+    Parameters
+    ----------
+    k : reference frame; needs a pose, its scan is not used.
+    scans_velo : frame -> (N_j, 3) float64 points in that scan's LiDAR frame, metres.
+    T_world_velo : frame -> (4, 4) LiDAR pose in the world frame.
+    frames : frames to merge (from :func:`local_map_frames`); must not contain k.
+    map_voxel_m : voxel size of the map (the paper: 1 m), applied to the merged cloud.
+    normal_radius_m, normal_max_nn : Open3D KDTreeSearchParamHybrid for the normals.
+    edge_policy : recorded in the result.
+    n_requested : frames asked for (n_prev + n_next); the map is `partial` when fewer were used.
+
+    Returns
+    -------
+    LocalMap in scan k's frame.
+    """
+    import open3d as o3d
+
+    frames = sorted(int(f) for f in frames)
+    if k in frames:
+        raise ValueError(f"build_local_map: the reference frame {k} must not be in its own map")
+    if not frames:
+        raise DataError("build_local_map: no frames to merge", frame=k)
+    if k not in T_world_velo:
+        raise DataError("build_local_map: the reference frame has no pose", frame=k)
+    T_velok_world = se3_inv(np.asarray(T_world_velo[k], dtype=np.float64))
+    parts = []
+    for j in frames:
+        if j not in scans_velo or j not in T_world_velo:
+            raise DataError(
+                f"build_local_map: map frame {j} of reference {k} has no scan or pose", frame=j
+            )
+        p_j = _as_points(scans_velo[j], f"build_local_map: scan {j}")
+        # Compose first, transform once: the points never pass through large world coordinates.
+        T_k_j = T_velok_world @ np.asarray(T_world_velo[j], dtype=np.float64)
+        parts.append(p_j @ T_k_j[:3, :3].T + T_k_j[:3, 3])
+    merged = np.concatenate(parts)
+    if len(merged) == 0:
+        raise DataError(f"build_local_map: the scans of frames {frames} are empty", frame=k)
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
+    cloud = cloud.voxel_down_sample(map_voxel_m)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(normal_radius_m, normal_max_nn))
+    cloud.orient_normals_towards_camera_location(np.zeros(3))
+    points = np.asarray(cloud.points, dtype=np.float64)
+    normals = np.asarray(cloud.normals, dtype=np.float64)
+    n_near = cKDTree(points).query_ball_point(points, normal_radius_m, return_length=True)
+    return LocalMap(
+        reference_frame=int(k),
+        points=points,
+        normals=normals,
+        frames_used=tuple(frames),
+        n_scans_used=len(frames),
+        edge_policy=edge_policy,
+        partial=n_requested is not None and len(frames) < n_requested,
+        n_default_normals=int(np.sum(n_near < 3)),
+    )
