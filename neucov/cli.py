@@ -205,6 +205,159 @@ def info(
         out.print(entry)
 
 
+# -- generate ---------------------------------------------------------------------------------
+
+SequenceOpt = Annotated[
+    list[str] | None, typer.Option("--sequence", "-s", help="Sequence(s); default: all.")
+]
+FramesOpt = Annotated[
+    str | None, typer.Option("--frames", help="Inclusive frame range FIRST:LAST (one sequence).")
+]
+
+
+def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | None:
+    from neucov.errors import ConfigError
+
+    if frames is None:
+        return None
+    if not sequences or len(sequences) != 1:
+        raise ConfigError("--frames needs exactly one --sequence")
+    try:
+        first, last = (int(x) for x in frames.split(":"))
+    except ValueError:
+        raise ConfigError(f"--frames {frames!r}: expected FIRST:LAST, e.g. 20:30") from None
+    return {sequences[0]: (first, last)}
+
+
+def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
+    """Run fn() in a thread and show progress from the rows that appear in the tables (works for
+    every task runner, Dask workers on other machines included)."""
+    import threading
+
+    from rich.progress import BarColumn, Progress, TimeElapsedColumn
+
+    from neucov import tables
+
+    result: dict = {}
+
+    def target() -> None:
+        try:
+            result["value"] = fn()
+        except BaseException as exc:  # re-raised in the calling thread
+            result["error"] = exc
+
+    def count() -> int:
+        n = 0
+        for name in ("covariances", "failures"):
+            for seq in sequences:
+                t = tables.read_rows(roots[name], seq, ["frame"])
+                n += 0 if t is None else t.num_rows
+        return n
+
+    start = count()
+    thread = threading.Thread(target=target, daemon=True)
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        "{task.completed}/{task.total}",
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
+        task = progress.add_task(label, total=total)
+        thread.start()
+        while thread.is_alive():
+            thread.join(2.0)
+            progress.update(task, completed=min(count() - start, total))
+        progress.update(task, completed=min(count() - start, total))
+    if "error" in result:
+        raise result["error"]
+    return result["value"]
+
+
+@app.command()
+@handle_errors
+def generate(
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    sequence: SequenceOpt = None,
+    frames: FramesOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+) -> None:
+    """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
+    from flows.generate import generate_covariances
+    from neucov import generate as gen
+    from neucov.config import parse_overrides
+
+    catalog = _catalog()
+    cfg = _config(profile, overrides)
+    sequences = sequence or catalog.sequences(dataset)
+    ranges = _frame_ranges(sequence, frames)
+    total = 0
+    for seq in sequences:
+        cands = gen.candidate_frames(
+            catalog.open_sequence(dataset, seq),
+            (ranges or {}).get(seq),
+            cfg.local_map.n_prev,
+            cfg.local_map.n_next,
+            cfg.local_map.edge_policy,
+        )
+        total += len(cands)
+    total = min(total, cfg.split.n_train + cfg.split.n_val + cfg.split.n_test)
+    roots = {name: catalog.path(name) for name in gen.TABLES}
+    summary = _run_with_table_progress(
+        lambda: generate_covariances(
+            dataset=dataset,
+            sequences=sequences,
+            frame_ranges=ranges,
+            profile=profile,
+            overrides=parse_overrides(overrides or []),
+            catalog_file=str(catalog.file),
+            data_root=str(state.data_root) if state.data_root else None,
+        ),
+        roots,
+        sequences,
+        total,
+        f"covariances {dataset}:{','.join(sequences)}",
+    )
+    out.print(summary["markdown"])
+
+
+@schedule_app.command("generate")
+@handle_errors
+def schedule_generate(
+    cron: Annotated[str, typer.Option(help='Cron schedule, e.g. "0 2 * * *".')],
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    sequence: SequenceOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
+) -> None:
+    """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
+    PREFECT_API_URL; the temporary server of a single run cannot schedule)."""
+    import os
+
+    from flows.generate import generate_covariances
+    from neucov.config import parse_overrides
+    from neucov.errors import ConfigError
+
+    if not os.environ.get("PREFECT_API_URL"):
+        raise ConfigError(
+            "scheduling needs a running Prefect server: start `prefect server start` and set "
+            "PREFECT_API_URL=http://127.0.0.1:4200/api"
+        )
+    catalog = _catalog()
+    params = {
+        "dataset": dataset,
+        "sequences": sequence,
+        "profile": profile,
+        "overrides": parse_overrides(overrides or []),
+        "catalog_file": str(catalog.file),
+        "data_root": str(state.data_root) if state.data_root else None,
+    }
+    out.print(f"serving deployment generate_covariances/{name} on cron {cron!r} (Ctrl-C stops)")
+    generate_covariances.serve(name=name, cron=cron, parameters=params)
+
+
 # -- sql --------------------------------------------------------------------------------------
 
 

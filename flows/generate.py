@@ -1,0 +1,144 @@
+"""`generate_covariances`: sequences from the catalog -> shards -> Monte Carlo ICP -> Parquet.
+
+Reads like the method: plan (select reference frames, cut into shards) -> map `run_shard` over
+the shards on the configured task runner -> summarise. Each shard task reopens its sequence through
+the catalog, so it runs the same on a thread, a process or a Dask/Ray worker.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact
+from prefect.tasks import exponential_backoff
+
+from flows.runners import make_task_runner
+from neucov import generate
+from neucov.catalog import Catalog
+from neucov.config import NeucovConfig
+
+
+def table_roots(catalog: Catalog) -> dict[str, Path]:
+    return {name: catalog.path(name) for name in generate.TABLES}
+
+
+@task(name="run_shard", task_run_name="shard {shard.sequence}:{shard.shard_id}")
+def run_shard(
+    shard: generate.Shard, cfg: NeucovConfig, dataset: str, catalog_file: str, data_root: str | None
+) -> generate.ShardReport:
+    catalog = Catalog.load(catalog_file, data_root)
+    reader = catalog.open_sequence(dataset, shard.sequence)
+    report = generate.process_shard(reader, shard, cfg, table_roots(catalog))
+    get_run_logger().info(
+        "shard %s:%s done=%d failed=%d skipped=%d %.1f s",
+        shard.sequence,
+        shard.shard_id,
+        report.done,
+        report.failed,
+        report.skipped,
+        report.seconds,
+    )
+    return report
+
+
+@flow(name="generate_shards")
+def generate_shards(
+    shards: list[generate.Shard],
+    cfg: NeucovConfig,
+    dataset: str,
+    catalog_file: str,
+    data_root: str | None,
+) -> tuple[list[generate.ShardReport], list[str]]:
+    """Map the shards over the task runner; a shard that still fails after its retries is reported,
+    the others go on."""
+    shard_task = run_shard.with_options(
+        retries=cfg.generation.retries,
+        retry_delay_seconds=exponential_backoff(backoff_factor=cfg.generation.retry_delay_s)
+        if cfg.generation.retries
+        else 0,
+    )
+    futures = [shard_task.submit(s, cfg, dataset, catalog_file, data_root) for s in shards]
+    reports, errors = [], []
+    for shard, future in zip(shards, futures, strict=True):
+        try:
+            reports.append(future.result())
+        except Exception as exc:  # reported below; the other shards' work is kept
+            errors.append(f"{shard.sequence}:{shard.shard_id}: {type(exc).__name__}: {exc}")
+    return reports, errors
+
+
+@flow(name="generate_covariances", log_prints=True)
+def generate_covariances(
+    dataset: str = "sim",
+    sequences: list[str] | None = None,
+    frame_ranges: dict[str, tuple[int, int]] | None = None,
+    profile: str = "demo",
+    overrides: dict[str, Any] | None = None,
+    catalog_file: str | None = None,
+    data_root: str | None = None,
+) -> dict[str, Any]:
+    """Generate the covariance dataset of the named sequences (all of the dataset by default)."""
+    logger = get_run_logger()
+    catalog = Catalog.load(catalog_file, data_root)
+    cfg = catalog.config(profile, overrides)
+    sequences = sequences or catalog.sequences(dataset)
+    candidates = {}
+    for seq in sequences:
+        reader = catalog.open_sequence(dataset, seq)
+        candidates[seq] = generate.candidate_frames(
+            reader,
+            (frame_ranges or {}).get(seq),
+            cfg.local_map.n_prev,
+            cfg.local_map.n_next,
+            cfg.local_map.edge_policy,
+        )
+    shards, counts = generate.plan_generation(candidates, cfg)
+    logger.info("config %s: %d shards, splits %s", cfg.result_hash(), len(shards), counts)
+    runner = make_task_runner(cfg.generation)
+    reports, errors = generate_shards.with_options(task_runner=runner)(
+        shards, cfg, dataset, str(catalog.file), data_root
+    )
+    summary = summarise(reports, errors, cfg, counts)
+    create_markdown_artifact(
+        markdown=summary["markdown"],
+        key="covariance-generation",
+        description="Covariance generation summary",
+    )
+    if errors:
+        raise RuntimeError(f"{len(errors)} shard(s) failed after retries:\n" + "\n".join(errors))
+    return summary
+
+
+def summarise(reports, errors, cfg: NeucovConfig, counts: dict[str, int]) -> dict[str, Any]:
+    done = sum(r.done for r in reports)
+    failed = sum(r.failed for r in reports)
+    skipped = sum(r.skipped for r in reports)
+    trials = sum(r.trials for r in reports)
+    busy = sum(r.seconds for r in reports)
+    rate = trials / busy if busy else 0.0
+    lines = [
+        "# Covariance generation",
+        f"config hash `{cfg.result_hash()}`, engine `{cfg.icp.engine}`, profile `{cfg.profile}`",
+        "",
+        "| scans done | failed | skipped (already there) | shards failed | trials/s (per task) |",
+        "|---|---|---|---|---|",
+        f"| {done} | {failed} | {skipped} | {len(errors)} | {rate:.1f} |",
+        "",
+        f"splits: {counts}",
+    ]
+    for r in reports:
+        lines.extend(f"- failed scan {r.sequence}:{f}" for f in r.failures)
+    lines.extend(f"- failed shard {e}" for e in errors)
+    return {
+        "done": done,
+        "failed": failed,
+        "skipped": skipped,
+        "shards_failed": len(errors),
+        "trials": trials,
+        "trials_per_s": rate,
+        "splits": counts,
+        "config_hash": cfg.result_hash(),
+        "markdown": "\n".join(lines),
+    }

@@ -1,0 +1,43 @@
+"""Task runners by configuration: threads, processes, Dask (an existing cluster or a local one)
+and Ray. Optional runners are imported where they are used, with the extra to install."""
+
+from __future__ import annotations
+
+from neucov.config import GenerationConfig
+from neucov.errors import ConfigError
+
+
+def make_task_runner(gen: GenerationConfig):
+    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
+
+    if gen.task_runner == "sequential":
+        return ThreadPoolTaskRunner(max_workers=1)
+    if gen.task_runner == "threads":
+        return ThreadPoolTaskRunner(max_workers=gen.max_workers)
+    if gen.task_runner == "processes":
+        return ProcessPoolTaskRunner(max_workers=gen.max_workers)
+    if gen.task_runner == "dask":
+        try:
+            from prefect_dask import DaskTaskRunner
+        except ImportError as exc:
+            raise ConfigError(
+                "task_runner 'dask' needs the extra: pip install 'neucov[dask]'"
+            ) from exc
+        if gen.dask_address:
+            return DaskTaskRunner(address=gen.dask_address)
+        return DaskTaskRunner(
+            cluster_kwargs={
+                "n_workers": gen.max_workers,
+                "threads_per_worker": 1,
+                "processes": True,
+            }
+        )
+    if gen.task_runner == "ray":
+        try:
+            from prefect_ray import RayTaskRunner
+        except ImportError as exc:
+            raise ConfigError(
+                "task_runner 'ray' needs the extra: pip install 'neucov[ray]'"
+            ) from exc
+        return RayTaskRunner(address=gen.ray_address) if gen.ray_address else RayTaskRunner()
+    raise ConfigError(f"generation.task_runner: unknown runner {gen.task_runner!r}")
