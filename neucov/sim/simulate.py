@@ -1,0 +1,206 @@
+"""Write a simulated sequence in the KITTI odometry layout (the ``neucov simulate`` command).
+
+Under ``root/``::
+
+    sequences/XX/velodyne/NNNNNN.bin, labels/NNNNNN.label, calib.txt, times.txt
+    sequences/XX/oxts/{data/NNNNNNNNNN.txt, timestamps.txt, dataformat.txt}   (KITTI raw layout)
+    sequences/XX/calib_imu_to_velo.txt   identity (the IMU sits at the LiDAR origin)
+    sequences/XX/sim_info.json           seed, parameters, route, segment of every frame
+    poses/XX.txt                         T_world_cam0 = Tr @ T_world_velo @ Tr^-1 (KITTI's Tr)
+
+Randomness: one numpy Generator per purpose, seeded from (seed, sequence, purpose[, frame]), so
+the same seed and sequence give byte-identical files and a scan does not depend on the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import neucov
+from neucov.datasets.kitti_writer import (
+    KITTI_TR_SEQ00,
+    write_calib,
+    write_labels,
+    write_oxts,
+    write_poses_velo,
+    write_scan,
+    write_times,
+)
+from neucov.errors import ConfigError
+from neucov.sim.imu import ImuNoise, draw_bias, oxts_records
+from neucov.sim.lidar import Hdl64e, simulate_scan
+from neucov.sim.trajectory import plan_drive
+from neucov.sim.world import build_world
+
+_WORLD, _DRIVE, _SCAN, _IMU = 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """What :func:`simulate_sequence` wrote.
+
+    segments : segment name ("street", "tunnel", "turn", "field") -> frames in it, ascending.
+    seconds : wall-clock time of the simulation.
+    """
+
+    root: Path
+    sequence: str
+    n_scans: int
+    segments: dict[str, list[int]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def _rng(seed: int, sequence: str, *purpose: int) -> np.random.Generator:
+    return np.random.default_rng([seed, zlib.crc32(sequence.encode()), *purpose])
+
+
+def simulate_sequence(
+    root: Path,
+    sequence: str = "00",
+    *,
+    n_scans: int = 100,
+    seed: int = 0,
+    scan_rate_hz: float = 10.0,
+    speed_mps: float = 8.0,
+    n_beams: int = 64,
+    n_azimuth: int = 2000,
+    range_noise_m: float = 0.02,
+    dropout: float = 0.05,
+    imu_accel_noise_mps2: float = 0.05,
+    imu_gyro_noise_radps: float = 0.002,
+    imu_accel_bias_mps2: float = 0.02,
+    imu_gyro_bias_radps: float = 0.0005,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    """Simulate a drive through the procedural world and write it as KITTI sequence ``sequence``.
+
+    Parameters
+    ----------
+    root : dataset root (the folder that holds ``sequences/`` and ``poses/``).
+    sequence : sequence name, e.g. "00"; it enters the seed, so sequences differ.
+    n_scans : scans to simulate, at ``scan_rate_hz``; the route is laid out for the distance
+        they cover (about n_scans * speed_mps / scan_rate_hz metres).
+    speed_mps : mean speed; the speed varies smoothly by about +-30 % around it.
+    n_beams, n_azimuth, range_noise_m, dropout : the HDL-64E model (see :class:`Hdl64e`).
+    imu_* : white noise (per sample) and constant bias magnitude of the OXTS accelerometer
+        (m/s^2) and gyroscope (rad/s).
+    progress : called as progress(done, total) after every scan.
+
+    Notes
+    -----
+    The degenerate stretches need distance, not scans: the sensor sees 120 m, so a tunnel or a
+    field frame sees past the segment's ends unless the segment is long. Measured (seed 0, 10 Hz,
+    8 m/s): smallest point-to-plane Hessian eigenvalue, street / tunnel and street / field, is
+    3.6 / 1.0 for 100 scans (68 m), 18 / 5 for 300, 49 / 26 for 600 and 108 / 1216 for 1000
+    scans (790 m). A lower ``scan_rate_hz`` covers the same distance with fewer scans.
+    """
+    started = time.perf_counter()
+    root = Path(root)
+    _check_parameters(n_scans, scan_rate_hz, speed_mps, n_beams, n_azimuth, dropout)
+    parameters = {
+        "n_scans": n_scans, "seed": seed, "scan_rate_hz": scan_rate_hz, "speed_mps": speed_mps,
+        "n_beams": n_beams, "n_azimuth": n_azimuth, "range_noise_m": range_noise_m,
+        "dropout": dropout, "imu_accel_noise_mps2": imu_accel_noise_mps2,
+        "imu_gyro_noise_radps": imu_gyro_noise_radps, "imu_accel_bias_mps2": imu_accel_bias_mps2,
+        "imu_gyro_bias_radps": imu_gyro_bias_radps,
+    }  # fmt: skip
+    drive = plan_drive(n_scans, scan_rate_hz, speed_mps, _rng(seed, sequence, _DRIVE))
+    world = build_world(drive.route, _rng(seed, sequence, _WORLD))
+    sensor = Hdl64e(
+        n_beams=n_beams, n_azimuth=n_azimuth, range_noise_m=range_noise_m, dropout=dropout
+    )
+    n_points = []
+    for frame in range(n_scans):
+        scan = simulate_scan(
+            world, drive.T_map_velo[frame], sensor, _rng(seed, sequence, _SCAN, frame)
+        )
+        write_scan(root, sequence, frame, scan.points_velo, scan.reflectance)
+        write_labels(root, sequence, frame, scan.semantic, scan.instance)
+        n_points.append(len(scan))
+        if progress is not None:
+            progress(frame + 1, n_scans)
+
+    sequence_dir = root / "sequences" / sequence
+    write_calib(root, sequence, KITTI_TR_SEQ00)
+    write_times(root, sequence, drive.times_s)
+    write_poses_velo(root, sequence, drive.T_world_velo, KITTI_TR_SEQ00)
+    noise = ImuNoise(
+        imu_accel_noise_mps2, imu_gyro_noise_radps, imu_accel_bias_mps2, imu_gyro_bias_radps
+    )
+    imu_rng = _rng(seed, sequence, _IMU)
+    bias = draw_bias(noise, imu_rng)
+    write_oxts(sequence_dir, drive.times_s, oxts_records(drive, noise, bias, imu_rng))
+    _write_text(
+        sequence_dir / "calib_imu_to_velo.txt",
+        "R: 1.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 1.0\nT: 0.0 0.0 0.0\n",
+    )
+    segments: dict[str, list[int]] = {}
+    for frame, name in enumerate(drive.segment):
+        segments.setdefault(name, []).append(frame)
+    speeds = drive.motion.speed(drive.times_s)
+    info = {
+        "generator": f"neucov.sim {neucov.__version__}",
+        "seed": seed,
+        "sequence": sequence,
+        "parameters": parameters,
+        "sensor": {"mount_height_m": float(drive.T_map_velo[0, 2, 3]), **vars(sensor)},
+        "imu_bias": {
+            "accel_mps2": bias.accel_mps2.tolist(),
+            "gyro_radps": bias.gyro_radps.tolist(),
+        },
+        "route": [vars(piece) for piece in drive.route.pieces],
+        "drive_length_m": float(drive.station_m[-1] - drive.station_m[0]),
+        "world_triangles": world.n_triangles,
+        "T_map_world": drive.T_map_velo[0].tolist(),
+        "frames": [
+            {"frame": k, "segment": name, "station_m": float(s), "speed_mps": float(v), "points": n}
+            for k, (name, s, v, n) in enumerate(
+                zip(drive.segment, drive.station_m, speeds, n_points, strict=True)
+            )
+        ],
+        "segments": segments,
+    }
+    _write_text(sequence_dir / "sim_info.json", json.dumps(info, indent=1) + "\n")
+    return SimulationResult(
+        root=root,
+        sequence=sequence,
+        n_scans=n_scans,
+        segments=segments,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def _check_parameters(n_scans, scan_rate_hz, speed_mps, n_beams, n_azimuth, dropout) -> None:
+    checks = (
+        ("n_scans", n_scans, n_scans >= 2, "at least 2"),
+        ("scan_rate_hz", scan_rate_hz, scan_rate_hz > 0, "positive"),
+        ("speed_mps", speed_mps, speed_mps > 0, "positive"),
+        ("n_beams", n_beams, n_beams >= 1, "at least 1"),
+        ("n_azimuth", n_azimuth, n_azimuth >= 8, "at least 8"),
+        ("dropout", dropout, 0 <= dropout < 1, "in [0, 1)"),
+    )
+    for name, value, ok, expected in checks:
+        if not ok:
+            raise ConfigError(f"simulator parameter {name} must be {expected}, got {value!r}")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write to a temporary name next to ``path`` and rename, so readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
