@@ -77,17 +77,17 @@ profiles:
     seed: 0
     local_map: {n_prev: 20, n_next: 10, map_voxel_m: 1.0, scan_voxel_m: 0.1, edge_policy: skip}
     perturbation: {n_trials: 1000, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
-    icp: {engine: open3d, max_correspondence_m: 2.0, max_iterations: 30,
+    icp: {engine: open3d, max_correspondence_m: 1.0, max_iterations: 30,
           relative_fitness: 1.0e-6, relative_rmse: 1.0e-6}
     split: {seed: 0, n_train: 10000, n_val: 2500, n_test: 5000}
     generation: {shard_size: 16, task_runner: processes, max_workers: 2}
   # Small enough that the whole pipeline runs in minutes on a 2-core machine.
   demo:
     seed: 0
-    sim: {seed: 0, n_scans: 100, n_azimuth: 1024}
+    sim: {seed: 0, n_scans: 120, scan_rate_hz: 2.0, speed_mps: 10.0, n_azimuth: 1024}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.2, edge_policy: partial}
     perturbation: {n_trials: 100, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
-    icp: {engine: open3d, max_correspondence_m: 2.0, max_iterations: 30}
+    icp: {engine: open3d, max_correspondence_m: 1.0, max_iterations: 30}
     split: {seed: 0, n_train: 60, n_val: 15, n_test: 25}
     generation: {shard_size: 10, task_runner: processes, max_workers: 2}
   # Tiny runs for the test suite.
@@ -96,6 +96,6 @@ profiles:
     sim: {seed: 0, n_scans: 30, n_azimuth: 512, n_beams: 32}
     local_map: {n_prev: 4, n_next: 2, map_voxel_m: 1.0, scan_voxel_m: 0.5, edge_policy: partial}
     perturbation: {n_trials: 8}
-    icp: {engine: open3d, max_correspondence_m: 2.0, max_iterations: 20}
+    icp: {engine: open3d, max_correspondence_m: 1.0, max_iterations: 20}
     split: {seed: 0, n_train: 12, n_val: 4, n_test: 6}
     generation: {shard_size: 6, task_runner: sequential, max_workers: 1, retries: 0}

@@ -26,6 +26,8 @@ class SimConfig(_Section):
 
     seed: int = 0
     n_scans: int = Field(100, ge=2)
+    # KITTI's 10 Hz; the demo profile drives at 2 Hz so 120 scans cover 600 m, enough for a
+    # tunnel and a field long enough to be degenerate (the sensor sees 120 m).
     scan_rate_hz: float = Field(10.0, gt=0)
     speed_mps: float = Field(8.0, gt=0)
     n_beams: int = Field(64, ge=1)
@@ -66,10 +68,17 @@ class PerturbationConfig(_Section):
 
 
 class IcpConfig(_Section):
-    """Point-to-plane ICP (the reference is Open3D's registration_icp)."""
+    """Point-to-plane ICP (the reference is Open3D's registration_icp).
+
+    The paper does not give the maximum correspondence distance. 1 m (the map voxel size) is
+    used: at 2 m, scan points on surfaces the map lacks pair with wrong map points and bias the
+    minimum itself (measured on the simulator's sparse street, 0.6 m off from the truth even when
+    ICP starts at the truth), while at 1 m the minimum stays within centimetres and trials that
+    start too far off show up in `frac_off` instead.
+    """
 
     engine: Literal["open3d", "fast"] = "open3d"
-    max_correspondence_m: float = Field(2.0, gt=0)
+    max_correspondence_m: float = Field(1.0, gt=0)
     max_iterations: int = Field(30, ge=1)
     relative_fitness: float = Field(1e-6, ge=0)
     relative_rmse: float = Field(1e-6, ge=0)

@@ -22,7 +22,7 @@ class IcpParams:
     relative_fitness, relative_rmse : stop when both change by less than these between iterations.
     """
 
-    max_correspondence_m: float = 2.0
+    max_correspondence_m: float = 1.0
     max_iterations: int = 30
     relative_fitness: float = 1e-6
     relative_rmse: float = 1e-6

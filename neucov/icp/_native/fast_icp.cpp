@@ -1,0 +1,504 @@
+// Exact uniform-grid nearest neighbours and batched point-to-plane ICP (Open3D's legacy algorithm).
+//
+// Built at first use by neucov/icp/_native/build.py and called through ctypes; plain C ABI, no
+// Python or torch headers. Compiled without FMA contraction so sums round like Open3D's generic build.
+//
+// Grid: cells of side `cell` over the map bounding box padded by r + cell. Cell c (centre x_c) lists
+// every map point p with |p - x_c| <= rho_c, rho_c = min(d1_c + 2h + extra, r + h + extra), where
+// d1_c is the centre's nearest map distance and h the half diagonal; entries are sorted by
+// |p - x_c|. For a query q in the cell, its nearest point p* (if |p* - q| < r) has
+// |p* - x_c| <= |p* - q| + |q - x_c| <= min(d1_c + h, r) + h, so it is listed; a listed point at
+// |p - x_c| = s is at least s - |q - x_c| away, which lets the scan stop early; a point that is not
+// listed is farther than rho_c - |q - x_c|. Distances are stored rounded down, so bounds stay valid.
+//
+// Reuse: after a search at q with nearest d1 and a lower bound d2 on the second-nearest, the nearest
+// is unchanged at any q' with |q' - q| < (d2 - d1) / 2; with no neighbour inside r and a lower bound
+// L on the nearest distance, there is none at any q' with |q' - q| < L - r. Reuse changes nothing in
+// the result, only the work.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <limits>
+#include <numeric>
+#include <vector>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace {
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+constexpr double kSlackEps = 1e-9;  // metres kept off every reuse bound against rounding
+
+float round_down(double v) {
+    float f = static_cast<float>(v);
+    if (static_cast<double>(f) > v) f = std::nextafter(f, -std::numeric_limits<float>::infinity());
+    return f;
+}
+
+// Cells are stored in 8 x 8 x 8 blocks (dims are multiples of 8) so that neighbouring cells share
+// cache lines and pages; the same index is computed by nn_grid.cell_index.
+inline int64_t cell_index(int i, int j, int k, const int32_t* dims) {
+    const int64_t nby = dims[1] >> 3, nbz = dims[2] >> 3;
+    const int64_t block = ((int64_t)(i >> 3) * nby + (j >> 3)) * nbz + (k >> 3);
+    return (block << 9) | ((i & 7) << 6) | ((j & 7) << 3) | (k & 7);
+}
+
+struct GridBuild {
+    double origin[3];
+    int32_t dims[3];
+    std::vector<int32_t> start;
+    std::vector<int32_t> cand;
+    std::vector<float> dc;
+    std::vector<float> rho;
+};
+
+}  // namespace
+
+extern "C" {
+
+// The grid arrays as the ICP kernel reads them (all owned by the caller).
+struct NcgGrid {
+    double origin[3];
+    double cell;
+    int32_t dims[3];
+    const int32_t* start;  // (ncells + 1,)
+    const void* entries;   // (ncand,) {int32 map index, float32 |p - centre| rounded down}
+    const float* rho;      // (ncells,) non-listed points are farther than this from the centre
+    const double* records; // (M, 8) x, y, z, nx, ny, nz, 0, 0: one 64-byte line per map point
+    double lo[3];          // map bounding box
+    double hi[3];
+};
+
+void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double extra,
+                     int32_t* dims_out, double* origin_out, int64_t* ncand_out) {
+    auto* g = new GridBuild();
+    double lo[3] = {kInf, kInf, kInf}, hi[3] = {-kInf, -kInf, -kInf};
+    for (int64_t j = 0; j < M; ++j)
+        for (int a = 0; a < 3; ++a) {
+            lo[a] = std::min(lo[a], map[3 * j + a]);
+            hi[a] = std::max(hi[a], map[3 * j + a]);
+        }
+    const double pad = r + cell;
+    for (int a = 0; a < 3; ++a) {
+        g->origin[a] = lo[a] - pad;
+        const int d = static_cast<int>(std::ceil((hi[a] - lo[a] + 2 * pad) / cell)) + 1;
+        g->dims[a] = (d + 7) / 8 * 8;
+    }
+    const int64_t ncells = static_cast<int64_t>(g->dims[0]) * g->dims[1] * g->dims[2];
+    const double h = 0.5 * cell * std::sqrt(3.0);
+    const double r_max = r + h + extra;
+
+    // Cells whose centre is within r_max of map point j, visited as a callback.
+    auto for_cells_near = [&](int64_t j, auto&& fn) {
+        const double* p = map + 3 * j;
+        int lo_i[3], hi_i[3];
+        for (int a = 0; a < 3; ++a) {
+            lo_i[a] = std::max(0, (int)std::ceil((p[a] - r_max - g->origin[a]) / cell - 0.5));
+            hi_i[a] = std::min(g->dims[a] - 1,
+                               (int)std::floor((p[a] + r_max - g->origin[a]) / cell - 0.5));
+        }
+        for (int ix = lo_i[0]; ix <= hi_i[0]; ++ix) {
+            const double dx = g->origin[0] + (ix + 0.5) * cell - p[0];
+            for (int iy = lo_i[1]; iy <= hi_i[1]; ++iy) {
+                const double dy = g->origin[1] + (iy + 0.5) * cell - p[1];
+                const double dxy = dx * dx + dy * dy;
+                if (dxy > r_max * r_max) continue;
+                for (int iz = lo_i[2]; iz <= hi_i[2]; ++iz) {
+                    const double dz = g->origin[2] + (iz + 0.5) * cell - p[2];
+                    const double d2 = dxy + dz * dz;
+                    if (d2 > r_max * r_max) continue;
+                    fn(cell_index(ix, iy, iz, g->dims), std::sqrt(d2));
+                }
+            }
+        }
+    };
+
+    std::vector<double> limit(ncells, kInf);  // first d1 of each centre, then rho
+    for (int64_t j = 0; j < M; ++j)
+        for_cells_near(j, [&](int64_t c, double d) { limit[c] = std::min(limit[c], d); });
+    g->rho.resize(ncells);
+    for (int64_t c = 0; c < ncells; ++c) {
+        limit[c] = std::min(limit[c] + 2 * h + extra, r_max);
+        g->rho[c] = round_down(limit[c]);
+    }
+    std::vector<int64_t> count(ncells + 1, 0);
+    for (int64_t j = 0; j < M; ++j)
+        for_cells_near(j, [&](int64_t c, double d) {
+            if (d <= limit[c]) ++count[c + 1];
+        });
+    for (int64_t c = 0; c < ncells; ++c) count[c + 1] += count[c];
+    const int64_t ncand = count[ncells];
+    g->start.resize(ncells + 1);
+    if (ncand < std::numeric_limits<int32_t>::max())
+        for (int64_t c = 0; c <= ncells; ++c) g->start[c] = static_cast<int32_t>(count[c]);
+    else {
+        delete g;
+        *ncand_out = -1;
+        return nullptr;
+    }
+    g->cand.resize(ncand);
+    std::vector<double> dist(ncand);
+    std::vector<int64_t> pos(count.begin(), count.end() - 1);
+    for (int64_t j = 0; j < M; ++j)
+        for_cells_near(j, [&](int64_t c, double d) {
+            if (d <= limit[c]) {
+                g->cand[pos[c]] = static_cast<int32_t>(j);
+                dist[pos[c]] = d;
+                ++pos[c];
+            }
+        });
+    g->dc.resize(ncand);
+#pragma omp parallel
+    {
+        std::vector<std::pair<double, int32_t>> tmp;
+#pragma omp for schedule(dynamic, 4096)
+        for (int64_t c = 0; c < ncells; ++c) {
+            const int64_t s = count[c], e = count[c + 1];
+            tmp.clear();
+            for (int64_t k = s; k < e; ++k) tmp.emplace_back(dist[k], g->cand[k]);
+            std::sort(tmp.begin(), tmp.end());
+            for (int64_t k = s; k < e; ++k) {
+                g->dc[k] = round_down(tmp[k - s].first);
+                g->cand[k] = tmp[k - s].second;
+            }
+        }
+    }
+    for (int a = 0; a < 3; ++a) {
+        dims_out[a] = g->dims[a];
+        origin_out[a] = g->origin[a];
+    }
+    *ncand_out = ncand;
+    return g;
+}
+
+void ncg_grid_export(void* handle, int32_t* start, int32_t* cand, float* dc, float* rho) {
+    auto* g = static_cast<GridBuild*>(handle);
+    std::copy(g->start.begin(), g->start.end(), start);
+    std::copy(g->cand.begin(), g->cand.end(), cand);
+    std::copy(g->dc.begin(), g->dc.end(), dc);
+    std::copy(g->rho.begin(), g->rho.end(), rho);
+}
+
+void ncg_grid_free(void* handle) { delete static_cast<GridBuild*>(handle); }
+
+}  // extern "C"
+
+namespace {
+
+struct Entry {
+    int32_t idx;
+    float dc;
+};
+
+// Nearest map point of q within r, and how far q may move before the answer can change.
+// Returns the index (or -1 when none is closer than r); *slack receives the reuse bound.
+inline int32_t grid_search(const NcgGrid& g, const double* q, double r, double* slack) {
+    int idx[3];
+    const double inv = 1.0 / g.cell;
+    for (int a = 0; a < 3; ++a) {
+        const double f = std::floor((q[a] - g.origin[a]) * inv);
+        if (!(f >= 0.0 && f < g.dims[a])) {
+            // Outside the padded grid: the map's bounding box is farther than r.
+            double L2 = 0.0;
+            for (int b = 0; b < 3; ++b) {
+                const double e = std::max({g.lo[b] - q[b], 0.0, q[b] - g.hi[b]});
+                L2 += e * e;
+            }
+            *slack = std::sqrt(L2) - r - kSlackEps;
+            return -1;
+        }
+        idx[a] = static_cast<int>(f);
+    }
+    const int64_t c = cell_index(idx[0], idx[1], idx[2], g.dims);
+    const Entry* ent = static_cast<const Entry*>(g.entries);
+    double cc[3];
+    for (int a = 0; a < 3; ++a) cc[a] = g.origin[a] + (idx[a] + 0.5) * g.cell;
+    const double dq = std::sqrt((q[0] - cc[0]) * (q[0] - cc[0]) + (q[1] - cc[1]) * (q[1] - cc[1]) +
+                                (q[2] - cc[2]) * (q[2] - cc[2]));
+    double b1 = kInf, b2 = kInf;  // squared distances of the two nearest listed points
+    int32_t j1 = -1;
+    double stop = kInf;  // lower bound on the distance of the listed points not examined
+    const int32_t s = g.start[c], e = g.start[c + 1];
+    for (int32_t k = s; k < e; ++k) {
+        const double lb = static_cast<double>(ent[k].dc) - dq;
+        if (lb > 0.0 && lb * lb > b2) {
+            stop = lb;
+            break;
+        }
+        const int32_t j = ent[k].idx;
+        const double* p = g.records + 8 * j;
+        const double dx = q[0] - p[0], dy = q[1] - p[1], dz = q[2] - p[2];
+        const double d2 = dx * dx + dy * dy + dz * dz;
+        if (d2 < b1) {
+            b2 = b1;
+            b1 = d2;
+            j1 = j;
+        } else if (d2 < b2) {
+            b2 = d2;
+        }
+    }
+    const double outside = static_cast<double>(g.rho[c]) - dq;
+    const double d1 = std::sqrt(b1);
+    if (j1 >= 0 && b1 < r * r) {
+        const double d2lb = std::min({std::sqrt(b2), stop, outside});
+        *slack = 0.5 * (d2lb - d1) - kSlackEps;
+        return j1;
+    }
+    *slack = std::min(d1, outside) - r - kSlackEps;
+    return -1;
+}
+
+struct PassResult {
+    double JTJ[21];  // upper triangle, row-major, Open3D order [omega; t]
+    double JTr[6];
+    int64_t count;
+    double err2;
+};
+
+struct TrialBuffers {
+    std::vector<double> anchor;  // (N, 3) where each point was last searched
+    std::vector<double> slack;   // (N,) movement allowed before searching again
+    std::vector<int32_t> nn;     // (N,)
+};
+
+void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, double r, bool reuse,
+              bool first, TrialBuffers& buf, PassResult& out, int64_t& searches) {
+    std::fill(out.JTJ, out.JTJ + 21, 0.0);
+    std::fill(out.JTr, out.JTr + 6, 0.0);
+    out.count = 0;
+    out.err2 = 0.0;
+    const double r2 = r * r;
+    constexpr int64_t kAhead = 12;  // points whose cell record (or kept neighbour) is prefetched
+    const double inv = 1.0 / g.cell;
+    for (int64_t i = 0; i < N; ++i) {
+        // Two-stage software prefetch: the cell record kAhead points ahead, then that cell's list
+        // (now cached record) kAhead / 2 points ahead; a kept neighbour's map record directly.
+        for (int stage = 0; stage < 2; ++stage) {
+            const int64_t m = i + (stage == 0 ? kAhead : kAhead / 2);
+            if (m >= N) continue;
+            if (reuse && !first && buf.slack[m] > 0.0) {
+                if (stage == 0 && buf.nn[m] >= 0) __builtin_prefetch(g.records + 8 * buf.nn[m]);
+                continue;
+            }
+            const double* s = S + 3 * m;
+            int id[3];
+            bool in = true;
+            for (int a = 0; a < 3; ++a) {
+                const double f = std::floor((T[4 * a] * s[0] + T[4 * a + 1] * s[1] +
+                                             T[4 * a + 2] * s[2] + T[4 * a + 3] - g.origin[a]) *
+                                            inv);
+                in = in && f >= 0.0 && f < g.dims[a];
+                id[a] = in ? static_cast<int>(f) : 0;
+            }
+            if (!in) continue;
+            const int64_t c = cell_index(id[0], id[1], id[2], g.dims);
+            if (stage == 0) {
+                __builtin_prefetch(g.start + c);
+                __builtin_prefetch(g.rho + c);
+            } else {
+                __builtin_prefetch(static_cast<const Entry*>(g.entries) + g.start[c]);
+            }
+        }
+        const double* s = S + 3 * i;
+        double q[3];
+        for (int a = 0; a < 3; ++a)
+            q[a] = T[4 * a] * s[0] + T[4 * a + 1] * s[1] + T[4 * a + 2] * s[2] + T[4 * a + 3];
+        double* anc = &buf.anchor[3 * i];
+        int32_t j;
+        bool hit = false;
+        if (reuse && !first && buf.slack[i] > 0.0) {
+            const double dx = q[0] - anc[0], dy = q[1] - anc[1], dz = q[2] - anc[2];
+            hit = dx * dx + dy * dy + dz * dz < buf.slack[i] * buf.slack[i];
+        }
+        if (hit) {
+            j = buf.nn[i];
+        } else {
+            double sl;
+            j = grid_search(g, q, r, &sl);
+            ++searches;
+            anc[0] = q[0];
+            anc[1] = q[1];
+            anc[2] = q[2];
+            buf.slack[i] = sl;
+            buf.nn[i] = j;
+        }
+        if (j < 0) continue;
+        const double* p = g.records + 8 * j;
+        const double dx = q[0] - p[0], dy = q[1] - p[1], dz = q[2] - p[2];
+        const double d2 = dx * dx + dy * dy + dz * dz;
+        if (!(d2 < r2)) continue;
+        const double* n = p + 3;
+        const double res = dx * n[0] + dy * n[1] + dz * n[2];
+        // Scalars, not an array: GCC's vectorised loads from a stack array stall on store
+        // forwarding here and cost more than the arithmetic.
+        const double j0 = q[1] * n[2] - q[2] * n[1], j1 = q[2] * n[0] - q[0] * n[2];
+        const double j2 = q[0] * n[1] - q[1] * n[0], j3 = n[0], j4 = n[1], j5 = n[2];
+        double* A = out.JTJ;
+        A[0] += j0 * j0, A[1] += j0 * j1, A[2] += j0 * j2, A[3] += j0 * j3, A[4] += j0 * j4;
+        A[5] += j0 * j5, A[6] += j1 * j1, A[7] += j1 * j2, A[8] += j1 * j3, A[9] += j1 * j4;
+        A[10] += j1 * j5, A[11] += j2 * j2, A[12] += j2 * j3, A[13] += j2 * j4;
+        A[14] += j2 * j5, A[15] += j3 * j3, A[16] += j3 * j4, A[17] += j3 * j5;
+        A[18] += j4 * j4, A[19] += j4 * j5, A[20] += j5 * j5;
+        double* b = out.JTr;
+        b[0] += j0 * res, b[1] += j1 * res, b[2] += j2 * res;
+        b[3] += j3 * res, b[4] += j4 * res, b[5] += j5 * res;
+        ++out.count;
+        out.err2 += d2;
+    }
+}
+
+// Eigen's LDLT with diagonal pivoting and its pseudo-inverse of D, x = A^-1 b.
+void ldlt_solve(const double* A_in, const double* b_in, double* x) {
+    constexpr int n = 6;
+    double A[n][n];
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) A[i][j] = A_in[i * n + j];
+    int transp[n];
+    bool zero_all = false;
+    for (int k = 0; k < n; ++k) {
+        int big = k;
+        for (int i = k + 1; i < n; ++i)
+            if (std::abs(A[i][i]) > std::abs(A[big][big])) big = i;
+        transp[k] = big;
+        if (big != k) {
+            for (int j = 0; j < n; ++j) std::swap(A[k][j], A[big][j]);
+            for (int i = 0; i < n; ++i) std::swap(A[i][k], A[i][big]);
+        }
+        double temp[n];
+        for (int j = 0; j < k; ++j) temp[j] = A[j][j] * A[k][j];
+        for (int j = 0; j < k; ++j) A[k][k] -= A[k][j] * temp[j];
+        for (int i = k + 1; i < n; ++i)
+            for (int j = 0; j < k; ++j) A[i][k] -= A[i][j] * temp[j];
+        const double akk = A[k][k];
+        if (k == 0 && !(std::abs(akk) > 0.0)) {
+            zero_all = true;
+            break;
+        }
+        if (std::abs(akk) > 0.0)
+            for (int i = k + 1; i < n; ++i) A[i][k] /= akk;
+    }
+    if (zero_all) {
+        for (int i = 0; i < n; ++i) x[i] = 0.0;
+        return;
+    }
+    double y[n];
+    for (int i = 0; i < n; ++i) y[i] = b_in[i];
+    for (int k = 0; k < n; ++k) std::swap(y[k], y[transp[k]]);
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < i; ++j) y[i] -= A[i][j] * y[j];
+    for (int i = 0; i < n; ++i) y[i] = std::abs(A[i][i]) > std::numeric_limits<double>::min()
+                                           ? y[i] / A[i][i]
+                                           : 0.0;
+    for (int i = n - 1; i >= 0; --i)
+        for (int j = i + 1; j < n; ++j) y[i] -= A[j][i] * y[j];
+    for (int k = n - 1; k >= 0; --k) std::swap(y[k], y[transp[k]]);
+    for (int i = 0; i < n; ++i) x[i] = y[i];
+}
+
+// Open3D's TransformVector6dToMatrix4d: Rz(x2) Ry(x1) Rx(x0) via Eigen's quaternion product.
+void vec6_to_matrix(const double* x, double* U) {
+    const double hx = 0.5 * x[0], hy = 0.5 * x[1], hz = 0.5 * x[2];
+    const double qz[4] = {std::cos(hz), 0.0, 0.0, std::sin(hz)};  // w, x, y, z
+    const double qy[4] = {std::cos(hy), 0.0, std::sin(hy), 0.0};
+    const double qx[4] = {std::cos(hx), std::sin(hx), 0.0, 0.0};
+    auto mul = [](const double* a, const double* b, double* o) {
+        o[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
+        o[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2];
+        o[2] = a[0] * b[2] + a[2] * b[0] + a[3] * b[1] - a[1] * b[3];
+        o[3] = a[0] * b[3] + a[3] * b[0] + a[1] * b[2] - a[2] * b[1];
+    };
+    double t[4], q[4];
+    mul(qz, qy, t);
+    mul(t, qx, q);
+    const double tx = 2 * q[1], ty = 2 * q[2], tz = 2 * q[3];
+    const double twx = tx * q[0], twy = ty * q[0], twz = tz * q[0];
+    const double txx = tx * q[1], txy = ty * q[1], txz = tz * q[1];
+    const double tyy = ty * q[2], tyz = tz * q[2], tzz = tz * q[3];
+    const double R[9] = {1 - (tyy + tzz), txy - twz,       txz + twy,
+                         txy + twz,       1 - (txx + tzz), tyz - twx,
+                         txz - twy,       tyz + twx,       1 - (txx + tyy)};
+    for (int a = 0; a < 3; ++a) {
+        for (int b = 0; b < 3; ++b) U[4 * a + b] = R[3 * a + b];
+        U[4 * a + 3] = x[3 + a];
+        U[12 + a] = 0.0;
+    }
+    U[15] = 1.0;
+}
+
+void pass_update(const PassResult& pr, double* T) {
+    if (pr.count == 0) return;  // Open3D returns the identity without correspondences
+    double A[36], b[6], x[6], U[16], out[16];
+    int k = 0;
+    for (int a = 0; a < 6; ++a)
+        for (int c = a; c < 6; ++c) {
+            A[6 * a + c] = pr.JTJ[k];
+            A[6 * c + a] = pr.JTJ[k];
+            ++k;
+        }
+    for (int a = 0; a < 6; ++a) b[a] = -pr.JTr[a];
+    ldlt_solve(A, b, x);
+    vec6_to_matrix(x, U);
+    for (int a = 0; a < 4; ++a)
+        for (int c = 0; c < 4; ++c) {
+            double s = 0.0;
+            for (int m = 0; m < 4; ++m) s += U[4 * a + m] * T[4 * m + c];
+            out[4 * a + c] = s;
+        }
+    std::copy(out, out + 16, T);
+}
+
+}  // namespace
+
+extern "C" {
+
+// n trials of point-to-plane ICP, each exactly Open3D's RegistrationICP loop.
+// T_init, T_out: (n, 4, 4) row-major. stats: [passes, searches, point visits].
+void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_init, int64_t n,
+             double r, int max_it, double rel_fit, double rel_rmse, int reuse, int n_threads,
+             double* T_out, double* fitness, double* rmse, int32_t* iterations, int64_t* stats) {
+    int64_t passes = 0, searches = 0;
+#ifdef _OPENMP
+    if (n_threads <= 0) n_threads = omp_get_max_threads();
+#endif
+#pragma omp parallel num_threads(n_threads) reduction(+ : passes, searches)
+    {
+        TrialBuffers buf;
+        buf.anchor.resize(3 * N);
+        buf.slack.resize(N);
+        buf.nn.resize(N);
+#pragma omp for schedule(dynamic, 1)
+        for (int64_t t = 0; t < n; ++t) {
+            double T[16];
+            std::copy(T_init + 16 * t, T_init + 16 * t + 16, T);
+            PassResult pr;
+            icp_pass(*grid, S, N, T, r, reuse != 0, true, buf, pr, searches);
+            ++passes;
+            auto fit = [&](const PassResult& p) { return N ? double(p.count) / double(N) : 0.0; };
+            auto rms = [](const PassResult& p) {
+                return p.count ? std::sqrt(p.err2 / double(p.count)) : 0.0;
+            };
+            int it = 0;
+            for (int i = 0; i < max_it; ++i) {
+                pass_update(pr, T);
+                it = i + 1;
+                const double f0 = fit(pr), e0 = rms(pr);
+                icp_pass(*grid, S, N, T, r, reuse != 0, false, buf, pr, searches);
+                ++passes;
+                if (std::abs(f0 - fit(pr)) < rel_fit && std::abs(e0 - rms(pr)) < rel_rmse) break;
+            }
+            std::copy(T, T + 16, T_out + 16 * t);
+            fitness[t] = fit(pr);
+            rmse[t] = rms(pr);
+            iterations[t] = it;
+        }
+    }
+    stats[0] = passes;
+    stats[1] = searches;
+    stats[2] = passes * N;
+}
+
+}  // extern "C"
