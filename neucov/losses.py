@@ -1,0 +1,150 @@
+"""The paper's covariance loss and metrics: Gaussian KL divergence plus Huber on the upper triangle.
+
+    loss = alpha * KL(N(0, Y_hat) || N(0, Y_gt)) + beta * sum_{i <= j} Huber_delta(Y_hat - Y_gt)_ij
+
+with alpha = 0.1, beta = 0.9 (paper), averaged over the batch. Everything is computed in float64:
+the covariances span eigenvalues 1e-12 to 1e-1 (DESIGN.md), beyond float32's reach.
+
+KL between zero-mean Gaussians, with L_p, L_q the Cholesky factors of Y_p, Y_q:
+
+    KL(N(0, Y_p) || N(0, Y_q)) = 0.5 * (||L_q^-1 L_p||_F^2 - 6 + 2 sum log diag L_q
+                                        - 2 sum log diag L_p)
+
+Regularisation: a covariance that is factorised here (the ground truth, or a prediction passed
+as a matrix) is first symmetrised and given a diagonal jitter
+``eps = JITTER_REL * mean(diag(Y)) + JITTER_ABS``: 1e-12 of the mean variance (well below the
+smallest eigenvalues seen, so the KL moves by far less than its own noise), plus an absolute
+1e-18 so an all-zero matrix still factorises. A prediction given by its factor L_hat (what the
+head outputs) needs none.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from neucov.errors import DataError
+
+DIM = 6
+JITTER_REL = 1e-12
+JITTER_ABS = 1e-18
+ALPHA = 0.1
+BETA = 0.9
+AXES = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
+
+
+def regularised_cholesky(
+    Y: Tensor, jitter_rel: float = JITTER_REL, jitter_abs: float = JITTER_ABS
+) -> Tensor:
+    """(..., 6, 6) float64 Cholesky factor of sym(Y) + eps I (eps in the module docstring)."""
+    if Y.shape[-2:] != (DIM, DIM):
+        raise ValueError(f"covariances must be (..., 6, 6), got {tuple(Y.shape)}")
+    Y = Y.double()
+    Y = 0.5 * (Y + Y.mT)
+    mean_variance = torch.diagonal(Y, dim1=-2, dim2=-1).mean(-1).clamp_min(0.0)
+    eps = jitter_rel * mean_variance + jitter_abs
+    L, info = torch.linalg.cholesky_ex(Y + eps[..., None, None] * torch.eye(DIM, dtype=Y.dtype))
+    if bool((info != 0).any()):
+        bad = tuple((info != 0).nonzero()[0].tolist())
+        eigenvalues = torch.linalg.eigvalsh(Y[bad]).tolist()
+        raise DataError(
+            f"covariance at batch index {list(bad)} is not positive definite even with jitter "
+            f"{float(eps[bad]):.3g}: eigenvalues {eigenvalues}"
+        )
+    return L
+
+
+def gaussian_kl_cholesky(L_p: Tensor, L_q: Tensor) -> Tensor:
+    """(...,) KL(N(0, L_p L_p^T) || N(0, L_q L_q^T)) from lower-triangular factors (float64)."""
+    L_p, L_q = L_p.double(), L_q.double()
+    M = torch.linalg.solve_triangular(L_q, L_p, upper=False)
+    trace = M.square().sum(dim=(-2, -1))
+    log_det_q = 2 * torch.log(torch.diagonal(L_q, dim1=-2, dim2=-1)).sum(-1)
+    log_det_p = 2 * torch.log(torch.diagonal(L_p, dim1=-2, dim2=-1).abs()).sum(-1)
+    return 0.5 * (trace - DIM + log_det_q - log_det_p)
+
+
+def gaussian_kl(Y_p: Tensor, Y_q: Tensor) -> Tensor:
+    """(...,) KL(N(0, Y_p) || N(0, Y_q)) of (..., 6, 6) covariances, both regularised."""
+    return gaussian_kl_cholesky(regularised_cholesky(Y_p), regularised_cholesky(Y_q))
+
+
+def upper_triangle(Y: Tensor) -> Tensor:
+    """(..., 21) upper-triangle entries (i <= j, row-major) of (..., 6, 6) matrices."""
+    rows, cols = torch.triu_indices(DIM, DIM, device=Y.device)
+    return Y[..., rows, cols]
+
+
+def huber_upper(Y_hat: Tensor, Y_gt: Tensor, delta: float = 1.0) -> Tensor:
+    """(...,) sum over the 21 upper-triangle entries of Huber_delta(Y_hat - Y_gt), float64."""
+    diff = upper_triangle(Y_hat.double()) - upper_triangle(Y_gt.double())
+    return F.huber_loss(diff, torch.zeros_like(diff), reduction="none", delta=delta).sum(-1)
+
+
+@dataclass(frozen=True)
+class CovarianceLoss:
+    """Batch means (0-dim float64 tensors): total = alpha * kl + beta * huber."""
+
+    total: Tensor
+    kl: Tensor
+    huber: Tensor
+
+
+def covariance_loss(
+    L_hat: Tensor,
+    Y_gt: Tensor,
+    alpha: float = ALPHA,
+    beta: float = BETA,
+    delta: float = 1.0,
+) -> CovarianceLoss:
+    """The paper's loss for (B, 6, 6) predicted factors L_hat (Y_hat = L_hat L_hat^T) and Y_gt.
+
+    Y_gt is in [m^2, rad^2], twist order [u; omega]; it is regularised as the module says.
+    """
+    if L_hat.shape != Y_gt.shape:
+        raise ValueError(f"L_hat {tuple(L_hat.shape)} and Y_gt {tuple(Y_gt.shape)} differ")
+    L_hat = L_hat.double()
+    kl = gaussian_kl_cholesky(L_hat, regularised_cholesky(Y_gt)).mean()
+    huber = huber_upper(L_hat @ L_hat.mT, Y_gt, delta).mean()
+    return CovarianceLoss(alpha * kl + beta * huber, kl, huber)
+
+
+def mae_upper(Y_hat: Tensor, Y_gt: Tensor) -> Tensor:
+    """Mean absolute error over the 21 upper-triangle entries and the batch (0-dim, float64)."""
+    return (upper_triangle(Y_hat.double()) - upper_triangle(Y_gt.double())).abs().mean()
+
+
+def mae_axis(Y_hat: Tensor, Y_gt: Tensor, axis: str) -> Tensor:
+    """Mean absolute error of one axis's variance Y[a, a] over the batch (0-dim, float64).
+
+    The paper reports MAE "for x, y and yaw" without defining it further; this reads it as the
+    error of that axis's diagonal entry. ``axis`` is one of x, y, z, roll, pitch, yaw.
+    """
+    a = AXES[axis]
+    return (Y_hat[..., a, a].double() - Y_gt[..., a, a].double()).abs().mean()
+
+
+@dataclass(frozen=True)
+class CovarianceMetrics:
+    """Batch averages: KL(N(0, Y_hat) || N(0, Y_gt)), MAE (upper triangle), MAE of x, y, yaw."""
+
+    kl: float
+    mae_upper: float
+    mae_x: float
+    mae_y: float
+    mae_yaw: float
+
+
+@torch.no_grad()
+def covariance_metrics(Y_hat: Tensor, Y_gt: Tensor) -> CovarianceMetrics:
+    """Metrics of (B, 6, 6) predictions against ground truth (both regularised for the KL)."""
+    return CovarianceMetrics(
+        kl=float(gaussian_kl(Y_hat, Y_gt).mean()),
+        mae_upper=float(mae_upper(Y_hat, Y_gt)),
+        mae_x=float(mae_axis(Y_hat, Y_gt, "x")),
+        mae_y=float(mae_axis(Y_hat, Y_gt, "y")),
+        mae_yaw=float(mae_axis(Y_hat, Y_gt, "yaw")),
+    )

@@ -1,0 +1,141 @@
+"""Regression head: pooled scan features -> Cholesky factor of the predicted 6x6 covariance.
+
+Parameterisation. The localization-error covariances span eigenvalues from about 1e-12 to 1e-1
+(DESIGN.md), far beyond what raw network outputs can express linearly. The head predicts 21 raw
+numbers r (row-major lower triangle) and builds
+
+    p_i = exp(min(r_ii, LOG_PIVOT_MAX)) + diag_floor        (pivots, positive)
+    V   = unit lower-triangular, V[i, j] = r_ij (i > j)
+    L   = S P V,  S = diag(s), P = diag(p)
+    Y_hat = L L^T = S P V V^T P S
+
+``s`` (6,) is a fixed per-axis scale fitted once on the training covariances (`fit_axis_scale`);
+L is the Cholesky factor of Y_hat (lower-triangular, positive diagonal), which the loss uses
+directly so Y_hat is never factorised. Why this form: a covariance D R D (per-axis standard
+deviations D over many decades, correlation R) has the factor D chol(R), so the row scale
+p_i carries the decades on a log scale (exp, reach symmetric up and down) while V holds the
+correlations with entries of order one; with the off-diagonals as plain outputs instead,
+Adam stalled at KL ~ 10 on such targets. ``diag_floor`` (relative to s) keeps Y_hat positive
+definite. The last layer starts at Ct = P V = I, so an untrained head predicts diag(s^2).
+
+Twist order is the project's [u; omega] = (x, y, z, roll, pitch, yaw).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from neucov.errors import DataError
+
+DIM = 6
+N_RAW = DIM * (DIM + 1) // 2  # 21 lower-triangular entries
+DEFAULT_DIAG_FLOOR = 1e-6
+LOG_PIVOT_MAX = 30.0  # exp(30) = 1e13 relative to s: far beyond any covariance, finite in float32
+
+
+def _tril(device: torch.device) -> tuple[Tensor, Tensor]:
+    rows, cols = torch.tril_indices(DIM, DIM, device=device)
+    return rows, cols
+
+
+def raw_to_cholesky(
+    raw: Tensor, axis_scale: Tensor, diag_floor: float = DEFAULT_DIAG_FLOOR
+) -> Tensor:
+    """(..., 21) raw outputs (row-major lower triangle) -> (..., 6, 6) Cholesky factor L = S Ct."""
+    if raw.shape[-1] != N_RAW:
+        raise ValueError(f"raw outputs must be (..., {N_RAW}), got {tuple(raw.shape)}")
+    rows, cols = _tril(raw.device)
+    on_diag = rows == cols
+    V = raw.new_zeros((*raw.shape[:-1], DIM, DIM))
+    V[..., rows, cols] = torch.where(on_diag, 1.0, raw)
+    pivots = torch.exp(raw[..., on_diag].clamp(max=LOG_PIVOT_MAX)) + diag_floor
+    return (axis_scale.to(raw) * pivots)[..., :, None] * V
+
+
+def cholesky_to_raw(
+    L: Tensor, axis_scale: Tensor, diag_floor: float = DEFAULT_DIAG_FLOOR
+) -> Tensor:
+    """Inverse of `raw_to_cholesky`: (..., 6, 6) factor -> (..., 21) raw outputs."""
+    rows, cols = _tril(L.device)
+    Ct = L / axis_scale.to(L)[:, None]
+    pivots = torch.diagonal(Ct, dim1=-2, dim2=-1)
+    V = Ct / pivots[..., :, None]
+    log_pivots = torch.log((pivots - diag_floor).clamp_min(torch.finfo(L.dtype).tiny))
+    return torch.where(rows == cols, log_pivots[..., rows], V[..., rows, cols])
+
+
+def covariance_from_cholesky(L: Tensor) -> Tensor:
+    """(..., 6, 6) Y = L L^T, computed in float64 (small eigenvalues survive)."""
+    L = L.double()
+    return L @ L.mT
+
+
+def fit_axis_scale(Y_train: Tensor) -> Tensor:
+    """Per-axis scale s (6,): the geometric mean over the training set of sqrt(Y_ii).
+
+    The geometric mean rather than the arithmetic one because the variances spread over orders
+    of magnitude with heavy tails (a few scans with wrong ICP minima); Y_train is (B, 6, 6) in
+    [m^2, rad^2] units, and s is in [m, rad].
+    """
+    if Y_train.ndim != 3 or Y_train.shape[1:] != (DIM, DIM) or Y_train.shape[0] == 0:
+        raise DataError(f"Y_train must be (B, 6, 6) with B > 0, got {tuple(Y_train.shape)}")
+    variances = torch.diagonal(Y_train.double(), dim1=-2, dim2=-1)
+    if not bool((variances > 0).all()):
+        bad = int((variances <= 0).any(dim=1).nonzero()[0, 0])
+        raise DataError(f"covariance {bad} has a non-positive variance: {variances[bad].tolist()}")
+    return torch.exp(0.5 * torch.log(variances).mean(dim=0))
+
+
+class CovarianceHead(nn.Module):
+    """MLP from (B, F) pooled features to the (B, 6, 6) Cholesky factor L of Y_hat = L L^T.
+
+    Parameters
+    ----------
+    in_features : F.
+    hidden : widths of the Linear-ReLU layers.
+    axis_scale : (6,) s from `fit_axis_scale`; ones until `set_axis_scale` is called.
+    diag_floor : lower bound of the pivots of Ct.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: Sequence[int] = (256, 128),
+        axis_scale: Tensor | None = None,
+        diag_floor: float = DEFAULT_DIAG_FLOOR,
+    ):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = in_features
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        self.mlp = nn.Sequential(*layers)
+        self.out = nn.Linear(width, N_RAW)
+        self.diag_floor = diag_floor
+        self.register_buffer("axis_scale", torch.ones(DIM))
+        if axis_scale is not None:
+            self.set_axis_scale(axis_scale)
+        with torch.no_grad():
+            self.out.weight.mul_(0.01)
+            identity = cholesky_to_raw(torch.eye(DIM, dtype=torch.float64), torch.ones(DIM))
+            self.out.bias.copy_(identity.to(self.out.bias))
+
+    def set_axis_scale(self, axis_scale: Tensor) -> None:
+        """Fix s (6,), positive, in [m, rad]; stored with the model's state."""
+        axis_scale = torch.as_tensor(axis_scale, dtype=torch.float64)
+        if axis_scale.shape != (DIM,) or not bool((axis_scale > 0).all()):
+            raise ValueError(f"axis_scale must be 6 positive numbers, got {axis_scale.tolist()}")
+        self.axis_scale.copy_(axis_scale.to(self.axis_scale))
+
+    def forward(self, features: Tensor) -> Tensor:
+        raw = self.out(self.mlp(features))
+        return raw_to_cholesky(raw, self.axis_scale, self.diag_floor)
+
+    def extra_repr(self) -> str:
+        log_scale = [round(math.log10(v), 2) for v in self.axis_scale.tolist()]
+        return f"diag_floor={self.diag_floor:g}, log10(s)={log_scale}"

@@ -1,0 +1,62 @@
+"""Acceptance: on the simulator's degenerate stretches the Monte Carlo covariance is large exactly
+along the unobservable directions, as the physics says, and small on a street."""
+
+import numpy as np
+import pytest
+
+from neucov import generate
+from neucov.config import build_config
+from neucov.datasets import KittiOdometryReader
+from neucov.sim import simulate_sequence
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def long_drive(tmp_path_factory):
+    # 2 Hz at 10 m/s: 120 scans cover 600 m, so the tunnel and the field are long enough that the
+    # sensor (120 m range) does not see past their ends.
+    root = tmp_path_factory.mktemp("long")
+    result = simulate_sequence(root, "00", n_scans=120, seed=0, scan_rate_hz=2.0,
+                               speed_mps=10.0, n_beams=32, n_azimuth=512)
+    return root, result.segments
+
+
+def _middle(frames):
+    runs, run = [], [frames[0]]
+    for f in frames[1:]:
+        if f == run[-1] + 1:
+            run.append(f)
+        else:
+            runs.append(run)
+            run = [f]
+    runs.append(run)
+    longest = max(runs, key=len)
+    return longest[len(longest) // 2]
+
+
+def test_tunnel_and_field_are_uncertain_along_their_free_axes(long_drive):
+    root, segments = long_drive
+    cfg = build_config({
+        "local_map": {"n_prev": 10, "n_next": 5, "scan_voxel_m": 0.4, "edge_policy": "partial"},
+        "perturbation": {"n_trials": 24},
+    })
+    reader = KittiOdometryReader(root, "00")
+    cache = generate._ScanCache(reader)
+    engine = generate.make_engine(cfg)
+    std = {}
+    for name in ("street", "tunnel", "field"):
+        row, _ = generate.process_frame(_middle(segments[name]), cache, list(reader.frames), cfg,
+                                        engine)
+        std[name] = np.sqrt(np.diag(np.array(row["cov"]).reshape(6, 6)))
+    var = {k: v**2 for k, v in std.items()}
+    x, y, z, yaw = 0, 1, 2, 5
+    # Tunnel: smooth walls constrain everything but the driving direction (LiDAR x).
+    assert var["tunnel"][x] > 50 * var["street"][x], std
+    assert std["tunnel"].argmax() == x, std
+    assert var["tunnel"][x] > 100 * max(var["tunnel"][y], var["tunnel"][z]), std
+    # Open field: ground only fixes z, roll and pitch; x, y and yaw are free.
+    assert var["field"][x] > 50 * var["street"][x], std
+    assert var["field"][y] > 50 * var["street"][y], std
+    assert var["field"][yaw] > 50 * var["street"][yaw], std
+    assert var["field"][x] > 100 * var["field"][z], std
