@@ -19,6 +19,13 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     fi
 fi
 
+# The fast ICP engine compiles a small C++/OpenMP kernel at first use (it falls back to torch
+# without a compiler, much slower).
+if ! command -v g++ >/dev/null && [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing g++ (fast ICP engine kernel)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq g++ >/dev/null
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
     echo "[setup] creating virtual environment $VENV"
     python3 -m venv "$VENV"

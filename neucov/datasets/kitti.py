@@ -319,5 +319,6 @@ class KittiOdometryReader:
             accel_mps2=records.accel_mps2.copy(),
             gyro_radps=records.gyro_radps.copy(),
             frames=frames,
-            source="oxts",
+            # The simulator leaves sim_info.json beside its OXTS records.
+            source="simulated" if (self.sequence_dir / "sim_info.json").is_file() else "oxts",
         )
