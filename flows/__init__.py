@@ -1,2 +1,6 @@
 """Prefect flows that wire neucov's library functions into a DAG. Thin by design: each task calls
-one neucov function; retries, task runners and artifacts live here, the work in neucov."""
+one neucov function; retries, task runners and artifacts live here, the work in neucov.
+
+Flow modules do not use `from __future__ import annotations`: a served flow is pickled by value
+into each run's subprocess, where string annotations such as "NeucovConfig" no longer resolve and
+Prefect's parameter validation fails."""

@@ -5,8 +5,6 @@ the shards on the configured task runner -> summarise. Each shard task reopens i
 the catalog, so it runs the same on a thread, a process or a Dask/Ray worker.
 """
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import Any
 

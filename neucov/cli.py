@@ -328,6 +328,7 @@ def schedule_generate(
     cron: Annotated[str, typer.Option(help='Cron schedule, e.g. "0 2 * * *".')],
     dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
     sequence: SequenceOpt = None,
+    frames: FramesOpt = None,
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
     name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
@@ -349,6 +350,7 @@ def schedule_generate(
     params = {
         "dataset": dataset,
         "sequences": sequence,
+        "frame_ranges": _frame_ranges(sequence, frames),
         "profile": profile,
         "overrides": parse_overrides(overrides or []),
         "catalog_file": str(catalog.file),

@@ -1,0 +1,141 @@
+"""Scans per hour of covariance generation on real KITTI, side by side over execution settings.
+
+Each setting runs the library's own per-scan path (neucov.generate.process_frame: local map,
+reduced scan, n Monte Carlo trials, covariance, Hessian and Censi baselines) on the same frames,
+in one run, so the numbers compare:
+
+- open3d engine, P processes x 1 Open3D thread (frames spread over the processes);
+- fast engine, 1 process x T threads (the trials of a scan spread over the threads);
+- fast engine, P processes x 1 thread.
+
+    python benchmarks/bench_generation.py --kitti-root ../shared/kitti --frames 24 25 \
+        --n-trials 1000 --output generation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from neucov.config import build_config
+
+PAPER = {
+    "local_map": {"n_prev": 20, "n_next": 10, "map_voxel_m": 1.0, "scan_voxel_m": 0.1},
+    "perturbation": {"sigma_m": [1.0, 1.0, 1.0], "sigma_deg": [5.0, 5.0, 5.0]},
+}
+
+
+def _cfg(engine: str, n_trials: int, threads: int):
+    return build_config(
+        {
+            **PAPER,
+            "perturbation": {**PAPER["perturbation"], "n_trials": n_trials},
+            "icp": {"engine": engine},
+            "generation": {"icp_threads": threads},
+        }
+    )
+
+
+def _worker(args) -> list[dict]:
+    root, frames, engine, n_trials, threads = args
+    from neucov import generate
+    from neucov.datasets import KittiOdometryReader
+
+    cfg = _cfg(engine, n_trials, threads)
+    reader = KittiOdometryReader(Path(root), "00")
+    cache = generate._ScanCache(reader)
+    available = [f for f in reader.frames if reader.has_scan(f)]
+    eng = generate.make_engine(cfg)
+    out = []
+    for frame in frames:
+        t0 = time.perf_counter()
+        row, _ = generate.process_frame(frame, cache, available, cfg, eng)
+        out.append(
+            {
+                "frame": frame,
+                "wall_s": time.perf_counter() - t0,
+                "icp_s": row["seconds"],
+                "n_scan_points": row["n_scan_points"],
+                "n_map_points": row["n_map_points"],
+                "mean_iterations": row["mean_iterations"],
+                "frac_off": row["frac_off"],
+            }
+        )
+    return out
+
+
+def run_setting(
+    root: str, frames: list[int], engine: str, processes: int, threads: int, n_trials: int
+) -> dict:
+    chunks = [frames[i::processes] for i in range(processes) if frames[i::processes]]
+    t0 = time.perf_counter()
+    if processes == 1:
+        scans = _worker((root, frames, engine, n_trials, threads))
+    else:
+        with ProcessPoolExecutor(processes) as pool:
+            scans = [
+                s
+                for part in pool.map(
+                    _worker, [(root, c, engine, n_trials, threads) for c in chunks]
+                )
+                for s in part
+            ]
+    wall = time.perf_counter() - t0
+    return {
+        "engine": engine,
+        "processes": processes,
+        "threads": threads,
+        "n_trials": n_trials,
+        "scans": len(frames),
+        "wall_s": wall,
+        "scans_per_hour": 3600 * len(frames) / wall,
+        "per_scan": scans,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--kitti-root", default=str(Path(__file__).resolve().parents[2] / "shared" / "kitti")
+    )
+    ap.add_argument("--frames", type=int, nargs="+", default=[24, 25])
+    ap.add_argument("--n-trials", type=int, default=1000)
+    ap.add_argument("--cores", type=int, default=os.cpu_count() or 2)
+    ap.add_argument(
+        "--settings",
+        nargs="+",
+        default=["open3d:P:1", "fast:1:T", "fast:P:1"],
+        help="engine:processes:threads, P/T = --cores",
+    )
+    ap.add_argument("--output", type=Path)
+    args = ap.parse_args()
+    results = []
+    for spec in args.settings:
+        engine, p, t = spec.split(":")
+        p = args.cores if p == "P" else int(p)
+        t = args.cores if t == "T" else int(t)
+        res = run_setting(args.kitti_root, args.frames, engine, p, t, args.n_trials)
+        results.append(res)
+        print(
+            f"{engine:7s} {p} proc x {t} thr: {res['scans']} scans in {res['wall_s']:.1f} s "
+            f"-> {res['scans_per_hour']:.1f} scans/h at n={args.n_trials}",
+            flush=True,
+        )
+    report = {
+        "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores",
+        "date": time.strftime("%Y-%m-%d"),
+        "frames": args.frames,
+        "results": results,
+    }
+    if args.output:
+        args.output.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

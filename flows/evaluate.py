@@ -1,0 +1,157 @@
+"""`evaluate_kalman`: the Kalman filter evaluation of sequences, kf_results rows, plots, MLflow.
+
+Reads like the stage: load catalog and config -> one task per sequence (ICP against prior maps,
+a filter per covariance strategy, metrics) -> when every sequence is done, write the kf_results
+files, the plots and the table, and log the run. Nothing is written when a sequence fails.
+"""
+
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact
+
+from neucov import evaluation, plots
+from neucov.catalog import Catalog
+from neucov.config import NeucovConfig, deep_update
+from neucov.evaluation.tracking import log_evaluation_run
+
+
+def _predictor(model_uri: str | None, catalog: Catalog) -> Any | None:
+    """The MLflow-backed covariance predictor for `model_uri` (default: the catalog's registered
+    model at its alias), or None while the loader is not there yet."""
+    try:
+        from neucov.inference import load_predictor  # provided by the training stage
+    except ImportError:
+        return None
+    if model_uri is None:
+        entry = catalog.entry("covariance_model")
+        model_uri = f"models:/{entry.get('name')}@{entry.get('alias', 'champion')}"
+    return load_predictor(model_uri, tracking_uri=catalog.tracking_uri)
+
+
+@task(name="evaluate_sequence", task_run_name="kalman {sequence}")
+def evaluate_sequence_task(
+    sequence: str,
+    dataset: str,
+    cfg: NeucovConfig,
+    options: evaluation.KalmanOptions,
+    frame_range: tuple[int, int] | None,
+    catalog_file: str,
+    data_root: str | None,
+    predictor: Any | None = None,
+) -> evaluation.SequenceEvaluation:
+    catalog = Catalog.load(catalog_file, data_root)
+    reader = catalog.open_sequence(dataset, sequence)
+    result = evaluation.evaluate(
+        reader,
+        evaluation.make_localizer(reader, cfg),
+        frame_range=frame_range,
+        strategies=options.strategies,
+        covariances_root=catalog.path("covariances"),
+        config_hash=cfg.result_hash(),
+        engine_name=cfg.icp.engine,
+        predictor=predictor,
+        settings=options.settings,
+        oxts_root=catalog.entry(dataset).get("oxts_root"),
+        use_reader_imu=options.use_reader_imu,
+        sim_imu=options.sim_imu,
+        seed=cfg.seed,
+    )
+    get_run_logger().info(
+        "sequence %s: %s", sequence, {r.strategy: round(r.ade_m, 5) for r in result.results}
+    )
+    return result
+
+
+def evaluation_params(
+    cfg: NeucovConfig, options: evaluation.KalmanOptions, dataset: str, model_uri: str | None
+) -> dict[str, Any]:
+    """The parameters that make an evaluation's numbers, flat (hashed, logged, stored)."""
+    return {
+        "dataset": dataset,
+        "profile": cfg.profile,
+        "covariance_config_hash": cfg.result_hash(),
+        "engine": cfg.icp.engine,
+        "local_map": cfg.local_map.model_dump(mode="json"),
+        "icp": cfg.icp.model_dump(mode="json"),
+        "model_uri": model_uri,
+        **{f"kalman.{k}": v for k, v in options.values.items()},
+    }
+
+
+@flow(name="evaluate_kalman", log_prints=True)
+def evaluate_kalman(
+    dataset: str = "sim",
+    sequences: list[str] | None = None,
+    frame_ranges: dict[str, tuple[int, int]] | None = None,
+    profile: str = "demo",
+    overrides: dict[str, Any] | None = None,
+    model_uri: str | None = None,
+    strategies: list[str] | None = None,
+    catalog_file: str | None = None,
+    data_root: str | None = None,
+    predictor: Any | None = None,
+) -> list[dict[str, Any]]:
+    """Evaluate the covariance strategies in the Kalman filter; returns the kf_results rows.
+
+    The settings are the profile's `kalman` section (with `overrides`); `strategies` replaces
+    its list; `predictor` is any object with predict(sequence, frames) and wins over `model_uri`.
+    """
+    logger = get_run_logger()
+    catalog = Catalog.load(catalog_file, data_root)
+    if strategies is not None:
+        overrides = deep_update(overrides or {}, {"kalman": {"strategies": list(strategies)}})
+    cfg = catalog.config(profile, overrides)
+    options = evaluation.kalman_options(cfg.kalman)
+    if predictor is None and "predicted" in options.strategies:
+        predictor = _predictor(model_uri, catalog)
+    params = evaluation_params(cfg, options, dataset, model_uri)
+    config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
+    sequences = sequences or catalog.sequences(dataset)
+    results = [
+        evaluate_sequence_task(
+            seq, dataset, cfg, options, (frame_ranges or {}).get(seq), str(catalog.file),
+            data_root, predictor,
+        )
+        for seq in sequences
+    ]  # fmt: skip
+    rows, artifacts = write_outputs(catalog, results, config_hash, model_uri, params)
+    table = evaluation.results_table(results, config_hash)
+    create_markdown_artifact(markdown=table, key="kalman-evaluation", description="Table 3")
+    logger.info("config %s\n%s", config_hash, table)
+    try:
+        log_evaluation_run(
+            catalog.tracking_uri,
+            {**params, "config_hash": config_hash},
+            rows,
+            artifacts,
+            run_name=f"kalman-{dataset}-{config_hash}",
+            artifact_location=catalog.artifact_location,
+        )
+    except Exception as exc:  # tracking is a report, not a result: the rows are written
+        logger.warning("MLflow logging failed: %s: %s", type(exc).__name__, exc)
+    return rows
+
+
+def write_outputs(
+    catalog: Catalog,
+    results: list[evaluation.SequenceEvaluation],
+    config_hash: str,
+    model_uri: str | None,
+    params: dict[str, Any],
+) -> tuple[list[dict[str, Any]], list[Path]]:
+    """kf_results files (one per sequence and hash), plots and the markdown table."""
+    root = catalog.path("kf_results")
+    reports = catalog.path("reports") / "kalman" / config_hash
+    rows, artifacts = [], []
+    for ev in results:
+        evaluation.write_kf_results(root, ev, config_hash, model_uri, {"params": params})
+        rows += [
+            {**r, "sequence": ev.sequence} for r in evaluation.kf_rows(ev, config_hash, model_uri)
+        ]
+        artifacts += plots.plot_evaluation(ev, reports)
+    table_path = reports / "table3.md"
+    table_path.write_text(evaluation.results_table(results, config_hash) + "\n")
+    artifacts.append(table_path)
+    return rows, artifacts

@@ -1,0 +1,71 @@
+"""Kalman filter evaluation: what predicted covariances are worth inside an IMU + ICP filter.
+
+Modules: localizer (ICP of a scan against its prior local map), motion (IMU source and
+extrinsic), strategies (measurement covariances: fixed, predicted, oracle, hessian, censi),
+fusion (the shared ICP chain and the filter runs), run (one sequence, metrics), pipeline (the
+stages in order, the config factory), report (kf_results rows, the paper's Table 3).
+"""
+
+from neucov.evaluation.localizer import IcpMeasurement, MapLocalizer
+from neucov.evaluation.motion import MotionInput, imu_extrinsic, motion_input, read_imu_to_velo
+from neucov.evaluation.pipeline import (
+    KalmanOptions,
+    evaluate,
+    evaluation_frames,
+    kalman_options,
+    make_localizer,
+)
+from neucov.evaluation.report import (
+    evaluation_hash,
+    kf_rows,
+    results_table,
+    table_markdown,
+    write_kf_results,
+)
+from neucov.evaluation.run import (
+    MEASUREMENT_MODES,
+    FilterSettings,
+    SequenceEvaluation,
+    StrategyResult,
+    evaluate_sequence,
+)
+from neucov.evaluation.strategies import (
+    STRATEGIES,
+    CovariancePredictor,
+    StrategyCovariances,
+    TableCovariances,
+    build_strategies,
+    check_positive_definite,
+    load_table_covariances,
+)
+
+__all__ = [
+    "KalmanOptions",
+    "kalman_options",
+    "MEASUREMENT_MODES",
+    "STRATEGIES",
+    "CovariancePredictor",
+    "FilterSettings",
+    "IcpMeasurement",
+    "MapLocalizer",
+    "MotionInput",
+    "SequenceEvaluation",
+    "StrategyCovariances",
+    "StrategyResult",
+    "TableCovariances",
+    "build_strategies",
+    "check_positive_definite",
+    "evaluate",
+    "evaluate_sequence",
+    "evaluation_frames",
+    "evaluation_hash",
+    "imu_extrinsic",
+    "kf_rows",
+    "load_table_covariances",
+    "make_localizer",
+    "motion_input",
+    "read_imu_to_velo",
+    "results_table",
+    "table_markdown",
+    "write_kf_results",
+]

@@ -1,0 +1,155 @@
+"""Map-based localisation of one scan: point-to-plane ICP of the reduced scan against a prior map.
+
+The map of scan k is built as in dataset generation (neucov.localmap): the n_prev previous and
+n_next next scans moved with ground truth into scan k's LiDAR frame, voxel-reduced, with normals.
+It is therefore a prior map made from ground truth, and ICP runs in the map frame of k:
+
+    T_init_local = T_gt_k^-1 @ T_pred_k         (the predicted pose, expressed in the map frame)
+    T_hat_local  = ICP(scan_k, map_k, T_init_local)
+    T_meas_world = T_gt_k @ T_hat_local
+
+which is the same problem as ICP against the map in world coordinates, with small coordinates.
+The measurement's error log(T_gt^-1 T_meas) is the covariances table's error convention.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from neucov.datasets.base import SequenceReader
+from neucov.errors import DataError
+from neucov.icp.base import IcpEngine, IcpProblem
+from neucov.lie import se3_inv
+
+
+@dataclass(frozen=True)
+class IcpMeasurement:
+    """One ICP pose measurement.
+
+    frame : the scan.
+    T_world_velo : (4, 4) measured LiDAR pose.
+    T_init_world_velo : (4, 4) the pose ICP started from.
+    fitness : inlier fraction at the result; inlier_rmse : metres; iterations : ICP iterations.
+    """
+
+    frame: int
+    T_world_velo: np.ndarray
+    T_init_world_velo: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    iterations: int
+
+
+class MapLocalizer:
+    """Registers scans of one sequence against their prior local maps; maps are built once.
+
+    Parameters
+    ----------
+    reader : the sequence (scans and ground-truth poses).
+    engine : the ICP engine (neucov.generate.make_engine builds the configured one).
+    n_prev, n_next, map_voxel_m, scan_voxel_m, normal_radius_m, normal_max_nn, edge_policy :
+        the local-map settings of generation (neucov.config.LocalMapConfig).
+    """
+
+    def __init__(
+        self,
+        reader: SequenceReader,
+        engine: IcpEngine,
+        *,
+        n_prev: int,
+        n_next: int,
+        map_voxel_m: float,
+        scan_voxel_m: float,
+        normal_radius_m: float,
+        normal_max_nn: int,
+        edge_policy: str = "partial",
+    ):
+        self.reader = reader
+        self.engine = engine
+        self.n_prev, self.n_next = n_prev, n_next
+        self.map_voxel_m, self.scan_voxel_m = map_voxel_m, scan_voxel_m
+        self.normal_radius_m, self.normal_max_nn = normal_radius_m, normal_max_nn
+        self.edge_policy = edge_policy
+        self._available = [f for f in reader.frames if reader.has_scan(f)]
+        self._scans: dict[int, np.ndarray] = {}
+        self._problems: dict[int, IcpProblem | None] = {}
+
+    def _scan(self, frame: int) -> np.ndarray:
+        if frame not in self._scans:
+            self._scans[frame] = self.reader.scan(frame).points_velo
+        return self._scans[frame]
+
+    def problem(self, frame: int) -> IcpProblem | None:
+        """The reduced scan and its local map (map frame = scan k's frame); None without a map."""
+        from neucov import localmap
+
+        if frame in self._problems:
+            return self._problems[frame]
+        neighbours = localmap.local_map_frames(
+            frame, self._available, self.n_prev, self.n_next, self.edge_policy
+        )
+        problem = None
+        if neighbours is not None and self.reader.has_scan(frame):
+            scans = {f: self._scan(f) for f in neighbours}
+            poses = {f: self.reader.pose(f) for f in [frame, *neighbours]}
+            lmap = localmap.build_local_map(
+                frame,
+                scans,
+                poses,
+                neighbours,
+                self.map_voxel_m,
+                self.normal_radius_m,
+                self.normal_max_nn,
+                edge_policy=self.edge_policy,
+                n_requested=self.n_prev + self.n_next,
+            )
+            scan = localmap.voxel_down_sample(self._scan(frame), self.scan_voxel_m)
+            problem = IcpProblem(scan, lmap.points, lmap.normals)
+        self._problems[frame] = problem
+        return problem
+
+    def has_map(self, frame: int) -> bool:
+        """Whether frame k has a scan and a local map (so it gets a measurement)."""
+        return self.problem(frame) is not None
+
+    def measure(self, frame: int, T_pred_world_velo: np.ndarray) -> IcpMeasurement | None:
+        """ICP of scan `frame` from the predicted pose; None when the frame has no map.
+
+        Parameters
+        ----------
+        frame : the scan.
+        T_pred_world_velo : (4, 4) predicted LiDAR pose, the ICP initial guess.
+
+        Raises
+        ------
+        DataError : the prediction or the ICP result is not finite.
+        """
+        T_pred = np.asarray(T_pred_world_velo, dtype=float)
+        if T_pred.shape != (4, 4) or not np.isfinite(T_pred).all():
+            raise DataError(
+                f"predicted pose is not a finite (4, 4): {T_pred.tolist()}", frame=frame
+            )
+        problem = self.problem(frame)
+        if problem is None:
+            return None
+        T_gt = self.reader.pose(frame)
+        T_init_local = se3_inv(T_gt) @ T_pred
+        result = self.engine.register(problem, T_init_local[None])
+        T_meas = T_gt @ result.T_map_scan[0]
+        if not np.isfinite(T_meas).all():
+            raise DataError(f"ICP result is not finite: {T_meas.tolist()}", frame=frame)
+        return IcpMeasurement(
+            frame=int(frame),
+            T_world_velo=T_meas,
+            T_init_world_velo=T_pred,
+            fitness=float(result.fitness[0]),
+            inlier_rmse=float(result.inlier_rmse[0]),
+            iterations=int(result.iterations[0]),
+        )
+
+    def frames_with_map(self, frames: Sequence[int]) -> list[int]:
+        """The frames of `frames` that get a measurement."""
+        return [f for f in frames if self.has_map(f)]

@@ -1,0 +1,291 @@
+"""The Kalman filter evaluation of one sequence: ICP measurements, one filter per strategy, metrics.
+
+Measurement modes:
+
+- "shared" (default): the measurements are computed once. ICP of scan k starts from the previous
+  ICP pose propagated one step with the IMU (dead reckoning: the previous pose and a velocity
+  from the last two ICP positions, corrected by the IMU's acceleration over that interval). This
+  chain is the "ICP only" trajectory, and every covariance strategy is fused on these very same
+  measurements, so the strategies differ only in the covariance they give the filter.
+- "closed_loop": each strategy's filter starts ICP of scan k from its own predicted pose (the
+  method's text read literally), so each strategy gets its own measurements. The filter is run
+  online and then once more through neucov.kalman.run_filter on the measurements it collected,
+  which repeats the same arithmetic and returns the full FilterTrajectory.
+
+Frames without a local map (edge policy "skip" near the ends) get no measurement: the filter
+only propagates there, and the ICP-only chain keeps its dead-reckoned prediction.
+
+Frames: the filter's body is the IMU, T_world_imu = T_world_velo @ T_velo_imu; measurements and
+their covariances move there with the adjoint, and the results move back to the LiDAR frame,
+where ground truth and the metrics live. All twists are [u; omega].
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from neucov.datasets.base import SequenceReader
+from neucov.errors import DataError, NeucovError
+from neucov.evaluation.fusion import closed_loop_measurements, fuse, icp_chain
+from neucov.evaluation.localizer import MapLocalizer
+from neucov.evaluation.motion import MotionInput
+from neucov.evaluation.strategies import StrategyCovariances
+from neucov.kalman import (
+    ImuNoise,
+    NeesSummary,
+    ade,
+    fde,
+    nees,
+    nees_summary,
+    pose_error,
+    velocities_from_poses,
+)
+
+MEASUREMENT_MODES = ("shared", "closed_loop")
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """How the filters run (plain numbers; the config factory fills them in).
+
+    noise : the IMU noise model the filter assumes (also whether it estimates biases).
+    init_sigma_m, init_sigma_rad, init_sigma_mps : standard deviations of the initial position,
+        rotation and velocity errors; the filter starts at the ground-truth pose and velocity.
+    init_sigma_gyro_bias_radps, init_sigma_accel_bias_mps2 : initial bias standard deviations
+        (used when noise.estimate_biases).
+    cov_floor_m, cov_floor_rad : standard deviations of the floor added to every strategy's
+        measurement covariance (neucov.evaluation.strategies explains why); 0 disables it.
+    measurement_mode : "shared" or "closed_loop" (module docstring).
+    alpha : significance level of the NEES and NIS chi-square bounds.
+    """
+
+    # Effective per-record noise of the simulator's 2 Hz OXTS under the zero-order hold: one-step
+    # dead reckoning from the true state is off by 1.9 cm (mean) / 9 cm (max) and 0.55 deg, far
+    # more than the sensor's own 0.05 m/s^2 and 0.002 rad/s (the motion is not constant over 0.5 s).
+    noise: ImuNoise = ImuNoise(gyro_noise_radps=0.01, accel_noise_mps2=0.3, gravity_mps2=9.80665)
+    init_sigma_m: float = 0.05
+    init_sigma_rad: float = 0.005
+    init_sigma_mps: float = 0.1
+    init_sigma_gyro_bias_radps: float = 1e-3
+    init_sigma_accel_bias_mps2: float = 0.05
+    cov_floor_m: float = 0.01
+    cov_floor_rad: float = 0.001
+    measurement_mode: str = "shared"
+    alpha: float = 0.05
+
+    def floor_variances(self) -> np.ndarray:
+        """(6,) the floor's variances, [u; omega]."""
+        return np.square([self.cov_floor_m] * 3 + [self.cov_floor_rad] * 3)
+
+    def P_init(self) -> np.ndarray:
+        """(dim, dim) initial error covariance, order dp, dtheta, dv[, dbg, dba]."""
+        sig = [self.init_sigma_m] * 3 + [self.init_sigma_rad] * 3 + [self.init_sigma_mps] * 3
+        if self.noise.estimate_biases:
+            sig += [self.init_sigma_gyro_bias_radps] * 3 + [self.init_sigma_accel_bias_mps2] * 3
+        return np.diag(np.square(sig))
+
+
+@dataclass(frozen=True)
+class StrategyResult:
+    """One strategy's filter over the sequence, or why it was skipped.
+
+    strategy : "icp_only", "fixed", "predicted", "oracle", "hessian" or "censi".
+    poses : (F, 4, 4) estimated T_world_velo (None when skipped).
+    pose_covariances : (F, 6, 6) covariances the filter claims, LiDAR frame, [u; omega] (NaN for
+        ICP only, which claims none).
+    measurement_covariances : (F, 6, 6) the Sigma given to the filter, LiDAR frame; NaN where a
+        frame had no measurement (and for ICP only).
+    measurements : (F, 4, 4) the ICP poses it used (identical across strategies in shared mode);
+        NaN where a frame had no measurement.
+    ade_m, fde_m : metres. nees, nis : chi-square summaries (None for ICP only).
+    """
+
+    strategy: str
+    poses: np.ndarray | None = None
+    pose_covariances: np.ndarray | None = None
+    measurement_covariances: np.ndarray | None = None
+    measurements: np.ndarray | None = None
+    ade_m: float = float("nan")
+    fde_m: float = float("nan")
+    nees: NeesSummary | None = None
+    nis: NeesSummary | None = None
+    skipped: str | None = None
+
+
+@dataclass(frozen=True)
+class SequenceEvaluation:
+    """The evaluation of one sequence.
+
+    frames : (F,) evaluated frames; times_s : (F,); T_gt : (F, 4, 4) T_world_velo.
+    measured : (F,) bool, frames that have a local map (a measurement).
+    results : ICP only first, then the strategies in the order asked.
+    """
+
+    sequence: str
+    frames: np.ndarray
+    times_s: np.ndarray
+    T_gt: np.ndarray
+    measured: np.ndarray
+    results: tuple[StrategyResult, ...]
+    imu_source: str
+    extrinsic_source: str
+    measurement_mode: str
+    seconds: float
+
+    def result(self, strategy: str) -> StrategyResult:
+        for r in self.results:
+            if r.strategy == strategy:
+                return r
+        raise KeyError(f"no strategy {strategy!r}; have {[r.strategy for r in self.results]}")
+
+
+def _metrics(
+    strategy: str,
+    T_est_velo: np.ndarray,
+    P_velo: np.ndarray | None,
+    nis_values: np.ndarray | None,
+    T_gt: np.ndarray,
+    alpha: float,
+    **arrays: np.ndarray,
+) -> StrategyResult:
+    p_est, p_gt = T_est_velo[:, :3, 3], T_gt[:, :3, 3]
+    nees_s = nis_s = None
+    if P_velo is not None:
+        nees_s = nees_summary(nees(pose_error(T_est_velo, T_gt), P_velo), 6, alpha)
+    if nis_values is not None and np.isfinite(nis_values).any():
+        nis_s = nees_summary(nis_values[np.isfinite(nis_values)], 6, alpha)
+    return StrategyResult(
+        strategy=strategy,
+        poses=T_est_velo,
+        pose_covariances=P_velo if P_velo is not None else np.full((len(T_gt), 6, 6), np.nan),
+        ade_m=ade(p_est, p_gt),
+        fde_m=fde(p_est, p_gt),
+        nees=nees_s,
+        nis=nis_s,
+        **arrays,
+    )
+
+
+def _filter(
+    strategy: StrategyCovariances,
+    meas_velo: np.ndarray,
+    sig_velo: np.ndarray,
+    motion: MotionInput,
+    T_gt: np.ndarray,
+    v_init: np.ndarray,
+    settings: FilterSettings,
+) -> StrategyResult:
+    has = np.isfinite(sig_velo).all(axis=(1, 2))
+    poses, covs, nis = fuse(
+        meas_velo, sig_velo, motion, T_gt[0], v_init, settings.P_init(), settings.noise
+    )
+    return _metrics(
+        strategy.name,
+        poses,
+        covs,
+        nis,
+        T_gt,
+        settings.alpha,
+        measurement_covariances=sig_velo,
+        measurements=np.where(has[:, None, None], meas_velo, np.nan),
+    )
+
+
+def evaluate_sequence(
+    reader: SequenceReader,
+    frames: Sequence[int],
+    localizer: MapLocalizer,
+    motion: MotionInput,
+    strategies: Sequence[StrategyCovariances],
+    settings: FilterSettings = FilterSettings(),
+) -> SequenceEvaluation:
+    """ICP only and one filter per strategy over consecutive frames of one sequence.
+
+    Parameters
+    ----------
+    reader : the sequence (ground truth for the initial state, the maps and the metrics).
+    frames : (F,) ascending evaluated frames, F >= 3.
+    localizer : ICP against the prior local maps.
+    motion : IMU records of exactly these frames (neucov.evaluation.motion.motion_input).
+    strategies : covariances per strategy, each (M, 6, 6) for the M frames with a map, in order
+        (neucov.evaluation.strategies.build_strategies with localizer.frames_with_map(frames)).
+    settings : filter settings and measurement mode.
+
+    Raises
+    ------
+    DataError : no ground truth for a frame, IMU records of other frames, too few frames.
+    """
+    t0 = time.perf_counter()
+    frames = [int(f) for f in frames]
+    if settings.measurement_mode not in MEASUREMENT_MODES:
+        raise NeucovError(
+            f"measurement_mode must be one of {MEASUREMENT_MODES}, "
+            f"got {settings.measurement_mode!r}"
+        )
+    if len(frames) < 3 or list(np.asarray(motion.imu.frames)) != frames:
+        raise DataError(
+            f"sequence {reader.sequence}: need >= 3 frames with one IMU record each; frames "
+            f"{frames[:3]}..., IMU frames {list(np.asarray(motion.imu.frames))[:3]}...",
+            reader.root,
+        )
+    try:
+        T_gt = np.stack([reader.pose(f) for f in frames])
+    except NeucovError as exc:
+        raise DataError(
+            f"sequence {reader.sequence}: the evaluation needs ground truth ({exc})", reader.root
+        ) from exc
+    times = np.asarray(motion.imu.times_s, dtype=float)
+    v_init = velocities_from_poses(T_gt @ motion.T_velo_imu, times)[0]
+    measured = np.array([localizer.has_map(f) for f in frames])
+    if not measured.any():
+        raise DataError(
+            f"sequence {reader.sequence}: no evaluated frame has a local map", reader.root
+        )
+    idx = np.flatnonzero(measured)
+
+    chain = icp_chain(localizer, motion, frames, T_gt[0], v_init, settings.noise.gravity_mps2)
+    shared = chain.measured_poses
+    results = [
+        _metrics("icp_only", chain.poses, None, None, T_gt, settings.alpha, measurements=shared)
+    ]
+    for strategy in strategies:
+        if strategy.covariances is None:
+            results.append(StrategyResult(strategy.name, skipped=strategy.skipped))
+            continue
+        if np.shape(strategy.covariances) != (len(idx), 6, 6):
+            raise DataError(
+                f"strategy {strategy.name!r}, sequence {reader.sequence}: expected covariances "
+                f"({len(idx)}, 6, 6) for the frames with a map, "
+                f"got {np.shape(strategy.covariances)}"
+            )
+        sig_velo = np.full((len(frames), 6, 6), np.nan)
+        sig_velo[idx] = strategy.covariances
+        meas = shared
+        if settings.measurement_mode == "closed_loop":
+            meas = closed_loop_measurements(
+                localizer,
+                motion,
+                frames,
+                sig_velo,
+                T_gt[0],
+                v_init,
+                settings.P_init(),
+                settings.noise,
+            )
+        results.append(_filter(strategy, meas, sig_velo, motion, T_gt, v_init, settings))
+    return SequenceEvaluation(
+        sequence=reader.sequence,
+        frames=np.asarray(frames),
+        times_s=times,
+        T_gt=T_gt,
+        measured=measured,
+        results=tuple(results),
+        imu_source=motion.imu_source,
+        extrinsic_source=motion.extrinsic_source,
+        measurement_mode=settings.measurement_mode,
+        seconds=time.perf_counter() - t0,
+    )

@@ -1,0 +1,239 @@
+"""Measurement covariances for the filter, one (F, 6, 6) array per strategy.
+
+Every strategy gives covariances in the twist order [u; omega], as a right perturbation in the
+scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's convention.
+
+    fixed      the mean of the sequence's Monte Carlo covariances (the table's ``cov``, the
+               paper's uncentred Y) over all its rows for the config hash: one matrix for every
+               frame, the paper's "fixed covariance"
+    predicted  a CovariancePredictor (the lead's MLflow-backed model, or any object with
+               ``predict(sequence, frames)``)
+    oracle     each frame's own Monte Carlo covariance from the table
+    hessian    the table's closed-form ``cov_hessian`` of each frame
+    censi      the table's closed-form ``cov_censi`` of each frame
+
+Per-frame strategies need a row for every measured frame: when some are missing the strategy is
+skipped and the reason lists them (a partial oracle would not be comparable with the others). A
+strategy skipped for lack of data is reported, never silently dropped.
+
+Floor. Monte Carlo covariances are numerically singular: trials that converge land on the same
+minimum to within ICP's tolerance, so most eigenvalues are 1e-20..1e-12 (measured on the
+simulator: 5 of 6 below 1e-8 on a street frame) and a few are ~1e-3 from the trials that end
+elsewhere. They describe where ICP ends from a wrong start, not the sensor noise that moves the
+minimum itself. Every strategy therefore gets the same diagonal floor added,
+Sigma = C + diag(floor), the variance of ICP's error at its minimum (a setting; 0 disables it).
+A covariance that is still not positive definite after symmetrisation and the floor is a
+DataError naming the strategy, sequence and frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from neucov.errors import DataError, NeucovError
+
+STRATEGIES = ("fixed", "predicted", "oracle", "hessian", "censi")
+_TABLE_COLUMNS = {"oracle": "cov", "hessian": "cov_hessian", "censi": "cov_censi"}
+
+
+@runtime_checkable
+class CovariancePredictor(Protocol):
+    """Anything that predicts the ICP covariance of scans: (F, 6, 6), [u; omega], scan frame."""
+
+    def predict(self, sequence: str, frames: Sequence[int]) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class StrategyCovariances:
+    """The measurement covariances of one strategy, or why it was skipped.
+
+    name : strategy name.
+    covariances : (F, 6, 6) one per measured frame, or None when skipped.
+    skipped : the reason, or None.
+    """
+
+    name: str
+    covariances: np.ndarray | None
+    skipped: str | None = None
+
+
+@dataclass(frozen=True)
+class TableCovariances:
+    """The covariances table's rows of one sequence: frame -> (6, 6) for each column."""
+
+    frames: np.ndarray
+    cov: np.ndarray
+    cov_hessian: np.ndarray
+    cov_censi: np.ndarray
+
+
+def load_table_covariances(
+    covariances_root: str | Path,
+    sequence: str,
+    config_hash: str | None = None,
+    engine: str | None = None,
+) -> TableCovariances:
+    """Read one sequence's rows from the covariances table (DuckDB over the Parquet files).
+
+    When several rows share a frame (two engines, two runs) the newest is kept.
+
+    Parameters
+    ----------
+    covariances_root : root of the covariances table.
+    sequence : the sequence.
+    config_hash, engine : keep only rows with this config hash / engine when given.
+    """
+    from neucov.sql import connect
+
+    con = connect({"covariances": Path(covariances_root)})
+    where, params = ["sequence = ?"], [sequence]
+    for column, value in (("config_hash", config_hash), ("engine", engine)):
+        if value is not None:
+            where.append(f"{column} = ?")
+            params.append(value)
+    sql = (
+        "SELECT frame, cov, cov_hessian, cov_censi FROM covariances WHERE "
+        + " AND ".join(where)
+        + " QUALIFY row_number() OVER (PARTITION BY frame ORDER BY created_at DESC) = 1"
+        " ORDER BY frame"
+    )
+    rows = con.execute(sql, params).fetchall()
+    con.close()
+
+    def stack(i: int) -> np.ndarray:
+        return np.array([r[i] for r in rows], dtype=float).reshape(-1, 6, 6)
+
+    return TableCovariances(np.array([r[0] for r in rows], dtype=int), stack(1), stack(2), stack(3))
+
+
+def check_positive_definite(
+    name: str, sequence: str, frames: Sequence[int], C: np.ndarray
+) -> np.ndarray:
+    """Symmetrise (F, 6, 6) covariances and check them; returns the symmetrised array.
+
+    Raises
+    ------
+    DataError : wrong shape, not finite, or not positive definite (names strategy, sequence and
+        the first offending frame, with its eigenvalues).
+    """
+    C = np.asarray(C, dtype=float)
+    if C.shape != (len(frames), 6, 6):
+        raise DataError(
+            f"strategy {name!r}, sequence {sequence}: expected covariances "
+            f"({len(frames)}, 6, 6), got {C.shape}"
+        )
+    C = 0.5 * (C + np.swapaxes(C, 1, 2))
+    finite = np.isfinite(C).all(axis=(1, 2))
+    eig = np.where(finite[:, None], np.linalg.eigvalsh(np.where(finite[:, None, None], C, 0)), -1)
+    bad = ~(finite & (eig > 0).all(axis=1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        what = (
+            "not finite"
+            if not finite[k]
+            else f"not positive definite (eigenvalues {eig[k].tolist()})"
+        )
+        raise DataError(
+            f"strategy {name!r}, sequence {sequence}: measurement covariance is {what}",
+            frame=int(frames[k]),
+        )
+    return C
+
+
+def _floored(C: np.ndarray, floor: np.ndarray | None) -> np.ndarray:
+    return C if floor is None else C + np.diag(np.asarray(floor, dtype=float))
+
+
+def table_strategy(
+    name: str,
+    table: TableCovariances,
+    sequence: str,
+    frames: Sequence[int],
+    floor: np.ndarray | None = None,
+) -> StrategyCovariances:
+    """A covariance strategy from the table: "fixed", "oracle", "hessian" or "censi".
+
+    floor : (6,) variances added to every covariance (module docstring), or None.
+    """
+    if len(table.frames) == 0:
+        return StrategyCovariances(
+            name, None, f"no rows for sequence {sequence} in the covariances table"
+        )
+    if name == "fixed":
+        mean = table.cov.mean(axis=0)
+        C = np.broadcast_to(mean, (len(frames), 6, 6)).copy()
+        return StrategyCovariances(
+            name, check_positive_definite(name, sequence, frames, _floored(C, floor))
+        )
+    column = getattr(table, _TABLE_COLUMNS[name])
+    index = {int(f): i for i, f in enumerate(table.frames)}
+    missing = [int(f) for f in frames if int(f) not in index]
+    if missing:
+        return StrategyCovariances(
+            name,
+            None,
+            f"{len(missing)} of {len(frames)} measured frames have no covariance row "
+            f"(first {missing[:5]})",
+        )
+    C = column[[index[int(f)] for f in frames]]
+    return StrategyCovariances(
+        name, check_positive_definite(name, sequence, frames, _floored(C, floor))
+    )
+
+
+def predicted_strategy(
+    predictor: CovariancePredictor | None,
+    sequence: str,
+    frames: Sequence[int],
+    floor: np.ndarray | None = None,
+) -> StrategyCovariances:
+    """The "predicted" strategy: the predictor's covariances plus the floor, checked.
+
+    Raises
+    ------
+    NeucovError : the predictor raised (the message names it, the sequence and the cause).
+    DataError : its output has the wrong shape or is not positive definite.
+    """
+    if predictor is None:
+        return StrategyCovariances("predicted", None, "no covariance predictor (model) given")
+    try:
+        C = predictor.predict(sequence, list(frames))
+    except Exception as exc:
+        raise NeucovError(
+            f"strategy 'predicted', sequence {sequence}: predictor {type(predictor).__name__} "
+            f"failed on {len(frames)} frames: {type(exc).__name__}: {exc}"
+        ) from exc
+    return StrategyCovariances(
+        "predicted", check_positive_definite("predicted", sequence, frames, _floored(C, floor))
+    )
+
+
+def build_strategies(
+    names: Sequence[str],
+    sequence: str,
+    frames: Sequence[int],
+    table: TableCovariances | None,
+    predictor: CovariancePredictor | None,
+    floor: np.ndarray | None = None,
+) -> list[StrategyCovariances]:
+    """Covariances of each named strategy for the measured frames, in the given order.
+
+    floor : (6,) variances added to every strategy's covariances (module docstring), or None.
+    """
+    unknown = [n for n in names if n not in STRATEGIES]
+    if unknown:
+        raise NeucovError(f"unknown covariance strategies {unknown}; known: {list(STRATEGIES)}")
+    out = []
+    for name in names:
+        if name == "predicted":
+            out.append(predicted_strategy(predictor, sequence, frames, floor))
+        elif table is None:
+            out.append(StrategyCovariances(name, None, "no covariances table given"))
+        else:
+            out.append(table_strategy(name, table, sequence, frames, floor))
+    return out

@@ -1,0 +1,172 @@
+"""Plots of the Kalman filter evaluation, written as PNG files (matplotlib's Agg canvas).
+
+Figures are built with matplotlib.figure.Figure and rendered with the Agg canvas directly, so no
+global backend is selected and nothing opens a window; every function returns the path written.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from neucov.evaluation.report import LABELS
+from neucov.evaluation.run import SequenceEvaluation
+
+_COLOURS = {
+    "icp_only": "tab:red",
+    "fixed": "tab:orange",
+    "predicted": "tab:blue",
+    "oracle": "tab:green",
+    "hessian": "tab:purple",
+    "censi": "tab:brown",
+}
+
+
+def _figure(width_in: float = 8.0, height_in: float = 6.0):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+    return path
+
+
+def _ran(evaluation: SequenceEvaluation, strategies: Sequence[str] | None):
+    return [
+        r
+        for r in evaluation.results
+        if r.skipped is None and (strategies is None or r.strategy in strategies)
+    ]
+
+
+def plot_trajectories(
+    evaluation: SequenceEvaluation, path: str | Path, strategies: Sequence[str] | None = None
+) -> Path:
+    """Top view (world x-y, metres) of the ground truth and each strategy's trajectory."""
+    fig = _figure()
+    ax = fig.add_subplot()
+    gt = evaluation.T_gt[:, :3, 3]
+    ax.plot(gt[:, 0], gt[:, 1], "k-", lw=2.5, alpha=0.4, label="ground truth")
+    for r in _ran(evaluation, strategies):
+        p = r.poses[:, :3, 3]
+        ax.plot(p[:, 0], p[:, 1], "-", lw=1, color=_COLOURS[r.strategy], label=LABELS[r.strategy])
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"sequence {evaluation.sequence}: trajectories (top view)")
+    ax.legend(fontsize="small")
+    return _save(fig, path)
+
+
+def plot_position_errors(
+    evaluation: SequenceEvaluation, path: str | Path, strategies: Sequence[str] | None = None
+) -> Path:
+    """Position error |p_est - p_gt| (metres) of each strategy over time (seconds)."""
+    fig = _figure(9.0, 4.5)
+    ax = fig.add_subplot()
+    t = evaluation.times_s - evaluation.times_s[0]
+    gt = evaluation.T_gt[:, :3, 3]
+    for r in _ran(evaluation, strategies):
+        # Floored at 1 micrometre so the log axis can show an exact estimate.
+        err = np.maximum(np.linalg.norm(r.poses[:, :3, 3] - gt, axis=1), 1e-6)
+        ax.plot(t, err, "-", lw=1.2, color=_COLOURS[r.strategy], label=f"{LABELS[r.strategy]}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position error (m)")
+    ax.set_yscale("log")
+    ax.set_title(f"sequence {evaluation.sequence}: position error per strategy")
+    ax.legend(fontsize="small")
+    return _save(fig, path)
+
+
+def world_xy_covariances(evaluation: SequenceEvaluation, strategy: str) -> np.ndarray:
+    """(F, 2, 2) x-y blocks of a strategy's measurement covariances in the world frame.
+
+    The translation part u of the right perturbation T_true Exp(u, omega) is in the LiDAR frame;
+    to first order the world position error is R_world_velo u, so the block is (R C_uu R^T)[:2,
+    :2] with R the ground-truth rotation. NaN where the frame had no measurement.
+    """
+    C = evaluation.result(strategy).measurement_covariances
+    R = evaluation.T_gt[:, :3, :3]
+    return (R @ C[:, :3, :3] @ np.swapaxes(R, 1, 2))[:, :2, :2]
+
+
+def ellipse_points(C_xy: np.ndarray, n_sigma: float = 2.0, n: int = 60) -> np.ndarray:
+    """(n, 2) boundary of the n-sigma ellipse of a (2, 2) covariance, centred at the origin."""
+    w, V = np.linalg.eigh(0.5 * (C_xy + C_xy.T))
+    a = np.linspace(0.0, 2 * np.pi, n)
+    circle = np.c_[np.cos(a), np.sin(a)]
+    return n_sigma * (circle * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+
+def plot_covariance_ellipses(
+    evaluation: SequenceEvaluation,
+    path: str | Path,
+    strategy: str,
+    n_sigma: float = 2.0,
+    scale: float | None = None,
+    every: int = 1,
+) -> Path:
+    """x-y n-sigma ellipses of a strategy's measurement covariances along the path (top view).
+
+    Parameters
+    ----------
+    strategy : whose measurement covariances to draw.
+    n_sigma : ellipse size in standard deviations.
+    scale : magnification of the ellipses (they are centimetres on a path of hundreds of
+        metres); default: the largest ellipse's semi-axis becomes 2% of the path's extent.
+    every : draw every n-th frame.
+    """
+    C_xy = world_xy_covariances(evaluation, strategy)
+    gt = evaluation.T_gt[:, :3, 3]
+    ok = np.flatnonzero(np.isfinite(C_xy).all(axis=(1, 2)))[::every]
+    if scale is None:
+        extent = float(np.ptp(gt[:, :2], axis=0).max()) or 1.0
+        largest = max(
+            (n_sigma * np.sqrt(np.linalg.eigvalsh(C_xy[k]).max()) for k in ok), default=1.0
+        )
+        scale = 0.02 * extent / largest if largest > 0 else 1.0
+    fig = _figure()
+    ax = fig.add_subplot()
+    ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1, alpha=0.5, label="ground truth")
+    for k in ok:
+        e = gt[k, :2] + scale * ellipse_points(C_xy[k], n_sigma)
+        ax.plot(e[:, 0], e[:, 1], "-", lw=0.8, color=_COLOURS.get(strategy, "tab:blue"))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(
+        f"sequence {evaluation.sequence}: {LABELS.get(strategy, strategy)}, "
+        f"{n_sigma:g}-sigma x-y ellipses, magnified x{scale:.3g}"
+    )
+    return _save(fig, path)
+
+
+def plot_evaluation(
+    evaluation: SequenceEvaluation, folder: str | Path, stem: str | None = None
+) -> list[Path]:
+    """All plots of one sequence into `folder`: trajectories, errors, ellipses per strategy."""
+    folder = Path(folder)
+    stem = stem or f"kf-{evaluation.sequence}"
+    paths = [
+        plot_trajectories(evaluation, folder / f"{stem}-trajectories.png"),
+        plot_position_errors(evaluation, folder / f"{stem}-position-error.png"),
+    ]
+    for r in _ran(evaluation, None):
+        if r.strategy != "icp_only":
+            paths.append(
+                plot_covariance_ellipses(
+                    evaluation, folder / f"{stem}-ellipses-{r.strategy}.png", r.strategy
+                )
+            )
+    return paths

@@ -1,0 +1,109 @@
+"""The evaluate_kalman flow end to end: catalog -> filters -> kf_results, plots, MLflow run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from neucov import generate, tables
+from neucov.evaluation import load_table_covariances
+from neucov.sql import connect
+
+pytestmark = pytest.mark.slow
+
+FRAMES = (44, 54)
+
+
+class TablePredictor:
+    def __init__(self, root):
+        self.root = root
+
+    def predict(self, sequence, frames):
+        table = load_table_covariances(self.root, sequence)
+        index = {int(f): i for i, f in enumerate(table.frames)}
+        return table.cov[[index[f] for f in frames]]
+
+
+class BrokenPredictor:
+    def predict(self, sequence, frames):
+        raise RuntimeError("model file is corrupt")
+
+
+@pytest.fixture
+def catalog(catalog_for, tmp_path):
+    from neucov.sim import simulate_sequence
+
+    sim = tmp_path / "sim"
+    simulate_sequence(
+        sim, "00", n_scans=60, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
+    )
+    catalog = catalog_for(sim, tmp_path / "data")
+    cfg = catalog.config("test")
+    reader = catalog.open_sequence("sim", "00")
+    frames = tuple(range(FRAMES[0], FRAMES[1] + 1))
+    generate.process_shard(
+        reader,
+        generate.Shard("00", frames, ("test",) * len(frames)),
+        cfg,
+        {name: catalog.path(name) for name in generate.TABLES},
+    )
+    return catalog
+
+
+def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
+    prefect_harness, catalog, tmp_path
+):
+    import mlflow
+
+    from flows.evaluate import evaluate_kalman
+
+    kw = dict(
+        dataset="sim",
+        sequences=["00"],
+        frame_ranges={"00": FRAMES},
+        profile="test",
+        catalog_file=str(catalog.file),
+        data_root=str(tmp_path / "data"),
+    )
+    rows = evaluate_kalman(**kw, predictor=TablePredictor(catalog.path("covariances")))
+    assert [r["strategy"] for r in rows] == [
+        "icp_only", "fixed", "predicted", "oracle", "hessian", "censi"
+    ]  # fmt: skip
+    by = {r["strategy"]: r for r in rows}
+    assert by["predicted"]["ade_m"] == by["oracle"]["ade_m"]
+    assert by["icp_only"]["ade_m"] < 0.05 and np.isnan(by["icp_only"]["nees_mean"])
+
+    files = tables.partition_files(catalog.path("kf_results"), "00")
+    assert len(files) == 1 and files[0].name == f"kf-{rows[0]['config_hash']}.parquet"
+    assert tables.file_metadata(files[0])["config_hash"] == rows[0]["config_hash"]
+    con = connect({"kf_results": catalog.path("kf_results")})
+    stored = con.sql(
+        "SELECT strategy, ade_m, imu_source, measurement_mode, skipped_reason, n_measured "
+        "FROM kf_results ORDER BY strategy"
+    ).fetchall()
+    assert {r[0]: r[1] for r in stored} == {s: r["ade_m"] for s, r in by.items()}
+    assert {r[2:5] for r in stored} == {("reader simulated", "shared", None)}
+    assert all(0 < r[5] <= FRAMES[1] - FRAMES[0] + 1 for r in stored)
+
+    reports = catalog.path("reports") / "kalman" / rows[0]["config_hash"]
+    pngs = sorted(p.name for p in reports.glob("*.png"))
+    assert "kf-00-trajectories.png" in pngs and "kf-00-ellipses-oracle.png" in pngs
+    assert all((reports / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    assert "| 00 | ICP only |" in (reports / "table3.md").read_text()
+
+    client = mlflow.MlflowClient(tracking_uri=catalog.tracking_uri)
+    experiment = client.get_experiment_by_name("neucov-kalman")
+    (run,) = client.search_runs([experiment.experiment_id])
+    assert run.data.metrics["00.oracle.ade_m"] == pytest.approx(by["oracle"]["ade_m"])
+    assert run.data.params["kalman.measurement_mode"] == "shared"
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert "table3.md" in artifacts and "kf-00-trajectories.png" in artifacts
+
+    # A failing predictor: a clear error, and nothing new on disk.
+    before = sorted(p for p in tmp_path.joinpath("data").rglob("*") if p.is_file())
+    with pytest.raises(Exception, match="predictor BrokenPredictor failed"):
+        evaluate_kalman(**{**kw, "frame_ranges": {"00": (45, 54)}}, predictor=BrokenPredictor())
+    after = sorted(p for p in tmp_path.joinpath("data").rglob("*") if p.is_file())
+    assert [p for p in after if p not in before and "mlflow" not in p.name] == []
+    assert pq.read_table(files[0]).num_rows == 6

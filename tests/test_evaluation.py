@@ -1,0 +1,426 @@
+"""Kalman filter evaluation: ICP against prior maps, covariance strategies, metrics, bad inputs.
+
+The simulated drive (2 Hz, 10 m/s, 60 scans: 300 m with a tunnel at frames 8-22, a turn at
+26-31 and a field at 35-52) gives real ICP problems with known ground truth; covariance rows come
+from neucov.generate.process_shard or are written here when the point is the table handling.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from neucov import generate, tables
+from neucov.config import build_config
+from neucov.datasets import KittiOdometryReader
+from neucov.errors import DataError, NeucovError
+from neucov.evaluation import (
+    FilterSettings,
+    SequenceEvaluation,
+    StrategyCovariances,
+    StrategyResult,
+    evaluate,
+    evaluate_sequence,
+    imu_extrinsic,
+    kalman_options,
+    kf_rows,
+    load_table_covariances,
+    make_localizer,
+    motion_input,
+    read_imu_to_velo,
+    results_table,
+)
+from neucov.evaluation.fusion import to_imu_covariance
+from neucov.kalman import run_filter, simulate_imu, velocities_from_poses
+from neucov.lie import se3_adjoint, se3_exp, se3_inv, se3_log
+
+CFG = build_config(
+    {
+        "local_map": {"n_prev": 6, "n_next": 3, "scan_voxel_m": 0.5, "edge_policy": "partial"},
+        "perturbation": {"n_trials": 8},
+        "icp": {"max_iterations": 20},
+        "generation": {"store_trials": False},
+    }
+)
+RANGE = (25, 59)  # turn, field and street: degenerate and well-constrained frames
+
+
+@pytest.fixture(scope="module")
+def sim60(tmp_path_factory) -> Path:
+    from neucov.sim import simulate_sequence
+
+    root = tmp_path_factory.mktemp("sim60")
+    simulate_sequence(
+        root, "00", n_scans=60, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
+    )
+    return root
+
+
+@pytest.fixture(scope="module")
+def reader(sim60) -> KittiOdometryReader:
+    return KittiOdometryReader(sim60, "00")
+
+
+@pytest.fixture(scope="module")
+def localizer(reader):
+    return make_localizer(reader, CFG)
+
+
+class NoImuReader:
+    """A reader without IMU records (like the real KITTI odometry sample), optionally without
+    ground truth either."""
+
+    def __init__(self, inner, has_pose: bool = True):
+        self._inner, self._has_pose = inner, has_pose
+        self.sequence, self.root, self.calib = inner.sequence, inner.root, inner.calib
+        self.frames, self.times_s = inner.frames, inner.times_s
+        self.poses_world_velo = inner.poses_world_velo
+        self.has_scan, self.scan, self.labels = inner.has_scan, inner.scan, inner.labels
+
+    def pose(self, frame: int) -> np.ndarray:
+        if not self._has_pose:
+            raise DataError("no ground truth", self.root, frame)
+        return self._inner.pose(frame)
+
+    def imu(self):
+        return None
+
+
+def write_cov_rows(root: Path, sequence: str, covs: dict[int, np.ndarray]) -> None:
+    """Covariance rows with the given `cov` (and scaled closed-form columns), one file."""
+    now = dt.datetime.now(dt.UTC)
+    rows = [
+        {
+            "frame": f, "split": "test", "n_trials": 10, "cov": C, "mean": np.zeros(6),
+            "cov_centered": C, "cov_hessian": 0.5 * C, "cov_censi": 2.0 * C,
+            "n_scan_points": 1, "n_map_points": 1, "n_map_scans": 1, "edge_policy": "partial",
+            "partial_map": False, "frac_off": 0.0, "mean_fitness": 1.0, "mean_inlier_rmse": 0.0,
+            "mean_iterations": 1.0, "engine": "open3d", "config_hash": "h", "seconds": 0.0,
+            "created_at": now,
+        }
+        for f, C in covs.items()
+    ]  # fmt: skip
+    table = tables.to_table("covariances", rows)
+    tables.write_partition_file(root, sequence, "synthetic", table, {})
+
+
+def random_spd(rng, scale: float = 1e-3) -> np.ndarray:
+    A = rng.standard_normal((6, 6))
+    return scale * (A @ A.T / 6 + 0.1 * np.eye(6))
+
+
+# -- measurements --------------------------------------------------------------------------
+
+
+def test_icp_against_the_prior_map_recovers_ground_truth_from_a_wrong_prediction(reader, localizer):
+    frame = 56  # street
+    T_gt = reader.pose(frame)
+    T_pred = T_gt @ se3_exp(np.array([0.3, -0.2, 0.05, 0.0, 0.0, np.radians(1.0)]))
+    m = localizer.measure(frame, T_pred)
+    err = se3_log(se3_inv(T_gt) @ m.T_world_velo)
+    # Measured: 1-2 cm and < 0.1 deg; the prediction was 36 cm and 1 deg off.
+    assert np.linalg.norm(err[:3]) < 0.05 and np.degrees(np.linalg.norm(err[3:])) < 0.2
+    np.testing.assert_array_equal(m.T_init_world_velo, T_pred)
+    assert m.fitness > 0.5
+
+
+def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_mean_dead_reckoning(
+    reader, localizer
+):
+    frames = list(range(40, 56))
+    motion = motion_input(reader, frames)
+    assert motion.imu_source == "reader simulated"
+    assert motion.extrinsic_source.endswith("calib_imu_to_velo.txt")
+    np.testing.assert_array_equal(motion.T_velo_imu, np.eye(4))
+    F = len(frames)
+    tight = StrategyCovariances("oracle", np.tile(np.diag([1e-8] * 3 + [1e-10] * 3), (F, 1, 1)))
+    vague = StrategyCovariances("fixed", np.tile(1e8 * np.eye(6), (F, 1, 1)))
+    settings = FilterSettings()
+    ev = evaluate_sequence(reader, frames, localizer, motion, [tight, vague], settings)
+    icp = ev.result("icp_only")
+    for name in ("oracle", "fixed"):
+        np.testing.assert_array_equal(ev.result(name).measurements, icp.measurements)
+    # A near-exact measurement (0.1 mm): the filter sits on it, to the first-order update's
+    # accuracy (measured 0.2 mm at most).
+    np.testing.assert_allclose(ev.result("oracle").poses[:, :3, 3], icp.poses[:, :3, 3], atol=1e-3)
+    # A useless one: the filter is the IMU's dead reckoning, computed here without measurements.
+    T_gt = np.stack([reader.pose(f) for f in frames])
+    v0 = velocities_from_poses(T_gt, motion.imu.times_s)[0]
+    dead = run_filter(T_gt[0], v0, settings.P_init(), motion.imu, T_gt, [None] * F, settings.noise)
+    np.testing.assert_allclose(ev.result("fixed").poses, dead.poses, atol=1e-5)
+    assert ev.result("fixed").ade_m > 10 * icp.ade_m  # 2 Hz IMU alone drifts; ICP does not
+    assert icp.ade_m < 0.05
+
+
+def test_closed_loop_gives_each_strategy_its_own_measurements(reader, localizer):
+    frames = list(range(44, 54))
+    motion = motion_input(reader, frames)
+    F = len(frames)
+    a = StrategyCovariances("oracle", np.tile(np.diag([1e-4] * 3 + [1e-6] * 3), (F, 1, 1)))
+    b = StrategyCovariances("fixed", np.tile(np.diag([1e2] * 3 + [1e0] * 3), (F, 1, 1)))
+    settings = replace(FilterSettings(), measurement_mode="closed_loop")
+    ev = evaluate_sequence(reader, frames, localizer, motion, [a, b], settings)
+    shared = evaluate_sequence(reader, frames, localizer, motion, [a], FilterSettings())
+    ma, mb = ev.result("oracle").measurements, ev.result("fixed").measurements
+    # ICP started from different predictions, so the results differ, but only within ICP's
+    # convergence tolerance here (measured 0.9 mm at most): both starts lie in the basin.
+    assert not np.array_equal(ma, mb) and np.abs(ma - mb).max() < 0.01
+    np.testing.assert_array_equal(ev.result("icp_only").poses, shared.result("icp_only").poses)
+    np.testing.assert_allclose(ev.result("oracle").poses, shared.result("oracle").poses, atol=0.02)
+    assert ev.measurement_mode == "closed_loop"
+
+
+# -- strategies from the covariances table -------------------------------------------------
+
+
+def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
+    reader, localizer, tmp_path
+):
+    rng = np.random.default_rng(1)
+    frames = list(range(45, 55))
+    covs = {f: random_spd(rng) for f in frames}
+    write_cov_rows(tmp_path / "cov", "00", covs)
+    table = load_table_covariances(tmp_path / "cov", "00", config_hash="h")
+    np.testing.assert_array_equal(table.frames, frames)
+    floor = FilterSettings().floor_variances()
+    ev = evaluate(
+        reader,
+        localizer,
+        frame_range=(frames[0], frames[-1]),
+        covariances_root=tmp_path / "cov",
+        config_hash="h",
+        strategies=["fixed", "oracle", "hessian", "censi", "predicted"],
+    )
+    mean = np.mean([covs[f] for f in frames], axis=0) + np.diag(floor)
+    np.testing.assert_allclose(ev.result("fixed").measurement_covariances[3], mean, rtol=1e-12)
+    np.testing.assert_allclose(
+        ev.result("censi").measurement_covariances[2], 2 * covs[47] + np.diag(floor), rtol=1e-12
+    )
+    assert ev.result("predicted").skipped == "no covariance predictor (model) given"
+    other = load_table_covariances(tmp_path / "cov", "00", config_hash="other")
+    assert len(other.frames) == 0
+    ev2 = evaluate(reader, localizer, frame_range=(44, 50), covariances_root=tmp_path / "cov",
+                   strategies=["oracle", "fixed"])  # fmt: skip
+    assert "1 of 7 measured frames have no covariance row (first [44])" in (
+        ev2.result("oracle").skipped
+    )
+    assert ev2.result("fixed").skipped is None
+
+
+def test_a_covariance_that_is_not_positive_definite_names_strategy_sequence_and_frame(
+    reader, localizer, tmp_path
+):
+    rng = np.random.default_rng(2)
+    covs = {f: random_spd(rng) for f in range(45, 50)}
+    covs[47] = np.diag([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, -1e-2])
+    write_cov_rows(tmp_path / "cov", "00", covs)
+    with pytest.raises(
+        DataError, match=r"frame 47: strategy 'oracle', sequence 00: .*not positive"
+    ):
+        evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov",
+                 strategies=["oracle"])  # fmt: skip
+    # The floor turns a numerically singular (PSD) Monte Carlo covariance into a usable one.
+    covs[47] = np.zeros((6, 6))
+    write_cov_rows(tmp_path / "cov", "00", covs)
+    ok = evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov",
+                  strategies=["oracle"])  # fmt: skip
+    assert np.isfinite(ok.result("oracle").ade_m)
+    strict = replace(FilterSettings(), cov_floor_m=0.0, cov_floor_rad=0.0)
+    with pytest.raises(DataError, match="frame 47: strategy 'oracle'"):
+        evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov",
+                 strategies=["oracle"], settings=strict)  # fmt: skip
+
+
+class TablePredictor:
+    """Predicts what the covariances table holds (a perfect model)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def predict(self, sequence, frames):
+        table = load_table_covariances(self.root, sequence)
+        index = {int(f): i for i, f in enumerate(table.frames)}
+        return table.cov[[index[f] for f in frames]]
+
+
+class BrokenPredictor:
+    def predict(self, sequence, frames):
+        raise RuntimeError("CUDA out of memory")
+
+
+def test_a_perfect_predictor_matches_the_oracle_and_a_failing_one_is_a_clear_error(
+    reader, localizer, tmp_path
+):
+    rng = np.random.default_rng(3)
+    write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 52)})
+    kw = dict(frame_range=(45, 51), covariances_root=tmp_path / "cov")
+    ev = evaluate(reader, localizer, strategies=["oracle", "predicted"],
+                  predictor=TablePredictor(tmp_path / "cov"), **kw)  # fmt: skip
+    np.testing.assert_array_equal(ev.result("predicted").poses, ev.result("oracle").poses)
+    with pytest.raises(NeucovError, match="predictor BrokenPredictor failed .*CUDA out of memory"):
+        evaluate(reader, localizer, strategies=["predicted"], predictor=BrokenPredictor(), **kw)
+
+    class WrongShape:
+        def predict(self, sequence, frames):
+            return np.eye(6)
+
+    with pytest.raises(DataError, match=r"'predicted', sequence 00: expected covariances \(7, 6"):
+        evaluate(reader, localizer, strategies=["predicted"], predictor=WrongShape(), **kw)
+
+
+# -- motion model ----------------------------------------------------------------------------
+
+
+def test_without_reader_imu_the_motion_model_is_simulated_from_ground_truth(reader):
+    frames = list(range(10, 20))
+    motion = motion_input(NoImuReader(reader), frames, seed=5, sim_accel_noise_mps2=0.1)
+    assert motion.imu_source == "ground truth"
+    T = np.stack([reader.pose(f) for f in frames])
+    expected = simulate_imu(T, reader.times_s[frames], 0.1, 0.002, seed=5, gravity=9.80665)
+    np.testing.assert_array_equal(motion.imu.accel_mps2, expected.accel_mps2)
+    np.testing.assert_array_equal(motion.imu.frames, frames)
+
+
+def test_no_imu_and_no_ground_truth_is_a_clear_error(reader, localizer):
+    with pytest.raises(DataError, match="has no IMU records for frames 10..19 and no ground truth"):
+        motion_input(NoImuReader(reader, has_pose=False), list(range(10, 20)))
+
+
+def test_extrinsic_file_is_read_from_the_sequence_or_the_raw_drive(kitti_root, tmp_path):
+    kitti = KittiOdometryReader(kitti_root, "00")
+    T, source = imu_extrinsic(kitti)
+    assert source == "assumed identity" and np.array_equal(T, np.eye(4))
+    # KITTI raw keeps calib_imu_to_velo.txt in the date folder of the drive (00: 2011_10_03).
+    date = tmp_path / "raw" / "2011_10_03"
+    date.mkdir(parents=True)
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    text = "calib_time: x\nR: " + " ".join(map(str, R.ravel())) + "\nT: -0.8 0.3 -1.1\n"
+    (date / "calib_imu_to_velo.txt").write_text(text)
+    T, source = imu_extrinsic(kitti, tmp_path / "raw")
+    np.testing.assert_allclose(T[:3, :3], R)
+    np.testing.assert_allclose(T[:3, 3], [-0.8, 0.3, -1.1])
+    assert source.endswith("2011_10_03/calib_imu_to_velo.txt")
+    (date / "calib_imu_to_velo.txt").write_text("R: 1 0 0 0 2 0 0 0 1\nT: 0 0 0\n")
+    with pytest.raises(DataError, match="R is not a rotation"):
+        read_imu_to_velo(date / "calib_imu_to_velo.txt")
+
+
+def test_measurement_covariance_moves_to_the_imu_frame_as_the_samples_do():
+    rng = np.random.default_rng(4)
+    T_velo_imu = se3_exp(np.array([0.8, -0.3, 1.1, 0.1, -0.2, 0.3]))
+    Sigma = random_spd(rng, 1e-4)
+    n = rng.multivariate_normal(np.zeros(6), Sigma, size=20000)
+    # T_meas @ T_velo_imu = (T_true @ T_velo_imu) Exp(m): m = log(T_imu_velo Exp(n) T_velo_imu).
+    m = se3_log(se3_inv(T_velo_imu) @ se3_exp(n) @ T_velo_imu)
+    np.testing.assert_allclose(m, n @ se3_adjoint(se3_inv(T_velo_imu)).T, atol=1e-12)
+    C = to_imu_covariance(Sigma, T_velo_imu)
+    np.testing.assert_allclose(np.cov(m.T), C, rtol=0.05, atol=0.05 * np.abs(C).max())
+
+
+def test_kalman_options_reject_unknown_settings():
+    assert kalman_options().settings == FilterSettings()
+    with pytest.raises(NeucovError, match=r"kalman\.gyro_noise: Extra inputs"):
+        kalman_options({"gyro_noise": 1.0})
+    with pytest.raises(NeucovError, match=r"kalman\.measurement_mode"):
+        kalman_options({"measurement_mode": "open_loop"})
+    with pytest.raises(NeucovError, match=r"kalman\.strategies"):
+        kalman_options({"strategies": ["fixed", "guess"]})
+
+
+# -- end to end on generated rows ----------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer, tmp_path, capsys):
+    roots = {name: tmp_path / name for name in generate.TABLES}
+    frames = tuple(range(RANGE[0], RANGE[1] + 1))
+    shard = generate.Shard("00", frames, ("test",) * len(frames))
+    report = generate.process_shard(reader, shard, CFG, roots)
+    assert report.done == len(frames)
+    ev = evaluate(
+        reader,
+        localizer,
+        frame_range=RANGE,
+        covariances_root=roots["covariances"],
+        config_hash=CFG.result_hash(),
+        predictor=TablePredictor(roots["covariances"]),
+    )
+    table = results_table([ev])
+    with capsys.disabled():
+        print("\n" + table)
+    ade = {r.strategy: r.ade_m for r in ev.results}
+    # Measured (8 trials, frames 25-59): ICP only 0.014, fixed 0.95, oracle 0.036 m. The field's
+    # Monte Carlo covariances are metres wide (a 1 m / 5 deg start often ends in a wrong
+    # minimum), so their mean makes the filter ignore ICP everywhere and drift with the 2 Hz IMU;
+    # the per-frame oracle only distrusts the field frames.
+    assert ade["oracle"] < ade["fixed"]
+    assert ade["predicted"] == ade["oracle"]
+    for r in ev.results[1:]:
+        assert r.nees is not None and np.isfinite(r.nees.mean_nees) and r.nis.n_steps == 35
+    rows = kf_rows(ev, "abc", model_uri="models:/m@champion")
+    assert [r["strategy"] for r in rows] == [
+        "icp_only", "fixed", "predicted", "oracle", "hessian", "censi"
+    ]  # fmt: skip
+    tables.to_table("kf_results", rows)  # fits the schema
+    assert "| 00 | Oracle (Monte Carlo) covariance |" in table and "0.05609 / 0.05321" in table
+
+
+# -- plots ----------------------------------------------------------------------------------
+
+
+def _evaluation_with(C: np.ndarray, T_gt: np.ndarray) -> SequenceEvaluation:
+    F = len(T_gt)
+    result = StrategyResult(
+        "oracle", poses=T_gt, pose_covariances=np.tile(C, (F, 1, 1)),
+        measurement_covariances=np.tile(C, (F, 1, 1)), ade_m=0.0, fde_m=0.0,
+    )  # fmt: skip
+    return SequenceEvaluation(
+        "00", np.arange(F), np.arange(F) * 0.5, T_gt, np.ones(F, bool),
+        (replace(result, strategy="icp_only"), result), "reader oxts", "assumed identity",
+        "shared", 0.0,
+    )  # fmt: skip
+
+
+def test_ellipses_are_the_world_frame_two_sigma_bounds(tmp_path):
+    from neucov.plots import ellipse_points, plot_evaluation, world_xy_covariances
+
+    C = np.diag([4.0, 1.0, 1.0, 1e-4, 1e-4, 1e-4])
+    pts = ellipse_points(C[:2, :2], n_sigma=2.0, n=400)
+    np.testing.assert_allclose(np.abs(pts).max(axis=0), [4.0, 2.0], rtol=1e-3)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # yaw 90 deg: scan x is world y
+    T[:, 0, 3] = np.arange(5) * 5.0
+    ev = _evaluation_with(C, T)
+    np.testing.assert_allclose(
+        world_xy_covariances(ev, "oracle"), np.tile(np.diag([1.0, 4.0]), (5, 1, 1))
+    )
+    paths = plot_evaluation(ev, tmp_path / "plots")
+    assert [p.name for p in paths] == [
+        "kf-00-trajectories.png", "kf-00-position-error.png", "kf-00-ellipses-oracle.png"
+    ]  # fmt: skip
+    assert all(p.read_bytes()[:4] == b"\x89PNG" and p.stat().st_size > 5000 for p in paths)
+
+
+@pytest.mark.slow
+def test_icp_localisation_on_real_kitti_matches_the_papers_scale(kitti_root):
+    kitti = KittiOdometryReader(kitti_root, "00")
+    cfg = build_config(
+        {"local_map": {"n_prev": 4, "n_next": 2, "scan_voxel_m": 0.5, "edge_policy": "partial"},
+         "icp": {"max_iterations": 20}}
+    )  # fmt: skip
+    frames = list(range(10, 31))
+    motion = motion_input(kitti, frames)  # the sample has no OXTS: simulated from ground truth
+    assert motion.imu_source == "ground truth" and motion.extrinsic_source == "assumed identity"
+    C = np.tile(np.diag([0.02**2] * 3 + [0.002**2] * 3), (len(frames), 1, 1))
+    ev = evaluate_sequence(
+        kitti, frames, make_localizer(kitti, cfg), motion, [StrategyCovariances("fixed", C)]
+    )
+    # Measured on frames 0-40: ICP only 0.041 / 0.054 m (the paper's ICP only: 0.056 / 0.053 m
+    # on its sequence); the filter with a fixed 2 cm / 0.1 deg covariance 0.045 / 0.022 m.
+    assert ev.result("icp_only").ade_m < 0.08
+    assert ev.result("fixed").ade_m < 0.08 and np.isfinite(ev.result("fixed").nis.mean_nees)
