@@ -222,6 +222,30 @@ def test_reuse_rule_changes_nothing(street):
     np.testing.assert_array_equal(a.iterations, b.iterations)
 
 
+def test_grid_cache_follows_the_problem_not_its_id():
+    # A shard reuses one engine for many scans and frees each problem before making the next, so
+    # a new problem can get the freed one's id(). A cache keyed on id() would then pair the new
+    # scan with the old map. Provoke the reuse (bounded), then compare with a fresh engine.
+    params = IcpParams(max_correspondence_m=1.5)
+    T0 = initial_poses(4, seed=3, sigma_m=0.5, sigma_deg=3.0)
+    scan, _ = street_scene(spacing=0.3, jitter=0.01, seed=21)
+    scan = scan[np.linalg.norm(scan[:, :2], axis=1) < 15]
+    map_pts, map_nrm = street_scene(spacing=1.0, jitter=0.0, seed=11)
+    map_nrm = np.ascontiguousarray(map_nrm)
+    moved = map_pts + [0.0, 0.0, 0.6]
+    shared = FastEngine(params, device="native")
+    first = IcpProblem(scan, map_pts, map_nrm)
+    shared.register(first, T0)
+    old_id = id(first)
+    del first
+    for _ in range(10_000):
+        second = IcpProblem(scan, moved, map_nrm)
+        if id(second) == old_id:
+            break
+    want = FastEngine(params, device="native").register(second, T0).T_map_scan
+    np.testing.assert_array_equal(shared.register(second, T0).T_map_scan, want)
+
+
 def test_no_correspondence_keeps_the_initial_pose(street):
     T0 = np.eye(4)[None].repeat(2, axis=0)
     T0[:, 2, 3] = [100.0, -80.0]  # far above and below the map

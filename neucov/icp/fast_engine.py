@@ -66,7 +66,7 @@ class FastEngine:
         self.backend = self._resolve(device)
         on_gpu = self.backend != "native" and torch.device(self.backend).type == "cuda"
         self.max_batch_queries = max_batch_queries or (40_000_000 if on_gpu else 2_000_000)
-        self._cache: tuple[int, NnGrid, TorchGrid | None] | None = None
+        self._cache: tuple[IcpProblem, NnGrid, TorchGrid | None] | None = None
         self.last_stats: dict[str, float] = {}
 
     @staticmethod
@@ -91,14 +91,18 @@ class FastEngine:
         return device
 
     def grid(self, problem: IcpProblem) -> NnGrid:
-        """The problem's search structure, built once and kept for repeated calls."""
-        if self._cache is None or self._cache[0] != id(problem):
+        """The problem's search structure, built once and kept for repeated calls.
+
+        The cache holds the problem itself and compares identity: an id() alone would be reused
+        by the next problem once this one is freed, silently pairing a new scan with an old map.
+        """
+        if self._cache is None or self._cache[0] is not problem:
             g = build_grid(
                 problem.map_points, problem.map_normals, self.params.max_correspondence_m,
                 self.cell_m, self.extra_m, backend="native" if self.backend == "native" else "auto",
             )  # fmt: skip
             tg = None if self.backend == "native" else g.to_torch(self.backend)
-            self._cache = (id(problem), g, tg)
+            self._cache = (problem, g, tg)
         return self._cache[1]
 
     def register(self, problem: IcpProblem, T_map_scan_init: np.ndarray) -> IcpBatchResult:
