@@ -81,15 +81,25 @@ profiles:
           relative_fitness: 1.0e-6, relative_rmse: 1.0e-6}
     split: {seed: 0, n_train: 10000, n_val: 2500, n_test: 5000}
     generation: {shard_size: 16, task_runner: processes, max_workers: 2}
+    model: {backbone: cylinder3d, size: paper, covariance_from: decoder, scan_voxel_m: 0.1,
+            n_points: 16384}
+    train: {epochs: 30, batch_size: 8, lr: 1.0e-3, alpha: 0.1, beta: 0.9, huber_delta: 1.0,
+            patience: 5, augment: true, max_translation_m: 2.0, max_yaw_deg: 180.0,
+            pretrain_epochs: 10}
   # Small enough that the whole pipeline runs in minutes on a 2-core machine.
   demo:
     seed: 0
     sim: {seed: 0, n_scans: 120, scan_rate_hz: 2.0, speed_mps: 10.0, n_azimuth: 1024}
-    local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.2, edge_policy: partial}
-    perturbation: {n_trials: 100, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
-    icp: {engine: open3d, max_correspondence_m: 1.0, max_iterations: 30}
+    local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial}
+    perturbation: {n_trials: 50, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
+    icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
     split: {seed: 0, n_train: 60, n_val: 15, n_test: 25}
-    generation: {shard_size: 10, task_runner: processes, max_workers: 2}
+    # One shard at a time, the fast engine's kernel on both cores.
+    generation: {shard_size: 10, task_runner: threads, max_workers: 1, icp_threads: 2}
+    model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
+            n_points: 2048}
+    train: {epochs: 12, batch_size: 8, lr: 3.0e-3, patience: 4, max_translation_m: 2.0,
+            max_yaw_deg: 180.0, pretrain_epochs: 4}
   # Tiny runs for the test suite.
   test:
     seed: 0
@@ -99,3 +109,7 @@ profiles:
     icp: {engine: open3d, max_correspondence_m: 1.0, max_iterations: 20}
     split: {seed: 0, n_train: 12, n_val: 4, n_test: 6}
     generation: {shard_size: 6, task_runner: sequential, max_workers: 1, retries: 0}
+    model: {backbone: cylinder3d, size: tiny, covariance_from: bottleneck, scan_voxel_m: 0.5,
+            n_points: 512}
+    train: {epochs: 3, batch_size: 4, lr: 3.0e-3, patience: 2, num_threads: 1, n_plot_scans: 1,
+            pretrain_epochs: 2}

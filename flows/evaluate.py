@@ -17,17 +17,25 @@ from neucov.config import NeucovConfig, deep_update
 from neucov.evaluation.tracking import log_evaluation_run
 
 
-def _predictor(model_uri: str | None, catalog: Catalog) -> Any | None:
-    """The MLflow-backed covariance predictor for `model_uri` (default: the catalog's registered
-    model at its alias), or None while the loader is not there yet."""
+def _predictor(model_uri: str | None, catalog: Catalog, dataset: str) -> Any | None:
+    """The MLflow-backed covariance predictor for `model_uri`.
+
+    An explicit URI that does not load is a ConfigError naming it; with no URI the catalog's
+    registered model at its alias is used, and None (the strategy is then reported as skipped)
+    when nothing is registered yet.
+    """
+    from neucov.errors import ConfigError
+    from neucov.training.predictor import CovariancePredictor
+
     try:
-        from neucov.inference import load_predictor  # provided by the training stage
-    except ImportError:
-        return None
-    if model_uri is None:
-        entry = catalog.entry("covariance_model")
-        model_uri = f"models:/{entry.get('name')}@{entry.get('alias', 'champion')}"
-    return load_predictor(model_uri, tracking_uri=catalog.tracking_uri)
+        return CovariancePredictor(catalog, model_uri, dataset=dataset)
+    except Exception as exc:  # MLflow raises its own types for a missing model or alias
+        if model_uri is None:
+            get_run_logger().warning("no registered covariance model to predict with: %s", exc)
+            return None
+        raise ConfigError(
+            f"model URI {model_uri!r} does not load from {catalog.tracking_uri}: {exc}"
+        ) from None
 
 
 @task(name="evaluate_sequence", task_run_name="kalman {sequence}")
@@ -105,7 +113,7 @@ def evaluate_kalman(
     cfg = catalog.config(profile, overrides)
     options = evaluation.kalman_options(cfg.kalman)
     if predictor is None and "predicted" in options.strategies:
-        predictor = _predictor(model_uri, catalog)
+        predictor = _predictor(model_uri, catalog, dataset)
     params = evaluation_params(cfg, options, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
     sequences = sequences or catalog.sequences(dataset)

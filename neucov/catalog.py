@@ -145,6 +145,10 @@ class Catalog:
 
     @property
     def artifact_location(self) -> str | None:
+        """Where new experiments keep artifacts: the catalog's folder for a local (SQLite) store;
+        None for a tracking server, whose own artifact store (--artifacts-destination) decides."""
+        if self.tracking_uri.startswith(("http://", "https://")):
+            return None
         return self.entry("tracking").get("artifact_location")
 
     # -- parameters -------------------------------------------------------------------------

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -358,6 +359,143 @@ def schedule_generate(
     }
     out.print(f"serving deployment generate_covariances/{name} on cron {cron!r} (Ctrl-C stops)")
     generate_covariances.serve(name=name, cron=cron, parameters=params)
+
+
+# -- learning and evaluation ------------------------------------------------------------------
+
+
+def _flow_kwargs(profile: str, overrides: list[str] | None) -> dict:
+    from neucov.config import parse_overrides
+
+    return {
+        "profile": profile,
+        "overrides": parse_overrides(overrides or []),
+        "catalog_file": str(_catalog().file),
+        "data_root": str(state.data_root) if state.data_root else None,
+    }
+
+
+DatasetOpt = Annotated[str, typer.Option(help="Catalog sequence dataset.")]
+
+
+@app.command()
+@handle_errors
+def pretrain(
+    dataset: DatasetOpt = "sim", profile: ProfileOpt = "demo", overrides: SetOpt = None
+) -> None:
+    """Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels."""
+    from flows.train import pretrain_segmentation_flow
+
+    result = pretrain_segmentation_flow(dataset=dataset, **_flow_kwargs(profile, overrides))
+    out.print(f"backbone weights: {result['weights']}\nmodel URI: {result['model_uri']}")
+
+
+@app.command()
+@handle_errors
+def train(
+    dataset: DatasetOpt = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    init_from: Annotated[
+        str | None,
+        typer.Option(
+            "--init-from", help="Backbone weights: an MLflow model URI or a checkpoint path."
+        ),
+    ] = None,
+    run_name: Annotated[str | None, typer.Option(help="MLflow run name.")] = None,
+    resume: Annotated[bool, typer.Option(help="Resume from the last checkpoint.")] = True,
+) -> None:
+    """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
+    from flows.train import train_covariance_model
+
+    if init_from:
+        overrides = [*(overrides or []), f"train.init_from={init_from}"]
+    result = train_covariance_model(
+        dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
+    )
+    out.print(
+        f"model {result['model_uri']} (version {result['version']}, champion: "
+        f"{result['champion']}), best val KL {result['best_val_kl']:.4g}, "
+        f"test KL {result['test_kl']:.4g}"
+    )
+
+
+@app.command("evaluate-model")
+@handle_errors
+def evaluate_model_command(
+    dataset: DatasetOpt = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    model: Annotated[
+        list[str] | None,
+        typer.Option(help="NAME=MODEL_URI to evaluate (default: the trained variants)."),
+    ] = None,
+) -> None:
+    """KL and MAE on the test split (the paper's Table 2) next to the baselines."""
+    from flows.train import evaluate_covariance_model
+    from neucov.errors import ConfigError
+
+    uris = None
+    if model:
+        try:
+            uris = dict(m.split("=", 1) for m in model)
+        except ValueError:
+            raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
+    result = evaluate_covariance_model(
+        dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
+    )
+    out.print(result["markdown"])
+
+
+@app.command("evaluate-kalman")
+@handle_errors
+def evaluate_kalman_command(
+    dataset: DatasetOpt = "sim",
+    sequence: SequenceOpt = None,
+    frames: FramesOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    model_uri: Annotated[
+        str | None,
+        typer.Option(help="Model for the predicted strategy (default: the registered champion)."),
+    ] = None,
+    strategies: Annotated[
+        str | None, typer.Option(help="Comma-separated: fixed,predicted,oracle,hessian,censi.")
+    ] = None,
+) -> None:
+    """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""
+    from flows.evaluate import evaluate_kalman
+    from neucov.evaluation import table_markdown
+
+    rows = evaluate_kalman(
+        dataset=dataset,
+        sequences=sequence,
+        frame_ranges=_frame_ranges(sequence, frames),
+        model_uri=model_uri,
+        strategies=strategies.split(",") if strategies else None,
+        **_flow_kwargs(profile, overrides),
+    )
+    out.print(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
+    for r in rows:
+        if r.get("skipped_reason"):
+            out.print(f"- {r['sequence']} {r['strategy']}: skipped, {r['skipped_reason']}")
+
+
+@app.command()
+@handle_errors
+def demo(
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    sequence: Annotated[str, typer.Option(help="Sequence to simulate and process.")] = "00",
+) -> None:
+    """The whole pipeline on the built-in simulator: simulate -> covariances -> train ->
+    Table 2 -> Kalman filter (Table 3) -> summary."""
+    from flows.pipeline import neucov_pipeline
+
+    t0 = time.perf_counter()
+    result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
+    out.print(result["markdown"])
+    out.print(f"\ndone in {time.perf_counter() - t0:.0f} s")
 
 
 # -- sql --------------------------------------------------------------------------------------

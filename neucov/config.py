@@ -107,6 +107,83 @@ class GenerationConfig(_Section):
     store_trials: bool = True
 
 
+class ModelConfig(_Section):
+    """Covariance network: backbone, size and the scan reduction it is fed.
+
+    ``size`` picks the widths (`neucov.training.model` holds the tables): "paper" is the
+    official Cylinder3D (w = 32, 480 x 360 x 32 grid) or PointNet++ SSG with 3 levels, "small"
+    trains in minutes on a CPU, "tiny" is for tests. ``covariance_from`` is Cylinder3D's level
+    the head pools ("bottleneck" skips the decoder, about 2.5x faster). ``n_points`` is the
+    fixed point count of a PointNet++ input (scans are sub-sampled or padded to it).
+    """
+
+    backbone: Literal["cylinder3d", "pointnet2"] = "cylinder3d"
+    size: Literal["tiny", "small", "paper"] = "paper"
+    covariance_from: Literal["decoder", "bottleneck"] = "decoder"
+    scan_voxel_m: float = Field(0.1, ge=0)
+    n_points: int = Field(16384, ge=16)
+
+
+class TrainConfig(_Section):
+    """Training of the covariance model and of the segmentation pre-training.
+
+    Loss: alpha * KL + beta * Huber_delta (paper: alpha 0.1, beta 0.9). ``samples_per_epoch``
+    draws (with replacement, probability proportional to max |Y_ij|); 0 means the size of the
+    training split. ``patience`` epochs without a better validation KL stop the run.
+    ``init_from`` is an MLflow model URI or a checkpoint path whose backbone weights start the
+    run. ``num_threads`` 0 leaves torch's default.
+    """
+
+    seed: int = 0
+    epochs: int = Field(30, ge=1)
+    batch_size: int = Field(8, ge=1)
+    samples_per_epoch: int = Field(0, ge=0)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    alpha: float = Field(0.1, ge=0)
+    beta: float = Field(0.9, ge=0)
+    huber_delta: float = Field(1.0, gt=0)
+    patience: int = Field(5, ge=1)
+    augment: bool = True
+    max_translation_m: float = Field(2.0, ge=0)
+    max_yaw_deg: float = Field(180.0, ge=0, le=180)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    num_threads: int = Field(0, ge=0)
+    init_from: str | None = None
+    n_plot_scans: int = Field(3, ge=0)
+    pretrain_epochs: int = Field(10, ge=1)
+    pretrain_lr: float = Field(1e-3, gt=0)
+    pretrain_val_frac: float = Field(0.2, ge=0, lt=1)
+
+
+class KalmanConfig(_Section):
+    """Kalman filter evaluation: measurement mode, strategies, IMU noise model, initial
+    uncertainty, and the floor added to every measurement covariance (neucov.evaluation)."""
+
+    measurement_mode: Literal["shared", "closed_loop"] = "shared"
+    strategies: tuple[Literal["fixed", "predicted", "oracle", "hessian", "censi"], ...] = (
+        "fixed", "predicted", "oracle", "hessian", "censi")  # fmt: skip
+    gyro_noise_radps: float = Field(0.01, ge=0)
+    accel_noise_mps2: float = Field(0.3, ge=0)
+    estimate_biases: bool = False
+    gyro_bias_walk: float = Field(1e-5, ge=0)
+    accel_bias_walk: float = Field(1e-4, ge=0)
+    gravity_mps2: float = Field(9.80665, gt=0)
+    init_sigma_m: float = Field(0.05, gt=0)
+    init_sigma_rad: float = Field(0.005, gt=0)
+    init_sigma_mps: float = Field(0.1, gt=0)
+    init_sigma_gyro_bias_radps: float = Field(1e-3, gt=0)
+    init_sigma_accel_bias_mps2: float = Field(0.05, gt=0)
+    cov_floor_m: float = Field(0.01, ge=0)
+    cov_floor_rad: float = Field(0.001, ge=0)
+    alpha: float = Field(0.05, gt=0, lt=1)
+    use_reader_imu: bool = True
+    sim_imu_accel_noise_mps2: float = Field(0.05, ge=0)
+    sim_imu_gyro_noise_radps: float = Field(0.002, ge=0)
+    sim_imu_accel_bias_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sim_imu_gyro_bias_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
 class NeucovConfig(_Section):
     """Root of the configuration tree."""
 
@@ -118,6 +195,9 @@ class NeucovConfig(_Section):
     icp: IcpConfig = IcpConfig()
     split: SplitConfig = SplitConfig()
     generation: GenerationConfig = GenerationConfig()
+    kalman: KalmanConfig = KalmanConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
 
     def result_hash(self) -> str:
         """16 hex digits over the parameters that change a covariance (engine excluded: the

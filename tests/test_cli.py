@@ -18,8 +18,9 @@ runner = CliRunner()
 
 
 def _run(tmp_path, *args):
-    return runner.invoke(app, ["--catalog", str(REPO / "data_catalog.yaml"),
-                               "--data-root", str(tmp_path), *args])
+    return runner.invoke(
+        app, ["--catalog", str(REPO / "data_catalog.yaml"), "--data-root", str(tmp_path), *args]
+    )
 
 
 def test_version_checks_the_heavy_dependencies():
@@ -34,7 +35,10 @@ def test_simulate_then_info(tmp_path):
     assert result.exit_code == 0, result.output
     velodyne = tmp_path / "sim" / "sequences" / "00" / "velodyne"
     assert sorted(p.name for p in velodyne.glob("*.bin")) == [
-        "000000.bin", "000001.bin", "000002.bin"]
+        "000000.bin",
+        "000001.bin",
+        "000002.bin",
+    ]
     info = _run(tmp_path, "info", "sim")
     assert info.exit_code == 0, info.output
     assert "00" in info.output and "simulated" in info.output
@@ -51,9 +55,14 @@ def test_invalid_parameter_is_a_clear_error(tmp_path):
 def test_sql_formats_and_errors(tmp_path):
     root = tmp_path / "tables" / "covariances"
     covs = [np.diag(np.arange(1.0, 7.0)) * (f + 1) for f in range(3)]
-    tables.write_partition_file(root, "00", "a", tables.to_table(
-        "covariances", [_cov_row(f, c) for f, c in enumerate(covs)]), {})
-    query = ("SELECT frame, cov_std(cov, 0) AS sx FROM covariances ORDER BY sx DESC LIMIT 2")
+    tables.write_partition_file(
+        root,
+        "00",
+        "a",
+        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)]),
+        {},
+    )
+    query = "SELECT frame, cov_std(cov, 0) AS sx FROM covariances ORDER BY sx DESC LIMIT 2"
     result = _run(tmp_path, "sql", query, "--format", "csv")
     assert result.exit_code == 0, result.output
     rows = list(csv.reader(io.StringIO(result.stdout)))

@@ -17,8 +17,9 @@ def long_drive(tmp_path_factory):
     # 2 Hz at 10 m/s: 120 scans cover 600 m, so the tunnel and the field are long enough that the
     # sensor (120 m range) does not see past their ends.
     root = tmp_path_factory.mktemp("long")
-    result = simulate_sequence(root, "00", n_scans=120, seed=0, scan_rate_hz=2.0,
-                               speed_mps=10.0, n_beams=32, n_azimuth=512)
+    result = simulate_sequence(
+        root, "00", n_scans=120, seed=0, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
+    )
     return root, result.segments
 
 
@@ -37,17 +38,20 @@ def _middle(frames):
 
 def test_tunnel_and_field_are_uncertain_along_their_free_axes(long_drive):
     root, segments = long_drive
-    cfg = build_config({
-        "local_map": {"n_prev": 10, "n_next": 5, "scan_voxel_m": 0.4, "edge_policy": "partial"},
-        "perturbation": {"n_trials": 24},
-    })
+    cfg = build_config(
+        {
+            "local_map": {"n_prev": 10, "n_next": 5, "scan_voxel_m": 0.4, "edge_policy": "partial"},
+            "perturbation": {"n_trials": 24},
+        }
+    )
     reader = KittiOdometryReader(root, "00")
     cache = generate._ScanCache(reader)
     engine = generate.make_engine(cfg)
     std = {}
     for name in ("street", "tunnel", "field"):
-        row, _ = generate.process_frame(_middle(segments[name]), cache, list(reader.frames), cfg,
-                                        engine)
+        row, _ = generate.process_frame(
+            _middle(segments[name]), cache, list(reader.frames), cfg, engine
+        )
         std[name] = np.sqrt(np.diag(np.array(row["cov"]).reshape(6, 6)))
     var = {k: v**2 for k, v in std.items()}
     x, y, z, yaw = 0, 1, 2, 5

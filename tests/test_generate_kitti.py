@@ -39,8 +39,9 @@ def test_real_kitti_covariances_are_valid_reproducible_and_queryable(kitti_root,
     roots, counts, reports = _generate(kitti_root, tmp_path / "a")
     assert counts == {"train": 1, "val": 1, "test": 0} and sum(r.failed for r in reports) == 0
     con = connect(roots)
-    rows = con.sql("SELECT frame, cov, n_scan_points, n_map_scans, frac_off FROM covariances "
-                   "ORDER BY frame").fetchall()
+    rows = con.sql(
+        "SELECT frame, cov, n_scan_points, n_map_scans, frac_off FROM covariances ORDER BY frame"
+    ).fetchall()
     assert [r[0] for r in rows] == [24, 25]
     for _frame, cov, n_scan, n_map_scans, frac_off in rows:
         Y = np.array(cov).reshape(6, 6)
@@ -54,11 +55,21 @@ def test_real_kitti_covariances_are_valid_reproducible_and_queryable(kitti_root,
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(rows, again, strict=True))
 
     catalog = tmp_path / "catalog.yaml"
-    catalog.write_text("datasets:\n" + "".join(
-        f"  {n}: {{type: parquet_table, path: {p}}}\n" for n, p in roots.items()))
-    result = CliRunner().invoke(app, ["--catalog", str(catalog), "sql",
-                                      "SELECT frame, cov_std_axes(cov) AS sd FROM covariances "
-                                      "ORDER BY frame", "--format", "json"])
+    catalog.write_text(
+        "datasets:\n"
+        + "".join(f"  {n}: {{type: parquet_table, path: {p}}}\n" for n, p in roots.items())
+    )
+    result = CliRunner().invoke(
+        app,
+        [
+            "--catalog",
+            str(catalog),
+            "sql",
+            "SELECT frame, cov_std_axes(cov) AS sd FROM covariances ORDER BY frame",
+            "--format",
+            "json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     out = json.loads(result.stdout)
     np.testing.assert_allclose(out[0]["sd"], np.sqrt(np.diag(np.array(rows[0][1]).reshape(6, 6))))

@@ -17,20 +17,30 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 def cookbook() -> list[str]:
     blocks = re.findall(r"```sql\n(.*?)```", README.read_text(), flags=re.S)
     statements = [s.strip() for block in blocks for s in block.split(";")]
-    return [s for s in statements if s and not all(
-        line.startswith("--") for line in s.splitlines())]
+    return [
+        s for s in statements if s and not all(line.startswith("--") for line in s.splitlines())
+    ]
 
 
 @pytest.fixture(scope="module")
 def tables_of_both_engines(sim_root, tmp_path_factory):
-    roots = {n: tmp_path_factory.mktemp(n) for n in (*generate.TABLES, "predictions",
-                                                     "kf_results")}
+    roots = {n: tmp_path_factory.mktemp(n) for n in (*generate.TABLES, "predictions", "kf_results")}
     reader = KittiOdometryReader(sim_root, "00")
     for engine in ("open3d", "fast"):
-        cfg = build_config({
-            "local_map": {"n_prev": 4, "n_next": 2, "scan_voxel_m": 0.5, "edge_policy": "partial"},
-            "perturbation": {"n_trials": 4}, "icp": {"engine": engine},
-            "split": {"n_train": 4, "n_val": 1, "n_test": 1}, "generation": {"shard_size": 6}})
+        cfg = build_config(
+            {
+                "local_map": {
+                    "n_prev": 4,
+                    "n_next": 2,
+                    "scan_voxel_m": 0.5,
+                    "edge_policy": "partial",
+                },
+                "perturbation": {"n_trials": 4},
+                "icp": {"engine": engine},
+                "split": {"n_train": 4, "n_val": 1, "n_test": 1},
+                "generation": {"shard_size": 6},
+            }
+        )
         shards, _ = generate.plan_generation({"00": list(range(20, 26))}, cfg)
         for shard in shards:
             generate.process_shard(reader, shard, cfg, roots)
@@ -52,8 +62,10 @@ def test_every_cookbook_query_runs_and_answers(tables_of_both_engines):
     frame = int(re.search(r"frame = (\d+)", query)[1])
     rows = results[query]
     assert len(rows) == 12  # one 6x6 matrix per engine, a row of 6 at a time
-    covs = [np.array(c).reshape(6, 6) for (c,) in con.sql(
-        f"SELECT cov FROM covariances WHERE frame = {frame}").fetchall()]
+    covs = [
+        np.array(c).reshape(6, 6)
+        for (c,) in con.sql(f"SELECT cov FROM covariances WHERE frame = {frame}").fetchall()
+    ]
     first = np.array([r[0] for r in rows[:6]])
     assert any(np.array_equal(first, Y) for Y in covs)
     agreement = next(r for q, r in results.items() if "engine = 'fast'" in q)

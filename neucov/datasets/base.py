@@ -47,7 +47,7 @@ class Scan:
 
 @dataclass(frozen=True)
 class Labels:
-    """SemanticKITTI labels of one scan: (N,) uint16 semantic class ids and (N,) uint16 instances."""
+    """SemanticKITTI labels of one scan: (N,) uint16 semantic ids and (N,) uint16 instances."""
 
     frame: int
     semantic: np.ndarray

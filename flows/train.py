@@ -1,0 +1,93 @@
+"""Covariance-model flows: pre-train the backbone, train the covariance model, evaluate.
+
+Each flow reads the catalog and a profile at its entry and calls one neucov function; the work,
+the tracking and the registration happen in `neucov.training`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact
+
+from neucov.catalog import Catalog
+from neucov.training import evaluate_model, pretrain_segmentation
+from neucov.training import train_covariance_model as train_model
+
+
+def _setup(profile: str, overrides: dict[str, Any] | None, catalog_file, data_root):
+    catalog = Catalog.load(catalog_file, data_root)
+    return catalog, catalog.config(profile, overrides)
+
+
+@flow(name="pretrain_segmentation", log_prints=True)
+def pretrain_segmentation_flow(
+    dataset: str = "sim",
+    profile: str = "demo",
+    overrides: dict[str, Any] | None = None,
+    catalog_file: str | None = None,
+    data_root: str | None = None,
+) -> dict[str, Any]:
+    """Segmentation pre-training of Cylinder3D; returns the backbone's model URI."""
+    catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
+    run = pretrain_segmentation(catalog, cfg, dataset)
+    print(f"pre-trained backbone: {run.model_uri} ({run.weights_path})")
+    return {
+        "run_id": run.run_id,
+        "model_uri": run.model_uri,
+        "weights": str(run.weights_path),
+        "history": run.history,
+    }
+
+
+@flow(name="train_covariance_model", log_prints=True)
+def train_covariance_model(
+    dataset: str = "sim",
+    profile: str = "demo",
+    overrides: dict[str, Any] | None = None,
+    catalog_file: str | None = None,
+    data_root: str | None = None,
+    run_name: str | None = None,
+    resume: bool = True,
+) -> dict[str, Any]:
+    """Train, log and register the configured covariance model."""
+    catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
+    run = train_model(catalog, cfg, dataset, run_name=run_name, resume=resume)
+    print(
+        f"{run.variant}: best val KL {run.best_val_kl:.4g} (epoch {run.best_epoch}), test KL "
+        f"{run.test.kl:.4g}; {run.model_uri} version {run.version} champion {run.champion}"
+    )
+    return {
+        "run_id": run.run_id,
+        "model_uri": run.model_uri,
+        "version": run.version,
+        "champion": run.champion,
+        "best_val_kl": run.best_val_kl,
+        "test_kl": run.test.kl,
+    }
+
+
+@flow(name="evaluate_covariance_model", log_prints=True)
+def evaluate_covariance_model(
+    dataset: str = "sim",
+    profile: str = "demo",
+    overrides: dict[str, Any] | None = None,
+    model_uris: dict[str, str] | None = None,
+    catalog_file: str | None = None,
+    data_root: str | None = None,
+) -> dict[str, Any]:
+    """Table 2 on the test split; predictions go to the predictions table."""
+    catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
+    result = evaluate_model(catalog, cfg, model_uris, dataset)
+    create_markdown_artifact(
+        markdown="# Covariance models (test split)\n\n" + result.markdown,
+        key="covariance-models",
+        description="Table 2",
+    )
+    print(result.markdown)
+    return {
+        "markdown": result.markdown,
+        "rows": [r.__dict__ for r in result.rows],
+        "prediction_files": [str(p) for p in result.prediction_files],
+    }

@@ -1,0 +1,225 @@
+"""Training data: targets per split from the covariances table, scans reduced as the model
+expects, the paper's weighted sampling with replacement, and the planar augmentation.
+
+Everything random in an epoch is drawn from a generator seeded by (train seed, epoch), so an
+epoch's batches do not depend on what ran before it: a resumed run sees the same batches as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from neucov.errors import DataError
+from neucov.trainset import (
+    SPLITS,
+    ScanStore,
+    SkipReport,
+    Target,
+    augment,
+    load_targets,
+    random_planar_transform,
+    sampling_weights,
+)
+
+
+def voxel_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(M,) ascending indices of the first point of every occupied voxel (edge ``voxel_m``)."""
+    if voxel_m <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_m).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def voxel_reduce(
+    points: np.ndarray, reflectance: np.ndarray, voxel_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the first point of every occupied voxel; ``voxel_m`` 0 keeps every point.
+
+    points (N, 3) [m], reflectance (N,) -> (M, 3) float64, (M,) in the input's order.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    reflectance = np.asarray(reflectance, dtype=np.float64).reshape(-1)
+    idx = voxel_indices(points, voxel_m)
+    return points[idx], reflectance[idx]
+
+
+def fixed_size(
+    points: np.ndarray, reflectance: np.ndarray, n_points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-sample (without replacement) or pad (repeating random points) a scan to n_points."""
+    n = len(points)
+    if n == 0:
+        raise DataError("cannot resample an empty scan to a fixed size")
+    if n >= n_points:
+        idx = np.sort(rng.choice(n, size=n_points, replace=False))
+    else:
+        idx = np.concatenate([np.arange(n), rng.choice(n, size=n_points - n, replace=True)])
+    return points[idx], reflectance[idx]
+
+
+def epoch_indices(rng: np.random.Generator, Y: np.ndarray, n_samples: int) -> np.ndarray:
+    """(n_samples,) indices drawn with replacement, P(i) proportional to max_jk |Y_i,jk|
+    (the paper's sampling; the same law as torch's WeightedRandomSampler)."""
+    return rng.choice(len(Y), size=n_samples, replace=True, p=sampling_weights(Y))
+
+
+@dataclass(frozen=True)
+class ScanPreparer:
+    """How a raw scan becomes a network input: voxel reduction, then (PointNet++) a fixed size.
+
+    Used alike by training, evaluation and the logged MLflow model, so all three see the same
+    inputs. At inference the fixed-size draw is seeded by 0 per scan.
+    """
+
+    scan_voxel_m: float
+    n_points: int | None = None
+
+    def reduce(self, points: np.ndarray, reflectance: np.ndarray):
+        return voxel_reduce(points, reflectance, self.scan_voxel_m)
+
+    def finish(
+        self, points: np.ndarray, reflectance: np.ndarray, rng: np.random.Generator | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Reduced points (N, 3) -> float32 tensors, resampled to n_points when set."""
+        if self.n_points:
+            points, reflectance = fixed_size(
+                points, reflectance, self.n_points, rng or np.random.default_rng(0)
+            )
+        return (
+            torch.as_tensor(np.asarray(points, dtype=np.float32)),
+            torch.as_tensor(np.asarray(reflectance, dtype=np.float32)),
+        )
+
+    def __call__(self, points: np.ndarray, reflectance: np.ndarray) -> tuple[Tensor, Tensor]:
+        """A raw scan (N, 3), (N,) -> network input tensors (inference path)."""
+        return self.finish(*self.reduce(points, reflectance))
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Network inputs and targets: scans [(points, reflectance)], Y (B, 6, 6) float64."""
+
+    scans: list[tuple[Tensor, Tensor]]
+    Y: Tensor
+    keys: list[tuple[str, int]]
+
+    def to(self, device: torch.device) -> Batch:
+        scans = [(p.to(device), r.to(device)) for p, r in self.scans]
+        return Batch(scans, self.Y.to(device), self.keys)
+
+
+@dataclass(frozen=True)
+class AugmentSpec:
+    """Random x/y translation in [-max, max] m and yaw in [-max, max] deg (train split only)."""
+
+    max_translation_m: float
+    max_yaw_deg: float
+
+
+class SplitData:
+    """Targets of one split with their reduced scans (read through a ScanStore)."""
+
+    def __init__(self, split: str, targets: Sequence[Target], store: ScanStore):
+        self.split = split
+        self.targets = list(targets)
+        self.store = store
+        self.Y = np.stack([t.Y for t in self.targets]) if self.targets else np.zeros((0, 6, 6))
+
+    def __len__(self) -> int:
+        return len(self.targets)
+
+    def scan(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        t = self.targets[i]
+        return self.store.get(t.sequence, t.frame)
+
+    def batch(
+        self,
+        indices: Sequence[int],
+        preparer: ScanPreparer,
+        rng: np.random.Generator | None = None,
+        aug: AugmentSpec | None = None,
+    ) -> Batch:
+        """The samples at ``indices``; with ``aug`` each is moved by its own random T."""
+        scans, Ys = [], []
+        for i in indices:
+            points, refl = self.scan(i)
+            Y = self.Y[i]
+            if aug is not None and rng is not None:
+                T = random_planar_transform(
+                    rng, aug.max_translation_m, math.radians(aug.max_yaw_deg)
+                )
+                points, Y = augment(points.astype(np.float64), Y, T)
+            scans.append(preparer.finish(points, refl, rng))
+            Ys.append(Y)
+        keys = [(self.targets[i].sequence, self.targets[i].frame) for i in indices]
+        return Batch(scans, torch.as_tensor(np.stack(Ys), dtype=torch.float64), keys)
+
+    def ordered_batches(self, batch_size: int, preparer: ScanPreparer) -> Iterator[Batch]:
+        """Every sample once, in table order, unaugmented (validation, test)."""
+        for start in range(0, len(self), batch_size):
+            yield self.batch(range(start, min(start + batch_size, len(self))), preparer)
+
+    def epoch_batches(
+        self,
+        epoch: int,
+        seed: int,
+        batch_size: int,
+        n_samples: int,
+        preparer: ScanPreparer,
+        aug: AugmentSpec | None,
+    ) -> Iterator[Batch]:
+        """One epoch of the paper's sampling: n_samples drawn with replacement, probability
+        proportional to max |Y_ij|, from a generator seeded by (seed, epoch)."""
+        rng = np.random.default_rng([seed, epoch])
+        indices = epoch_indices(rng, self.Y, n_samples)
+        for start in range(0, n_samples, batch_size):
+            yield self.batch(indices[start : start + batch_size].tolist(), preparer, rng, aug)
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """The three splits and what was left out of them."""
+
+    splits: dict[str, SplitData]
+    skipped: dict[str, SkipReport]
+    config_hash: str | None
+
+    def __getitem__(self, split: str) -> SplitData:
+        return self.splits[split]
+
+
+def load_training_data(
+    covariances_root: Path,
+    reader_for: Callable[[str], object],
+    preparer: ScanPreparer,
+    config_hash: str | None = None,
+    engine: str | None = None,
+    splits: Sequence[str] = SPLITS,
+) -> TrainingData:
+    """Targets of the splits through DuckDB and their scans through the readers.
+
+    Rows with a non-finite covariance or a scan that cannot be read are counted in ``skipped``
+    (never silently). Raises DataError when the training split ends up empty.
+    """
+    store = ScanStore(reader_for, preparer.reduce)
+    out, skipped = {}, {}
+    for split in splits:
+        targets, report = load_targets(covariances_root, split, config_hash, engine)
+        out[split] = SplitData(split, store.check(targets, report), store)
+        skipped[split] = report
+    if "train" in out and len(out["train"]) == 0:
+        raise DataError(
+            f"no usable training rows (config hash {config_hash}, engine {engine}; skipped "
+            f"{skipped['train'].total})",
+            path=covariances_root,
+        )
+    return TrainingData(out, skipped, config_hash)

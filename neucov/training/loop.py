@@ -1,0 +1,232 @@
+"""The training loop: Adam on alpha KL + beta Huber, validation KL every epoch, checkpoints,
+resume and early stopping. Takes plain numbers (`LoopSettings`), no configuration tree.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from neucov.config import TrainConfig
+from neucov.losses import CovarianceMetrics, covariance_loss
+from neucov.models import covariance_from_cholesky, fit_axis_scale
+from neucov.training import checkpoint as ckpt
+from neucov.training.data import AugmentSpec, ScanPreparer, SplitData
+from neucov.training.inference import metrics_of, model_device, predict_cholesky
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Optimiser, loss, sampling and stopping (units: lr per step, degrees for the yaw)."""
+
+    epochs: int
+    batch_size: int
+    samples_per_epoch: int
+    lr: float
+    weight_decay: float
+    alpha: float
+    beta: float
+    huber_delta: float
+    patience: int
+    seed: int
+    augment: AugmentSpec | None
+
+    @classmethod
+    def from_config(cls, t: TrainConfig) -> LoopSettings:
+        aug = AugmentSpec(t.max_translation_m, t.max_yaw_deg) if t.augment else None
+        return cls(
+            t.epochs,
+            t.batch_size,
+            t.samples_per_epoch,
+            t.lr,
+            t.weight_decay,
+            t.alpha,
+            t.beta,
+            t.huber_delta,
+            t.patience,
+            t.seed,
+            aug,
+        )
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    """One finished epoch: train and validation loss and metrics."""
+
+    epoch: int
+    train_loss: float
+    train: CovarianceMetrics
+    val_loss: float
+    val: CovarianceMetrics
+    seconds: float
+    samples: int
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The model holds the best epoch's weights (lowest validation KL)."""
+
+    model: torch.nn.Module
+    history: list[EpochRecord]
+    best_epoch: int
+    best_val_kl: float
+    stopped_early: bool
+    resumed_from_epoch: int
+    checkpoint_dir: Path
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _loss(model, batch, s: LoopSettings):
+    L = model(batch.scans)
+    return L, covariance_loss(L, batch.Y, s.alpha, s.beta, s.huber_delta)
+
+
+def evaluate_split(
+    model: torch.nn.Module, data: SplitData, preparer: ScanPreparer, s: LoopSettings
+) -> tuple[float, CovarianceMetrics, np.ndarray]:
+    """Loss, metrics and (B, 6, 6) predictions of a whole split, unaugmented."""
+    scans = [preparer.finish(*data.scan(i)) for i in range(len(data))]
+    L = predict_cholesky(model, scans, s.batch_size)
+    Y = torch.as_tensor(data.Y)
+    loss = float(covariance_loss(L, Y, s.alpha, s.beta, s.huber_delta).total)
+    Y_hat = covariance_from_cholesky(L).numpy()
+    return loss, metrics_of(Y_hat, data.Y), Y_hat
+
+
+def fit(
+    model: torch.nn.Module,
+    train: SplitData,
+    val: SplitData,
+    preparer: ScanPreparer,
+    s: LoopSettings,
+    checkpoint_dir: Path,
+    resume: bool = False,
+    on_epoch: Callable[[EpochRecord], None] | None = None,
+    checkpoint_extra: dict[str, Any] | None = None,
+) -> FitResult:
+    """Train ``model`` (a CovarianceNet already on its device) and return the best weights.
+
+    Before the first epoch the head's per-axis scale is fitted on the training targets
+    (`fit_axis_scale`); it is a buffer, saved with the weights. With ``resume`` and a
+    ``last.pt`` in ``checkpoint_dir`` the run goes on after its last finished epoch.
+    ``checkpoint_extra`` is stored in every checkpoint (configuration, MLflow run id).
+    """
+    checkpoint_dir = Path(checkpoint_dir)
+    device = model_device(model)
+    optimiser = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    history: list[EpochRecord] = []
+    start, best_kl, best_epoch, bad = 0, float("inf"), -1, 0
+    last = checkpoint_dir / ckpt.LAST
+    if resume and last.is_file():
+        state = ckpt.load_checkpoint(last)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        ckpt.restore_rng_states(state["rng"])
+        start, best_kl, best_epoch, bad = (
+            state["epoch"] + 1,
+            state["best_val_kl"],
+            state["best_epoch"],
+            state["bad_epochs"],
+        )
+        history = [_record_from_dict(h) for h in state["history"]]
+        log.info("resumed from %s after epoch %d", last, state["epoch"])
+    else:
+        model.head.set_axis_scale(fit_axis_scale(torch.as_tensor(train.Y)))
+    resumed_from = start
+    n_samples = s.samples_per_epoch or len(train)
+    stopped = bad >= s.patience
+    epoch = start
+    while epoch < s.epochs and not stopped:
+        t0 = time.perf_counter()
+        model.train()
+        losses, Y_hats, Ys = [], [], []
+        for batch in train.epoch_batches(
+            epoch, s.seed, s.batch_size, n_samples, preparer, s.augment
+        ):
+            batch = batch.to(device)
+            L, loss = _loss(model, batch, s)
+            optimiser.zero_grad(set_to_none=True)
+            loss.total.backward()
+            optimiser.step()
+            losses.append(float(loss.total.detach()) * len(batch.keys))
+            Y_hats.append(covariance_from_cholesky(L.detach()).cpu().numpy())
+            Ys.append(batch.Y.cpu().numpy())
+        train_metrics = metrics_of(np.concatenate(Y_hats), np.concatenate(Ys))
+        val_loss, val_metrics, _ = evaluate_split(model, val, preparer, s)
+        record = EpochRecord(
+            epoch,
+            sum(losses) / n_samples,
+            train_metrics,
+            val_loss,
+            val_metrics,
+            time.perf_counter() - t0,
+            n_samples,
+        )
+        history.append(record)
+        if val_metrics.kl < best_kl:
+            best_kl, best_epoch, bad = val_metrics.kl, epoch, 0
+            ckpt.save_atomic(
+                {"model": model.state_dict(), "epoch": epoch}, checkpoint_dir / ckpt.BEST
+            )
+        else:
+            bad += 1
+        stopped = bad >= s.patience
+        ckpt.save_atomic(
+            {
+                "model": model.state_dict(),
+                "optimiser": optimiser.state_dict(),
+                "epoch": epoch,
+                "best_val_kl": best_kl,
+                "best_epoch": best_epoch,
+                "bad_epochs": bad,
+                "history": [asdict(h) for h in history],
+                "rng": ckpt.rng_states(),
+                **(checkpoint_extra or {}),
+            },
+            last,
+        )
+        log.info(
+            "epoch %d: train loss %.4g KL %.4g, val KL %.4g (best %.4g at %d) %.1f s",
+            epoch,
+            record.train_loss,
+            train_metrics.kl,
+            val_metrics.kl,
+            best_kl,
+            best_epoch,
+            record.seconds,
+        )
+        if on_epoch:
+            on_epoch(record)
+        epoch += 1
+    if (checkpoint_dir / ckpt.BEST).is_file():
+        model.load_state_dict(ckpt.load_checkpoint(checkpoint_dir / ckpt.BEST)["model"])
+    return FitResult(
+        model,
+        history,
+        best_epoch,
+        best_kl,
+        stopped and epoch < s.epochs,
+        resumed_from,
+        checkpoint_dir,
+    )
+
+
+def _record_from_dict(d: dict[str, Any]) -> EpochRecord:
+    return EpochRecord(
+        d["epoch"],
+        d["train_loss"],
+        CovarianceMetrics(**d["train"]),
+        d["val_loss"],
+        CovarianceMetrics(**d["val"]),
+        d["seconds"],
+        d["samples"],
+    )

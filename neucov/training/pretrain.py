@@ -1,0 +1,176 @@
+"""Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels.
+
+The labels the simulator (or SemanticKITTI) writes are mapped to 19 contiguous train ids plus 0
+(ignored) by the official learning map (semantic-kitti.yaml, ``learning_map``), moving classes
+folded into their static ones. Frames in the covariance table's validation or test split are
+left out, so pre-training never sees a scan the covariance metrics are computed on. The
+backbone weights go to the checkpoints folder and to MLflow (experiment "neucov-pretrain") as
+a neucov pyfunc model whose URI `train.init_from` accepts.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from neucov.config import NeucovConfig
+from neucov.errors import DataError
+from neucov.training import tracking
+from neucov.training.data import voxel_indices
+from neucov.training.inference import choose_device
+from neucov.training.model import build_model
+
+log = logging.getLogger(__name__)
+
+#: semantic-kitti.yaml learning_map: SemanticKITTI id -> train id (0 = ignored).
+LEARNING_MAP = {
+    0: 0, 1: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8,
+    40: 9, 44: 10, 48: 11, 49: 12, 50: 13, 51: 14, 52: 0, 60: 9, 70: 15, 71: 16, 72: 17,
+    80: 18, 81: 19, 99: 0, 252: 1, 253: 7, 254: 6, 255: 8, 256: 5, 257: 5, 258: 4, 259: 5,
+}  # fmt: skip
+N_CLASSES = 20
+
+
+def learning_lut() -> np.ndarray:
+    """(65536,) uint8 lookup table: semantic id -> train id (unknown ids -> 0)."""
+    lut = np.zeros(1 << 16, dtype=np.uint8)
+    for k, v in LEARNING_MAP.items():
+        lut[k] = v
+    return lut
+
+
+@dataclass(frozen=True)
+class PretrainRun:
+    run_id: str
+    model_uri: str
+    weights_path: Path
+    history: list[dict[str, float]]
+    n_train: int
+    n_val: int
+
+
+def _frames(catalog, cfg: NeucovConfig, dataset: str) -> list[tuple[str, int]]:
+    from neucov.trainset import load_targets
+
+    held_out: set[tuple[str, int]] = set()
+    for split in ("val", "test"):
+        try:
+            targets, _ = load_targets(catalog.path("covariances"), split, cfg.result_hash())
+        except DataError:
+            targets = []
+        held_out |= {(t.sequence, t.frame) for t in targets}
+    keys = []
+    for seq in catalog.sequences(dataset):
+        reader = catalog.open_sequence(dataset, seq)
+        keys += [(seq, f) for f in reader.frames if reader.has_scan(f) and (seq, f) not in held_out]
+    return keys
+
+
+def _load(catalog, dataset, key, voxel_m, lut):
+    reader = catalog.open_sequence(dataset, key[0])
+    labels = reader.labels(key[1])
+    if labels is None:
+        return None
+    scan = reader.scan(key[1])
+    idx = voxel_indices(scan.points_velo, voxel_m)
+    target = lut[labels.semantic[idx]].astype(np.int64)
+    return (
+        torch.as_tensor(scan.points_velo[idx], dtype=torch.float32),
+        torch.as_tensor(scan.reflectance[idx], dtype=torch.float32),
+        torch.as_tensor(target),
+    )
+
+
+def _step(net, batch, device):
+    scans = [(p.to(device), r.to(device)) for p, r, _ in batch]
+    from neucov.models import collate_scans
+
+    points, refl, index = collate_scans(scans)
+    out = net(points, refl, index, len(batch), segmentation=True, covariance=False)
+    labels = torch.cat([y for _, _, y in batch]).to(device)
+    return out.point_logits, labels
+
+
+def miou(pred: np.ndarray, labels: np.ndarray) -> float:
+    """Mean IoU over the train ids 1..19 present in ``labels`` (0 ignored)."""
+    keep = labels > 0
+    pred, labels = pred[keep], labels[keep]
+    ious = []
+    for c in np.unique(labels):
+        inter = np.sum((pred == c) & (labels == c))
+        union = np.sum((pred == c) | (labels == c))
+        ious.append(inter / union)
+    return float(np.mean(ious)) if ious else float("nan")
+
+
+def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> PretrainRun:
+    """Train the configured Cylinder3D on segmentation; returns where its weights went."""
+    if cfg.model.backbone != "cylinder3d":
+        raise DataError(f"segmentation pre-training needs cylinder3d, not {cfg.model.backbone}")
+    if cfg.train.num_threads:
+        torch.set_num_threads(cfg.train.num_threads)
+    t = cfg.train
+    device = choose_device(t.device)
+    lut = learning_lut()
+    keys = _frames(catalog, cfg, dataset)
+    samples = [s for k in keys if (s := _load(catalog, dataset, k, cfg.model.scan_voxel_m, lut))]
+    if len(samples) < 2:
+        raise DataError(f"dataset {dataset!r}: {len(samples)} labelled scans, need at least 2")
+    rng = np.random.default_rng(t.seed)
+    order = rng.permutation(len(samples))
+    n_val = max(1, int(round(t.pretrain_val_frac * len(samples))))
+    val = [samples[i] for i in order[:n_val]]
+    train = [samples[i] for i in order[n_val:]]
+    torch.manual_seed(t.seed)
+    model = build_model(cfg.model).to(device)
+    net = model.net
+    optimiser = torch.optim.Adam(net.parameters(), lr=t.pretrain_lr)
+    history = []
+    with tracking.run(catalog, tracking.PRETRAIN_EXPERIMENT, f"pretrain-{cfg.model.size}") as r:
+        tracking.log_config(cfg, {"neucov.variant": "pretrain", "neucov.dataset": dataset})
+        for epoch in range(t.pretrain_epochs):
+            t0 = time.perf_counter()
+            net.train()
+            losses = []
+            perm = rng.permutation(len(train))
+            for start in range(0, len(train), t.batch_size):
+                batch = [train[i] for i in perm[start : start + t.batch_size]]
+                logits, labels = _step(net, batch, device)
+                loss = F.cross_entropy(logits, labels, ignore_index=0)
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                optimiser.step()
+                losses.append(float(loss.detach()))
+            net.eval()
+            with torch.no_grad():
+                preds, gts, val_losses = [], [], []
+                for start in range(0, len(val), t.batch_size):
+                    logits, labels = _step(net, val[start : start + t.batch_size], device)
+                    val_losses.append(float(F.cross_entropy(logits, labels, ignore_index=0)))
+                    preds.append(logits.argmax(1).cpu().numpy())
+                    gts.append(labels.cpu().numpy())
+            pred, gt = np.concatenate(preds), np.concatenate(gts)
+            record = {
+                "pretrain_train_loss": float(np.mean(losses)),
+                "pretrain_val_loss": float(np.mean(val_losses)),
+                "pretrain_val_miou": miou(pred, gt),
+                "pretrain_val_acc": float(np.mean(pred[gt > 0] == gt[gt > 0])),
+                "epoch_seconds": time.perf_counter() - t0,
+            }
+            history.append(record)
+            tracking.log_metrics(record, step=epoch)
+            log.info("pretrain epoch %d: %s", epoch, record)
+        from neucov.training.pyfunc import save_weights
+        from neucov.training.train import preparer_for
+
+        folder = catalog.path("checkpoints") / f"pretrain-{r.info.run_id}"
+        folder.mkdir(parents=True, exist_ok=True)
+        weights = save_weights(model.cpu(), preparer_for(cfg), folder / "weights.pt")
+        logged = tracking.log_covariance_model(model, preparer_for(cfg), None, name="backbone")
+    return PretrainRun(r.info.run_id, logged.model_uri, weights, history, len(train), len(val))

@@ -1,0 +1,173 @@
+"""MLflow for the covariance model: experiment, parameters, metrics, the logged pyfunc model,
+its registration and the `champion` alias (the version with the best validation KL).
+
+The tracking URI and the artifact location come from the catalog (``tracking``); the registered
+name and alias from ``covariance_model``.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from neucov.config import NeucovConfig, stable_hash
+from neucov.training.data import ScanPreparer
+from neucov.training.model import CovarianceNet
+
+log = logging.getLogger(__name__)
+
+EXPERIMENT = "neucov-covariance"
+PRETRAIN_EXPERIMENT = "neucov-pretrain"
+BEST_METRIC = "best_val_kl"
+MAX_PARAM_LEN = 500  # MLflow's limit on a parameter value
+
+
+def config_hash(cfg: NeucovConfig) -> str:
+    """Hash of the whole configuration (every section), as logged with a run."""
+    return stable_hash(cfg.model_dump(mode="json", exclude={"profile"}))
+
+
+def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, str]:
+    """{"train": {"lr": 0.001}} -> {"train.lr": "0.001"}; values cut to MLflow's 500 chars."""
+    out: dict[str, str] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = str(value)[:MAX_PARAM_LEN]
+    return out
+
+
+def use_catalog(catalog) -> None:
+    """Point MLflow at the catalog's tracking URI."""
+    import mlflow
+
+    mlflow.set_tracking_uri(catalog.tracking_uri)
+
+
+def experiment_id(name: str, artifact_location: str | None) -> str:
+    """The experiment's id, created (with the catalog's artifact location) when missing."""
+    import mlflow
+
+    found = mlflow.get_experiment_by_name(name)
+    if found is not None:
+        return found.experiment_id
+    location = None
+    if artifact_location:
+        location = Path(artifact_location).as_uri() if "://" not in artifact_location else None
+        location = location or artifact_location
+    return mlflow.create_experiment(name, artifact_location=location)
+
+
+@contextmanager
+def run(
+    catalog, experiment: str, run_name: str | None = None, run_id: str | None = None
+) -> Iterator[Any]:
+    """An active MLflow run with system metrics (CPU, memory, GPU when present) sampled."""
+    import mlflow
+
+    use_catalog(catalog)
+    exp = experiment_id(experiment, catalog.artifact_location)
+    mlflow.set_system_metrics_sampling_interval(2)
+    with mlflow.start_run(
+        experiment_id=exp,
+        run_name=None if run_id else run_name,
+        run_id=run_id,
+        log_system_metrics=True,
+    ) as active:
+        yield active
+
+
+def log_config(cfg: NeucovConfig, tags: dict[str, str]) -> None:
+    """The full configuration as flattened params, its hash, and config.json as an artifact."""
+    import mlflow
+
+    params = flatten(cfg.model_dump(mode="json"))
+    items = sorted(params.items())
+    for start in range(0, len(items), 90):  # log_batch takes at most 100 params
+        mlflow.log_params(dict(items[start : start + 90]))
+    mlflow.set_tags({"neucov.config_hash": config_hash(cfg), **tags})
+    mlflow.log_text(cfg.model_dump_json(indent=2), "config.json")
+
+
+def log_metrics(values: dict[str, float], step: int | None = None) -> None:
+    import math
+
+    import mlflow
+
+    finite = {k: float(v) for k, v in values.items() if math.isfinite(v)}
+    mlflow.log_metrics(finite, step=step)
+
+
+@dataclass(frozen=True)
+class LoggedModel:
+    """A logged (and registered) model version; ``champion`` says whether the alias moved."""
+
+    model_uri: str
+    name: str
+    version: str | None
+    champion: bool
+
+
+def log_covariance_model(
+    model: CovarianceNet,
+    preparer: ScanPreparer,
+    registered_name: str | None,
+    name: str = "model",
+) -> LoggedModel:
+    """Log the model as a pyfunc (weights.pt + `CovariancePyfunc`), registered when a name is
+    given. Returns its URI (models:/m-...) and version."""
+    import mlflow
+
+    from neucov.training.pyfunc import WEIGHTS, CovariancePyfunc, save_weights, signature
+
+    with tempfile.TemporaryDirectory() as tmp:
+        weights = save_weights(model, preparer, Path(tmp) / "weights.pt")
+        info = mlflow.pyfunc.log_model(
+            name=name,
+            python_model=CovariancePyfunc(),
+            artifacts={WEIGHTS: str(weights)},
+            signature=signature(),
+            registered_model_name=registered_name,
+            pip_requirements=[],
+        )
+    version = None if info.registered_model_version is None else str(info.registered_model_version)
+    return LoggedModel(info.model_uri, registered_name or "", version, False)
+
+
+def champion_metric(client, name: str, alias: str) -> tuple[str | None, float]:
+    """(version, best_val_kl) of the version the alias points at; (None, inf) when none."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        mv = client.get_model_version_by_alias(name, alias)
+    except MlflowException:
+        return None, float("inf")
+    metrics = client.get_run(mv.run_id).data.metrics
+    return str(mv.version), float(metrics.get(BEST_METRIC, float("inf")))
+
+
+def promote_if_better(name: str, alias: str, version: str, val_kl: float) -> bool:
+    """Move ``alias`` to ``version`` when its validation KL beats the current champion's."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient()
+    current, current_kl = champion_metric(client, name, alias)
+    if current is not None and not val_kl < current_kl:
+        log.info(
+            "%s@%s stays at version %s (its val KL %.4g; version %s has %.4g)",
+            name, alias, current, current_kl, version, val_kl,
+        )  # fmt: skip
+        return False
+    client.set_registered_model_alias(name, alias, version)
+    log.info(
+        "%s@%s -> version %s (val KL %.4g; previous champion %s had %.4g)",
+        name, alias, version, val_kl, current, current_kl,
+    )  # fmt: skip
+    return True

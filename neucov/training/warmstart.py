@@ -1,0 +1,76 @@
+"""Start a covariance model from pre-trained backbone weights (``train.init_from``).
+
+The source is a checkpoint path (a training ``last.pt`` / ``best.pt``, a pyfunc ``weights.pt``
+or a folder holding one) or an MLflow model URI (``models:/...``, ``runs:/...``) of a model
+logged by neucov. Only the backbone is loaded; the covariance head keeps its fresh weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from neucov.errors import DataError
+from neucov.training.model import HEAD_PREFIX, CovarianceNet, backbone_state
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """Which backbone keys were loaded, which of the model's backbone keys the source lacked,
+    and which source keys the model has no place for."""
+
+    source: str
+    loaded: tuple[str, ...]
+    missing: tuple[str, ...]
+    unexpected: tuple[str, ...]
+
+
+def source_state_dict(source: str) -> dict[str, Tensor]:
+    """The state dict a path or an MLflow model URI holds."""
+    path = Path(source)
+    if "://" not in source and not source.startswith(("models:/", "runs:/")):
+        for candidate in (path, path / "best.pt", path / "weights.pt", path / "last.pt"):
+            if candidate.is_file():
+                blob = torch.load(candidate, map_location="cpu", weights_only=False)
+                for key in ("state_dict", "model"):
+                    if isinstance(blob, dict) and key in blob:
+                        return blob[key]
+                return blob
+        raise DataError("init_from: no checkpoint file there", path=path)
+    import mlflow
+
+    try:
+        wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
+    except Exception as exc:  # MLflow raises several types for an unknown URI
+        raise DataError(f"init_from: cannot load MLflow model {source!r}: {exc}") from exc
+    model = getattr(wrapper, "model", None)
+    if not isinstance(model, torch.nn.Module):
+        raise DataError(f"init_from: {source!r} is not a neucov model")
+    return model.state_dict()
+
+
+def load_backbone(model: CovarianceNet, source: str) -> WarmStart:
+    """Copy the backbone weights of ``source`` into ``model`` (the head is left alone).
+
+    Raises DataError naming the key when a tensor's shape differs (a different model size).
+    """
+    incoming = backbone_state(source_state_dict(source))
+    own = {k: v for k, v in model.state_dict().items() if not k.startswith(f"net.{HEAD_PREFIX}")}
+    for key, value in incoming.items():
+        if key in own and own[key].shape != value.shape:
+            raise DataError(
+                f"init_from {source}: {key} has shape {tuple(value.shape)}, the model "
+                f"expects {tuple(own[key].shape)} (another model size?)"
+            )
+    loaded = sorted(k for k in incoming if k in own)
+    with torch.no_grad():
+        model.load_state_dict({k: incoming[k] for k in loaded}, strict=False)
+    return WarmStart(
+        source,
+        tuple(loaded),
+        tuple(sorted(set(own) - set(incoming))),
+        tuple(sorted(set(incoming) - set(own))),
+    )

@@ -1,0 +1,168 @@
+"""The training set: covariance rows from the tables (through DuckDB) joined to scans on disk.
+
+Targets are the paper's Y (uncentred Monte Carlo covariance, [u; omega] order). Samples are drawn
+with replacement with probability proportional to the largest absolute element of Y (the paper's
+sampling), and augmented by a random x/y translation and yaw rotation of the scan, the covariance
+moving with the adjoint: Y' = Ad_T Y Ad_T^T (the error xi = log(T_gt^-1 T_hat) is expressed in the
+scan frame; moving that frame by T maps it to Ad_T xi).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from neucov.errors import DataError
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class Target:
+    """One row of the covariances table: which scan, and its 6x6 covariance (cov, the paper's Y)."""
+
+    sequence: str
+    frame: int
+    split: str
+    Y: np.ndarray
+
+
+@dataclass(frozen=True)
+class SkipReport:
+    """Rows left out of a split, with why (counted, never silently)."""
+
+    nonfinite_target: list[tuple[str, int]] = field(default_factory=list)
+    missing_scan: list[tuple[str, int]] = field(default_factory=list)
+
+    @property
+    def total(self) -> int:
+        return len(self.nonfinite_target) + len(self.missing_scan)
+
+
+def load_targets(
+    covariances_root: Path, split: str, config_hash: str | None = None, engine: str | None = None
+) -> tuple[list[Target], SkipReport]:
+    """Rows of one split from the covariances table, through DuckDB.
+
+    Raises DataError when the table has no rows or no split column; rows whose covariance is not
+    finite are skipped and counted in the SkipReport.
+    """
+    from neucov.sql import connect
+
+    if split not in SPLITS:
+        raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
+    con = connect({"covariances": Path(covariances_root)})
+    columns = {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
+    if "split" not in columns:
+        raise DataError(
+            "the covariances table has no 'split' column: it was not written by "
+            "`neucov generate` (train/val/test selection)",
+            path=covariances_root,
+        )
+    where = ["split = $split"]
+    params: dict[str, object] = {"split": split}
+    if config_hash:
+        where.append("config_hash = $config_hash")
+        params["config_hash"] = config_hash
+    if engine:
+        where.append("engine = $engine")
+        params["engine"] = engine
+    rows = con.execute(
+        f"SELECT sequence, frame, cov FROM covariances WHERE {' AND '.join(where)} "
+        "ORDER BY sequence, frame",
+        params,
+    ).fetchall()
+    skipped = SkipReport()
+    targets = []
+    for seq, frame, cov in rows:
+        Y = np.asarray(cov, dtype=np.float64).reshape(6, 6)
+        if not np.all(np.isfinite(Y)):
+            skipped.nonfinite_target.append((seq, int(frame)))
+            log.warning(
+                "%s: sequence %s frame %d: non-finite covariance, skipped",
+                covariances_root,
+                seq,
+                frame,
+            )
+            continue
+        targets.append(Target(seq, int(frame), split, Y))
+    return targets, skipped
+
+
+def sampling_weights(Y: np.ndarray) -> np.ndarray:
+    """(B,) probabilities proportional to max_ij |Y_ij| (the paper's sampling with replacement)."""
+    w = np.abs(np.asarray(Y).reshape(len(Y), -1)).max(axis=1)
+    if not np.all(np.isfinite(w)) or w.sum() <= 0:
+        raise DataError("sampling weights: covariances must be finite and not all zero")
+    return w / w.sum()
+
+
+def random_planar_transform(
+    rng: np.random.Generator, max_translation_m: float, max_yaw_rad: float
+) -> np.ndarray:
+    """(4, 4) T with a uniform x/y translation in [-max, max] and a uniform yaw in [-max, max]."""
+    yaw = rng.uniform(-max_yaw_rad, max_yaw_rad)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = rng.uniform(-max_translation_m, max_translation_m, size=2)
+    return T
+
+
+def augment(points: np.ndarray, Y: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Move a scan (N,3) by T (4,4) and its covariance with the adjoint: Y' = Ad_T Y Ad_T^T."""
+    from neucov.lie import se3_adjoint
+
+    Ad = se3_adjoint(T)
+    return points @ T[:3, :3].T + T[:3, 3], Ad @ Y @ Ad.T
+
+
+class ScanStore:
+    """Scans of the training set, read once through the catalog's readers and kept reduced.
+
+    `reader_for(sequence)` returns a SequenceReader; `reduce(points)` down-samples a scan the way
+    the model expects (e.g. a voxel grid). Missing or corrupt scans are reported by `check`.
+    """
+
+    def __init__(
+        self,
+        reader_for: Callable[[str], object],
+        reduce: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+    ):
+        self._reader_for = reader_for
+        self._reduce = reduce
+        self._readers: dict[str, object] = {}
+        self._cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def reader(self, sequence: str):
+        if sequence not in self._readers:
+            self._readers[sequence] = self._reader_for(sequence)
+        return self._readers[sequence]
+
+    def get(self, sequence: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (N,3) float32 in the LiDAR frame, reflectance (N,) float32)."""
+        key = (sequence, frame)
+        if key not in self._cache:
+            scan = self.reader(sequence).scan(frame)
+            pts, refl = self._reduce(scan.points_velo, scan.reflectance)
+            self._cache[key] = (pts.astype(np.float32), refl.astype(np.float32))
+        return self._cache[key]
+
+    def check(self, targets: Sequence[Target], skipped: SkipReport) -> list[Target]:
+        """Keep the targets whose scan can be read; the others are counted as missing."""
+        kept = []
+        for t in targets:
+            try:
+                self.get(t.sequence, t.frame)
+            except DataError as exc:
+                log.warning("training set: %s (skipped)", exc)
+                skipped.missing_scan.append((t.sequence, t.frame))
+                continue
+            kept.append(t)
+        return kept

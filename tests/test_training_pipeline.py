@@ -1,0 +1,199 @@
+"""Acceptance, end to end on a simulated drive with degenerate stretches (tunnel, open field)
+and well-constrained streets: covariances -> small Cylinder3D -> MLflow -> evaluation.
+
+The trained model must beat the training set's mean covariance in KL on the test split, and
+the model loaded back from the registry must reproduce the test metrics logged with its run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from neucov import generate
+from neucov.covariance import kl_gaussian
+from neucov.sim import simulate_sequence
+from neucov.training import (
+    CovariancePredictor,
+    evaluate_model,
+    pretrain_segmentation,
+    train_covariance_model,
+)
+from neucov.training.pyfunc import scans_frame
+from neucov.trainset import load_targets
+
+pytestmark = pytest.mark.slow
+
+DATA = {
+    "local_map": {"n_prev": 6, "n_next": 3, "map_voxel_m": 1.0, "scan_voxel_m": 0.5,
+                  "edge_policy": "partial"},
+    "perturbation": {"n_trials": 12},
+    "icp": {"max_iterations": 20},
+    "split": {"n_train": 30, "n_val": 8, "n_test": 10},
+    "generation": {"shard_size": 50, "task_runner": "sequential"},
+}  # fmt: skip
+SMALL = {"model": {"size": "small", "covariance_from": "bottleneck", "scan_voxel_m": 0.5},
+         "train": {"epochs": 4, "batch_size": 8, "lr": 3e-3, "num_threads": 1}}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """100 scans at 2 Hz, 10 m/s (street, tunnel, turn, field) and 48 covariances."""
+    from pathlib import Path
+
+    from neucov.catalog import Catalog
+
+    REPO = Path(__file__).resolve().parents[1]
+
+    base = tmp_path_factory.mktemp("training")
+    simulate_sequence(base / "sim", "00", n_scans=100, seed=0, scan_rate_hz=2.0, speed_mps=10.0,
+                      n_beams=32, n_azimuth=512)  # fmt: skip
+    text = (REPO / "data_catalog.yaml").read_text()
+    (base / "catalog.yaml").write_text(text.replace("path: ${data_root}/sim", f"path: {base}/sim"))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+        catalog = Catalog.load(base / "catalog.yaml", base / "data")
+        cfg = catalog.config("test", DATA)
+        reader = catalog.open_sequence("sim", "00")
+        cands = {"00": generate.candidate_frames(reader, None, 6, 3, "partial")}
+        shards, counts = generate.plan_generation(cands, cfg)
+        roots = {n: catalog.path(n) for n in generate.TABLES}
+        for shard in shards:
+            generate.process_shard(reader, shard, cfg, roots)
+        assert counts == {"train": 30, "val": 8, "test": 10}
+        yield catalog, cfg
+
+
+@pytest.fixture(scope="module")
+def small_run(world):
+    catalog, cfg = world
+    torch.set_num_threads(1)
+    run = train_covariance_model(catalog, catalog.config("test", {**DATA, **SMALL}))
+    return run
+
+
+def test_small_cylinder3d_beats_the_mean_covariance(world, small_run):
+    from neucov.training.train import load_data
+
+    catalog, cfg = world
+    data = load_data(catalog, cfg, "sim")
+    Y_train, Y_test = data["train"].Y, data["test"].Y
+    # The baseline with the numpy KL of neucov.covariance (a second implementation), after
+    # the regularisation neucov.losses documents: most 12-trial targets here are singular
+    # (trials that end in the same minimum agree to 1e-11 m), so the KL is huge for every
+    # method and the jitter 1e-12 * mean variance sets its scale.
+    eps = 1e-12 * np.diagonal(Y_test, axis1=1, axis2=2).mean(1) + 1e-18
+    Y_reg = Y_test + eps[:, None, None] * np.eye(6)
+    mean = np.broadcast_to(Y_train.mean(0), Y_test.shape)
+    mean_kl = float(np.mean(kl_gaussian(mean + 1e-30 * np.eye(6), Y_reg)))
+    print(f"test KL: small Cylinder3D {small_run.test.kl:.4g}, mean covariance {mean_kl:.4g}")
+    assert small_run.test.kl < mean_kl
+    assert small_run.champion and small_run.version == "1"
+    assert len(small_run.history) == 4 and small_run.skipped == {"train": 0, "val": 0, "test": 0}
+
+
+def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
+    import mlflow
+    from mlflow import MlflowClient
+
+    from neucov.training.train import load_data
+
+    catalog, cfg = world
+    client = MlflowClient()
+    run = client.get_run(small_run.run_id)
+    model = mlflow.pyfunc.load_model("models:/neucov-covariance@champion")
+    data = load_data(catalog, cfg, "sim")
+    test = data["test"]
+    raw = [store_scan(catalog, t) for t in test.targets]
+    Y_hat = np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6)
+    from neucov.training.inference import metrics_of
+
+    m = metrics_of(Y_hat, test.Y)
+    logged = run.data.metrics
+    assert m.kl == pytest.approx(logged["test_kl"], rel=1e-6)
+    assert m.mae_upper == pytest.approx(logged["test_mae"], rel=1e-6)
+    assert m.mae_yaw == pytest.approx(logged["test_mae_yaw"], rel=1e-6)
+    # What the run holds: flattened config, its hash, per-epoch metrics, artifacts, system.
+    assert run.data.params["train.lr"] == "0.003" and run.data.params["model.size"] == "small"
+    assert len(run.data.tags["neucov.config_hash"]) == 16
+    assert len(client.get_metric_history(run.info.run_id, "val_kl")) == 4
+    assert any(k.startswith("system/") for k in logged), sorted(logged)
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    plots = {a.path for a in client.list_artifacts(run.info.run_id, "plots")}
+    assert "config.json" in artifacts
+    assert plots == {"plots/variance_test.png", "plots/ellipses_val.png"}
+
+
+def store_scan(catalog, target):
+    scan = catalog.open_sequence("sim", target.sequence).scan(target.frame)
+    return scan.points_velo, scan.reflectance
+
+
+def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
+    from mlflow import MlflowClient
+
+    from neucov.sql import connect
+
+    catalog, cfg = world
+    tiny = {"train": {"epochs": 1, "pretrain_epochs": 1, "num_threads": 1}}
+    pre = pretrain_segmentation(catalog, catalog.config("test", {**DATA, **tiny}))
+    assert pre.n_train + pre.n_val == 100 - 18  # val and test frames are held out
+    assert np.isfinite(pre.history[0]["pretrain_val_miou"])
+    warm_cfg = catalog.config(
+        "test", {**DATA, "train": {**tiny["train"], "init_from": pre.model_uri}}
+    )
+    warm = train_covariance_model(catalog, warm_cfg)
+    assert warm.variant == "cylinder3d-pretrained" and warm.version == "2"
+    assert warm.warm_start.loaded and warm.warm_start.missing == ()
+    # The alias points at the version with the lowest validation KL of the two.
+    client = MlflowClient()
+    kls = {
+        v.version: client.get_run(v.run_id).data.metrics["best_val_kl"]
+        for v in client.search_model_versions("name = 'neucov-covariance'")
+    }
+    kls = {str(v): kl for v, kl in kls.items()}
+    champion = str(client.get_model_version_by_alias("neucov-covariance", "champion").version)
+    assert champion == min(kls, key=kls.get), kls
+    assert warm.champion == (champion == "2")
+
+    ev = evaluate_model(catalog, cfg)
+    methods = [r.method for r in ev.rows]
+    assert methods[:2] == ["Cylinder3D", "Cylinder3D pretrained"]
+    assert methods[2:] == ["mean covariance (train)", "Hessian (closed form)",
+                           "Censi (closed form)"]  # fmt: skip
+    by_name = {r.method: r for r in ev.rows}
+    assert by_name["Cylinder3D"].kl == pytest.approx(small_run.test.kl, rel=1e-6)
+    assert by_name["Cylinder3D"].paper_kl == 6.612
+    assert "| Cylinder3D pretrained |" in ev.markdown
+    print(ev.markdown)
+    test_targets, _ = load_targets(catalog.path("covariances"), "test")
+    eig = [np.linalg.eigvalsh(t.Y) for t in test_targets]
+    assert ev.n_singular_targets == sum(e[0] < 1e-12 * e[-1] for e in eig)
+    con = connect({"predictions": catalog.path("predictions")})
+    rows = con.sql("SELECT model_name, frame, cov FROM predictions ORDER BY frame").fetchall()
+    assert len(rows) == 20 and len(ev.prediction_files) == 2
+    # The Kalman stage's predictor gives what the champion predicts for those frames.
+    frames = [f for name, f, _ in rows if name == "cylinder3d"]
+    predictor = CovariancePredictor(catalog)
+    Y = predictor.predict("00", frames)
+    champion_name = "cylinder3d" if champion == "1" else "cylinder3d-pretrained"
+    expected = np.stack([np.reshape(c, (6, 6)) for n, _, c in rows if n == champion_name])
+    assert Y.shape == (10, 6, 6)
+    np.testing.assert_allclose(Y, expected, rtol=1e-6)
+
+
+def test_train_flow_body_calls_the_library(world):
+    """The flow's body (without the Prefect engine) trains, logs and registers a model."""
+    from flows.train import train_covariance_model as train_flow
+
+    catalog, _ = world
+    out = train_flow.fn(
+        profile="test",
+        overrides={**DATA, "train": {"epochs": 1, "num_threads": 1}},
+        catalog_file=str(catalog.file),
+        data_root=str(catalog.path("checkpoints").parent),
+        run_name="flow-run",
+    )
+    assert out["model_uri"].startswith("models:/") and np.isfinite(out["test_kl"])
+    assert (catalog.path("checkpoints") / "flow-run" / "last.pt").is_file()
