@@ -91,9 +91,10 @@ profiles:
     seed: 0
     sim: {seed: 0, n_scans: 120, scan_rate_hz: 2.0, speed_mps: 10.0, n_azimuth: 1024}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial}
-    perturbation: {n_trials: 50, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
+    perturbation: {n_trials: 100, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
-    split: {seed: 0, n_train: 60, n_val: 15, n_test: 25}
+    # Every frame of the 120-scan drive, so the Kalman stage has a covariance for each.
+    split: {seed: 0, n_train: 80, n_val: 15, n_test: 25}
     # One shard at a time, the fast engine's kernel on both cores.
     generation: {shard_size: 10, task_runner: threads, max_workers: 1, icp_threads: 2}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import platform
 import time
@@ -77,7 +78,9 @@ def run_setting(
     if processes == 1:
         scans = _worker((root, frames, engine, n_trials, threads))
     else:
-        with ProcessPoolExecutor(processes) as pool:
+        # spawn, not fork: a child forked after the fast engine's OpenMP pool started in this
+        # process deadlocks in libgomp.
+        with ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn")) as pool:
             scans = [
                 s
                 for part in pool.map(

@@ -156,6 +156,7 @@ def info(
     sequence: Annotated[str | None, typer.Option(help="Sequence of a sequence dataset.")] = None,
 ) -> None:
     """What the catalog names, what a sequence holds, or what a table holds."""
+    import numpy as np
     from rich.table import Table
 
     catalog = _catalog()
@@ -174,21 +175,17 @@ def info(
         for seq in sequences:
             reader = catalog.open_sequence(name, seq)
             frames = list(reader.frames)
-            n_scans = sum(reader.has_scan(f) for f in frames)
-            labels = (
-                reader.labels(frames[0]) is not None
-                if n_scans and reader.has_scan(frames[0])
-                else False
-            )
+            scans = [f for f in frames if reader.has_scan(f)]
+            labels = bool(scans) and reader.labels(scans[0]) is not None
             imu = reader.imu()
-            times = reader.times_s
+            times = reader.times_s[np.isfinite(reader.times_s)]  # KITTI: times of scans only
             table.add_row(
                 seq,
                 str(len(frames)),
-                str(n_scans),
+                str(len(scans)),
                 "yes" if labels else "no",
                 imu.source if imu is not None else "none",
-                f"{times[-1] - times[0]:.1f}" if len(times) else "-",
+                f"{times.max() - times.min():.1f}" if len(times) else "-",
             )
         out.print(table)
     elif entry.type == "parquet_table":

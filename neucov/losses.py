@@ -11,11 +11,17 @@ KL between zero-mean Gaussians, with L_p, L_q the Cholesky factors of Y_p, Y_q:
                                         - 2 sum log diag L_p)
 
 Regularisation: a covariance that is factorised here (the ground truth, or a prediction passed
-as a matrix) is first symmetrised and given a diagonal jitter
-``eps = JITTER_REL * mean(diag(Y)) + JITTER_ABS``: 1e-12 of the mean variance (well below the
-smallest eigenvalues seen, so the KL moves by far less than its own noise), plus an absolute
-1e-18 so an all-zero matrix still factorises. A prediction given by its factor L_hat (what the
-head outputs) needs none.
+as a matrix) is first symmetrised and given a diagonal
+``RESOLUTION_VAR + (JITTER_REL * mean(diag(Y)) + JITTER_ABS) I``.
+
+RESOLUTION_VAR = diag((1 mm)^2 x 3, (0.1 mrad)^2 x 3) is the resolution below which the Monte
+Carlo targets carry no information: trials that converge to the same minimum end on the same pose
+to machine precision, so the uncentred Y of a scan is often rank-deficient (eigenvalues of 1e-22
+next to 1e-2 were measured on simulated streets) and a KL against it would only measure the
+jitter (values of 1e9 and more). Every KL in neucov (the loss, the metrics, Table 2) uses the same
+floor, for every method alike; pass ``resolution_var=None`` for the bare KL. The relative jitter
+(1e-12 of the mean variance) and the absolute 1e-18 only keep an all-zero matrix factorisable. A
+prediction given by its factor L_hat (what the head outputs) is used as it is.
 """
 
 from __future__ import annotations
@@ -31,22 +37,35 @@ from neucov.errors import DataError
 DIM = 6
 JITTER_REL = 1e-12
 JITTER_ABS = 1e-18
+RESOLUTION_STD_M = 1e-3
+RESOLUTION_STD_RAD = 1e-4
+RESOLUTION_VAR = (RESOLUTION_STD_M**2,) * 3 + (RESOLUTION_STD_RAD**2,) * 3
 ALPHA = 0.1
 BETA = 0.9
 AXES = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
 
 
 def regularised_cholesky(
-    Y: Tensor, jitter_rel: float = JITTER_REL, jitter_abs: float = JITTER_ABS
+    Y: Tensor,
+    jitter_rel: float = JITTER_REL,
+    jitter_abs: float = JITTER_ABS,
+    resolution_var: tuple[float, ...] | None = RESOLUTION_VAR,
 ) -> Tensor:
-    """(..., 6, 6) float64 Cholesky factor of sym(Y) + eps I (eps in the module docstring)."""
+    """(..., 6, 6) float64 Cholesky factor of sym(Y) + diag(resolution_var) + eps I (see the
+    module docstring)."""
     if Y.shape[-2:] != (DIM, DIM):
         raise ValueError(f"covariances must be (..., 6, 6), got {tuple(Y.shape)}")
     Y = Y.double()
     Y = 0.5 * (Y + Y.mT)
     mean_variance = torch.diagonal(Y, dim1=-2, dim2=-1).mean(-1).clamp_min(0.0)
     eps = jitter_rel * mean_variance + jitter_abs
-    L, info = torch.linalg.cholesky_ex(Y + eps[..., None, None] * torch.eye(DIM, dtype=Y.dtype))
+    eye = torch.eye(DIM, dtype=Y.dtype, device=Y.device)
+    floor = (
+        0.0
+        if resolution_var is None
+        else torch.diag(torch.tensor(resolution_var, dtype=Y.dtype, device=Y.device))
+    )
+    L, info = torch.linalg.cholesky_ex(Y + floor + eps[..., None, None] * eye)
     if bool((info != 0).any()):
         bad = tuple((info != 0).nonzero()[0].tolist())
         eigenvalues = torch.linalg.eigvalsh(Y[bad]).tolist()
@@ -67,9 +86,14 @@ def gaussian_kl_cholesky(L_p: Tensor, L_q: Tensor) -> Tensor:
     return 0.5 * (trace - DIM + log_det_q - log_det_p)
 
 
-def gaussian_kl(Y_p: Tensor, Y_q: Tensor) -> Tensor:
+def gaussian_kl(
+    Y_p: Tensor, Y_q: Tensor, resolution_var: tuple[float, ...] | None = RESOLUTION_VAR
+) -> Tensor:
     """(...,) KL(N(0, Y_p) || N(0, Y_q)) of (..., 6, 6) covariances, both regularised."""
-    return gaussian_kl_cholesky(regularised_cholesky(Y_p), regularised_cholesky(Y_q))
+    return gaussian_kl_cholesky(
+        regularised_cholesky(Y_p, resolution_var=resolution_var),
+        regularised_cholesky(Y_q, resolution_var=resolution_var),
+    )
 
 
 def upper_triangle(Y: Tensor) -> Tensor:

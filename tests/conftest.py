@@ -80,3 +80,15 @@ def prefect_harness(tmp_path_factory):
 
     with prefect_test_harness(server_startup_timeout=300):
         yield PREFECT_API_URL.value()
+
+
+@pytest.fixture
+def torch_one_thread():
+    """One torch thread for the test: the test machine's two cores are shared by pytest workers
+    and the native kernels, and one thread per test process is fastest there."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -18,14 +18,7 @@ from neucov.models.cylinder_partition import (
 )
 from neucov.models.sparse import SparseTensor
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # the test machine's cores are shared; one thread per test process is fastest there
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def official_features(xyz: np.ndarray, sig: np.ndarray, grid: CylinderGrid):

@@ -5,29 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from test_evaluation import BrokenPredictor, TablePredictor
 
 from neucov import generate, tables
-from neucov.evaluation import load_table_covariances
 from neucov.sql import connect
 
 pytestmark = pytest.mark.slow
 
 FRAMES = (44, 54)
-
-
-class TablePredictor:
-    def __init__(self, root):
-        self.root = root
-
-    def predict(self, sequence, frames):
-        table = load_table_covariances(self.root, sequence)
-        index = {int(f): i for i, f in enumerate(table.frames)}
-        return table.cov[[index[f] for f in frames]]
-
-
-class BrokenPredictor:
-    def predict(self, sequence, frames):
-        raise RuntimeError("model file is corrupt")
 
 
 @pytest.fixture

@@ -9,6 +9,7 @@ from torch.distributions import MultivariateNormal, kl_divergence
 
 from neucov.errors import DataError
 from neucov.losses import (
+    RESOLUTION_VAR,
     covariance_loss,
     covariance_metrics,
     gaussian_kl,
@@ -46,7 +47,13 @@ def test_kl_matches_torch_distributions():
     zero = torch.zeros(16, 6, dtype=torch.float64)
     expected = kl_divergence(MultivariateNormal(zero, Y_p), MultivariateNormal(zero, Y_q))
     # the relative jitter 1e-12 moves the KL of these (variances 1e-6 .. 1) by < 1e-6 relative
-    torch.testing.assert_close(gaussian_kl(Y_p, Y_q), expected, rtol=1e-6, atol=1e-9)
+    bare = gaussian_kl(Y_p, Y_q, resolution_var=None)
+    torch.testing.assert_close(bare, expected, rtol=1e-6, atol=1e-9)
+    # by default both sides get the resolution floor: the KL of the floored Gaussians
+    F = torch.diag(torch.tensor(RESOLUTION_VAR, dtype=torch.float64))
+    floored = kl_divergence(MultivariateNormal(zero, Y_p + F), MultivariateNormal(zero, Y_q + F))
+    torch.testing.assert_close(gaussian_kl(Y_p, Y_q), floored, rtol=1e-6, atol=1e-9)
+    assert bool((floored < expected).all())  # the floor hides differences below the resolution
     L_p = torch.linalg.cholesky(Y_p)
     torch.testing.assert_close(
         gaussian_kl_cholesky(L_p, torch.linalg.cholesky(Y_q)), expected, rtol=1e-9, atol=1e-9
@@ -69,9 +76,20 @@ def test_kl_is_finite_for_near_singular_ground_truth():
     assert torch.isfinite(loss.total) and loss.kl > 0
     loss.total.backward()
     assert torch.isfinite(L_hat.grad).all()
-    # the jitter is negligible where the matrix is well conditioned
+    # the jitter is negligible where the matrix is well conditioned; the floor is added exactly
     Y = random_spd(4, 4)
-    torch.testing.assert_close(regularised_cholesky(Y), torch.linalg.cholesky(Y), rtol=1e-6, atol=0)
+    torch.testing.assert_close(
+        regularised_cholesky(Y, resolution_var=None), torch.linalg.cholesky(Y), rtol=1e-6, atol=0
+    )
+    F = torch.diag(torch.tensor(RESOLUTION_VAR, dtype=torch.float64))
+    torch.testing.assert_close(
+        regularised_cholesky(Y), torch.linalg.cholesky(Y + F), rtol=1e-6, atol=0
+    )
+    # a rank-deficient target: the KL of a prediction at the floor stays small
+    at_floor = covariance_loss(
+        torch.linalg.cholesky(F).expand(1, 6, 6), torch.zeros(1, 6, 6, dtype=torch.float64)
+    )
+    assert float(at_floor.kl) < 1e-6
     with pytest.raises(DataError, match="not positive definite"):
         regularised_cholesky(-torch.eye(6, dtype=torch.float64)[None])
 

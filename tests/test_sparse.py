@@ -54,13 +54,7 @@ def compare_with_grads(sparse_out, dense_out, x, conv):
 KERNELS = [(3, 3, 3), (1, 3, 3), (3, 1, 3), (3, 3, 1), (3, 1, 1), (5, 3, 1)]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # the test machine's cores are shared; one thread per test process is fastest there
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.mark.parametrize("kernel", KERNELS)

@@ -30,12 +30,7 @@ SETTINGS = LoopSettings(
 TINY = ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _cov(rng, scale):

@@ -55,8 +55,12 @@ KITTI_P_SEQ00: dict[str, np.ndarray] = {
 _OXTS_EPOCH = datetime(2011, 9, 26, 0, 0, 0)
 
 
-def _atomic_write(path: Path, data: bytes) -> Path:
-    """Write ``data`` to a temporary file next to ``path``, then rename it onto ``path``."""
+def atomic_write(path: Path, data: bytes | str) -> Path:
+    """Write ``data`` to a temporary file next to ``path``, then rename it onto ``path``, so a
+    reader (or a killed writer) never leaves half a file."""
+    path = Path(path)
+    if isinstance(data, str):
+        data = data.encode()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -119,7 +123,7 @@ def write_scan(
     _check_shape("reflectance", reflectance, (len(points_velo),))
     xyzr = np.column_stack([points_velo, reflectance]).astype("<f4")
     path = _sequence_dir(root, sequence) / "velodyne" / f"{frame:06d}.bin"
-    return _atomic_write(path, xyzr.tobytes())
+    return atomic_write(path, xyzr.tobytes())
 
 
 def write_labels(
@@ -147,7 +151,7 @@ def write_labels(
             )
     packed = (instance.astype(np.uint32) << 16) | semantic.astype(np.uint32)
     path = _sequence_dir(root, sequence) / "labels" / f"{frame:06d}.label"
-    return _atomic_write(path, packed.astype("<u4").tobytes())
+    return atomic_write(path, packed.astype("<u4").tobytes())
 
 
 def write_calib(
@@ -173,7 +177,7 @@ def write_calib(
         lines.append(f"{key}: {_numbers(matrix.ravel())}")
     lines.append(f"Tr: {_numbers(T_cam0_velo[:3].ravel())}")
     path = _sequence_dir(root, sequence) / "calib.txt"
-    return _atomic_write(path, ("\n".join(lines) + "\n").encode())
+    return atomic_write(path, ("\n".join(lines) + "\n").encode())
 
 
 def write_times(root: str | Path, sequence: str | int, times_s: np.ndarray) -> Path:
@@ -181,7 +185,7 @@ def write_times(root: str | Path, sequence: str | int, times_s: np.ndarray) -> P
     times_s = np.asarray(times_s, dtype=np.float64)
     _check_shape("times_s", times_s, (None,))
     path = _sequence_dir(root, sequence) / "times.txt"
-    return _atomic_write(path, _rows_text(times_s[:, None]))
+    return atomic_write(path, _rows_text(times_s[:, None]))
 
 
 def write_poses(root: str | Path, sequence: str | int, T_world_cam0: np.ndarray) -> Path:
@@ -189,7 +193,7 @@ def write_poses(root: str | Path, sequence: str | int, T_world_cam0: np.ndarray)
     T_world_cam0 = np.asarray(T_world_cam0, dtype=np.float64)
     _check_shape("T_world_cam0", T_world_cam0, (None, 4, 4))
     path = Path(root) / "poses" / f"{_sequence_name(sequence)}.txt"
-    return _atomic_write(path, _rows_text(T_world_cam0[:, :3, :].reshape(-1, 12)))
+    return atomic_write(path, _rows_text(T_world_cam0[:, :3, :].reshape(-1, 12)))
 
 
 def write_poses_velo(
@@ -246,13 +250,13 @@ def write_oxts(
         raise ValueError("times_s must be finite")
     oxts = Path(folder) / "oxts"
     for index, row in enumerate(records):
-        _atomic_write(oxts / "data" / f"{index:010d}.txt", _rows_text(row[None]))
+        atomic_write(oxts / "data" / f"{index:010d}.txt", _rows_text(row[None]))
     stamps = []
     for t in times_s:
         whole_s, ns = divmod(round(float(t) * 1e9), 1_000_000_000)
         moment = start + timedelta(seconds=whole_s)
         stamps.append(f"{moment:%Y-%m-%d %H:%M:%S}.{ns:09d}\n")
-    _atomic_write(oxts / "timestamps.txt", "".join(stamps).encode())
+    atomic_write(oxts / "timestamps.txt", "".join(stamps).encode())
     described = (f"{name}: {OXTS_DESCRIPTIONS[name]}\n" for name in OXTS_FIELDS)
-    _atomic_write(oxts / "dataformat.txt", "".join(described).encode())
+    atomic_write(oxts / "dataformat.txt", "".join(described).encode())
     return oxts

@@ -15,8 +15,6 @@ the same seed and sequence give byte-identical files and a scan does not depend 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 import zlib
 from collections.abc import Callable
@@ -28,6 +26,7 @@ import numpy as np
 import neucov
 from neucov.datasets.kitti_writer import (
     KITTI_TR_SEQ00,
+    atomic_write,
     write_calib,
     write_labels,
     write_oxts,
@@ -139,7 +138,7 @@ def simulate_sequence(
     imu_rng = _rng(seed, sequence, _IMU)
     bias = draw_bias(noise, imu_rng)
     write_oxts(sequence_dir, drive.times_s, oxts_records(drive, noise, bias, imu_rng))
-    _write_text(
+    atomic_write(
         sequence_dir / "calib_imu_to_velo.txt",
         "R: 1.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 1.0\nT: 0.0 0.0 0.0\n",
     )
@@ -169,7 +168,7 @@ def simulate_sequence(
         ],
         "segments": segments,
     }
-    _write_text(sequence_dir / "sim_info.json", json.dumps(info, indent=1) + "\n")
+    atomic_write(sequence_dir / "sim_info.json", json.dumps(info, indent=1) + "\n")
     return SimulationResult(
         root=root,
         sequence=sequence,
@@ -191,16 +190,3 @@ def _check_parameters(n_scans, scan_rate_hz, speed_mps, n_beams, n_azimuth, drop
     for name, value, ok, expected in checks:
         if not ok:
             raise ConfigError(f"simulator parameter {name} must be {expected}, got {value!r}")
-
-
-def _write_text(path: Path, text: str) -> None:
-    """Write to a temporary name next to ``path`` and rename, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
