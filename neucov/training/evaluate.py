@@ -262,6 +262,7 @@ def evaluate_model(
     if n_singular:
         text += (
             f"\n\n{n_singular} of {len(Y_gt)} test targets are singular (smallest eigenvalue "
-            f"< {SINGULAR_RATIO:g} x largest): their KL is dominated by the regularisation."
+            f"< {SINGULAR_RATIO:g} x largest); every KL here is taken above the resolution "
+            "floor diag((1 mm)^2, (0.1 mrad)^2) of neucov.losses, for every method alike."
         )
     return Evaluation(rows, text, files, n_singular)
