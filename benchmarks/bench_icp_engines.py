@@ -34,29 +34,18 @@ SIGMA = np.r_[1.0, 1.0, 1.0, np.deg2rad([5.0, 5.0, 5.0])]
 
 
 def kitti_problem(root: Path, k: int) -> IcpProblem:
-    import open3d as o3d
+    """Scan k at 0.1 m against its paper-size local map, built by the library's own code."""
+    from neucov.datasets import KittiOdometryReader
+    from neucov.localmap import build_local_map, local_map_frames, voxel_down_sample
 
-    calib = (root / "sequences" / "00" / "calib.txt").read_text().splitlines()
-    Tr = np.eye(4)
-    Tr[:3] = np.array(next(x for x in calib if x.startswith("Tr:")).split()[1:], float).reshape(
-        3, 4
-    )
-    cam = np.loadtxt(root / "poses" / "00.txt", max_rows=k + 11).reshape(-1, 3, 4)
-    T_world_velo = [np.linalg.inv(Tr) @ np.vstack([P, [0, 0, 0, 1]]) @ Tr for P in cam]
-
-    def points(j: int) -> np.ndarray:
-        path = root / "sequences" / "00" / "velodyne" / f"{j:06d}.bin"
-        return np.fromfile(path, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-
-    merged = []
-    for j in (j for j in range(k - 20, k + 11) if j != k):
-        T_k_j = np.linalg.inv(T_world_velo[k]) @ T_world_velo[j]
-        merged.append(points(j) @ T_k_j[:3, :3].T + T_k_j[:3, 3])
-    local = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(merged)))
-    local = local.voxel_down_sample(1.0)
-    local.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0, max_nn=30))
-    scan = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points(k))).voxel_down_sample(0.1)
-    return IcpProblem(np.asarray(scan.points), np.asarray(local.points), np.asarray(local.normals))
+    reader = KittiOdometryReader(root, "00")
+    available = [f for f in reader.frames if reader.has_scan(f)]
+    frames = local_map_frames(k, available, 20, 10, "skip")
+    scans = {j: reader.scan(j).points_velo for j in frames}
+    poses = {j: reader.pose(j) for j in [k, *frames]}
+    local = build_local_map(k, scans, poses, frames, 1.0, 3.0, 30)
+    scan = voxel_down_sample(reader.scan(k).points_velo, 0.1)
+    return IcpProblem(scan, local.points, local.normals)
 
 
 def initial_poses(n: int, seed: int) -> np.ndarray:
