@@ -267,10 +267,12 @@ struct TrialBuffers {
 
 void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, double r, bool reuse,
               bool first, TrialBuffers& buf, PassResult& out, int64_t& searches) {
-    std::fill(out.JTJ, out.JTJ + 21, 0.0);
-    std::fill(out.JTr, out.JTr + 6, 0.0);
-    out.count = 0;
-    out.err2 = 0.0;
+    // Accumulators in locals, written to `out` once: through the struct the compiler must
+    // assume they alias the map and scan arrays and reload/store them for every point.
+    double A[21] = {0.0};
+    double B[6] = {0.0};
+    int64_t count = 0;
+    double err2 = 0.0;
     const double r2 = r * r;
     constexpr int64_t kAhead = 12;  // points whose cell record (or kept neighbour) is prefetched
     const double inv = 1.0 / g.cell;
@@ -337,18 +339,20 @@ void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, dou
         // forwarding here and cost more than the arithmetic.
         const double j0 = q[1] * n[2] - q[2] * n[1], j1 = q[2] * n[0] - q[0] * n[2];
         const double j2 = q[0] * n[1] - q[1] * n[0], j3 = n[0], j4 = n[1], j5 = n[2];
-        double* A = out.JTJ;
         A[0] += j0 * j0, A[1] += j0 * j1, A[2] += j0 * j2, A[3] += j0 * j3, A[4] += j0 * j4;
         A[5] += j0 * j5, A[6] += j1 * j1, A[7] += j1 * j2, A[8] += j1 * j3, A[9] += j1 * j4;
         A[10] += j1 * j5, A[11] += j2 * j2, A[12] += j2 * j3, A[13] += j2 * j4;
         A[14] += j2 * j5, A[15] += j3 * j3, A[16] += j3 * j4, A[17] += j3 * j5;
         A[18] += j4 * j4, A[19] += j4 * j5, A[20] += j5 * j5;
-        double* b = out.JTr;
-        b[0] += j0 * res, b[1] += j1 * res, b[2] += j2 * res;
-        b[3] += j3 * res, b[4] += j4 * res, b[5] += j5 * res;
-        ++out.count;
-        out.err2 += d2;
+        B[0] += j0 * res, B[1] += j1 * res, B[2] += j2 * res;
+        B[3] += j3 * res, B[4] += j4 * res, B[5] += j5 * res;
+        ++count;
+        err2 += d2;
     }
+    std::copy(A, A + 21, out.JTJ);
+    std::copy(B, B + 6, out.JTr);
+    out.count = count;
+    out.err2 = err2;
 }
 
 // Eigen's LDLT with diagonal pivoting and its pseudo-inverse of D, x = A^-1 b.
