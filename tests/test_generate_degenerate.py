@@ -64,3 +64,34 @@ def test_tunnel_and_field_are_uncertain_along_their_free_axes(long_drive):
     assert var["field"][y] > 50 * var["street"][y], std
     assert var["field"][yaw] > 50 * var["street"][yaw], std
     assert var["field"][x] > 100 * var["field"][z], std
+
+
+def test_fast_engine_matches_open3d_on_the_degenerate_stretches(long_drive):
+    """The fidelity bar on the simulator's tunnel and field: from identical initial poses, at
+    least 99% of trials end within 1 cm and 0.05 deg of Open3D's result."""
+    from neucov import localmap, perturb
+    from neucov.icp.base import IcpParams, IcpProblem
+    from neucov.icp.fast_engine import FastEngine
+    from neucov.icp.open3d_engine import Open3dEngine
+    from neucov.lie import se3_exp, se3_inv, se3_log
+
+    root, segments = long_drive
+    reader = KittiOdometryReader(root, "00")
+    params = IcpParams()
+    for name in ("tunnel", "field"):
+        k = _middle(segments[name])
+        frames = localmap.local_map_frames(k, list(reader.frames), 10, 5, "partial")
+        scans = {f: reader.scan(f).points_velo for f in frames}
+        poses = {f: reader.pose(f) for f in [k, *frames]}
+        lmap = localmap.build_local_map(k, scans, poses, frames, 1.0, 3.0, 30)
+        problem = IcpProblem(
+            localmap.voxel_down_sample(reader.scan(k).points_velo, 0.4), lmap.points, lmap.normals
+        )
+        T0 = se3_exp(perturb.sample_perturbations(0, "00", k, 20, (1, 1, 1), (5, 5, 5)))
+        ref = Open3dEngine(params).register(problem, T0).T_map_scan
+        fast = FastEngine(params, device="native").register(problem, T0).T_map_scan
+        gap = se3_log(se3_inv(ref) @ fast)
+        close = (np.linalg.norm(gap[:, :3], axis=1) < 0.01) & (
+            np.linalg.norm(gap[:, 3:], axis=1) < np.deg2rad(0.05)
+        )
+        assert close.mean() >= 0.99, (name, k, close.mean())
