@@ -6,8 +6,6 @@ car-like analytic trajectory, or read from the real KITTI sequence 00 poses.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -30,8 +28,6 @@ from neucov.kalman import (
     velocities_from_poses,
 )
 from neucov.lie import se3_exp, so3_log
-
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "kitti"
 
 
 def car_trajectory(F: int, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -79,14 +75,15 @@ def test_noise_free_propagation_reproduces_a_smooth_trajectory():
 
 
 @pytest.mark.kitti
-def test_noise_free_propagation_on_real_kitti_poses_stays_within_the_telescoping_bound():
-    if not (KITTI / "poses" / "00.txt").exists():
-        pytest.skip(f"KITTI sample not found at {KITTI}")
+def test_noise_free_propagation_on_real_kitti_poses_stays_within_the_telescoping_bound(
+    kitti_root,
+):
+    kitti = kitti_root
     F = 500
     T_cam = np.tile(np.eye(4), (F, 1, 1))
-    T_cam[:, :3, :] = np.loadtxt(KITTI / "poses" / "00.txt", max_rows=F).reshape(F, 3, 4)
+    T_cam[:, :3, :] = np.loadtxt(kitti / "poses" / "00.txt", max_rows=F).reshape(F, 3, 4)
     line = next(
-        ln for ln in (KITTI / "sequences/00/calib.txt").read_text().splitlines() if ln[:3] == "Tr:"
+        ln for ln in (kitti / "sequences/00/calib.txt").read_text().splitlines() if ln[:3] == "Tr:"
     )
     Tr = np.eye(4)
     Tr[:3, :] = np.array(line.split()[1:], dtype=float).reshape(3, 4)
@@ -94,7 +91,7 @@ def test_noise_free_propagation_on_real_kitti_poses_stays_within_the_telescoping
     # The poses file keeps 12 digits, so its rotations are orthonormal only to ~1e-10; project.
     U, _, Vt = np.linalg.svd(T[:, :3, :3])
     T[:, :3, :3] = U @ Vt
-    dt = np.mean(np.diff(np.loadtxt(KITTI / "sequences/00/times.txt")))
+    dt = np.mean(np.diff(np.loadtxt(kitti / "sequences/00/times.txt")))
     t = np.arange(F) * dt
     imu = simulate_imu(T, t)
     traj = run_filter(T[0], velocities_from_poses(T, t)[0], 1e-6 * np.eye(9), imu,

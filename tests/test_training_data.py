@@ -8,7 +8,6 @@ import datetime as dt
 import math
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -186,4 +185,3 @@ def test_no_usable_training_rows_is_a_clear_error(sim_copy, tmp_path):
 def test_fixed_size_of_empty_scan_is_a_clear_error():
     with pytest.raises(DataError, match="empty scan"):
         fixed_size(np.zeros((0, 3)), np.zeros(0), 8, np.random.default_rng(0))
-    assert pa is not None
