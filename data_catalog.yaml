@@ -23,30 +23,34 @@ datasets:
       labels/ when present). oxts_root points at KITTI raw (<date>/<date>_drive_NNNN_sync/oxts)
       for the IMU; sequence 03's raw drive is not public.
   covariances:
-    type: parquet_table
+    type: delta_table
     path: ${data_root}/tables/covariances
     partitioning: [sequence]
     description: One row per reference scan, the Monte Carlo covariance Y and its statistics.
   trials:
-    type: parquet_table
+    type: delta_table
     path: ${data_root}/tables/trials
     partitioning: [sequence]
     description: One row per ICP trial (initial perturbation, final error, fitness, iterations).
   failures:
-    type: parquet_table
+    type: delta_table
     path: ${data_root}/tables/failures
     partitioning: [sequence]
     description: One row per scan that could not be processed (stage, error type, message).
   predictions:
-    type: parquet_table
+    type: delta_table
     path: ${data_root}/tables/predictions
     partitioning: [sequence]
     description: One row per (model, scan), the predicted covariance.
   kf_results:
-    type: parquet_table
+    type: delta_table
     path: ${data_root}/tables/kf_results
     partitioning: [sequence]
     description: One row per (sequence, strategy) of the Kalman filter evaluation (ADE, FDE, NEES).
+  configs:
+    type: delta_table
+    path: ${data_root}/tables/configs
+    description: One row per config hash, the configuration that produced it and who wrote it.
   checkpoints:
     type: folder
     path: ${data_root}/checkpoints

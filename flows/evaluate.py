@@ -56,7 +56,7 @@ def evaluate_sequence_task(
         evaluation.make_localizer(reader, cfg),
         frame_range=frame_range,
         strategies=options.strategies,
-        covariances_root=catalog.path("covariances"),
+        covariances_root=catalog.table_uri("covariances"),
         config_hash=cfg.result_hash(),
         engine_name=cfg.icp.engine,
         predictor=predictor,
@@ -150,7 +150,7 @@ def write_outputs(
     params: dict[str, Any],
 ) -> tuple[list[dict[str, Any]], list[Path]]:
     """kf_results files (one per sequence and hash), plots and the markdown table."""
-    root = catalog.path("kf_results")
+    root = catalog.table_uri("kf_results")
     reports = catalog.path("reports") / "kalman" / config_hash
     rows, artifacts = [], []
     for ev in results:

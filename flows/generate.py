@@ -1,11 +1,11 @@
-"""`generate_covariances`: sequences from the catalog -> shards -> Monte Carlo ICP -> Parquet.
+"""`generate_covariances`: sequences from the catalog -> shards -> Monte Carlo ICP -> Delta tables.
 
-Reads like the method: plan (select reference frames, cut into shards) -> map `run_shard` over
-the shards on the configured task runner -> summarise. Each shard task reopens its sequence through
-the catalog, so it runs the same on a thread, a process or a Dask/Ray worker.
+Reads like the method: plan (select reference frames over the whole dataset, cut the requested
+ones into shards) -> map `run_shard` over the shards on the configured task runner -> summarise.
+Each shard task reopens its sequence through the catalog, so it runs the same on a thread, a
+process or a Dask/Ray worker. A table that cannot be written stops the run at once.
 """
 
-from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
@@ -13,22 +13,40 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.tasks import exponential_backoff
 
 from flows.runners import make_task_runner
-from neucov import generate
+from neucov import generate, tables
 from neucov.catalog import Catalog
 from neucov.config import NeucovConfig
 
 
-def table_roots(catalog: Catalog) -> dict[str, Path]:
-    return {name: catalog.path(name) for name in generate.TABLES}
+def table_roots(catalog: Catalog) -> dict[str, str]:
+    return {name: catalog.table_uri(name) for name in generate.TABLES}
+
+
+def _retry_unless_fatal(task, task_run, state) -> bool:
+    """Retry a failed shard, except when its table cannot be written (every retry would fail)."""
+    try:
+        state.result()
+    except tables.TableWriteError:
+        return False
+    except Exception:
+        return True
+    return True
 
 
 @task(name="run_shard", task_run_name="shard {shard.sequence}:{shard.shard_id}")
 def run_shard(
-    shard: generate.Shard, cfg: NeucovConfig, dataset: str, catalog_file: str, data_root: str | None
+    shard: generate.Shard,
+    cfg: NeucovConfig,
+    dataset: str,
+    catalog_file: str,
+    data_root: str | None,
+    retry_failed: bool = False,
 ) -> generate.ShardReport:
     catalog = Catalog.load(catalog_file, data_root)
     reader = catalog.open_sequence(dataset, shard.sequence)
-    report = generate.process_shard(reader, shard, cfg, table_roots(catalog))
+    report = generate.process_shard(
+        reader, shard, cfg, table_roots(catalog), retry_failed=retry_failed
+    )
     get_run_logger().info(
         "shard %s:%s done=%d failed=%d skipped=%d %.1f s",
         shard.sequence,
@@ -48,20 +66,28 @@ def generate_shards(
     dataset: str,
     catalog_file: str,
     data_root: str | None,
+    retry_failed: bool = False,
 ) -> tuple[list[generate.ShardReport], list[str]]:
     """Map the shards over the task runner; a shard that still fails after its retries is reported,
-    the others go on."""
+    the others go on. A write error is fatal: it is raised at once."""
     shard_task = run_shard.with_options(
         retries=cfg.generation.retries,
         retry_delay_seconds=exponential_backoff(backoff_factor=cfg.generation.retry_delay_s)
         if cfg.generation.retries
         else 0,
+        retry_condition_fn=_retry_unless_fatal,
     )
-    futures = [shard_task.submit(s, cfg, dataset, catalog_file, data_root) for s in shards]
+    futures = [
+        shard_task.submit(s, cfg, dataset, catalog_file, data_root, retry_failed) for s in shards
+    ]
     reports, errors = [], []
     for shard, future in zip(shards, futures, strict=True):
         try:
             reports.append(future.result())
+        except tables.TableWriteError:
+            for other in futures:
+                other.cancel()
+            raise
         except Exception as exc:  # reported below; the other shards' work is kept
             errors.append(f"{shard.sequence}:{shard.shard_id}: {type(exc).__name__}: {exc}")
     return reports, errors
@@ -76,27 +102,27 @@ def generate_covariances(
     overrides: dict[str, Any] | None = None,
     catalog_file: str | None = None,
     data_root: str | None = None,
+    retry_failed: bool = False,
 ) -> dict[str, Any]:
-    """Generate the covariance dataset of the named sequences (all of the dataset by default)."""
+    """Generate the covariance dataset of the named sequences (all of the dataset by default).
+
+    `retry_failed` re-runs the frames of the failures table (their rows are marked resolved
+    when they succeed)."""
     logger = get_run_logger()
     catalog = Catalog.load(catalog_file, data_root)
     cfg = catalog.config(profile, overrides)
-    sequences = sequences or catalog.sequences(dataset)
-    candidates = {}
-    for seq in sequences:
-        reader = catalog.open_sequence(dataset, seq)
-        candidates[seq] = generate.candidate_frames(
-            reader,
-            (frame_ranges or {}).get(seq),
-            cfg.local_map.n_prev,
-            cfg.local_map.n_next,
-            cfg.local_map.edge_policy,
-        )
-    shards, counts = generate.plan_generation(candidates, cfg)
+    readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
+    shards, counts = generate.plan(readers, cfg, sequences, frame_ranges)
+    roots = table_roots(catalog)
+    for root in roots.values():
+        tables.check_writable(root)
+        removed = tables.vacuum(root, retention_hours=1)
+        if removed:
+            logger.info("removed %d file(s) a killed run left in %s", removed, root)
     logger.info("config %s: %d shards, splits %s", cfg.result_hash(), len(shards), counts)
     runner = make_task_runner(cfg.generation)
     reports, errors = generate_shards.with_options(task_runner=runner)(
-        shards, cfg, dataset, str(catalog.file), data_root
+        shards, cfg, dataset, str(catalog.file), data_root, retry_failed
     )
     summary = summarise(reports, errors, cfg, counts)
     create_markdown_artifact(

@@ -24,7 +24,8 @@ _SHIPPED = Path(__file__).resolve().parent.parent / "data_catalog.yaml"
 
 DATASET_TYPES = {
     "kitti_odometry",
-    "parquet_table",
+    "delta_table",
+    "parquet_table",  # the name of earlier releases; read as a delta_table
     "folder",
     "mlflow_tracking",
     "mlflow_model",
@@ -86,7 +87,7 @@ class Catalog:
         raw = yaml.safe_load(path.read_text()) or {}
         base = path.resolve().parent
         root = data_root or os.environ.get("NEUCOV_DATA_ROOT") or base / "data"
-        variables = {"data_root": str(Path(root).resolve())}
+        variables = {"data_root": str(root) if _is_url(root) else str(Path(root).resolve())}
         entries: dict[str, CatalogEntry] = {}
         for name, spec in (raw.get("datasets") or {}).items():
             spec = _interpolate(dict(spec), variables)
@@ -96,8 +97,10 @@ class Catalog:
                     f"{path}: dataset {name!r} has type {kind!r}; expected one of "
                     f"{sorted(DATASET_TYPES)}"
                 )
+            if kind == "parquet_table":
+                kind = "delta_table"
             for key in ("path", "artifact_location", "oxts_root"):
-                if spec.get(key):
+                if spec.get(key) and not _is_url(spec[key]):
                     p = Path(spec[key]).expanduser()
                     spec[key] = str(p if p.is_absolute() else (base / p).resolve())
             entries[name] = CatalogEntry(name, kind, spec.pop("description", ""), spec)
@@ -118,6 +121,15 @@ class Catalog:
         if not entry.get("path"):
             raise ConfigError(f"{self.file}: dataset {name!r} ({entry.type}) has no path")
         return Path(entry.get("path"))
+
+    def table_uri(self, name: str) -> str:
+        """Where a table lives: an absolute local path or an object-store URL (s3://...)."""
+        entry = self.entry(name)
+        if entry.type != "delta_table":
+            raise ConfigError(f"{self.file}: dataset {name!r} is a {entry.type}, not a table")
+        if not entry.get("path"):
+            raise ConfigError(f"{self.file}: table {name!r} has no path")
+        return str(entry.get("path"))
 
     def sequence_datasets(self) -> list[str]:
         return [n for n, e in self.entries.items() if e.type == "kitti_odometry"]
@@ -164,6 +176,10 @@ class Catalog:
         values = deep_update(dict(self.profiles[profile]), overrides or {})
         values["profile"] = profile
         return build_config(values)
+
+
+def _is_url(value: object) -> bool:
+    return "://" in str(value)
 
 
 def _default_catalog_path() -> Path:

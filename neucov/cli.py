@@ -6,6 +6,7 @@ Every command reads datasets and parameters through the data catalog (--catalog,
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
 import time
@@ -154,10 +155,19 @@ def simulate(
 def info(
     name: Annotated[str | None, typer.Argument(help="A catalog dataset or table name.")] = None,
     sequence: Annotated[str | None, typer.Option(help="Sequence of a sequence dataset.")] = None,
+    dataset: Annotated[
+        str | None,
+        typer.Option(
+            help="For the covariances table: list rows whose inputs in this dataset "
+            "changed since they were written (stale)."
+        ),
+    ] = None,
 ) -> None:
     """What the catalog names, what a sequence holds, or what a table holds."""
     import numpy as np
     from rich.table import Table
+
+    from neucov.errors import DataError
 
     catalog = _catalog()
     if name is None:
@@ -188,17 +198,34 @@ def info(
                 f"{times.max() - times.min():.1f}" if len(times) else "-",
             )
         out.print(table)
-    elif entry.type == "parquet_table":
-        from neucov.sql import catalog_tables, connect
+    elif entry.type == "delta_table":
+        from neucov import tables
+        from neucov.sql import catalog_tables, connect, connection_errors
 
         con = connect(catalog_tables(catalog))
-        extra = ", count(DISTINCT config_hash) AS config_hashes" if name != "predictions" else ""
-        _print_arrow(
-            con.sql(
-                f"SELECT sequence, count(*) AS rows{extra} FROM {name} GROUP BY sequence ORDER BY 1"
-            ).to_arrow_table(),
-            title=name,
+        if name in connection_errors(con):
+            raise DataError(connection_errors(con)[name])
+        extra = (
+            ", count(DISTINCT config_hash) AS config_hashes"
+            if "config_hash" in tables.SCHEMAS[name].names and name != "configs"
+            else ""
         )
+        group = "sequence" if name not in tables.UNPARTITIONED else "'-' AS sequence"
+        try:
+            result = con.sql(
+                f"SELECT {group}, count(*) AS rows{extra} FROM {name} GROUP BY ALL ORDER BY 1"
+            ).to_arrow_table()
+        except Exception as exc:  # a damaged data file: name it
+            raise DataError(tables.describe_read_error(catalog.table_uri(name), exc)) from exc
+        _print_arrow(result, title=f"{name} (version {tables.version(catalog.table_uri(name))})")
+        if name == "covariances" and dataset:
+            from neucov import generate as gen
+
+            readers = {s: catalog.open_sequence(dataset, s) for s in catalog.sequences(dataset)}
+            stale = gen.stale_rows(readers, {n: catalog.table_uri(n) for n in gen.TABLES})
+            out.print(f"stale rows (inputs changed since they were written): {len(stale)}")
+            for row in stale[:50]:
+                out.print(f"  {row['sequence']}:{row['frame']} config {row['config_hash']}")
     else:
         out.print(entry)
 
@@ -245,11 +272,15 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
             result["error"] = exc
 
     def count() -> int:
+        import pyarrow.dataset as pads
+
         n = 0
         for name in ("covariances", "failures"):
-            for seq in sequences:
-                t = tables.read_rows(roots[name], seq, ["frame"])
-                n += 0 if t is None else t.num_rows
+            # A read that fails (a commit in progress) is counted on the next tick.
+            with contextlib.suppress(NeucovError):
+                n += tables.read(
+                    roots[name], name, ["frame"], pads.field("sequence").isin(sequences)
+                ).num_rows
         return n
 
     start = count()
@@ -280,28 +311,26 @@ def generate(
     frames: FramesOpt = None,
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
+    retry_failed: Annotated[
+        bool, typer.Option("--retry-failed", help="Re-run the frames of the failures table.")
+    ] = False,
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
     from flows.generate import generate_covariances
     from neucov import generate as gen
     from neucov.config import parse_overrides
+    from neucov.errors import ConfigError
 
     catalog = _catalog()
     cfg = _config(profile, overrides)
-    sequences = sequence or catalog.sequences(dataset)
     ranges = _frame_ranges(sequence, frames)
-    total = 0
-    for seq in sequences:
-        cands = gen.candidate_frames(
-            catalog.open_sequence(dataset, seq),
-            (ranges or {}).get(seq),
-            cfg.local_map.n_prev,
-            cfg.local_map.n_next,
-            cfg.local_map.edge_policy,
-        )
-        total += len(cands)
-    total = min(total, cfg.split.n_train + cfg.split.n_val + cfg.split.n_test)
-    roots = {name: catalog.path(name) for name in gen.TABLES}
+    readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
+    if not readers:
+        raise ConfigError(f"dataset {dataset!r} at {catalog.path(dataset)} holds no sequence")
+    shards, _ = gen.plan(readers, cfg, sequence, ranges)
+    sequences = sequence or list(readers)
+    total = sum(len(s.frames) for s in shards)
+    roots = {name: catalog.table_uri(name) for name in gen.TABLES}
     summary = _run_with_table_progress(
         lambda: generate_covariances(
             dataset=dataset,
@@ -311,6 +340,7 @@ def generate(
             overrides=parse_overrides(overrides or []),
             catalog_file=str(catalog.file),
             data_root=str(state.data_root) if state.data_root else None,
+            retry_failed=retry_failed,
         ),
         roots,
         sequences,

@@ -94,7 +94,8 @@ class SplitConfig(_Section):
 
 
 class GenerationConfig(_Section):
-    """How the dataset job runs (does not change results, so not hashed)."""
+    """How the dataset job runs (does not change results, so not hashed: the tables end with
+    the same rows whatever the shard size, runner or retries)."""
 
     shard_size: int = Field(8, ge=1)
     task_runner: Literal["threads", "processes", "dask", "ray", "sequential"] = "processes"
@@ -200,13 +201,17 @@ class NeucovConfig(_Section):
     train: TrainConfig = TrainConfig()
 
     def result_hash(self) -> str:
-        """16 hex digits over the parameters that change a covariance (engine excluded: the
-        engine is its own column so two engines' rows for the same settings can be compared)."""
+        """16 hex digits over the parameters that change a covariance row (engine excluded: the
+        engine is its own column so two engines' rows for the same settings can be compared).
+
+        The split settings are in: they decide the row's `split` column, so rows of one hash
+        always come from one split plan."""
         relevant = {
             "seed": self.seed,
             "local_map": self.local_map.model_dump(mode="json"),
             "perturbation": self.perturbation.model_dump(mode="json"),
             "icp": self.icp.model_dump(mode="json", exclude={"engine"}),
+            "split": self.split.model_dump(mode="json"),
         }
         return stable_hash(relevant)
 

@@ -25,12 +25,15 @@ import numpy as np
 from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.datasets.base import SequenceReader
-from neucov.errors import DataError
+from neucov.errors import ConfigError, DataError
 from neucov.icp.base import IcpEngine, IcpProblem
 
 log = logging.getLogger(__name__)
 
-TABLES = ("covariances", "trials", "failures")
+TABLES = ("covariances", "trials", "failures", "configs")
+
+#: The split of a frame that a run asked for explicitly but the split plan does not select.
+UNASSIGNED = "unassigned"
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,6 @@ class ShardReport:
     skipped: int
     trials: int
     seconds: float
-    files: tuple[str, ...] = ()
     failures: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -78,24 +80,103 @@ def candidate_frames(
     ]
 
 
-def plan_generation(
-    candidates: Mapping[str, Sequence[int]], cfg: NeucovConfig
+def plan(
+    readers: Mapping[str, SequenceReader],
+    cfg: NeucovConfig,
+    sequences: Sequence[str] | None = None,
+    frame_ranges: Mapping[str, tuple[int, int]] | None = None,
 ) -> tuple[list[Shard], dict[str, int]]:
-    """Select train/val/test frames among the candidates and cut them into shards.
+    """The shards of a run over `readers`, every sequence of the dataset (the split plan is
+    drawn over all of them), for the selected `sequences` (default all) and inclusive frame
+    ranges. Raises ConfigError for a range that selects no frame or a sequence not in the
+    dataset."""
+    lm = cfg.local_map
+    every = {
+        seq: candidate_frames(r, None, lm.n_prev, lm.n_next, lm.edge_policy)
+        for seq, r in readers.items()
+    }
+    chosen = list(sequences or readers)
+    unknown = [s for s in chosen if s not in readers]
+    if unknown:
+        raise ConfigError(f"sequence(s) {unknown} not in the dataset; it has {sorted(readers)}")
+    requested = {}
+    for seq in chosen:
+        rng = (frame_ranges or {}).get(seq)
+        if rng is not None:
+            lo, hi = rng
+            if lo > hi:
+                raise ConfigError(
+                    f"frame range {lo}:{hi} of sequence {seq} is empty (FIRST > LAST)"
+                )
+            requested[seq] = [f for f in every[seq] if lo <= f <= hi]
+            if not requested[seq]:
+                raise ConfigError(
+                    f"frame range {lo}:{hi} of sequence {seq} holds no usable reference frame "
+                    f"(usable: {_span(every[seq])})"
+                )
+        else:
+            requested[seq] = None  # the plan's frames
+    return plan_generation(every, cfg, requested)
 
-    Returns the shards and the counts per split actually used.
+
+def _span(frames: Sequence[int]) -> str:
+    return f"{min(frames)}..{max(frames)}" if frames else "none"
+
+
+def plan_generation(
+    dataset_candidates: Mapping[str, Sequence[int]],
+    cfg: NeucovConfig,
+    requested: Mapping[str, Sequence[int] | None] | None = None,
+) -> tuple[list[Shard], dict[str, int]]:
+    """Select train/val/test frames and cut the requested ones into shards.
+
+    The split plan is drawn over `dataset_candidates`, every candidate frame of every sequence of
+    the dataset, never over what one run asks for: the split of a frame depends only on the
+    dataset and the split settings (which are in the config hash), so runs over different frame
+    ranges, sequences or shard sizes agree. `requested` (default: all of them) picks the frames
+    this run processes. Returns the shards and the counts per split of the whole plan.
     """
     from neucov.splits import assign_splits
 
-    keys = [(seq, int(f)) for seq, frames in candidates.items() for f in frames]
+    keys = [(seq, int(f)) for seq, frames in dataset_candidates.items() for f in frames]
     plan = assign_splits(keys, cfg.split.n_train, cfg.split.n_val, cfg.split.n_test, cfg.split.seed)
     shards: list[Shard] = []
-    for seq in candidates:
-        chosen = sorted(f for (s, f) in plan.assignment if s == seq)
+    if requested is None:
+        requested = dict.fromkeys(dataset_candidates)
+    for seq, asked in requested.items():
+        if asked is None:
+            chosen = sorted(f for (s, f) in plan.assignment if s == seq)
+        else:  # every frame asked for; those the plan leaves out are recorded as such
+            chosen = sorted({int(f) for f in asked})
         for i in range(0, len(chosen), cfg.generation.shard_size):
-            frames = tuple(chosen[i : i + cfg.generation.shard_size])
-            shards.append(Shard(seq, frames, tuple(plan.assignment[(seq, f)] for f in frames)))
+            frames_i = tuple(chosen[i : i + cfg.generation.shard_size])
+            splits_i = tuple(plan.assignment.get((seq, f), UNASSIGNED) for f in frames_i)
+            shards.append(Shard(seq, frames_i, splits_i))
+    check_size(cfg, sum(len(s.frames) for s in shards))
     return shards, plan.counts
+
+
+#: Trials per scan beyond which a run is refused (a mistake, not a dataset).
+MAX_TRIALS_PER_SCAN = 100_000
+#: Bytes per stored trial row (measured: about 1.3 KB in memory before a write).
+TRIAL_ROW_BYTES = 1300
+#: Seconds per trial per core used for the estimate (measured on KITTI, BENCHMARKS.md).
+SECONDS_PER_TRIAL = {"open3d": 0.3, "fast": 0.03}
+
+
+def check_size(cfg: NeucovConfig, n_scans: int) -> None:
+    """Refuse absurd trial counts, with the time and memory they would need."""
+    n = cfg.perturbation.n_trials
+    if n <= MAX_TRIALS_PER_SCAN:
+        return
+    hours = n * max(n_scans, 1) * SECONDS_PER_TRIAL[cfg.icp.engine] / 3600
+    gib = n * TRIAL_ROW_BYTES / 2**30
+    raise ConfigError(
+        f"perturbation.n_trials={n} is above the limit of {MAX_TRIALS_PER_SCAN} per scan: "
+        f"{max(n_scans, 1)} scan(s) would take about {hours:,.0f} core-hours with the "
+        f"{cfg.icp.engine} engine, and each scan's {n} trial rows about {gib:.1f} GiB "
+        "before they are written (the paper uses 1000)"
+    )
 
 
 def make_engine(cfg: NeucovConfig) -> IcpEngine:
@@ -122,7 +203,9 @@ def _now() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
 
-def _failure_row(frame: int, stage: str, exc: BaseException, cfg_hash: str, engine: str) -> dict:
+def _failure_row(
+    frame: int, stage: str, exc: BaseException, cfg_hash: str, engine: str, inputs: str
+) -> dict:
     return {
         "frame": frame,
         "stage": stage,
@@ -130,8 +213,52 @@ def _failure_row(frame: int, stage: str, exc: BaseException, cfg_hash: str, engi
         "message": str(exc),
         "engine": engine,
         "config_hash": cfg_hash,
+        "inputs_hash": inputs,
+        "attempts": 1,
         "created_at": _now(),
+        "resolved_at": None,
     }
+
+
+def inputs_hash(reader: SequenceReader, frame: int, available: Sequence[int], cfg) -> str:
+    """Fingerprint of what a frame's row is built from: the bytes and poses of the reference
+    scan and of every scan of its local-map window. A changed input changes it."""
+    from neucov.config import stable_hash
+    from neucov.localmap import local_map_frames
+
+    lm = cfg.local_map
+    window = local_map_frames(frame, available, lm.n_prev, lm.n_next, lm.edge_policy) or []
+    parts = []
+    for f in [frame, *window]:
+        pose = np.asarray(reader.pose(f), dtype=np.float64)
+        parts.append([f, scan_fingerprint(reader, f), pose.round(12).tolist()])
+    return stable_hash(parts)
+
+
+def scan_fingerprint(reader: SequenceReader, frame: int) -> str:
+    """A content hash of one scan's file (cached on the reader by path, size and mtime)."""
+    import hashlib
+
+    path_of = getattr(reader, "scan_path", None)
+    if path_of is None:  # a reader without files: hash the points it returns
+        try:
+            points = reader.scan(frame).points_velo
+        except DataError:
+            return "unreadable"
+        return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=8).hexdigest()
+    path = Path(path_of(frame))
+    try:
+        st = path.stat()
+    except OSError:
+        return "missing"
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    cache = _FINGERPRINTS
+    if key not in cache:
+        cache[key] = hashlib.blake2b(path.read_bytes(), digest_size=8).hexdigest()
+    return cache[key]
+
+
+_FINGERPRINTS: dict[tuple[str, int, int], str] = {}
 
 
 class _ScanCache:
@@ -173,9 +300,12 @@ def process_frame(
         neighbours = localmap.local_map_frames(
             frame, available, lm_cfg.n_prev, lm_cfg.n_next, lm_cfg.edge_policy
         )
-        scans = {f: p for f in neighbours if (p := cache.get(f)) is not None}
+        # Only scans that bring points count: an empty or all-NaN neighbour makes a partial map.
+        scans = {f: p for f in neighbours if (p := cache.get(f)) is not None and len(p)}
         if not scans:
             raise DataError("no readable neighbour scan for the local map", frame=frame)
+        if not len(scan):
+            raise DataError("the reference scan has no finite point", frame=frame)
         poses = {f: cache.reader.pose(f) for f in [frame, *scans]}
         lmap = localmap.build_local_map(
             frame,
@@ -230,6 +360,7 @@ def process_frame(
         "mean_iterations": est.mean_iterations,
         "engine": engine.name,
         "config_hash": cfg_hash,
+        "inputs_hash": inputs_hash(cache.reader, frame, available, cfg),
         "seconds": seconds,
         "created_at": _now(),
     }
@@ -254,35 +385,167 @@ def process_frame(
     return row, trials
 
 
+@dataclass
+class _Buffers:
+    """Rows waiting to be written; flushed when the trial rows pass a bound, so memory stays
+    bounded whatever the shard size and trial count."""
+
+    rows: dict[str, list[dict]] = field(default_factory=lambda: {n: [] for n in TABLES})
+
+    def n_trial_rows(self) -> int:
+        return len(self.rows["trials"])
+
+    def clear(self) -> None:
+        for v in self.rows.values():
+            v.clear()
+
+
+#: Trial rows held before a write (about 65 MB at 1.3 KB a row).
+FLUSH_TRIAL_ROWS = 50_000
+
+
+@dataclass(frozen=True)
+class FrameStatus:
+    """What the tables hold for one configuration and engine in one sequence."""
+
+    done: dict[int, str]  # frame -> inputs_hash of its covariance row
+    split: dict[int, str]  # frame -> split of its covariance row
+    failed: dict[int, str]  # unresolved failures: frame -> inputs_hash
+
+
+def frame_status(
+    table_roots: Mapping[str, str | Path], sequence: str, cfg_hash: str, engine: str
+) -> FrameStatus:
+    """Done frames (with their inputs and split) and unresolved failures of one sequence."""
+    import pyarrow.dataset as pads
+
+    match = (
+        (pads.field("sequence") == sequence)
+        & (pads.field("config_hash") == cfg_hash)
+        & (pads.field("engine") == engine)
+    )
+    cov = tables.read(
+        table_roots["covariances"], "covariances", ["frame", "inputs_hash", "split"], match
+    ).to_pylist()
+    fail = tables.read(
+        table_roots["failures"],
+        "failures",
+        ["frame", "inputs_hash"],
+        match & pads.field("resolved_at").is_null(),
+    ).to_pylist()
+    return FrameStatus(
+        done={r["frame"]: r["inputs_hash"] for r in cov},
+        split={r["frame"]: r["split"] for r in cov},
+        failed={r["frame"]: r["inputs_hash"] for r in fail},
+    )
+
+
+def record_config(table_roots: Mapping[str, str | Path], cfg: NeucovConfig, **meta) -> None:
+    """One row per config hash in the configs table: the configuration and who ran it."""
+    import json
+
+    cfg_hash = cfg.result_hash()
+    prov = tables.provenance(**meta)
+    row = {
+        "config_hash": cfg_hash,
+        "profile": cfg.profile,
+        "config": cfg.model_dump_json(),
+        "provenance": json.dumps(prov, sort_keys=True),
+        "created_at": _now(),
+    }
+    tables.write(table_roots["configs"], "configs", tables.to_table("configs", [row]), meta)
+
+
+def stale_rows(
+    readers: Mapping[str, SequenceReader], table_roots: Mapping[str, str | Path]
+) -> list[dict]:
+    """Covariance rows whose inputs (scans and poses of their window) changed since they were
+    written, for the sequences `readers` hold. Each row's window is that of its own config."""
+    from neucov.config import NeucovConfig
+
+    configs = {
+        r["config_hash"]: NeucovConfig.model_validate_json(r["config"])
+        for r in tables.read(table_roots["configs"], "configs").to_pylist()
+    }
+    rows = tables.read(
+        table_roots["covariances"],
+        "covariances",
+        ["sequence", "frame", "config_hash", "engine", "inputs_hash"],
+    ).to_pylist()
+    stale = []
+    available = {s: [f for f in r.frames if r.has_scan(f)] for s, r in readers.items()}
+    for row in rows:
+        reader, cfg = readers.get(row["sequence"]), configs.get(row["config_hash"])
+        if reader is None or cfg is None:
+            continue
+        try:
+            now = inputs_hash(reader, row["frame"], available[row["sequence"]], cfg)
+        except DataError:
+            now = "unreadable"
+        if now != row["inputs_hash"]:
+            stale.append(row)
+    return stale
+
+
 def process_shard(
     reader: SequenceReader,
     shard: Shard,
     cfg: NeucovConfig,
-    table_roots: Mapping[str, Path],
+    table_roots: Mapping[str, str | Path],
     engine: IcpEngine | None = None,
     progress: Callable[[int], None] | None = None,
+    retry_failed: bool = False,
 ) -> ShardReport:
-    """Run one shard and write its rows (one file per table, atomically).
+    """Run one shard and merge its rows into the tables.
 
-    Frames already in the covariances or failures table for this config hash and engine are
-    skipped, so a killed job re-run finishes without duplicates or gaps.
+    Skipped: frames whose covariance row exists for this config hash and engine, and frames with
+    an unresolved failure built from the same inputs (unless `retry_failed`); a failure whose
+    inputs changed since is retried. Rows are written in bounded batches, trials first, so a
+    kill loses at most one batch and a re-run finishes it without duplicates or gaps. A frame
+    that succeeds marks its earlier failure resolved.
     """
     t0 = time.perf_counter()
     engine = engine or make_engine(cfg)
     cfg_hash = cfg.result_hash()
-    finished = set()
-    for name in ("covariances", "failures"):
-        finished |= tables.done_frames(table_roots[name], shard.sequence, cfg_hash, engine.name)
-    todo = [(f, s) for f, s in zip(shard.frames, shard.splits, strict=True) if f not in finished]
     available = [f for f in reader.frames if reader.has_scan(f)]
+    status = frame_status(table_roots, shard.sequence, cfg_hash, engine.name)
+    _check_split_plan(shard, status, cfg_hash)
+    todo = []
+    for f, s in zip(shard.frames, shard.splits, strict=True):
+        if f in status.done:
+            continue
+        if f in status.failed and not retry_failed:
+            if status.failed[f] == inputs_hash(reader, f, available, cfg):
+                continue
+            log.info(
+                "sequence %s frame %d: inputs changed since it failed; retrying", shard.sequence, f
+            )
+        todo.append((f, s))
+    meta = {
+        "config_hash": cfg_hash,
+        "engine": engine.name,
+        "engine_backend": getattr(engine, "backend", engine.name),
+        "sequence": shard.sequence,
+        "shard": shard.shard_id,
+    }
+    if todo:
+        record_config(table_roots, cfg, **meta)
     cache = _ScanCache(reader)
-    rows: dict[str, list[dict]] = {name: [] for name in TABLES}
+    buf = _Buffers()
+    counts = {"done": 0, "failed": 0}
+    failures: list[str] = []
+
+    def flush() -> None:
+        _write_rows(table_roots, shard.sequence, buf, status, meta)
+        buf.clear()
+
     for frame, split in todo:
         try:
             row, trials = process_frame(frame, cache, available, cfg, engine)
             row["split"] = split
-            rows["covariances"].append(row)
-            rows["trials"].extend(trials)
+            buf.rows["covariances"].append(row)
+            buf.rows["trials"].extend(trials)
+            counts["done"] += 1
         except Exception as exc:
             stage = getattr(exc, "neucov_stage", "unknown")
             log.error(
@@ -293,35 +556,65 @@ def process_shard(
                 exc,
                 traceback.format_exc(limit=3),
             )
-            rows["failures"].append(_failure_row(frame, stage, exc, cfg_hash, engine.name))
+            try:
+                inputs = inputs_hash(reader, frame, available, cfg)
+            except Exception:  # the frame's pose itself may be what is broken
+                inputs = "unknown"
+            buf.rows["failures"].append(
+                _failure_row(frame, stage, exc, cfg_hash, engine.name, inputs)
+            )
+            counts["failed"] += 1
+            failures.append(f"{frame}: {exc}")
         if progress:
             progress(1)
-    stem = f"shard-{shard.shard_id}-{cfg_hash}-{engine.name}"
-    files = []
-    # Failures and trials first: a frame counts as done once its covariance row exists, so a kill
-    # between two writes leaves at worst trials that the re-run overwrites under the same name.
-    for name in ("trials", "failures", "covariances"):
-        if rows[name]:
-            path = tables.write_partition_file(
-                table_roots[name],
-                shard.sequence,
-                stem,
-                tables.to_table(name, rows[name]),
-                {
-                    "config": cfg.model_dump(mode="json"),
-                    "config_hash": cfg_hash,
-                    "engine": engine.name,
-                },
-            )
-            files.append(str(path))
+        if buf.n_trial_rows() >= FLUSH_TRIAL_ROWS:
+            flush()
+    flush()
     return ShardReport(
         sequence=shard.sequence,
         shard_id=shard.shard_id,
-        done=len(rows["covariances"]),
-        failed=len(rows["failures"]),
+        done=counts["done"],
+        failed=counts["failed"],
         skipped=len(shard.frames) - len(todo),
-        trials=len(rows["covariances"]) * cfg.perturbation.n_trials,
+        trials=counts["done"] * cfg.perturbation.n_trials,
         seconds=time.perf_counter() - t0,
-        files=tuple(files),
-        failures=tuple(f"{r['frame']}: {r['message']}" for r in rows["failures"]),
+        failures=tuple(failures),
     )
+
+
+def _check_split_plan(shard: Shard, status: FrameStatus, cfg_hash: str) -> None:
+    """Refuse to add rows whose split disagrees with the rows already there for the same hash
+    (the dataset's frames changed since, so the plan drawn over them did too)."""
+    for f, s in zip(shard.frames, shard.splits, strict=True):
+        if f in status.split and status.split[f] != s:
+            raise ConfigError(
+                f"sequence {shard.sequence} frame {f}: the table has it in split "
+                f"{status.split[f]!r} for config {cfg_hash}, this run's plan puts it in {s!r}: the "
+                "dataset's frames changed since those rows were written; use another split.seed "
+                "to draw a new plan"
+            )
+
+
+def _write_rows(
+    table_roots: Mapping[str, str | Path],
+    sequence: str,
+    buf: _Buffers,
+    status: FrameStatus,
+    meta: Mapping[str, str],
+) -> None:
+    """Trials, then failures, then covariances: a frame counts as done once its covariance row
+    is committed, so a kill between two writes leaves trials that the re-run's merge keeps."""
+    for name in ("trials", "failures", "covariances"):
+        rows = buf.rows[name]
+        if rows:
+            tables.write(table_roots[name], name, tables.to_table(name, rows, sequence), meta)
+    resolved = [r["frame"] for r in buf.rows["covariances"] if r["frame"] in status.failed]
+    if resolved:
+        tables.update(
+            table_roots["failures"],
+            "failures",
+            f"sequence = '{sequence}' AND config_hash = '{meta['config_hash']}' "
+            f"AND engine = '{meta['engine']}' AND frame IN ({', '.join(map(str, resolved))})",
+            {"resolved_at": _now()},
+            **meta,
+        )

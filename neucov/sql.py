@@ -1,9 +1,9 @@
 """SQL over the covariance tables with DuckDB.
 
 `connect(tables)` opens an in-memory DuckDB with one read-only view per table (the names of
-neucov.tables.SCHEMAS), reading the hive-partitioned Parquet files; list columns are cast back to
-fixed arrays (cov -> DOUBLE[36]). A table without files yet is an empty view with the right
-columns, so queries never fail for lack of data.
+neucov.tables.SCHEMAS), reading the Delta tables (at a chosen version if asked); list columns are
+cast back to fixed arrays (cov -> DOUBLE[36]). A table without data yet is an empty view with the
+right columns, so queries never fail for lack of data.
 
 Macros (indices are 0-based, axes in the paper's order x, y, z, roll, pitch, yaw):
 
@@ -19,12 +19,15 @@ Macros (indices are 0-based, axes in the paper's order x, y, z, roll, pitch, yaw
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import duckdb
 import pyarrow as pa
 
-from neucov.tables import ARRAY_COLUMNS, SCHEMAS, partition_files
+from neucov import tables as tbl
+from neucov.errors import DataError
+from neucov.tables import ARRAY_COLUMNS, SCHEMAS
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -43,40 +46,51 @@ MACROS = [
 ]
 
 
-def _quote(path: Path) -> str:
-    return "'" + str(path).replace("'", "''") + "'"
+def connect(
+    tables: Mapping[str, str | Path], versions: Mapping[str, int] | None = None
+) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with a view per table and the macros above.
 
-
-def connect(tables: dict[str, Path]) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with a view per table root and the macros above."""
+    Each view reads its Delta table through an Arrow dataset (no DuckDB extension needed, local
+    folders and object stores alike), at the version `versions` names for it, else the newest.
+    A table that does not exist yet is an empty view with the right columns. A table that cannot
+    be opened becomes an empty view too, and its error is kept in ``connection_errors(con)`` so
+    one damaged table never blocks the others.
+    """
     con = duckdb.connect(":memory:")
     for sql in MACROS:
         con.execute(sql)
+    errors: dict[str, str] = {}
     for name, root in tables.items():
         casts = ", ".join(
             f"{col}::DOUBLE[{n}] AS {col}" for col, n in ARRAY_COLUMNS.get(name, {}).items()
         )
         replace = f" REPLACE ({casts})" if casts else ""
-        if partition_files(root):
-            source = (
-                f"read_parquet({_quote(Path(root) / 'sequence=*' / '*.parquet')}, "
-                "hive_partitioning = true, hive_types = {'sequence': 'VARCHAR'}, "
-                "union_by_name = true)"
-            )
-        else:
-            empty = SCHEMAS[name].empty_table().append_column("sequence", pa.array([], pa.string()))
-            con.register(f"_empty_{name}", empty)
-            source = f"_empty_{name}"
-        con.execute(f"CREATE VIEW {name} AS SELECT *{replace} FROM {source}")
+        try:
+            source = tbl.dataset(root, name, (versions or {}).get(name))
+        except DataError as exc:
+            errors[name] = str(exc)
+            source = tbl.empty_dataset(name)
+        con.register(f"_src_{name}", source)
+        con.execute(f"CREATE VIEW {name} AS SELECT *{replace} FROM _src_{name}")
+    _ERRORS[id(con)] = errors
     return con
 
 
-def catalog_tables(catalog) -> dict[str, Path]:
-    """Table roots of the catalog's parquet_table entries that neucov knows the schema of."""
+_ERRORS: dict[int, dict[str, str]] = {}
+
+
+def connection_errors(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
+    """Tables that could not be opened when `con` was made, with why."""
+    return dict(_ERRORS.get(id(con), {}))
+
+
+def catalog_tables(catalog) -> dict[str, str]:
+    """Table locations of the catalog's tables that neucov knows the schema of."""
     return {
-        name: catalog.path(name)
+        name: catalog.table_uri(name)
         for name, entry in catalog.entries.items()
-        if entry.type == "parquet_table" and name in SCHEMAS
+        if entry.type in ("delta_table", "parquet_table") and name in SCHEMAS
     }
 
 

@@ -1,26 +1,53 @@
-"""The Parquet tables of neucov: schemas, atomic writes, and what a re-run may skip.
+"""The tables of neucov: Delta Lake tables with transactions, versions and idempotent writes.
 
-Every table is a hive-partitioned dataset ``<root>/sequence=XX/<file>.parquet``; the partition
-column lives in the folder name, not in the file. A file is written under a temporary name in the
-same folder and renamed when complete, so a reader (or a killed job) never sees half a file. One
-file per shard and config hash: concurrent jobs never write the same file. The configuration that
-produced a file is stored as JSON in its key-value metadata under ``neucov.config``.
+Every table is a Delta table at its root (a local folder or an ``s3://`` URL), partitioned by
+``sequence``, a string column (so pandas, Polars and DuckDB read ``'00'``, never the integer 0).
+Every write is a merge on the table's key (:data:`KEYS`):
+
+- insert-only tables (covariances, trials, configs): a row whose key is already there is left as
+  it is, so whatever the frame range, shard size, retries or concurrency, a key has exactly one
+  row and no run ever removes or rewrites another run's rows;
+- upsert tables (failures, predictions, kf_results): a row replaces the one with its key.
+
+Concurrent writers are serialised by Delta's optimistic concurrency: a merge that read a version
+another writer has since changed fails to commit and is retried against the new version, so two
+overlapping jobs cannot both insert the same key. Each commit carries the provenance of the process
+that made it (neucov version and commit, Open3D, torch, DuckDB, deltalake, host, the ICP backend)
+in its commit metadata; ``history`` returns it. Readers name a version to read the table as it was.
+
+Plain Parquet folders written by neucov before Delta (``sequence=XX/*.parquet``) are converted
+in place on first use, their files kept under ``_legacy_parquet/``, never deleted.
 """
 
 from __future__ import annotations
 
-import json
+import functools
+import logging
 import os
-import uuid
-from collections.abc import Iterable, Sequence
+import platform
+import random
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
+import pyarrow.dataset as pads
 
-from neucov.errors import DataError
+from neucov.errors import DataError, NeucovError
+
+log = logging.getLogger(__name__)
+
+
+class TableWriteError(NeucovError):
+    """A table could not be written (read-only folder, full disk, unreachable store).
+
+    Fatal for a run: every later write would fail too, so the run stops at once.
+    """
 
 
 def _fixed(n: int) -> pa.DataType:
@@ -51,6 +78,7 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("mean_iterations", pa.float64()),
             ("engine", pa.string()),
             ("config_hash", pa.string()),
+            ("inputs_hash", pa.string()),
             ("seconds", pa.float64()),
             ("created_at", _TS),
         ]
@@ -76,7 +104,10 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("message", pa.string()),
             ("engine", pa.string()),
             ("config_hash", pa.string()),
+            ("inputs_hash", pa.string()),
+            ("attempts", pa.int32()),
             ("created_at", _TS),
+            ("resolved_at", _TS),
         ]
     ),
     "predictions": pa.schema(
@@ -112,7 +143,42 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("created_at", _TS),
         ]
     ),
+    # Not partitioned: one row per config hash, the configuration that produced it (JSON).
+    "configs": pa.schema(
+        [
+            ("config_hash", pa.string()),
+            ("profile", pa.string()),
+            ("config", pa.string()),
+            ("provenance", pa.string()),
+            ("created_at", _TS),
+        ]
+    ),
 }
+
+#: The key of each table: exactly one row per key.
+KEYS: dict[str, tuple[str, ...]] = {
+    "covariances": ("sequence", "frame", "config_hash", "engine"),
+    "trials": ("sequence", "frame", "trial", "config_hash", "engine"),
+    "failures": ("sequence", "frame", "config_hash", "engine"),
+    "predictions": ("sequence", "frame", "model_uri"),
+    "kf_results": ("sequence", "strategy", "config_hash"),
+    "configs": ("config_hash",),
+}
+
+#: Columns a row may leave out (they are null then): bookkeeping, not results.
+OPTIONAL_COLUMNS: dict[str, frozenset[str]] = {
+    "covariances": frozenset({"inputs_hash"}),
+    "failures": frozenset({"inputs_hash", "attempts", "resolved_at"}),
+}
+
+#: Tables whose rows, once written, are never replaced (the Monte Carlo results).
+INSERT_ONLY = frozenset({"covariances", "trials", "configs"})
+
+#: Columns an upsert computes from the row it replaces (t) instead of taking the new one (s).
+MATCH_UPDATES: dict[str, dict[str, str]] = {"failures": {"attempts": "t.attempts + 1"}}
+
+#: Tables without a sequence partition.
+UNPARTITIONED = frozenset({"configs"})
 
 #: Columns that hold fixed-size arrays, with their lengths: DuckDB views cast them back.
 ARRAY_COLUMNS: dict[str, dict[str, int]] = {
@@ -120,21 +186,34 @@ ARRAY_COLUMNS: dict[str, dict[str, int]] = {
     for name, schema in SCHEMAS.items()
 }
 
+#: How often a merge that lost a commit race is retried before the write is given up.
+MAX_COMMIT_ATTEMPTS = 60
 
-def to_table(name: str, rows: Sequence[dict[str, Any]]) -> pa.Table:
+
+def table_schema(name: str) -> pa.Schema:
+    """The schema of a table as stored: ``sequence`` (string) first, then SCHEMAS[name]."""
+    schema = SCHEMAS[name]
+    if name in UNPARTITIONED:
+        return schema
+    return pa.schema([pa.field("sequence", pa.string()), *schema])
+
+
+def to_table(name: str, rows: Sequence[dict[str, Any]], sequence: str | None = None) -> pa.Table:
     """Rows (dicts, numpy arrays allowed for list columns) to a table with the named schema.
 
-    Raises DataError naming the column when a row does not fit (missing column, wrong length).
+    With `sequence`, the partition column is added (every row of one sequence). Raises
+    DataError naming the column when a row does not fit (missing column, wrong length).
     """
     schema = SCHEMAS[name]
     columns: dict[str, list[Any]] = {f.name: [] for f in schema}
+    optional = OPTIONAL_COLUMNS.get(name, frozenset())
     for i, row in enumerate(rows):
-        missing = set(columns) - set(row)
+        missing = set(columns) - set(row) - optional
         if missing:
             raise DataError(f"table {name}: row {i} lacks columns {sorted(missing)}")
         for f in schema:
-            value = row[f.name]
-            if pa.types.is_fixed_size_list(f.type):
+            value = row.get(f.name)
+            if pa.types.is_fixed_size_list(f.type) and value is not None:
                 value = np.asarray(value, dtype=np.float64).reshape(-1)
                 if value.size != f.type.list_size:
                     raise DataError(
@@ -143,81 +222,396 @@ def to_table(name: str, rows: Sequence[dict[str, Any]]) -> pa.Table:
                     )
                 value = value.tolist()
             columns[f.name].append(value)
-    return pa.table({f.name: pa.array(columns[f.name], type=f.type) for f in schema}, schema=schema)
+    table = pa.table(
+        {f.name: pa.array(columns[f.name], type=f.type) for f in schema}, schema=schema
+    )
+    if sequence is not None:
+        table = table.add_column(0, "sequence", pa.array([str(sequence)] * len(table), pa.string()))
+    return table
 
 
-def partition_dir(root: Path, sequence: str) -> Path:
-    return Path(root) / f"sequence={sequence}"
+# -- locations --------------------------------------------------------------------------------
 
 
-def write_partition_file(
-    root: Path, sequence: str, file_stem: str, table: pa.Table, metadata: dict[str, Any]
-) -> Path:
-    """Write one Parquet file atomically into ``root/sequence=XX/<file_stem>.parquet``."""
-    folder = partition_dir(root, sequence)
-    folder.mkdir(parents=True, exist_ok=True)
-    final = folder / f"{file_stem}.parquet"
-    tmp = folder / f".{file_stem}.{uuid.uuid4().hex[:8]}.tmp"
-    meta = dict(table.schema.metadata or {})
-    meta.update({f"neucov.{k}".encode(): json.dumps(v).encode() for k, v in metadata.items()})
+def is_remote(root: str | Path) -> bool:
+    return "://" in str(root)
+
+
+def location(root: str | Path) -> str:
+    """The URI deltalake takes: an absolute local path, or the URL unchanged."""
+    return str(root) if is_remote(root) else str(Path(root).expanduser().resolve())
+
+
+def storage_options(root: str | Path) -> dict[str, str] | None:
+    """Object-store options from the environment (credentials never live in the catalog).
+
+    S3: the usual AWS_* variables; AWS_ENDPOINT_URL for an S3-compatible server (http allowed
+    when the endpoint is http). Concurrent writers on S3 rely on its conditional writes.
+    """
+    if not str(root).startswith(("s3://", "s3a://")):
+        return None
+    opts = {
+        k: os.environ[k]
+        for k in (
+            "AWS_ACCESS_KEY_ID",
+            "AWS_SECRET_ACCESS_KEY",
+            "AWS_SESSION_TOKEN",
+            "AWS_REGION",
+            "AWS_ENDPOINT_URL",
+        )
+        if os.environ.get(k)
+    }
+    opts.setdefault("AWS_REGION", os.environ.get("AWS_DEFAULT_REGION", "us-east-1"))
+    if opts.get("AWS_ENDPOINT_URL", "").startswith("http://"):
+        opts["AWS_ALLOW_HTTP"] = "true"
+    opts.setdefault("conditional_put", "etag")
+    return opts
+
+
+def exists(root: str | Path) -> bool:
+    """Whether a Delta table is at root."""
+    from deltalake import DeltaTable
+
+    _migrate_legacy(root)
+    return DeltaTable.is_deltatable(location(root), storage_options=storage_options(root))
+
+
+def open_table(root: str | Path, version: int | None = None):
+    """The DeltaTable at root (at `version` when given), or None when there is none yet."""
+    from deltalake import DeltaTable
+
+    if not exists(root):
+        if version is not None:
+            raise DataError(f"no table here, so no version {version}", path=root)
+        return None
     try:
-        pq.write_table(table.replace_schema_metadata(meta), tmp)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return final
+        dt = DeltaTable(location(root), storage_options=storage_options(root))
+        if version is not None:
+            dt.load_as_version(int(version))
+        return dt
+    except Exception as exc:  # deltalake raises several types for a bad log or version
+        raise DataError(f"cannot open the table: {type(exc).__name__}: {exc}", path=root) from exc
 
 
-def partition_files(root: Path, sequence: str | None = None) -> list[Path]:
-    """Complete files of a table (temporary files start with a dot and are never listed)."""
-    root = Path(root)
-    pattern = f"sequence={sequence}/*.parquet" if sequence else "sequence=*/*.parquet"
-    return sorted(p for p in root.glob(pattern) if not p.name.startswith("."))
+def version(root: str | Path) -> int | None:
+    """The table's current version (None when there is no table)."""
+    dt = open_table(root)
+    return None if dt is None else int(dt.version())
 
 
-def file_metadata(path: Path) -> dict[str, Any]:
-    """The neucov.* key-value metadata of a file, decoded from JSON."""
-    meta = pq.read_schema(path).metadata or {}
+def dataset(root: str | Path, name: str, version: int | None = None) -> pads.Dataset:
+    """The table as an Arrow dataset (lazy; at `version` when given); empty when none yet."""
+    dt = open_table(root, version)
+    return empty_dataset(name) if dt is None else dt.to_pyarrow_dataset()
+
+
+def empty_dataset(name: str) -> pads.Dataset:
+    return pads.dataset(table_schema(name).empty_table())
+
+
+def read(
+    root: str | Path,
+    name: str,
+    columns: Iterable[str] | None = None,
+    filter: pads.Expression | None = None,
+    version: int | None = None,
+) -> pa.Table:
+    """Rows of a table (optionally some columns, a filter and a version)."""
+    ds = dataset(root, name, version)
+    cols = list(columns) if columns else None
+    try:
+        return ds.to_table(columns=cols, filter=filter)
+    except (OSError, pa.ArrowException) as exc:
+        raise DataError(describe_read_error(root, exc), path=root) from exc
+
+
+def history(root: str | Path) -> list[dict[str, Any]]:
+    """The table's commits, newest first, with their provenance metadata."""
+    dt = open_table(root)
+    return [] if dt is None else list(dt.history())
+
+
+# -- provenance -------------------------------------------------------------------------------
+
+
+@functools.cache
+def _static_provenance() -> dict[str, str]:
+    import importlib.metadata as md
+
+    import neucov
+
+    out = {"neucov": neucov.__version__, "python": platform.python_version()}
+    for dist in ("open3d", "torch", "duckdb", "deltalake", "pyarrow"):
+        try:
+            out[dist] = md.version(dist)
+        except md.PackageNotFoundError:
+            out[dist] = "absent"
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(neucov.__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    out["neucov_commit"] = commit or "unknown"
+    out["host"] = socket.gethostname()
+    return out
+
+
+def provenance(**extra: Any) -> dict[str, str]:
+    """Who wrote a commit: versions, commit, host, pid, and the caller's extras (engine, backend,
+    config hash); all strings, as Delta's commit metadata wants them."""
     return {
-        k.decode()[len("neucov.") :]: json.loads(v)
-        for k, v in meta.items()
-        if k.decode().startswith("neucov.")
+        **_static_provenance(),
+        "pid": str(os.getpid()),
+        **{k: str(v) for k, v in extra.items()},
     }
 
 
-def read_rows(root: Path, sequence: str, columns: Iterable[str] | None = None) -> pa.Table | None:
-    """All complete files of one partition as one table (None when there are none)."""
-    files = partition_files(root, sequence)
-    if not files:
-        return None
-    return pa.concat_tables(
-        pq.read_table(f, columns=list(columns) if columns else None) for f in files
-    )
+# -- writes -----------------------------------------------------------------------------------
 
 
-def done_frames(root: Path, sequence: str, config_hash: str, engine: str) -> set[int]:
-    """Frames of a sequence already in the table for this config hash and engine."""
-    table = read_rows(root, sequence, ["frame", "config_hash", "engine"])
-    if table is None:
-        return set()
-    mask = np.logical_and(
-        np.asarray(table["config_hash"].to_pylist()) == config_hash,
-        np.asarray(table["engine"].to_pylist()) == engine,
-    )
-    return set(np.asarray(table["frame"].to_pylist())[mask].tolist())
+def _create(root: str | Path, name: str) -> None:
+    from deltalake import write_deltalake
+
+    uri = location(root)
+    if not is_remote(root):
+        Path(uri).mkdir(parents=True, exist_ok=True)
+    try:
+        write_deltalake(
+            uri,
+            table_schema(name).empty_table(),
+            partition_by=None if name in UNPARTITIONED else ["sequence"],
+            mode="append",
+            storage_options=storage_options(root),
+        )
+    except Exception:
+        # Another writer created it first; anything else shows on the next open.
+        if not exists(root):
+            raise
 
 
-def cleanup_temporary(root: Path, min_age_s: float = 3600.0) -> int:
-    """Remove temporary files a killed job left behind; returns how many.
+def _predicate(name: str) -> str:
+    return " AND ".join(f"t.{k} = s.{k}" for k in KEYS[name])
 
-    Only files older than `min_age_s` go, so a job running beside this one keeps its own.
+
+def write(
+    root: str | Path,
+    name: str,
+    table: pa.Table,
+    metadata: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Merge `table` into the named table on its key; returns deltalake's merge metrics.
+
+    Insert-only tables keep existing rows; upsert tables replace them. Lost commit races are
+    retried; any other failure to write raises TableWriteError naming the table.
     """
-    import time
+    from deltalake import CommitProperties
+    from deltalake.exceptions import CommitFailedError, DeltaError
 
-    n = 0
-    for tmp in Path(root).glob("sequence=*/.*.tmp"):
-        if time.time() - tmp.stat().st_mtime >= min_age_s:
-            tmp.unlink(missing_ok=True)
-            n += 1
-    return n
+    table = table.select(table_schema(name).names).cast(table_schema(name))
+    if table.num_rows == 0:
+        return {"num_target_rows_inserted": 0}
+    _check_unique(name, table)
+    props = CommitProperties(custom_metadata=provenance(**(metadata or {})))
+    for attempt in range(MAX_COMMIT_ATTEMPTS):
+        try:
+            if not exists(root):
+                _create(root, name)
+            dt = open_table(root)
+            merger = dt.merge(
+                table,
+                predicate=_predicate(name),
+                source_alias="s",
+                target_alias="t",
+                commit_properties=props,
+            )
+            if name not in INSERT_ONLY:
+                updates = {c: f"s.{c}" for c in table.column_names}
+                updates.update(MATCH_UPDATES.get(name, {}))
+                merger = merger.when_matched_update(updates)
+            return merger.when_not_matched_insert_all().execute()
+        except CommitFailedError:
+            # Another writer committed between our read and our commit: read again, retry.
+            time.sleep(min(2.0, 0.02 * 2 ** min(attempt, 6)) * (0.5 + random.random()))
+        except (OSError, DeltaError, DataError) as exc:
+            raise TableWriteError(
+                f"table {name} at {root}: write failed: {type(exc).__name__}: {exc}"
+            ) from exc
+    raise TableWriteError(
+        f"table {name} at {root}: {MAX_COMMIT_ATTEMPTS} commit conflicts in a row"
+    )
+
+
+def _check_unique(name: str, table: pa.Table) -> None:
+    keys = table.select(list(KEYS[name]))
+    if keys.group_by(list(KEYS[name])).aggregate([]).num_rows != table.num_rows:
+        raise DataError(f"table {name}: the rows to write repeat a key {KEYS[name]}")
+
+
+def update(
+    root: str | Path, name: str, predicate: str, values: Mapping[str, Any], **meta: Any
+) -> None:
+    """Set columns to values on the rows that match `predicate`; no-op without a table.
+
+    Datetimes are given to the engine as ISO strings (its typed path mistakes them for ints)."""
+    import datetime as dt_
+
+    exprs = {
+        k: "'" + v.astimezone(dt_.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ") + "'"
+        if isinstance(v, dt_.datetime)
+        else repr(v)
+        for k, v in values.items()
+    }
+    from deltalake import CommitProperties
+    from deltalake.exceptions import CommitFailedError
+
+    for _attempt in range(MAX_COMMIT_ATTEMPTS):
+        dt = open_table(root)
+        if dt is None:
+            return
+        try:
+            dt.update(
+                predicate=predicate,
+                updates=exprs,
+                commit_properties=CommitProperties(custom_metadata=provenance(**meta)),
+            )
+            return
+        except CommitFailedError:
+            time.sleep(0.05 * (0.5 + random.random()))
+    raise TableWriteError(
+        f"table {name} at {root}: {MAX_COMMIT_ATTEMPTS} commit conflicts in a row"
+    )
+
+
+def check_writable(root: str | Path) -> None:
+    """Fail fast, before any work, when the table's folder cannot be written."""
+    if is_remote(root):
+        return
+    folder = Path(location(root))
+    probe_dir = folder if folder.exists() else next(p for p in folder.parents if p.exists())
+    probe = probe_dir / f".neucov-write-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"x" * 4096)
+        probe.unlink()
+    except OSError as exc:
+        raise TableWriteError(f"table folder {folder} is not writable: {exc}") from exc
+
+
+def vacuum(root: str | Path, retention_hours: float = 24.0) -> int:
+    """Remove data files a killed writer left behind (never committed, older than the retention).
+
+    Returns how many files went. Committed files and files younger than the retention stay, so a
+    job running beside this one keeps its own.
+    """
+    dt = open_table(root)
+    if dt is None:
+        return 0
+    try:
+        removed = dt.vacuum(
+            retention_hours=int(retention_hours),
+            dry_run=False,
+            enforce_retention_duration=False,
+            full=True,
+            # Every version stays readable (training runs name the version they read).
+            keep_versions=list(range(dt.version() + 1)),
+        )
+    except Exception as exc:  # a vacuum that fails loses nothing
+        log.warning("vacuum of %s failed: %s", root, exc)
+        return 0
+    return len(removed)
+
+
+# -- reading errors ---------------------------------------------------------------------------
+
+
+def describe_read_error(root: str | Path, exc: BaseException) -> str:
+    """A read error, with the table's damaged data files named (their Parquet footers fail)."""
+    bad = damaged_files(root)
+    text = f"{type(exc).__name__}: {exc}"
+    if bad:
+        return f"damaged data file(s) {', '.join(bad)} ({text})"
+    return text
+
+
+def damaged_files(root: str | Path) -> list[str]:
+    """Data files of the current version whose Parquet footer does not read."""
+    import pyarrow.parquet as pq
+
+    dt = open_table(root)
+    if dt is None:
+        return []
+    bad = []
+    base = location(root)
+    for rel in dt.file_uris() if hasattr(dt, "file_uris") else dt.files():
+        path = rel if "://" in rel or rel.startswith("/") else os.path.join(base, rel)
+        if is_remote(path):
+            continue
+        try:
+            pq.read_metadata(path)
+        except (OSError, pa.ArrowException):
+            bad.append(path)
+    return bad
+
+
+# -- plain Parquet folders of earlier releases ----------------------------------------------------
+
+
+def _migrate_legacy(root: str | Path) -> None:
+    """Turn a pre-Delta folder (``sequence=XX/*.parquet``) into a Delta table, keeping its files.
+
+    Rows are de-duplicated on the key (the newest file wins for upsert tables), written as
+    version 0, and the old files moved under ``_legacy_parquet/``.
+    """
+    if is_remote(root):
+        return
+    folder = Path(location(root))
+    if (folder / "_delta_log").exists() or not folder.is_dir():
+        return
+    legacy = sorted(p for p in folder.glob("sequence=*/*.parquet") if not p.name.startswith("."))
+    if not legacy:
+        return
+    import pyarrow.parquet as pq
+    from deltalake import write_deltalake
+
+    name = folder.name
+    if name not in SCHEMAS:
+        raise DataError(f"cannot migrate a folder of unknown table {name!r}", path=folder)
+    pieces = []
+    for path in sorted(legacy, key=lambda p: p.stat().st_mtime):
+        t = pq.read_table(path)
+        t = t.drop_columns([c for c in t.column_names if c == "sequence"])
+        seq = path.parent.name.split("=", 1)[1]
+        for f in SCHEMAS[name]:
+            if f.name not in t.column_names:
+                t = t.append_column(f.name, pa.nulls(t.num_rows, f.type))
+        pieces.append(
+            t.select(SCHEMAS[name].names)
+            .cast(SCHEMAS[name])
+            .add_column(0, "sequence", pa.array([seq] * t.num_rows, pa.string()))
+        )
+    merged = pa.concat_tables(pieces)
+    # Newest last: keep the last row of each key.
+    idx = pa.array(np.arange(merged.num_rows))
+    merged = merged.append_column("_i", idx)
+    last = merged.group_by(list(KEYS[name])).aggregate([("_i", "max")])["_i_max"]
+    merged = merged.take(np.sort(np.asarray(last))).drop_columns(["_i"])
+    write_deltalake(str(folder), merged, partition_by=["sequence"], mode="append")
+    keep = folder / "_legacy_parquet"
+    for path in legacy:
+        dest = keep / path.parent.name / path.name
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(path), dest)
+    for part in folder.glob("sequence=*"):
+        if part.is_dir() and not any(part.iterdir()):
+            part.rmdir()
+    log.warning(
+        "converted %d Parquet file(s) of %s to a Delta table (%d rows); originals kept in %s",
+        len(legacy),
+        folder,
+        merged.num_rows,
+        keep,
+    )

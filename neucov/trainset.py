@@ -57,7 +57,7 @@ def load_targets(
 
     if split not in SPLITS:
         raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
-    con = connect({"covariances": Path(covariances_root)})
+    con = connect({"covariances": covariances_root})
     columns = {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
     if "split" not in columns:
         raise DataError(

@@ -55,12 +55,10 @@ def test_invalid_parameter_is_a_clear_error(tmp_path):
 def test_sql_formats_and_errors(tmp_path):
     root = tmp_path / "tables" / "covariances"
     covs = [np.diag(np.arange(1.0, 7.0)) * (f + 1) for f in range(3)]
-    tables.write_partition_file(
+    tables.write(
         root,
-        "00",
-        "a",
-        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)]),
-        {},
+        "covariances",
+        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)], "00"),
     )
     query = "SELECT frame, cov_std(cov, 0) AS sx FROM covariances ORDER BY sx DESC LIMIT 2"
     result = _run(tmp_path, "sql", query, "--format", "csv")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 from test_evaluation import BrokenPredictor, TablePredictor
 
@@ -59,9 +58,9 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
     assert by["predicted"]["ade_m"] == by["oracle"]["ade_m"]
     assert by["icp_only"]["ade_m"] < 0.05 and np.isnan(by["icp_only"]["nees_mean"])
 
-    files = tables.partition_files(catalog.path("kf_results"), "00")
-    assert len(files) == 1 and files[0].name == f"kf-{rows[0]['config_hash']}.parquet"
-    assert tables.file_metadata(files[0])["config_hash"] == rows[0]["config_hash"]
+    kf_root = catalog.path("kf_results")
+    assert tables.history(kf_root)[0]["config_hash"] == rows[0]["config_hash"]
+    kf_version = tables.version(kf_root)
     con = connect({"kf_results": catalog.path("kf_results")})
     stored = con.sql(
         "SELECT strategy, ade_m, imu_source, measurement_mode, skipped_reason, n_measured "
@@ -91,4 +90,5 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
         evaluate_kalman(**{**kw, "frame_ranges": {"00": (45, 54)}}, predictor=BrokenPredictor())
     after = sorted(p for p in tmp_path.joinpath("data").rglob("*") if p.is_file())
     assert [p for p in after if p not in before and "mlflow" not in p.name] == []
-    assert pq.read_table(files[0]).num_rows == 6
+    assert tables.version(kf_root) == kf_version
+    assert tables.read(kf_root, "kf_results").num_rows == 6

@@ -104,8 +104,7 @@ def write_cov_rows(root: Path, sequence: str, covs: dict[int, np.ndarray]) -> No
         }
         for f, C in covs.items()
     ]  # fmt: skip
-    table = tables.to_table("covariances", rows)
-    tables.write_partition_file(root, sequence, "synthetic", table, {})
+    tables.write(root, "covariances", tables.to_table("covariances", rows, sequence))
 
 
 def random_spd(rng, scale: float = 1e-3) -> np.ndarray:
@@ -225,13 +224,13 @@ def test_a_covariance_that_is_not_positive_definite_names_strategy_sequence_and_
                  strategies=["oracle"])  # fmt: skip
     # The floor turns a numerically singular (PSD) Monte Carlo covariance into a usable one.
     covs[47] = np.zeros((6, 6))
-    write_cov_rows(tmp_path / "cov", "00", covs)
-    ok = evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov",
+    write_cov_rows(tmp_path / "cov2", "00", covs)  # covariance rows are never replaced
+    ok = evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov2",
                   strategies=["oracle"])  # fmt: skip
     assert np.isfinite(ok.result("oracle").ade_m)
     strict = replace(FilterSettings(), cov_floor_m=0.0, cov_floor_rad=0.0)
     with pytest.raises(DataError, match="frame 47: strategy 'oracle'"):
-        evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov",
+        evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov2",
                  strategies=["oracle"], settings=strict)  # fmt: skip
 
 

@@ -1,7 +1,6 @@
 """Covariance generation, library side: shards over a simulated sequence, resume, bad scans."""
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from neucov import generate, tables
@@ -80,15 +79,19 @@ def test_shards_write_valid_reproducible_covariances_and_resume(sim_root, tmp_pa
         np.testing.assert_allclose(mean, xi.mean(axis=0), atol=1e-15)
         assert np.allclose(Y, Y.T) and np.linalg.eigvalsh(Y).min() >= -1e-15
         assert n == 6 and 1 <= n_scans <= 6 and h == cfg.result_hash() and engine == "open3d"
-    meta = tables.file_metadata(tables.partition_files(roots["covariances"])[0])
-    assert meta["config_hash"] == cfg.result_hash()
-    assert meta["config"]["perturbation"]["n_trials"] == 6
+    commit = tables.history(roots["covariances"])[0]
+    assert commit["config_hash"] == cfg.result_hash() and commit["engine_backend"] == "open3d"
+    assert commit["open3d"].startswith("0.") and commit["neucov"]
+    [(config_json,)] = con.sql(
+        f"SELECT config FROM configs WHERE config_hash = '{cfg.result_hash()}'"
+    ).fetchall()
+    assert build_config(__import__("json").loads(config_json)) == cfg
 
-    # Re-running the same config skips every finished frame and writes nothing new.
-    files_before = sorted(p.name for p in tables.partition_files(roots["covariances"]))
+    # Re-running the same config skips every finished frame and commits nothing new.
+    version_before = tables.version(roots["covariances"])
     again = [generate.process_shard(reader, s, cfg, roots) for s in shards]
     assert sum(r.skipped for r in again) == 10 and sum(r.done for r in again) == 0
-    assert sorted(p.name for p in tables.partition_files(roots["covariances"])) == files_before
+    assert tables.version(roots["covariances"]) == version_before
 
     # Bit for bit from the same seed, in a fresh table.
     roots_b = _roots(tmp_path / "b")
@@ -122,4 +125,4 @@ def test_corrupt_scan_gives_one_failure_row_and_the_rest_is_written(sim_copy, tm
         for s in generate.plan_generation({"00": list(range(8, 17))}, cfg)[0]
     ]
     assert connect(roots).sql("SELECT count(*) FROM failures").fetchall() == [(1,)]
-    assert sum(pq.read_table(p).num_rows for p in tables.partition_files(roots["covariances"])) == 8
+    assert tables.read(roots["covariances"], "covariances").num_rows == 8

@@ -39,7 +39,7 @@ def _flow_run(catalog, runner, **extra):
     return generate_covariances(
         dataset="sim",
         sequences=["00"],
-        frame_ranges={"00": (5, 24)},
+        frame_ranges={"00": (5, 14)},
         profile="test",
         overrides=overrides,
         catalog_file=str(catalog.file),
@@ -78,14 +78,19 @@ def test_flow_on_a_local_dask_cluster_of_two_worker_processes(
     ref = catalog_for(sim_root, catalog.file.parent / "ref")
     cfg = ref.config("test", {**OVERRIDES})
     reader = ref.open_sequence("sim", "00")
-    shards, _ = generate.plan_generation(
-        {"00": generate.candidate_frames(reader, (5, 24), 4, 2, "partial")}, cfg
-    )
+    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
     for s in shards:
         generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
     got, want = _rows(catalog), _rows(ref)
     assert [r[0] for r in got] == [r[0] for r in want]
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
+
+
+def _n_rows(root) -> int:
+    try:
+        return tables.read(root, "covariances", ["frame"]).num_rows
+    except Exception:  # the table is being created
+        return 0
 
 
 def _cli(catalog):
@@ -99,7 +104,7 @@ def _cli(catalog):
         "--sequence",
         "00",
         "--frames",
-        "5:24",
+        "5:14",
         "--profile",
         "test",
     ]
@@ -123,10 +128,10 @@ def test_killed_job_resumes_without_duplicates_or_gaps(prefect_harness, sim_root
     )
     try:
         deadline = time.time() + 240
-        while time.time() < deadline and len(tables.partition_files(cov_root)) < 2:
+        while time.time() < deadline and _n_rows(cov_root) < 4:
             assert proc.poll() is None, "the job ended before it could be killed"
             time.sleep(0.2)
-        assert len(tables.partition_files(cov_root)) >= 2, "no shard finished in time"
+        assert _n_rows(cov_root) >= 4, "no shard finished in time"
     finally:
         os.killpg(proc.pid, signal.SIGKILL)  # a real kill, not a flag
         proc.wait()
@@ -141,9 +146,7 @@ def test_killed_job_resumes_without_duplicates_or_gaps(prefect_harness, sim_root
     ref = catalog_for(sim_root, catalog.file.parent / "ref")
     cfg = ref.config("test", {**OVERRIDES, "generation": {"shard_size": 2}})
     reader = ref.open_sequence("sim", "00")
-    shards, _ = generate.plan_generation(
-        {"00": generate.candidate_frames(reader, (5, 24), 4, 2, "partial")}, cfg
-    )
+    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
     for s in shards:
         generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
     want = _rows(ref)

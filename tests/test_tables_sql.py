@@ -1,9 +1,8 @@
-"""Parquet tables (schemas, atomic writes, resume bookkeeping) and the DuckDB SQL layer."""
+"""Delta tables (schemas, keyed merges, versions) and the DuckDB SQL layer."""
 
 import datetime as dt
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from neucov import tables
@@ -48,11 +47,10 @@ def test_round_trip_and_macros_match_numpy(tmp_path):
     rng = np.random.default_rng(0)
     covs = {f: _random_cov(rng) for f in range(5)}
     root = tmp_path / "covariances"
-    table = tables.to_table("covariances", [_cov_row(f, c) for f, c in covs.items()])
-    path = tables.write_partition_file(root, "07", "shard-a", table, {"config_hash": "h1"})
-    assert path.name == "shard-a.parquet" and tables.file_metadata(path)["config_hash"] == "h1"
-    assert not list(root.rglob("*.tmp"))
-    # The partition value comes from the folder and stays a string ("07", not 7).
+    table = tables.to_table("covariances", [_cov_row(f, c) for f, c in covs.items()], "07")
+    tables.write(root, "covariances", table, {"config_hash": "h1"})
+    assert tables.history(root)[0]["config_hash"] == "h1"
+    # The partition value stays a string ("07", not 7).
     con = connect({"covariances": root})
     got = con.sql(
         "SELECT sequence, frame, cov_at(cov, 0, 5) AS c05, cov_el(cov, 'yaw', 'x') AS c50,"
@@ -75,28 +73,6 @@ def test_wrong_array_length_is_named(tmp_path):
         tables.to_table("covariances", [row])
 
 
-def test_done_frames_respects_hash_and_engine(tmp_path):
-    root = tmp_path / "covariances"
-    tables.write_partition_file(
-        root,
-        "00",
-        "a",
-        tables.to_table("covariances", [_cov_row(1, np.eye(6)), _cov_row(2, np.eye(6))]),
-        {},
-    )
-    tables.write_partition_file(
-        root,
-        "00",
-        "b",
-        tables.to_table("covariances", [_cov_row(3, np.eye(6), config_hash="h2")]),
-        {},
-    )
-    assert tables.done_frames(root, "00", "h1", "open3d") == {1, 2}
-    assert tables.done_frames(root, "00", "h2", "open3d") == {3}
-    assert tables.done_frames(root, "00", "h1", "fast") == set()
-    assert tables.done_frames(root, "01", "h1", "open3d") == set()
-
-
 def test_empty_tables_are_queryable(tmp_path):
     con = connect({name: tmp_path / name for name in tables.SCHEMAS})
     for name in tables.SCHEMAS:
@@ -105,15 +81,3 @@ def test_empty_tables_are_queryable(tmp_path):
     assert {"sequence", "frame", "cov", "split", "engine"} <= set(cols)
 
 
-def test_temporary_files_are_invisible(tmp_path):
-    root = tmp_path / "covariances"
-    tables.write_partition_file(
-        root, "00", "a", tables.to_table("covariances", [_cov_row(1, np.eye(6))]), {}
-    )
-    # What a killed writer leaves behind: a half-written file under a temporary name.
-    (root / "sequence=00" / ".b.1234.tmp").write_bytes(b"PAR1 half")
-    assert [p.name for p in tables.partition_files(root)] == ["a.parquet"]
-    con = connect({"covariances": root})
-    assert con.sql("SELECT count(*) FROM covariances").fetchall() == [(1,)]
-    assert tables.cleanup_temporary(root, min_age_s=0) == 1
-    assert pq.read_table(root / "sequence=00" / "a.parquet").num_rows == 1

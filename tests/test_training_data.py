@@ -8,7 +8,6 @@ import datetime as dt
 import math
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from neucov import tables
@@ -46,13 +45,15 @@ def write_covariances(root, rows_spec, drop_split: bool = False):
             }
         )  # fmt: skip
     for seq, rows in by_seq.items():
-        table = tables.to_table("covariances", rows)
-        if drop_split:
-            folder = tables.partition_dir(root, seq)
-            folder.mkdir(parents=True, exist_ok=True)
-            pq.write_table(table.drop_columns(["split"]), folder / "shard.parquet")
+        table = tables.to_table("covariances", rows, seq)
+        if drop_split:  # a table some other tool wrote, without the split column
+            from deltalake import write_deltalake
+
+            write_deltalake(
+                str(root), table.drop_columns(["split"]), partition_by=["sequence"], mode="append"
+            )
         else:
-            tables.write_partition_file(root, seq, "shard", table, {"config_hash": "h"})
+            tables.write(root, "covariances", table, {"config_hash": "h"})
 
 
 def test_augmentation_matches_monte_carlo_on_the_moved_problem(sim_root):

@@ -146,20 +146,15 @@ def write_kf_results(
     config_hash: str,
     model_uri: str | None = None,
     metadata: Mapping[str, Any] | None = None,
-) -> Path:
-    """Write one sequence's kf_results rows as one Parquet file, atomically.
+) -> str:
+    """Upsert one sequence's kf_results rows: key (sequence, strategy, config hash), so a re-run
+    with the same hash replaces its rows and a (sequence, config hash) never has duplicates."""
+    import json
 
-    The file is ``root/sequence=<seq>/kf-<config_hash>.parquet``: a re-run with the same hash
-    replaces it whole, so a (sequence, config hash) never has duplicate rows.
-    """
     from neucov import tables
 
     rows = kf_rows(evaluation, config_hash, model_uri)
-    meta = {"config_hash": config_hash, **dict(metadata or {})}
-    return tables.write_partition_file(
-        Path(root),
-        evaluation.sequence,
-        f"kf-{config_hash}",
-        tables.to_table("kf_results", rows),
-        meta,
-    )
+    meta = {"config_hash": config_hash}
+    meta.update({k: json.dumps(v, default=str) for k, v in dict(metadata or {}).items()})
+    tables.write(root, "kf_results", tables.to_table("kf_results", rows, evaluation.sequence), meta)
+    return str(root)

@@ -90,7 +90,7 @@ def load_table_covariances(
     """
     from neucov.sql import connect
 
-    con = connect({"covariances": Path(covariances_root)})
+    con = connect({"covariances": covariances_root})
     where, params = ["sequence = ?"], [sequence]
     for column, value in (("config_hash", config_hash), ("engine", engine)):
         if value is not None:

@@ -99,7 +99,7 @@ def closed_form(covariances_root: Path, targets: list[Target], column: str) -> n
     """(B, 6, 6) the table's ``column`` (cov_hessian, cov_censi) for the given rows."""
     from neucov.sql import connect
 
-    con = connect({"covariances": Path(covariances_root)})
+    con = connect({"covariances": covariances_root})
     keys = {(t.sequence, t.frame) for t in targets}
     found = {
         (seq, int(frame)): np.asarray(c, dtype=np.float64).reshape(6, 6)
@@ -131,17 +131,15 @@ def markdown_table(rows: list[Table2Row]) -> str:
 
 
 def write_predictions(
-    root: Path,
+    root: str | Path,
     targets: list[Target],
     Y_hat: np.ndarray,
     model_uri: str,
     model_name: str,
     config_hash: str,
-) -> list[Path]:
-    """One file per (model, config hash) in every sequence partition, written atomically."""
+) -> list[str]:
+    """Upsert one row per (scan, model) into the predictions table; returns the table written."""
     now = dt.datetime.now(dt.UTC)
-    stem = f"pred-{model_name}-{config_hash}"
-    files = []
     for seq in sorted({t.sequence for t in targets}):
         rows = [
             {
@@ -155,16 +153,13 @@ def write_predictions(
             for t, y in zip(targets, Y_hat, strict=True)
             if t.sequence == seq
         ]
-        files.append(
-            tables.write_partition_file(
-                root,
-                seq,
-                stem,
-                tables.to_table("predictions", rows),
-                {"config_hash": config_hash, "model_uri": model_uri},
-            )
+        tables.write(
+            root,
+            "predictions",
+            tables.to_table("predictions", rows, seq),
+            {"config_hash": config_hash, "model_uri": model_uri},
         )
-    return files
+    return [str(root)]
 
 
 def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
@@ -209,7 +204,7 @@ def evaluate_model(
     from neucov.training import tracking
     from neucov.training.pyfunc import scans_frame
 
-    root = catalog.path("covariances")
+    root = catalog.table_uri("covariances")
     h, engine = cfg.result_hash(), cfg.icp.engine
     test, skipped = load_targets(root, "test", h, engine)
     store = ScanStore(lambda s: catalog.open_sequence(dataset, s), lambda p, r: (p, r))
@@ -243,7 +238,9 @@ def evaluate_model(
             )
         )
         if write:
-            files += write_predictions(catalog.path("predictions"), test, Y_hat, uri, variant, h)
+            files += write_predictions(
+                catalog.table_uri("predictions"), test, Y_hat, uri, variant, h
+            )
     mean = np.stack([t.Y for t in train]).mean(axis=0)
     rows.append(
         row_for(

@@ -61,7 +61,7 @@ def _frames(catalog, cfg: NeucovConfig, dataset: str) -> list[tuple[str, int]]:
     held_out: set[tuple[str, int]] = set()
     for split in ("val", "test"):
         try:
-            targets, _ = load_targets(catalog.path("covariances"), split, cfg.result_hash())
+            targets, _ = load_targets(catalog.table_uri("covariances"), split, cfg.result_hash())
         except DataError:
             targets = []
         held_out |= {(t.sequence, t.frame) for t in targets}

@@ -77,7 +77,7 @@ def training_key(cfg: NeucovConfig) -> str:
 def load_data(catalog, cfg: NeucovConfig, dataset: str) -> TrainingData:
     """Splits of the covariances table made with this configuration's hash and engine."""
     return load_training_data(
-        catalog.path("covariances"),
+        catalog.table_uri("covariances"),
         lambda seq: catalog.open_sequence(dataset, seq),
         preparer_for(cfg),
         cfg.result_hash(),
