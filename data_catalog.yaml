@@ -1,6 +1,8 @@
 # neucov data catalog: every stage reads and writes through these names; no stage hard-codes a path.
 #
 # Interpolation: ${data_root} is $NEUCOV_DATA_ROOT, else the folder `data/` beside this file;
+# ${tables_root} is $NEUCOV_TABLES_ROOT (a folder or an object-store URL such as s3://bucket/neucov,
+# credentials from the usual AWS_* variables), else ${data_root}/tables;
 # ${env:NAME} and ${env:NAME,default} read the environment. Credentials never live here: name the
 # environment variable that holds them. Relative paths resolve against the folder of this file.
 # Parameters live apart from the datasets, under `profiles:`.
@@ -24,32 +26,32 @@ datasets:
       for the IMU; sequence 03's raw drive is not public.
   covariances:
     type: delta_table
-    path: ${data_root}/tables/covariances
+    path: ${tables_root}/covariances
     partitioning: [sequence]
     description: One row per reference scan, the Monte Carlo covariance Y and its statistics.
   trials:
     type: delta_table
-    path: ${data_root}/tables/trials
+    path: ${tables_root}/trials
     partitioning: [sequence]
     description: One row per ICP trial (initial perturbation, final error, fitness, iterations).
   failures:
     type: delta_table
-    path: ${data_root}/tables/failures
+    path: ${tables_root}/failures
     partitioning: [sequence]
     description: One row per scan that could not be processed (stage, error type, message).
   predictions:
     type: delta_table
-    path: ${data_root}/tables/predictions
+    path: ${tables_root}/predictions
     partitioning: [sequence]
     description: One row per (model, scan), the predicted covariance.
   kf_results:
     type: delta_table
-    path: ${data_root}/tables/kf_results
+    path: ${tables_root}/kf_results
     partitioning: [sequence]
     description: One row per (sequence, strategy) of the Kalman filter evaluation (ADE, FDE, NEES).
   configs:
     type: delta_table
-    path: ${data_root}/tables/configs
+    path: ${tables_root}/configs
     description: One row per config hash, the configuration that produced it and who wrote it.
   checkpoints:
     type: folder

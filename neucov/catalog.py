@@ -87,7 +87,9 @@ class Catalog:
         raw = yaml.safe_load(path.read_text()) or {}
         base = path.resolve().parent
         root = data_root or os.environ.get("NEUCOV_DATA_ROOT") or base / "data"
-        variables = {"data_root": str(root) if _is_url(root) else str(Path(root).resolve())}
+        data_root_s = str(root) if _is_url(root) else str(Path(root).resolve())
+        tables_root = os.environ.get("NEUCOV_TABLES_ROOT") or f"{data_root_s}/tables"
+        variables = {"data_root": data_root_s, "tables_root": tables_root.rstrip("/")}
         entries: dict[str, CatalogEntry] = {}
         for name, spec in (raw.get("datasets") or {}).items():
             spec = _interpolate(dict(spec), variables)

@@ -431,12 +431,21 @@ def train(
     ] = None,
     run_name: Annotated[str | None, typer.Option(help="MLflow run name.")] = None,
     resume: Annotated[bool, typer.Option(help="Resume from the last checkpoint.")] = True,
+    table_version: Annotated[
+        int | None,
+        typer.Option(
+            "--table-version",
+            help="Train on the covariances table as it was at this version (default: newest).",
+        ),
+    ] = None,
 ) -> None:
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
     from flows.train import train_covariance_model
 
     if init_from:
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
+    if table_version is not None:
+        overrides = [*(overrides or []), f"train.table_version={table_version}"]
     result = train_covariance_model(
         dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
     )
@@ -555,17 +564,35 @@ def sql_command(
         str, typer.Option("--format", "-f", help="table, csv, json or parquet.")
     ] = "table",
     output: Annotated[Path | None, typer.Option("--output", "-o", help="Write to a file.")] = None,
+    table_version: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--table-version",
+            help="Read a table as it was at a version: TABLE=V, or V for covariances.",
+        ),
+    ] = None,
 ) -> None:
     """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB)."""
     import duckdb
 
-    from neucov.errors import ConfigError
-    from neucov.sql import catalog_tables, connect
+    from neucov import tables
+    from neucov.errors import ConfigError, DataError
+    from neucov.sql import catalog_tables, connect, connection_errors
 
-    con = connect(catalog_tables(_catalog()))
+    roots = catalog_tables(_catalog())
+    versions = _parse_versions(table_version or [], roots)
+    con = connect(roots, versions)
+    for name, why in connection_errors(con).items():
+        console.print(f"[yellow]warning:[/] table {name} left empty: {why}", highlight=False)
     try:
         result = con.sql(query)
     except duckdb.Error as exc:
+        damaged = {n: tables.damaged_files(r) for n, r in roots.items()}
+        damaged = {n: f for n, f in damaged.items() if f}
+        if damaged:
+            raise DataError(
+                f"damaged data file(s): {damaged}; the query failed with: {exc}"
+            ) from None
         raise ConfigError(f"SQL error: {exc}") from None
     if result is None:
         raise ConfigError("the statement returned no rows; `neucov sql` runs queries (SELECT)")
@@ -588,6 +615,22 @@ def sql_command(
         output.write_text(text)
     else:
         sys.stdout.write(text)
+
+
+def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
+    from neucov.errors import ConfigError
+
+    versions = {}
+    for item in items:
+        name, _, value = item.rpartition("=")
+        name = name or "covariances"
+        if name not in roots or not value.isdigit():
+            raise ConfigError(
+                f"--table-version {item!r}: expected TABLE=VERSION with TABLE one of "
+                f"{sorted(roots)}, or a version number for covariances"
+            )
+        versions[name] = int(value)
+    return versions
 
 
 def _render_text(con, fmt: str) -> str:

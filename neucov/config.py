@@ -132,7 +132,8 @@ class TrainConfig(_Section):
     draws (with replacement, probability proportional to max |Y_ij|); 0 means the size of the
     training split. ``patience`` epochs without a better validation KL stop the run.
     ``init_from`` is an MLflow model URI or a checkpoint path whose backbone weights start the
-    run. ``num_threads`` 0 leaves torch's default.
+    run. ``num_threads`` 0 leaves torch's default. ``table_version`` reads the covariances table
+    as it was at that Delta version (None: the newest; the version read is logged either way).
     """
 
     seed: int = 0
@@ -151,6 +152,7 @@ class TrainConfig(_Section):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     num_threads: int = Field(0, ge=0)
     init_from: str | None = None
+    table_version: int | None = Field(None, ge=0)
     n_plot_scans: int = Field(3, ge=0)
     pretrain_epochs: int = Field(10, ge=1)
     pretrain_lr: float = Field(1e-3, gt=0)

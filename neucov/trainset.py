@@ -46,9 +46,14 @@ class SkipReport:
 
 
 def load_targets(
-    covariances_root: Path, split: str, config_hash: str | None = None, engine: str | None = None
+    covariances_root: str | Path,
+    split: str,
+    config_hash: str | None = None,
+    engine: str | None = None,
+    table_version: int | None = None,
 ) -> tuple[list[Target], SkipReport]:
-    """Rows of one split from the covariances table, through DuckDB.
+    """Rows of one split from the covariances table, through DuckDB (at `table_version` when
+    given: the table as a training run read it, whatever was added since).
 
     Raises DataError when the table has no rows or no split column; rows whose covariance is not
     finite are skipped and counted in the SkipReport.
@@ -57,7 +62,8 @@ def load_targets(
 
     if split not in SPLITS:
         raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
-    con = connect({"covariances": covariances_root})
+    versions = None if table_version is None else {"covariances": int(table_version)}
+    con = connect({"covariances": covariances_root}, versions)
     columns = {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
     if "split" not in columns:
         raise DataError(

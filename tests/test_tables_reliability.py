@@ -112,9 +112,13 @@ def _kill_loop(sim_root, root, n_kills: int, seed: int, env=None) -> list[float]
             proc.wait()
         moments.append(moment)
     final = subprocess.run(
-        [sys.executable, WORKER, str(sim_root), str(root), "0:29", "5"], env=env, timeout=600
+        [sys.executable, WORKER, str(sim_root), str(root), "0:29", "5"],
+        env=env,
+        timeout=600,
+        capture_output=True,
+        text=True,
     )
-    assert final.returncode == 0
+    assert final.returncode == 0, final.stderr[-3000:]
     return moments
 
 
@@ -129,9 +133,13 @@ def test_kill_at_random_moments_then_rerun_has_no_duplicates_no_gaps(sim_root, t
     keys = _trial_keys(tmp_path)
     assert len(keys) == len(set(keys)) == 8 * len(reference)
     assert not _descendants_alive(str(tmp_path))
-    # What the killed writers left (data files never committed) is removed at the next start.
-    removed = tables.vacuum(tmp_path / "trials", retention_hours=0)
-    assert removed >= 0
+    # What the killed writers left (data files never committed) is removed at the next start;
+    # these tables are insert-only, so every file left is one the current version reads.
+    for name in ("trials", "covariances"):
+        root = tmp_path / name
+        tables.vacuum(root, retention_hours=0)
+        on_disk = {str(p) for p in root.glob("sequence=*/*.parquet")}
+        assert on_disk == set(tables.open_table(root).file_uris())
     _assert_same(_covs(tmp_path), reference)
 
 

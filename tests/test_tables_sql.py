@@ -79,5 +79,3 @@ def test_empty_tables_are_queryable(tmp_path):
         assert con.sql(f"SELECT count(*) FROM {name}").fetchall() == [(0,)]
     cols = [c[0] for c in con.sql("DESCRIBE covariances").fetchall()]
     assert {"sequence", "frame", "cov", "split", "engine"} <= set(cols)
-
-

@@ -197,3 +197,35 @@ def test_train_flow_body_calls_the_library(world):
     )
     assert out["model_uri"].startswith("models:/") and np.isfinite(out["test_kl"])
     assert (catalog.path("checkpoints") / "flow-run" / "last.pt").is_file()
+
+
+def test_the_run_names_its_table_version_and_that_version_reads_the_same_training_set(
+    world, small_run
+):
+    import datetime as dt
+
+    from mlflow import MlflowClient
+
+    from neucov import tables
+    from neucov.training.train import load_data
+
+    catalog, cfg = world
+    run = MlflowClient().get_run(small_run.run_id)
+    (inp,) = run.inputs.dataset_inputs
+    source = __import__("json").loads(inp.dataset.source)
+    version = int(run.data.tags["neucov.table_version"])
+    assert inp.dataset.source_type == "delta_table" and source["delta_table_version"] == version
+    assert source["path"] == catalog.table_uri("covariances")
+    before = load_data(catalog, cfg, "sim")
+    # More scans arrive later: a new training row for the same configuration.
+    root = catalog.table_uri("covariances")
+    row = tables.read(root, "covariances").to_pylist()[0]
+    row.update(frame=10_000, split="train", created_at=dt.datetime.now(dt.UTC))
+    del row["sequence"]
+    tables.write(root, "covariances", tables.to_table("covariances", [row], "00"))
+    pinned = catalog.config("test", {**DATA, "train": {"table_version": version}})
+    again, newest = load_data(catalog, pinned, "sim"), load_data(catalog, cfg, "sim")
+    key = [(t.sequence, t.frame) for t in before["train"].targets]
+    assert [(t.sequence, t.frame) for t in again["train"].targets] == key
+    assert np.array_equal(again["train"].Y, before["train"].Y)
+    assert len(newest["train"]) == len(key) + 1 and newest.table_version > version

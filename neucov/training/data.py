@@ -192,28 +192,36 @@ class TrainingData:
     splits: dict[str, SplitData]
     skipped: dict[str, SkipReport]
     config_hash: str | None
+    table_version: int | None = None
 
     def __getitem__(self, split: str) -> SplitData:
         return self.splits[split]
 
 
 def load_training_data(
-    covariances_root: Path,
+    covariances_root: str | Path,
     reader_for: Callable[[str], object],
     preparer: ScanPreparer,
     config_hash: str | None = None,
     engine: str | None = None,
     splits: Sequence[str] = SPLITS,
+    table_version: int | None = None,
 ) -> TrainingData:
     """Targets of the splits through DuckDB and their scans through the readers.
 
+    Every split is read from one version of the table: `table_version`, else the newest when
+    the call starts (recorded in the result), so rows committed meanwhile never mix in.
     Rows with a non-finite covariance or a scan that cannot be read are counted in ``skipped``
     (never silently). Raises DataError when the training split ends up empty.
     """
+    from neucov import tables
+
+    if table_version is None:
+        table_version = tables.version(covariances_root)
     store = ScanStore(reader_for, preparer.reduce)
     out, skipped = {}, {}
     for split in splits:
-        targets, report = load_targets(covariances_root, split, config_hash, engine)
+        targets, report = load_targets(covariances_root, split, config_hash, engine, table_version)
         out[split] = SplitData(split, store.check(targets, report), store)
         skipped[split] = report
     if "train" in out and len(out["train"]) == 0:
@@ -222,4 +230,4 @@ def load_training_data(
             f"{skipped['train'].total})",
             path=covariances_root,
         )
-    return TrainingData(out, skipped, config_hash)
+    return TrainingData(out, skipped, config_hash, table_version)

@@ -171,3 +171,24 @@ def promote_if_better(name: str, alias: str, version: str, val_kl: float) -> boo
         name, alias, version, val_kl, current, current_kl,
     )  # fmt: skip
     return True
+
+
+def log_table_input(
+    root: str, version: int | None, config_hash: str, sizes: dict[str, int]
+) -> None:
+    """The covariances table, at the version read, as the run's MLflow dataset input: the run
+    names the exact state of the data (``neucov train --table-version V`` reads it again)."""
+    import mlflow
+    from mlflow.data.delta_dataset_source import DeltaDatasetSource
+    from mlflow.data.meta_dataset import MetaDataset
+
+    source = DeltaDatasetSource(path=str(root), delta_table_version=version)
+    dataset = MetaDataset(
+        source=source, name="covariances", digest=f"{config_hash}-v{version}"[:36]
+    )
+    mlflow.log_input(
+        dataset,
+        context="training",
+        tags={"config_hash": config_hash, **{f"n_{k}": str(v) for k, v in sizes.items()}},
+    )
+    mlflow.set_tag("neucov.table_version", str(version))

@@ -82,6 +82,7 @@ def load_data(catalog, cfg: NeucovConfig, dataset: str) -> TrainingData:
         preparer_for(cfg),
         cfg.result_hash(),
         cfg.icp.engine,
+        table_version=cfg.train.table_version,
     )
 
 
@@ -170,6 +171,12 @@ def train_covariance_model(
                     "neucov.training_key": key,
                     "neucov.device": str(device),
                 },
+            )
+            tracking.log_table_input(
+                catalog.table_uri("covariances"),
+                data.table_version,
+                cfg.result_hash(),
+                {s: len(d) for s, d in data.splits.items()},
             )
             skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
             sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
