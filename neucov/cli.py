@@ -314,6 +314,12 @@ def generate(
     retry_failed: Annotated[
         bool, typer.Option("--retry-failed", help="Re-run the frames of the failures table.")
     ] = False,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            "--dry-run", help="Print shards, frames already done and an ETA; run nothing."
+        ),
+    ] = False,
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
     from flows.generate import generate_covariances
@@ -331,6 +337,9 @@ def generate(
     sequences = sequence or list(readers)
     total = sum(len(s.frames) for s in shards)
     roots = {name: catalog.table_uri(name) for name in gen.TABLES}
+    if dry_run:
+        out.print(gen.dry_run(shards, cfg, roots, retry_failed).markdown(), soft_wrap=True)
+        return
     summary = _run_with_table_progress(
         lambda: generate_covariances(
             dataset=dataset,

@@ -291,6 +291,7 @@ def process_frame(
     from neucov import baselines, localmap, montecarlo, perturb
 
     lm_cfg, pt_cfg = cfg.local_map, cfg.perturbation
+    t_frame = time.perf_counter()
     stage = "load"
     try:
         scan = cache.get(frame)
@@ -361,7 +362,9 @@ def process_frame(
         "engine": engine.name,
         "config_hash": cfg_hash,
         "inputs_hash": inputs_hash(cache.reader, frame, available, cfg),
+        "engine_backend": getattr(engine, "backend_name", engine.name),
         "seconds": seconds,
+        "frame_seconds": time.perf_counter() - t_frame,
         "created_at": _now(),
     }
     trials = (
@@ -456,6 +459,85 @@ def record_config(table_roots: Mapping[str, str | Path], cfg: NeucovConfig, **me
     tables.write(table_roots["configs"], "configs", tables.to_table("configs", [row]), meta)
 
 
+@dataclass(frozen=True)
+class DryRun:
+    """What a run would do: its shards, what the tables already hold, and how long the rest
+    would take at the throughput measured on rows already written (or an estimate)."""
+
+    shards: list[Shard]
+    done: dict[str, int]
+    failed: dict[str, int]
+    todo: int
+    seconds_per_scan: float
+    rate_source: str
+    parallel: int
+
+    @property
+    def eta_s(self) -> float:
+        return self.todo * self.seconds_per_scan / max(self.parallel, 1)
+
+    def markdown(self) -> str:
+        lines = [
+            "| sequence | shards | frames | already done | failed (skipped) |",
+            "|---|---|---|---|---|",
+        ]
+        for seq in sorted({s.sequence for s in self.shards}):
+            mine = [s for s in self.shards if s.sequence == seq]
+            lines.append(
+                f"| {seq} | {len(mine)} | {sum(len(s.frames) for s in mine)} | "
+                f"{self.done.get(seq, 0)} | {self.failed.get(seq, 0)} |"
+            )
+        h = self.eta_s / 3600
+        lines += [
+            "",
+            f"to do: {self.todo} scans; {self.seconds_per_scan:.1f} s per scan ({self.rate_source})"
+            f", {self.parallel} in parallel: about {h:.2f} h ({self.eta_s:.0f} s)",
+        ]
+        return "\n".join(lines)
+
+
+def dry_run(
+    shards: Sequence[Shard],
+    cfg: NeucovConfig,
+    table_roots: Mapping[str, str | Path],
+    retry_failed: bool = False,
+) -> DryRun:
+    """The plan of a run and its ETA, without running anything."""
+    import pyarrow.dataset as pads
+
+    cfg_hash, engine = cfg.result_hash(), cfg.icp.engine
+    done: dict[str, int] = {}
+    failed: dict[str, int] = {}
+    todo = 0
+    for seq in sorted({s.sequence for s in shards}):
+        status = frame_status(table_roots, seq, cfg_hash, engine)
+        frames = [f for s in shards if s.sequence == seq for f in s.frames]
+        done[seq] = sum(f in status.done for f in frames)
+        failed[seq] = 0 if retry_failed else sum(f in status.failed for f in frames)
+        todo += len(frames) - done[seq] - failed[seq]
+    rows = tables.read(
+        table_roots["covariances"],
+        "covariances",
+        ["config_hash", "n_trials", "seconds", "frame_seconds"],
+        filter=(pads.field("engine") == engine),
+    ).to_pylist()
+    n = cfg.perturbation.n_trials
+    per_scan, source = None, ""
+    if rows:
+        same = [r for r in rows if r["config_hash"] == cfg_hash]
+        pool = same or rows
+        secs = [(r.get("frame_seconds") or r["seconds"]) * n / max(r["n_trials"], 1) for r in pool]
+        per_scan = float(np.median(secs))
+        which = "this configuration" if same else f"other {engine} configurations, scaled"
+        source = f"median of {len(pool)} scans of {which}"
+    if per_scan is None:
+        per_scan = n * SECONDS_PER_TRIAL[engine] + 5.0
+        source = f"no rows yet: estimate {SECONDS_PER_TRIAL[engine]} s per trial + 5 s per map"
+    gen = cfg.generation
+    parallel = 1 if gen.task_runner == "sequential" else gen.max_workers
+    return DryRun(list(shards), done, failed, todo, per_scan, source, parallel)
+
+
 def stale_rows(
     readers: Mapping[str, SequenceReader], table_roots: Mapping[str, str | Path]
 ) -> list[dict]:
@@ -524,7 +606,7 @@ def process_shard(
     meta = {
         "config_hash": cfg_hash,
         "engine": engine.name,
-        "engine_backend": getattr(engine, "backend", engine.name),
+        "engine_backend": getattr(engine, "backend_name", engine.name),
         "sequence": shard.sequence,
         "shard": shard.shard_id,
     }

@@ -79,7 +79,9 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("engine", pa.string()),
             ("config_hash", pa.string()),
             ("inputs_hash", pa.string()),
+            ("engine_backend", pa.string()),
             ("seconds", pa.float64()),
+            ("frame_seconds", pa.float64()),
             ("created_at", _TS),
         ]
     ),
@@ -167,7 +169,7 @@ KEYS: dict[str, tuple[str, ...]] = {
 
 #: Columns a row may leave out (they are null then): bookkeeping, not results.
 OPTIONAL_COLUMNS: dict[str, frozenset[str]] = {
-    "covariances": frozenset({"inputs_hash"}),
+    "covariances": frozenset({"inputs_hash", "engine_backend", "frame_seconds"}),
     "failures": frozenset({"inputs_hash", "attempts", "resolved_at"}),
 }
 
@@ -427,6 +429,8 @@ def write(
                 predicate=_predicate(name),
                 source_alias="s",
                 target_alias="t",
+                # A column added by a later release joins the table (older rows read null).
+                merge_schema=True,
                 commit_properties=props,
             )
             if name not in INSERT_ONLY:

@@ -126,3 +126,22 @@ def test_corrupt_scan_gives_one_failure_row_and_the_rest_is_written(sim_copy, tm
     ]
     assert connect(roots).sql("SELECT count(*) FROM failures").fetchall() == [(1,)]
     assert tables.read(roots["covariances"], "covariances").num_rows == 8
+
+
+def test_dry_run_counts_what_is_done_and_times_the_rest_from_measured_rows(sim_root, tmp_path):
+    cfg = build_config(TEST_CFG)
+    reader = KittiOdometryReader(sim_root, "00")
+    roots = _roots(tmp_path)
+    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
+    before = generate.dry_run(shards, cfg, roots)
+    assert (before.todo, before.done) == (10, {"00": 0}) and "estimate" in before.rate_source
+    generate.process_shard(reader, shards[0], cfg, roots)
+    after = generate.dry_run(shards, cfg, roots)
+    assert after.done == {"00": len(shards[0].frames)} and after.todo == 10 - after.done["00"]
+    assert "this configuration" in after.rate_source
+    rows = tables.read(roots["covariances"], "covariances").to_pylist()
+    assert {r["engine_backend"] for r in rows} == {"open3d"}
+    measured = sorted(r["frame_seconds"] for r in rows)
+    assert after.seconds_per_scan == pytest.approx(float(np.median(measured)))
+    assert all(r["frame_seconds"] >= r["seconds"] > 0 for r in rows)
+    assert after.eta_s == pytest.approx(after.todo * after.seconds_per_scan)

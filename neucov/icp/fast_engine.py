@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 
 import numpy as np
 import torch
@@ -82,13 +83,24 @@ class FastEngine:
                 load()
                 return "native"
             except NativeBuildError as exc:
-                log.warning("fast ICP: native kernel unavailable (%s); using torch on cpu", exc)
+                msg = (
+                    f"fast ICP: the native kernel is unavailable ({exc}); falling back to torch "
+                    "on the CPU, several times SLOWER. Install a C++ compiler (g++) or a wheel "
+                    "with the prebuilt kernel. Rows record engine_backend='torch:cpu'."
+                )
+                log.error(msg)
+                warnings.warn(msg, RuntimeWarning, stacklevel=3)
                 return "cpu"
         try:
             torch.device(device)
         except RuntimeError as exc:
             raise NeucovError(f"FastEngine: unknown device {device!r}") from exc
         return device
+
+    @property
+    def backend_name(self) -> str:
+        """What runs the trials, as the tables record it: "native", "torch:cpu", "torch:cuda"."""
+        return "native" if self.backend == "native" else f"torch:{self.backend}"
 
     def grid(self, problem: IcpProblem) -> NnGrid:
         """The problem's search structure, built once and kept for repeated calls.

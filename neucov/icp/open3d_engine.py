@@ -102,6 +102,7 @@ class Open3dEngine:
     def __init__(self, params: IcpParams, name: str = "open3d", count_iterations: bool = True):
         self.params = params
         self.name = name
+        self.backend_name = "open3d"
         self.count_iterations = count_iterations
 
     def register(self, problem: IcpProblem, T_map_scan_init: np.ndarray) -> IcpBatchResult:
