@@ -130,7 +130,9 @@ def augment(points: np.ndarray, Y: np.ndarray, T: np.ndarray) -> tuple[np.ndarra
 
 
 class ScanStore:
-    """Scans of the training set, read once through the catalog's readers and kept reduced.
+    """Scans of the training set, read through the catalog's readers and kept reduced, in a
+    least-recently-used cache of at most `max_bytes` (a scan evicted is read again when asked
+    for), so memory stays bounded at any dataset size.
 
     `reader_for(sequence)` returns a SequenceReader; `reduce(points)` down-samples a scan the way
     the model expects (e.g. a voxel grid). Missing or corrupt scans are reported by `check`.
@@ -140,11 +142,17 @@ class ScanStore:
         self,
         reader_for: Callable[[str], object],
         reduce: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+        max_bytes: int = 2 * 2**30,
     ):
+        from collections import OrderedDict
+
         self._reader_for = reader_for
         self._reduce = reduce
         self._readers: dict[str, object] = {}
-        self._cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.max_bytes = int(max_bytes)
+        self.cached_bytes = 0
+        self.reads = 0
 
     def reader(self, sequence: str):
         if sequence not in self._readers:
@@ -154,11 +162,19 @@ class ScanStore:
     def get(self, sequence: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (N,3) float32 in the LiDAR frame, reflectance (N,) float32)."""
         key = (sequence, frame)
-        if key not in self._cache:
-            scan = self.reader(sequence).scan(frame)
-            pts, refl = self._reduce(scan.points_velo, scan.reflectance)
-            self._cache[key] = (pts.astype(np.float32), refl.astype(np.float32))
-        return self._cache[key]
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        scan = self.reader(sequence).scan(frame)
+        self.reads += 1
+        pts, refl = self._reduce(scan.points_velo, scan.reflectance)
+        value = (pts.astype(np.float32), refl.astype(np.float32))
+        self._cache[key] = value
+        self.cached_bytes += value[0].nbytes + value[1].nbytes
+        while self.cached_bytes > self.max_bytes and len(self._cache) > 1:
+            _, (p, r) = self._cache.popitem(last=False)
+            self.cached_bytes -= p.nbytes + r.nbytes
+        return value
 
     def check(self, targets: Sequence[Target], skipped: SkipReport) -> list[Target]:
         """Keep the targets whose scan can be read; the others are counted as missing."""

@@ -186,3 +186,20 @@ def test_no_usable_training_rows_is_a_clear_error(sim_copy, tmp_path):
 def test_fixed_size_of_empty_scan_is_a_clear_error():
     with pytest.raises(DataError, match="empty scan"):
         fixed_size(np.zeros((0, 3)), np.zeros(0), 8, np.random.default_rng(0))
+
+
+def test_scan_store_stays_within_its_memory_budget_and_rereads_what_it_evicted(sim_root):
+    from neucov.trainset import ScanStore
+
+    reader = KittiOdometryReader(sim_root, "00")
+    one = reader.scan(0).points_velo.astype(np.float32).nbytes
+    store = ScanStore(lambda s: reader, lambda p, r: (p, r), max_bytes=int(2.5 * one))
+    first = store.get("00", 0)[0].copy()
+    for f in range(1, 6):
+        store.get("00", f)
+        assert store.cached_bytes <= store.max_bytes
+    assert store.reads == 6
+    again = store.get("00", 0)[0]  # evicted: read again, the same points
+    assert store.reads == 7 and np.array_equal(again, first)
+    store.get("00", 0)
+    assert store.reads == 7  # now cached

@@ -187,6 +187,18 @@ def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
     return {v: best[v][1] for v in PAPER_KL if v in best}
 
 
+#: Scans read and predicted at once by `evaluate_model`.
+PREDICT_BATCH = 64
+
+
+def _raw_batches(store: ScanStore, targets: list[Target], size: int):
+    for i in range(0, len(targets), size):
+        yield [
+            (s.points_velo, s.reflectance)
+            for s in (store.reader(t.sequence).scan(t.frame) for t in targets[i : i + size])
+        ]
+
+
 def evaluate_model(
     catalog,
     cfg: NeucovConfig,
@@ -207,7 +219,8 @@ def evaluate_model(
     root = catalog.table_uri("covariances")
     h, engine = cfg.result_hash(), cfg.icp.engine
     test, skipped = load_targets(root, "test", h, engine)
-    store = ScanStore(lambda s: catalog.open_sequence(dataset, s), lambda p, r: (p, r))
+    # Only the check that every test scan reads: nothing needs to stay cached.
+    store = ScanStore(lambda s: catalog.open_sequence(dataset, s), lambda p, r: (p, r), max_bytes=0)
     test = store.check(test, skipped)
     if not test:
         raise DataError(f"no test rows for config hash {h}, engine {engine}", path=root)
@@ -221,12 +234,14 @@ def evaluate_model(
         model_uris if model_uris is not None else find_models(catalog, cfg)
     ).items():
         model = mlflow.pyfunc.load_model(uri)
-        # Raw float64 scans straight from the readers (the store keeps float32 copies).
-        raw = [
-            (s.points_velo, s.reflectance)
-            for s in (store.reader(t.sequence).scan(t.frame) for t in test)
-        ]
-        Y_hat = np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6)
+        Y_hat = np.concatenate(
+            [
+                # Raw float64 scans straight from the readers, a batch at a time: memory stays
+                # bounded by the batch whatever the size of the test split.
+                np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6)
+                for raw in _raw_batches(store, test, PREDICT_BATCH)
+            ]
+        )
         rows.append(
             row_for(
                 LABELS.get(variant, variant),
