@@ -189,9 +189,9 @@ def info(
             )
         out.print(table)
     elif entry.type == "parquet_table":
-        from neucov.sql import catalog_tables, connect
+        from neucov.sql import catalog_tables, open_read_only
 
-        con = connect(catalog_tables(catalog))
+        con = open_read_only(catalog_tables(catalog))
         extra = ", count(DISTINCT config_hash) AS config_hashes" if name != "predictions" else ""
         _print_arrow(
             con.sql(
@@ -317,7 +317,7 @@ def generate(
         total,
         f"covariances {dataset}:{','.join(sequences)}",
     )
-    out.print(summary["markdown"])
+    _print_markdown(summary["markdown"])
 
 
 @schedule_app.command("generate")
@@ -441,7 +441,7 @@ def evaluate_model_command(
     result = evaluate_covariance_model(
         dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
     )
-    out.print(result["markdown"])
+    _print_markdown(result["markdown"])
 
 
 @app.command("evaluate-kalman")
@@ -472,7 +472,7 @@ def evaluate_kalman_command(
         strategies=strategies.split(",") if strategies else None,
         **_flow_kwargs(profile, overrides),
     )
-    out.print(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
+    _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
         if r.get("skipped_reason"):
             out.print(f"- {r['sequence']} {r['strategy']}: skipped, {r['skipped_reason']}")
@@ -491,7 +491,7 @@ def demo(
 
     t0 = time.perf_counter()
     result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
-    out.print(result["markdown"])
+    _print_markdown(result["markdown"])
     out.print(f"\ndone in {time.perf_counter() - t0:.0f} s")
 
 
@@ -509,70 +509,84 @@ def _print_arrow(table, title: str | None = None, max_rows: int = 200) -> None:
         out.print(f"... {table.num_rows - max_rows} more rows (use --format csv)")
 
 
-def _fmt(value) -> str:
+LIST_HEAD = 4  # a list longer than this shows its first values, an ellipsis, the last and its size
+
+
+def _fmt(value, digits: int = 6) -> str:
+    """One cell of the table format. Lists (a 36-double covariance) are compact: 4 significant
+    digits, and beyond LIST_HEAD values `[a, b, c, d, ..., z] (n=36)`; --format csv/json give them
+    whole."""
     if isinstance(value, float):
-        return f"{value:.6g}"
+        return f"{value:.{digits}g}"
     if isinstance(value, list):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+        items = [_fmt(v, 4) for v in value]
+        if len(items) > LIST_HEAD + 1:
+            return "[" + ", ".join(items[:LIST_HEAD]) + f", ..., {items[-1]}] (n={len(items)})"
+        return "[" + ", ".join(items) + "]"
     return "" if value is None else str(value)
+
+
+def _print_markdown(text: str) -> None:
+    """Markdown as it is, without the console's hard wraps at 80 columns (they break tables)."""
+    sys.stdout.write(text.rstrip("\n") + "\n")
+    sys.stdout.flush()
 
 
 @app.command("sql")
 @handle_errors
 def sql_command(
-    query: Annotated[str, typer.Argument(help="A DuckDB SELECT over the table views.")],
+    query: Annotated[str, typer.Argument(help="One DuckDB SELECT over the table views.")],
     fmt: Annotated[
         str, typer.Option("--format", "-f", help="table, csv, json or parquet.")
     ] = "table",
     output: Annotated[Path | None, typer.Option("--output", "-o", help="Write to a file.")] = None,
 ) -> None:
-    """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB)."""
+    """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB).
+
+    Read-only: one SELECT statement; anything else (COPY, CREATE, INSERT, ATTACH, INSTALL, SET,
+    a second statement) is refused before it runs, and the connection reads only the tables."""
     import duckdb
 
     from neucov.errors import ConfigError
-    from neucov.sql import catalog_tables, connect
+    from neucov.sql import catalog_tables, check_read_only, open_read_only
 
-    con = connect(catalog_tables(_catalog()))
+    if fmt not in ("table", "csv", "json", "parquet"):
+        raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
+    if fmt == "parquet" and output is None:
+        raise ConfigError("--format parquet needs --output FILE")
+    statement = check_read_only(query)
+    con = open_read_only(catalog_tables(_catalog()))
     try:
-        result = con.sql(query)
+        table = con.sql(statement).to_arrow_table()
     except duckdb.Error as exc:
         raise ConfigError(f"SQL error: {exc}") from None
-    if result is None:
-        raise ConfigError("the statement returned no rows; `neucov sql` runs queries (SELECT)")
-    table = result.to_arrow_table()
     if fmt == "table":
         _print_arrow(table)
         return
-    if fmt not in ("csv", "json", "parquet"):
-        raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
     if fmt == "parquet":
-        if output is None:
-            raise ConfigError("--format parquet needs --output FILE")
         import pyarrow.parquet as pq
 
         pq.write_table(table, output)
         return
-    con.register("_result", table)
-    text = _render_text(con, fmt)
+    text = _render_text(table, fmt)
     if output:
         output.write_text(text)
     else:
         sys.stdout.write(text)
 
 
-def _render_text(con, fmt: str) -> str:
+def _render_text(table, fmt: str) -> str:
     import csv
     import io
     import json
 
-    rows = con.sql("SELECT * FROM _result").fetchall()
-    cols = [d[0] for d in con.sql("SELECT * FROM _result").description]
+    rows = table.to_pylist()
     if fmt == "json":
-        return json.dumps([dict(zip(cols, r, strict=True)) for r in rows], default=str) + "\n"
+        return json.dumps(rows, default=str) + "\n"
     buf = io.StringIO()
     writer = csv.writer(buf)
-    writer.writerow(cols)
-    writer.writerows(rows)
+    writer.writerow(table.column_names)
+    writer.writerows(list(r.values()) for r in rows)
     return buf.getvalue()
 
 

@@ -15,6 +15,11 @@ Macros (indices are 0-based, axes in the paper's order x, y, z, roll, pitch, yaw
     cov_std(c, i)       standard deviation along axis i (metres or radians)
     cov_std_axes(c)     the 6 standard deviations
     cov_matrix(c)       the 6x6 matrix as a list of 6 rows
+
+User SQL (`neucov sql`) goes through `open_read_only`: `check_read_only` refuses anything but a
+single SELECT before DuckDB runs it, and `lock_down` then confines the connection to the table
+roots (no other files, no extensions, configuration locked). The statement check is what refuses
+`COPY ... TO` a file inside a table root, which the file-system lock alone would allow.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
+from neucov.errors import ConfigError
 from neucov.tables import ARRAY_COLUMNS, SCHEMAS, partition_files
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -80,5 +86,58 @@ def catalog_tables(catalog) -> dict[str, Path]:
     }
 
 
+def check_read_only(sql: str) -> str:
+    """The single read statement of `sql`, or a ConfigError saying what was refused.
+
+    Parsed with DuckDB's own parser (`duckdb.extract_statements`), so nothing has run yet. Only
+    SELECT (which includes WITH, FROM-first, VALUES, DESCRIBE, SHOW and SUMMARIZE) is accepted;
+    a second statement after `;` is refused even when it is a SELECT, so nothing can hide there.
+    """
+    try:
+        statements = duckdb.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise ConfigError(f"SQL error: {exc}") from None
+    if not statements:
+        raise ConfigError("SQL: empty statement; `neucov sql` runs one SELECT")
+    if len(statements) > 1:
+        raise ConfigError(
+            f"SQL: {len(statements)} statements given; `neucov sql` runs exactly one SELECT "
+            f"(refused before running any: {statements[1].query.strip()[:60]!r})"
+        )
+    kind = statements[0].type
+    if kind != duckdb.StatementType.SELECT:
+        raise ConfigError(
+            f"SQL: {kind.name} statements are refused; `neucov sql` is read-only and runs only "
+            f"SELECT queries over the table views (got {sql.strip()[:60]!r})"
+        )
+    return statements[0].query
+
+
+def lock_down(con: duckdb.DuckDBPyConnection, allowed_dirs) -> duckdb.DuckDBPyConnection:
+    """Confine `con` to reading the folders `allowed_dirs`: no other file, no network, no
+    extension install or autoload, configuration locked so a later SET cannot undo it.
+
+    Call it after the views are created (they are resolved at query time inside the allowed
+    folders, so they keep working).
+    """
+    dirs = [str(Path(d).resolve()).rstrip("/") + "/" for d in allowed_dirs]
+    con.execute("SET allowed_directories = ?", [dirs])
+    for statement in (
+        "SET enable_external_access = false",
+        "SET autoload_known_extensions = false",
+        "SET autoinstall_known_extensions = false",
+        "SET allow_community_extensions = false",
+        "SET lock_configuration = true",
+    ):
+        con.execute(statement)
+    return con
+
+
+def open_read_only(tables: dict[str, Path]) -> duckdb.DuckDBPyConnection:
+    """`connect(tables)` locked down to the table roots: the connection for user SQL."""
+    return lock_down(connect(tables), tables.values())
+
+
 def query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
-    return con.sql(sql).to_arrow_table()
+    """Run one read-only statement (see `check_read_only`) and return its rows."""
+    return con.sql(check_read_only(sql)).to_arrow_table()
