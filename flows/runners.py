@@ -3,6 +3,9 @@ and Ray. Optional runners are imported where they are used, with the extra to in
 
 from __future__ import annotations
 
+import os
+
+from flows.runtime import watch_parent
 from neucov.config import GenerationConfig
 from neucov.errors import ConfigError
 
@@ -15,7 +18,10 @@ def make_task_runner(gen: GenerationConfig):
     if gen.task_runner == "threads":
         return ThreadPoolTaskRunner(max_workers=gen.max_workers)
     if gen.task_runner == "processes":
-        return ProcessPoolTaskRunner(max_workers=gen.max_workers)
+        # Each worker dies with the command that started it (a `kill -9` leaves none behind).
+        return ProcessPoolTaskRunner(
+            max_workers=gen.max_workers, initializer=watch_parent, initargs=(os.getpid(),)
+        )
     if gen.task_runner == "dask":
         try:
             from prefect_dask import DaskTaskRunner

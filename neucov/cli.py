@@ -100,6 +100,12 @@ def main(
     data_root: Annotated[
         Path | None, typer.Option("--data-root", help="Root of ${data_root} in the catalog.")
     ] = None,
+    log_level: Annotated[
+        str,
+        typer.Option(
+            "--log-level", help="Level of neucov's log lines on the console: DEBUG, INFO, WARNING."
+        ),
+    ] = "INFO",
     version: Annotated[
         bool,
         typer.Option(
@@ -110,8 +116,26 @@ def main(
         ),
     ] = False,
 ) -> None:
+    import logging
+
+    if not isinstance(logging.getLevelName(log_level.upper()), int):
+        raise typer.BadParameter(
+            f"{log_level!r}: expected DEBUG, INFO, WARNING or ERROR", param_hint="--log-level"
+        )
+    from flows.runtime import configure_logging, quiet_defaults
+
+    quiet_defaults(log_level)  # before anything imports Prefect: it reads these at import
+    configure_logging(log_level)
     state.catalog_path = catalog
     state.data_root = data_root
+
+
+def _prefect():
+    """The Prefect API for a command that runs flows: $PREFECT_API_URL, or one temporary server
+    for the whole command, shared by its worker processes, gone when the command ends or dies."""
+    from flows.runtime import temporary_server
+
+    return temporary_server()
 
 
 # -- simulate ---------------------------------------------------------------------------------
@@ -230,6 +254,7 @@ def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | Non
 def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
     """Run fn() in a thread and show progress from the rows that appear in the tables (works for
     every task runner, Dask workers on other machines included)."""
+    import contextvars
     import threading
 
     from rich.progress import BarColumn, Progress, TimeElapsedColumn
@@ -253,7 +278,8 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
         return n
 
     start = count()
-    thread = threading.Thread(target=target, daemon=True)
+    # The flow's thread sees this thread's Prefect settings (the command's API URL).
+    thread = threading.Thread(target=contextvars.copy_context().run, args=(target,), daemon=True)
     with Progress(
         "[progress.description]{task.description}",
         BarColumn(),
@@ -282,7 +308,6 @@ def generate(
     overrides: SetOpt = None,
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
-    from flows.generate import generate_covariances
     from neucov import generate as gen
     from neucov.config import parse_overrides
 
@@ -302,21 +327,24 @@ def generate(
         total += len(cands)
     total = min(total, cfg.split.n_train + cfg.split.n_val + cfg.split.n_test)
     roots = {name: catalog.path(name) for name in gen.TABLES}
-    summary = _run_with_table_progress(
-        lambda: generate_covariances(
-            dataset=dataset,
-            sequences=sequences,
-            frame_ranges=ranges,
-            profile=profile,
-            overrides=parse_overrides(overrides or []),
-            catalog_file=str(catalog.file),
-            data_root=str(state.data_root) if state.data_root else None,
-        ),
-        roots,
-        sequences,
-        total,
-        f"covariances {dataset}:{','.join(sequences)}",
-    )
+    with _prefect():
+        from flows.generate import generate_covariances
+
+        summary = _run_with_table_progress(
+            lambda: generate_covariances(
+                dataset=dataset,
+                sequences=sequences,
+                frame_ranges=ranges,
+                profile=profile,
+                overrides=parse_overrides(overrides or []),
+                catalog_file=str(catalog.file),
+                data_root=str(state.data_root) if state.data_root else None,
+            ),
+            roots,
+            sequences,
+            total,
+            f"covariances {dataset}:{','.join(sequences)}",
+        )
     _print_markdown(summary["markdown"])
 
 
@@ -381,9 +409,11 @@ def pretrain(
     dataset: DatasetOpt = "sim", profile: ProfileOpt = "demo", overrides: SetOpt = None
 ) -> None:
     """Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels."""
-    from flows.train import pretrain_segmentation_flow
 
-    result = pretrain_segmentation_flow(dataset=dataset, **_flow_kwargs(profile, overrides))
+    with _prefect():
+        from flows.train import pretrain_segmentation_flow
+
+        result = pretrain_segmentation_flow(dataset=dataset, **_flow_kwargs(profile, overrides))
     out.print(f"backbone weights: {result['weights']}\nmodel URI: {result['model_uri']}")
 
 
@@ -403,13 +433,15 @@ def train(
     resume: Annotated[bool, typer.Option(help="Resume from the last checkpoint.")] = True,
 ) -> None:
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
-    from flows.train import train_covariance_model
 
     if init_from:
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
-    result = train_covariance_model(
-        dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
-    )
+    with _prefect():
+        from flows.train import train_covariance_model
+
+        result = train_covariance_model(
+            dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
+        )
     out.print(
         f"model {result['model_uri']} (version {result['version']}, champion: "
         f"{result['champion']}), best val KL {result['best_val_kl']:.4g}, "
@@ -429,7 +461,6 @@ def evaluate_model_command(
     ] = None,
 ) -> None:
     """KL and MAE on the test split (the paper's Table 2) next to the baselines."""
-    from flows.train import evaluate_covariance_model
     from neucov.errors import ConfigError
 
     uris = None
@@ -438,9 +469,12 @@ def evaluate_model_command(
             uris = dict(m.split("=", 1) for m in model)
         except ValueError:
             raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
-    result = evaluate_covariance_model(
-        dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
-    )
+    with _prefect():
+        from flows.train import evaluate_covariance_model
+
+        result = evaluate_covariance_model(
+            dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
+        )
     _print_markdown(result["markdown"])
 
 
@@ -461,17 +495,19 @@ def evaluate_kalman_command(
     ] = None,
 ) -> None:
     """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""
-    from flows.evaluate import evaluate_kalman
     from neucov.evaluation import table_markdown
 
-    rows = evaluate_kalman(
-        dataset=dataset,
-        sequences=sequence,
-        frame_ranges=_frame_ranges(sequence, frames),
-        model_uri=model_uri,
-        strategies=strategies.split(",") if strategies else None,
-        **_flow_kwargs(profile, overrides),
-    )
+    with _prefect():
+        from flows.evaluate import evaluate_kalman
+
+        rows = evaluate_kalman(
+            dataset=dataset,
+            sequences=sequence,
+            frame_ranges=_frame_ranges(sequence, frames),
+            model_uri=model_uri,
+            strategies=strategies.split(",") if strategies else None,
+            **_flow_kwargs(profile, overrides),
+        )
     _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
         if r.get("skipped_reason"):
@@ -487,10 +523,12 @@ def demo(
 ) -> None:
     """The whole pipeline on the built-in simulator: simulate -> covariances -> train ->
     Table 2 -> Kalman filter (Table 3) -> summary."""
-    from flows.pipeline import neucov_pipeline
 
     t0 = time.perf_counter()
-    result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
+    with _prefect():
+        from flows.pipeline import neucov_pipeline
+
+        result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
     _print_markdown(result["markdown"])
     out.print(f"\ndone in {time.perf_counter() - t0:.0f} s")
 

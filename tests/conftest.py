@@ -92,3 +92,17 @@ def torch_one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def _neucov_logger_restored():
+    """A CLI call in a test gives the `neucov` logger its console handler and stops it
+    propagating (flows.runtime.configure_logging); undo that so caplog sees later tests' lines."""
+    import logging
+
+    yield
+    logger = logging.getLogger("neucov")
+    for handler in [h for h in logger.handlers if type(h).__name__ == "_NeucovConsole"]:
+        logger.removeHandler(handler)
+    logger.propagate = True
+    logger.setLevel(logging.NOTSET)

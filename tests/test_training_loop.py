@@ -72,12 +72,18 @@ def test_resumed_run_ends_identical_to_uninterrupted(splits, tmp_path):
     assert all(torch.equal(last_a[k], last_b[k]) for k in last_a)
 
 
-def test_early_stopping_returns_the_best_epoch_and_the_fitted_scale(splits, tmp_path):
+def test_early_stopping_returns_the_best_epoch_and_the_fitted_scale(splits, tmp_path, caplog):
     train, val = splits
     prep = ScanPreparer(0.8)
     s = replace(SETTINGS, epochs=6, patience=1, lr=0.05)
-    result = fit(_model(), train, val, prep, s, tmp_path)
+    with caplog.at_level("INFO", logger="neucov.training.loop"):
+        result = fit(_model(), train, val, prep, s, tmp_path)
     kls = [h.val.kl for h in result.history]
+    # One progress line per epoch, with its number of the total, its val KL and the time left.
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("epoch ")]
+    assert [line.split(":")[0] for line in lines] == [f"epoch {e + 1}/6" for e in range(len(kls))]
+    assert all(f"val KL {kl:.4g}" in line for line, kl in zip(lines, kls, strict=True))
+    assert all(" ETA " in line for line in lines)
     # With patience 1 the run goes on while every epoch improves and stops at the first that
     # does not.
     stop = next((e for e in range(1, len(kls)) if kls[e] >= min(kls[:e])), None)
@@ -150,3 +156,22 @@ def test_model_sizes_are_one_setting_apart():
         assert counts[backbone, "tiny"] < counts[backbone, "small"] < counts[backbone, "paper"]
     # The official cylinder_asym has about 56 M parameters; ours adds the covariance head.
     assert 50e6 < counts["cylinder3d", "paper"] < 70e6, counts
+
+
+def test_step_progress_reports_step_loss_and_time_left(caplog, monkeypatch):
+    import logging
+
+    from neucov.training import progress
+
+    clock = iter([0.0, 5.0, 20.0, 21.0, 40.0])
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+    log = logging.getLogger("neucov.test_progress")
+    with caplog.at_level("INFO", logger=log.name):
+        p = progress.StepProgress(log, "train", 3, n_steps=10, every_s=15.0)
+        for step, loss in [(1, 1.0), (2, 0.5), (3, 0.25), (4, 0.125)]:
+            p.tick(step, loss)
+    # Only the ticks 15 s apart print: at t=20 s after 2 steps 8 are left (80 s), at t=40 s 6.
+    assert [r.getMessage() for r in caplog.records] == [
+        "train epoch 3 step 2/10 loss 0.5, epoch ETA 80 s",
+        "train epoch 3 step 4/10 loss 0.125, epoch ETA 60 s",
+    ]

@@ -20,6 +20,7 @@ from neucov.models import covariance_from_cholesky, fit_axis_scale
 from neucov.training import checkpoint as ckpt
 from neucov.training.data import AugmentSpec, ScanPreparer, SplitData
 from neucov.training.inference import metrics_of, model_device, predict_cholesky
+from neucov.training.progress import StepProgress, eta_s
 
 log = logging.getLogger(__name__)
 
@@ -149,8 +150,9 @@ def fit(
         t0 = time.perf_counter()
         model.train()
         losses, Y_hats, Ys = [], [], []
-        for batch in train.epoch_batches(
-            epoch, s.seed, s.batch_size, n_samples, preparer, s.augment
+        progress = StepProgress(log, "train", epoch, -(-n_samples // s.batch_size))
+        for step, batch in enumerate(
+            train.epoch_batches(epoch, s.seed, s.batch_size, n_samples, preparer, s.augment), 1
         ):
             batch = batch.to(device)
             L, loss = _loss(model, batch, s)
@@ -160,6 +162,7 @@ def fit(
             losses.append(float(loss.total.detach()) * len(batch.keys))
             Y_hats.append(covariance_from_cholesky(L.detach()).cpu().numpy())
             Ys.append(batch.Y.cpu().numpy())
+            progress.tick(step, losses[-1] / len(batch.keys))
         train_metrics = metrics_of(np.concatenate(Y_hats), np.concatenate(Ys))
         val_loss, val_metrics, _ = evaluate_split(model, val, preparer, s)
         record = EpochRecord(
@@ -195,14 +198,17 @@ def fit(
             last,
         )
         log.info(
-            "epoch %d: train loss %.4g KL %.4g, val KL %.4g (best %.4g at %d) %.1f s",
-            epoch,
+            "epoch %d/%d: train loss %.4g KL %.4g, val KL %.4g (best %.4g at %d) %.1f s, "
+            "ETA %.0f s",
+            epoch + 1,
+            s.epochs,
             record.train_loss,
             train_metrics.kl,
             val_metrics.kl,
             best_kl,
             best_epoch,
             record.seconds,
+            eta_s([h.seconds for h in history[resumed_from:]], s.epochs - epoch - 1),
         )
         if on_epoch:
             on_epoch(record)

@@ -25,6 +25,7 @@ from neucov.training import tracking
 from neucov.training.data import voxel_indices
 from neucov.training.inference import choose_device
 from neucov.training.model import build_model
+from neucov.training.progress import StepProgress, eta_s
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +140,7 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
             net.train()
             losses = []
             perm = rng.permutation(len(train))
+            progress = StepProgress(log, "pretrain", epoch, -(-len(train) // t.batch_size))
             for start in range(0, len(train), t.batch_size):
                 batch = [train[i] for i in perm[start : start + t.batch_size]]
                 logits, labels = _step(net, batch, device)
@@ -147,6 +149,7 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
                 loss.backward()
                 optimiser.step()
                 losses.append(float(loss.detach()))
+                progress.tick(len(losses), losses[-1])
             net.eval()
             with torch.no_grad():
                 preds, gts, val_losses = [], [], []
@@ -165,7 +168,17 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
             }
             history.append(record)
             tracking.log_metrics(record, step=epoch)
-            log.info("pretrain epoch %d: %s", epoch, record)
+            log.info(
+                "pretrain epoch %d/%d: train loss %.4g, val loss %.4g, val mIoU %.3f, %.1f s, "
+                "ETA %.0f s",
+                epoch + 1,
+                t.pretrain_epochs,
+                record["pretrain_train_loss"],
+                record["pretrain_val_loss"],
+                record["pretrain_val_miou"],
+                record["epoch_seconds"],
+                eta_s([h["epoch_seconds"] for h in history], t.pretrain_epochs - epoch - 1),
+            )
         from neucov.training.pyfunc import save_weights
         from neucov.training.train import preparer_for
 
