@@ -20,7 +20,9 @@ from neucov.config import NeucovConfig, build_config, deep_update
 from neucov.errors import ConfigError
 
 _VAR = re.compile(r"\$\{([^${}]+)\}")
-_SHIPPED = Path(__file__).resolve().parent.parent / "data_catalog.yaml"
+_PACKAGE_DIR = Path(__file__).resolve().parent
+# In the checkout neucov/data_catalog.yaml is a link to the top-level file; a wheel holds a copy.
+_SHIPPED = _PACKAGE_DIR / "data_catalog.yaml"
 
 DATASET_TYPES = {
     "kitti_odometry",
@@ -83,12 +85,23 @@ class Catalog:
         path = Path(path or os.environ.get("NEUCOV_CATALOG") or _default_catalog_path())
         if not path.is_file():
             raise ConfigError(f"data catalog not found: {path}")
-        raw = yaml.safe_load(path.read_text()) or {}
+        raw = _read_yaml(path)
         base = path.resolve().parent
-        root = data_root or os.environ.get("NEUCOV_DATA_ROOT") or base / "data"
+        root = data_root or os.environ.get("NEUCOV_DATA_ROOT") or _default_data_root(base)
         variables = {"data_root": str(Path(root).resolve())}
         entries: dict[str, CatalogEntry] = {}
-        for name, spec in (raw.get("datasets") or {}).items():
+        datasets = raw.get("datasets") or {}
+        if not isinstance(datasets, dict):
+            raise ConfigError(
+                f"{path}: `datasets` must be a mapping of names to entries, "
+                f"got {type(datasets).__name__}"
+            )
+        for name, spec in datasets.items():
+            if not isinstance(spec, dict):
+                raise ConfigError(
+                    f"{path}: dataset {name!r} is {spec!r} ({type(spec).__name__}); an entry is a "
+                    f"mapping with a type, e.g. `{name}: {{type: kitti_odometry, path: ...}}`"
+                )
             spec = _interpolate(dict(spec), variables)
             kind = spec.pop("type", None)
             if kind not in DATASET_TYPES:
@@ -101,7 +114,10 @@ class Catalog:
                     p = Path(spec[key]).expanduser()
                     spec[key] = str(p if p.is_absolute() else (base / p).resolve())
             entries[name] = CatalogEntry(name, kind, spec.pop("description", ""), spec)
-        return cls(path, entries, raw.get("profiles") or {})
+        profiles = raw.get("profiles") or {}
+        if not isinstance(profiles, dict):
+            raise ConfigError(f"{path}: `profiles` must be a mapping of names to parameters")
+        return cls(path, entries, profiles)
 
     # -- datasets ---------------------------------------------------------------------------
 
@@ -121,6 +137,29 @@ class Catalog:
 
     def sequence_datasets(self) -> list[str]:
         return [n for n, e in self.entries.items() if e.type == "kitti_odometry"]
+
+    def require_sequences(self, name: str, wanted: list[str] | None = None) -> list[str]:
+        """The sequences to process (`wanted`, default all), checked against the disk: a clear
+        error when the dataset's folder is missing, holds no sequence, or lacks one asked for."""
+        root = self.path(name)
+        if not root.is_dir():
+            raise ConfigError(
+                f"{self.file}: dataset {name!r}: folder {root} does not exist (set its path, or "
+                "the environment variable it names)"
+            )
+        available = self.sequences(name)
+        if not available:
+            raise ConfigError(
+                f"{self.file}: dataset {name!r}: no sequence under {root / 'sequences'} "
+                "(expected sequences/XX/velodyne/*.bin and poses/XX.txt)"
+            )
+        missing = [s for s in wanted or [] if s not in available]
+        if missing:
+            raise ConfigError(
+                f"dataset {name!r} ({root}): no sequence {', '.join(missing)}; "
+                f"available: {', '.join(available)}"
+            )
+        return list(wanted or available)
 
     def sequences(self, name: str) -> list[str]:
         """Sequences of a dataset: those the catalog lists, else those present on disk."""
@@ -164,6 +203,31 @@ class Catalog:
         values = deep_update(dict(self.profiles[profile]), overrides or {})
         values["profile"] = profile
         return build_config(values)
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    """The catalog's YAML as a mapping; syntax errors name the file, line and column."""
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        hint = " (YAML does not allow tabs for indentation)" if "\t" in path.read_text() else ""
+        raise ConfigError(f"{path}:{where}: invalid YAML: {problem}{hint}") from None
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping with `datasets` and `profiles`")
+    return raw
+
+
+def _default_data_root(catalog_dir: Path) -> Path:
+    """`data` beside the catalog in a checkout; in the working directory for the catalog
+    shipped inside an installed package (site-packages is no place for data)."""
+    if catalog_dir == _PACKAGE_DIR:
+        return Path.cwd() / "data"
+    return catalog_dir / "data"
 
 
 def _default_catalog_path() -> Path:

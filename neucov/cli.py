@@ -24,8 +24,9 @@ app = typer.Typer(
 )
 schedule_app = typer.Typer(no_args_is_help=True, help="Serve flows as scheduled deployments.")
 app.add_typer(schedule_app, name="schedule")
-console = Console(stderr=True)
-out = Console()
+# soft_wrap: messages are never hard-wrapped (paths and values stay whole, greppable).
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 
 class _State:
@@ -194,7 +195,7 @@ def info(
         return
     entry = catalog.entry(name)
     if entry.type == "kitti_odometry":
-        sequences = [sequence] if sequence else catalog.sequences(name)
+        sequences = catalog.require_sequences(name, [sequence] if sequence else None)
         table = Table("sequence", "poses", "scans", "labels", "imu", "duration s", title=name)
         for seq in sequences:
             reader = catalog.open_sequence(name, seq)
@@ -248,7 +249,26 @@ def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | Non
         first, last = (int(x) for x in frames.split(":"))
     except ValueError:
         raise ConfigError(f"--frames {frames!r}: expected FIRST:LAST, e.g. 20:30") from None
+    if first < 0 or last < first:
+        raise ConfigError(f"--frames {frames}: FIRST must be >= 0 and <= LAST (inclusive range)")
     return {sequences[0]: (first, last)}
+
+
+def _check_frame_range(reader, frame_range: tuple[int, int] | None) -> None:
+    """A clear error when --frames lies outside the sequence's scans."""
+    from neucov.errors import ConfigError
+
+    if frame_range is None:
+        return
+    scans = [f for f in reader.frames if reader.has_scan(f)]
+    first, last = frame_range
+    if not scans:
+        raise ConfigError(f"sequence {reader.sequence}: no scans at all")
+    if last < scans[0] or first > scans[-1]:
+        raise ConfigError(
+            f"--frames {first}:{last}: sequence {reader.sequence} has scans of frames "
+            f"{scans[0]}..{scans[-1]} only"
+        )
 
 
 def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
@@ -310,21 +330,31 @@ def generate(
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
     from neucov import generate as gen
     from neucov.config import parse_overrides
+    from neucov.errors import ConfigError
 
     catalog = _catalog()
     cfg = _config(profile, overrides)
-    sequences = sequence or catalog.sequences(dataset)
+    sequences = catalog.require_sequences(dataset, sequence)
     ranges = _frame_ranges(sequence, frames)
     total = 0
     for seq in sequences:
+        reader = catalog.open_sequence(dataset, seq)
+        _check_frame_range(reader, (ranges or {}).get(seq))
         cands = gen.candidate_frames(
-            catalog.open_sequence(dataset, seq),
+            reader,
             (ranges or {}).get(seq),
             cfg.local_map.n_prev,
             cfg.local_map.n_next,
             cfg.local_map.edge_policy,
         )
         total += len(cands)
+    if total == 0:
+        raise ConfigError(
+            f"nothing to do: no reference frame with a scan in {dataset}:{','.join(sequences)}"
+            + (f" frames {frames}" if frames else "")
+            + f" (local map of {cfg.local_map.n_prev} previous and {cfg.local_map.n_next} next "
+            f"scans, edge policy {cfg.local_map.edge_policy})"
+        )
     total = min(total, cfg.split.n_train + cfg.split.n_val + cfg.split.n_test)
     roots = {name: catalog.path(name) for name in gen.TABLES}
     with _prefect():
@@ -497,13 +527,15 @@ def evaluate_kalman_command(
     """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""
     from neucov.evaluation import table_markdown
 
+    sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
+    ranges = _frame_ranges(sequence, frames)
     with _prefect():
         from flows.evaluate import evaluate_kalman
 
         rows = evaluate_kalman(
             dataset=dataset,
             sequences=sequence,
-            frame_ranges=_frame_ranges(sequence, frames),
+            frame_ranges=ranges,
             model_uri=model_uri,
             strategies=strategies.split(",") if strategies else None,
             **_flow_kwargs(profile, overrides),

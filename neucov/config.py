@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -62,6 +63,8 @@ class PerturbationConfig(_Section):
     @field_validator("sigma_m", "sigma_deg")
     @classmethod
     def _non_negative(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(s) for s in v):
+            raise ValueError(f"standard deviations must be finite, got {v}")
         if any(s < 0 for s in v):
             raise ValueError(f"standard deviations must be >= 0, got {v}")
         return v

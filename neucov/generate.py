@@ -134,18 +134,24 @@ def _failure_row(frame: int, stage: str, exc: BaseException, cfg_hash: str, engi
     }
 
 
+# Fewer points than this cannot constrain the 6 degrees of freedom of point-to-plane ICP.
+MIN_SCAN_POINTS = 6
+
+
 class _ScanCache:
     """Loads each scan of a shard once; a scan that cannot be read is remembered as such."""
 
     def __init__(self, reader: SequenceReader):
         self.reader = reader
         self.points: dict[int, np.ndarray] = {}
+        self.paths: dict[int, object] = {}  # where each scan came from, for error messages
         self.errors: dict[int, Exception] = {}
 
     def get(self, frame: int) -> np.ndarray | None:
         if frame not in self.points and frame not in self.errors:
             try:
-                self.points[frame] = self.reader.scan(frame).points_velo
+                scan = self.reader.scan(frame)
+                self.points[frame], self.paths[frame] = scan.points_velo, scan.path
             except DataError as exc:
                 log.warning("%s", exc)
                 self.errors[frame] = exc
@@ -189,6 +195,14 @@ def process_frame(
             n_requested=lm_cfg.n_prev + lm_cfg.n_next,
         )
         scan_reduced = localmap.voxel_down_sample(scan, lm_cfg.scan_voxel_m)
+        if len(scan_reduced) < MIN_SCAN_POINTS:
+            raise DataError(
+                f"reference scan has {len(scan_reduced)} points after the "
+                f"{lm_cfg.scan_voxel_m} m voxel reduction ({len(scan)} before); ICP needs at "
+                f"least {MIN_SCAN_POINTS}",
+                cache.paths.get(frame),
+                frame,
+            )
         problem = IcpProblem(scan_reduced, lmap.points, lmap.normals)
         stage = "icp"
         xi_init = perturb.sample_perturbations(

@@ -57,7 +57,19 @@ def read_calib(path: str | Path) -> Calib:
     if "Tr" not in matrices:
         raise DataError(f"no Tr (velodyne -> cam0) line; found {sorted(matrices)}", path)
     P = {key: m for key, m in matrices.items() if key.startswith("P")}
-    return Calib(T_cam0_velo=_as_4x4(matrices["Tr"]), P=P)
+    T_cam0_velo = _as_4x4(matrices["Tr"])
+    if not np.isfinite(T_cam0_velo).all():
+        raise DataError(f"Tr (velodyne -> cam0) has non-finite values: {matrices['Tr']}", path)
+    # Tr must be a rigid transform; a singular or scaled one would make Tr^-1 meaningless.
+    R = T_cam0_velo[:3, :3]
+    det = float(np.linalg.det(R))
+    if abs(det - 1.0) > 1e-3 or not np.allclose(R @ R.T, np.eye(3), atol=1e-3):
+        raise DataError(
+            f"Tr (velodyne -> cam0) is not a rotation and translation: det(R) = {det:.6g}, "
+            f"Tr = {matrices['Tr'].ravel().tolist()}",
+            path,
+        )
+    return Calib(T_cam0_velo=T_cam0_velo, P=P)
 
 
 def read_poses(path: str | Path) -> np.ndarray:
@@ -79,9 +91,17 @@ def read_poses(path: str | Path) -> np.ndarray:
         if len(fields) != 12:
             raise DataError(f"line {line_no} has {len(fields)} columns, expected 12", path)
         try:
-            rows.append([float(v) for v in fields])
+            values = [float(v) for v in fields]
         except ValueError as exc:
             raise DataError(f"line {line_no}: {exc}", path) from exc
+        if not np.isfinite(values).all():
+            # Line n holds the pose of frame n - 1 (blank lines aside, which KITTI files lack).
+            raise DataError(
+                f"line {line_no}: non-finite pose value(s) {line.strip()!r}",
+                path,
+                frame=len(rows),
+            )
+        rows.append(values)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
     return T
@@ -242,6 +262,12 @@ class KittiOdometryReader:
         Scan with points_velo (N, 3) float64 metres in the LiDAR frame and reflectance (N,).
         """
         xyzr, finite, path = self._finite_xyzr(frame)
+        if not finite.any():
+            raise DataError(
+                f"the scan holds no point with finite coordinates ({len(finite)} records)",
+                path,
+                frame,
+            )
         n_dropped = int(len(finite) - finite.sum())
         if n_dropped:
             logger.warning("%s: frame %d: dropped %d non-finite points", path, frame, n_dropped)

@@ -24,10 +24,13 @@ BEST = "best.pt"
 
 
 def rng_states() -> dict[str, Any]:
+    """The RNG states as tensors and plain containers, so `torch.load(weights_only=True)` reads
+    them (a numpy array would need the unpickler to run numpy's reconstructors)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
     return {
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-        "numpy": np.random.get_state(),
+        "numpy": [name, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached],
         "python": random.getstate(),
     }
 
@@ -36,8 +39,36 @@ def restore_rng_states(states: dict[str, Any]) -> None:
     torch.set_rng_state(states["torch"])
     if states.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])
-    np.random.set_state(states["numpy"])
-    random.setstate(states["python"])
+    name, keys, pos, has_gauss, cached = states["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    random.setstate(tuple(states["python"]))
+
+
+def safe_load(path: Path, what: str = "checkpoint") -> Any:
+    """`torch.load` with weights_only=True: tensors and plain containers only, never code.
+
+    A file that names a Python global to call (a pickled class, a crafted payload) is refused
+    with a DataError that names the file and the global; an unreadable file is a DataError too.
+    """
+    import pickle
+    import re
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        if found:
+            raise DataError(
+                f"refused to load this {what}: it asks to call {found.group(1)}, and loading "
+                "it could run code (only tensors and plain containers are read, "
+                "weights_only=True)",
+                path=path,
+            ) from None
+        raise DataError(
+            f"cannot read the {what}: not a torch file ({exc.__class__.__name__})", path=path
+        ) from None
+    except Exception as exc:  # torch raises several types for a corrupt file
+        raise DataError(f"cannot read the {what}: {type(exc).__name__}: {exc}", path=path) from exc
 
 
 def save_atomic(obj: Any, path: Path) -> Path:
@@ -59,9 +90,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         path = path / LAST
     if not path.is_file():
         raise DataError("no checkpoint there", path=path)
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises several types for a corrupt file
-        raise DataError(
-            f"cannot read the checkpoint: {type(exc).__name__}: {exc}", path=path
-        ) from exc
+    blob = safe_load(path)
+    if not isinstance(blob, dict) or "model" not in blob:
+        raise DataError("not a neucov training checkpoint (no 'model' state)", path=path)
+    return blob

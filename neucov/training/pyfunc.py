@@ -46,7 +46,11 @@ def save_weights(model: CovarianceNet, preparer: ScanPreparer, path: Path) -> Pa
 
 
 def load_weights(path: Path) -> tuple[CovarianceNet, ScanPreparer]:
-    blob = torch.load(path, map_location="cpu", weights_only=False)
+    from neucov.training.checkpoint import safe_load
+
+    blob = safe_load(path, "model weights file")
+    if not isinstance(blob, dict) or not {"spec", "state_dict", "preparer"} <= set(blob):
+        raise DataError("not a neucov weights file (spec, state_dict, preparer)", path=path)
     model = model_from_spec(blob["spec"])
     model.load_state_dict(blob["state_dict"])
     model.eval()

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from neucov.errors import DataError
+from neucov.training.checkpoint import safe_load
 from neucov.training.model import HEAD_PREFIX, CovarianceNet, backbone_state
 
 
@@ -34,10 +35,21 @@ def source_state_dict(source: str) -> dict[str, Tensor]:
     if "://" not in source and not source.startswith(("models:/", "runs:/")):
         for candidate in (path, path / "best.pt", path / "weights.pt", path / "last.pt"):
             if candidate.is_file():
-                blob = torch.load(candidate, map_location="cpu", weights_only=False)
+                blob = safe_load(candidate, "init_from checkpoint")
                 for key in ("state_dict", "model"):
                     if isinstance(blob, dict) and key in blob:
-                        return blob[key]
+                        blob = blob[key]
+                        break
+                if not (
+                    isinstance(blob, dict)
+                    and blob
+                    and all(isinstance(k, str) and isinstance(v, Tensor) for k, v in blob.items())
+                ):
+                    raise DataError(
+                        "init_from: not a neucov checkpoint or weights file (expected a state "
+                        f"dict of tensors, found {type(blob).__name__})",
+                        path=candidate,
+                    )
                 return blob
         raise DataError("init_from: no checkpoint file there", path=path)
     import mlflow
