@@ -12,10 +12,10 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 from prefect.tasks import exponential_backoff
 
-from flows.runners import make_task_runner
 from neucov import generate
 from neucov.catalog import Catalog
 from neucov.config import NeucovConfig
+from neucov.flows.runners import make_task_runner
 
 
 def table_roots(catalog: Catalog) -> dict[str, Path]:

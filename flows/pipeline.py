@@ -13,10 +13,10 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 
-from flows.evaluate import evaluate_kalman
-from flows.generate import generate_covariances
-from flows.train import evaluate_covariance_model, train_covariance_model
 from neucov.catalog import Catalog
+from neucov.flows.evaluate import evaluate_kalman
+from neucov.flows.generate import generate_covariances
+from neucov.flows.train import evaluate_covariance_model, train_covariance_model
 
 
 @task(name="simulate_sequence", task_run_name="simulate {sequence}")

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import os
 
-from flows.runtime import watch_parent
 from neucov.config import GenerationConfig
 from neucov.errors import ConfigError
+from neucov.flows.runtime import watch_parent
 
 
 def make_task_runner(gen: GenerationConfig):

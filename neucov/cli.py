@@ -123,7 +123,7 @@ def main(
         raise typer.BadParameter(
             f"{log_level!r}: expected DEBUG, INFO, WARNING or ERROR", param_hint="--log-level"
         )
-    from flows.runtime import configure_logging, quiet_defaults
+    from neucov.flows.runtime import configure_logging, quiet_defaults
 
     quiet_defaults(log_level)  # before anything imports Prefect: it reads these at import
     configure_logging(log_level)
@@ -134,7 +134,7 @@ def main(
 def _prefect():
     """The Prefect API for a command that runs flows: $PREFECT_API_URL, or one temporary server
     for the whole command, shared by its worker processes, gone when the command ends or dies."""
-    from flows.runtime import temporary_server
+    from neucov.flows.runtime import temporary_server
 
     return temporary_server()
 
@@ -358,7 +358,7 @@ def generate(
     total = min(total, cfg.split.n_train + cfg.split.n_val + cfg.split.n_test)
     roots = {name: catalog.path(name) for name in gen.TABLES}
     with _prefect():
-        from flows.generate import generate_covariances
+        from neucov.flows.generate import generate_covariances
 
         summary = _run_with_table_progress(
             lambda: generate_covariances(
@@ -393,9 +393,9 @@ def schedule_generate(
     PREFECT_API_URL; the temporary server of a single run cannot schedule)."""
     import os
 
-    from flows.generate import generate_covariances
     from neucov.config import parse_overrides
     from neucov.errors import ConfigError
+    from neucov.flows.generate import generate_covariances
 
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
@@ -441,7 +441,7 @@ def pretrain(
     """Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels."""
 
     with _prefect():
-        from flows.train import pretrain_segmentation_flow
+        from neucov.flows.train import pretrain_segmentation_flow
 
         result = pretrain_segmentation_flow(dataset=dataset, **_flow_kwargs(profile, overrides))
     out.print(f"backbone weights: {result['weights']}\nmodel URI: {result['model_uri']}")
@@ -467,7 +467,7 @@ def train(
     if init_from:
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
     with _prefect():
-        from flows.train import train_covariance_model
+        from neucov.flows.train import train_covariance_model
 
         result = train_covariance_model(
             dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
@@ -500,7 +500,7 @@ def evaluate_model_command(
         except ValueError:
             raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
     with _prefect():
-        from flows.train import evaluate_covariance_model
+        from neucov.flows.train import evaluate_covariance_model
 
         result = evaluate_covariance_model(
             dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
@@ -530,7 +530,7 @@ def evaluate_kalman_command(
     sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
     ranges = _frame_ranges(sequence, frames)
     with _prefect():
-        from flows.evaluate import evaluate_kalman
+        from neucov.flows.evaluate import evaluate_kalman
 
         rows = evaluate_kalman(
             dataset=dataset,
@@ -558,7 +558,7 @@ def demo(
 
     t0 = time.perf_counter()
     with _prefect():
-        from flows.pipeline import neucov_pipeline
+        from neucov.flows.pipeline import neucov_pipeline
 
         result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
     _print_markdown(result["markdown"])

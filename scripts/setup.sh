@@ -8,22 +8,44 @@ VENV="${VENV:-.venv}"
 EXTRAS="${1:-dev,dask}"
 TORCH_VERSION="${TORCH_VERSION:-2.13.0}"
 
-# Open3D 0.19+ does not import without libusb-1.0.
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+# Open3D 0.19+ does not import without libusb-1.0. `ldconfig` lives in /sbin, which is not on a
+# normal user's PATH: look for it there, and for the library file itself as a fallback.
+have_libusb() {
+    local ldconfig
+    ldconfig="$(command -v ldconfig || echo /sbin/ldconfig)"
+    if [ -x "$ldconfig" ] && "$ldconfig" -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+        return 0
+    fi
+    compgen -G '/usr/lib/*/libusb-1.0.so.0' >/dev/null || compgen -G '/lib/*/libusb-1.0.so.0' >/dev/null \
+        || [ -e /usr/lib/libusb-1.0.so.0 ] || [ -e /usr/lib64/libusb-1.0.so.0 ]
+}
+as_root() {  # run as root: directly, or through sudo when it needs no password
+    if [ "$(id -u)" = "0" ]; then "$@"; elif sudo -n true 2>/dev/null; then sudo "$@"; else return 1; fi
+}
+if ! have_libusb; then
+    if command -v apt-get >/dev/null && as_root true; then
         echo "[setup] installing libusb-1.0-0 (needed by Open3D)"
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+        as_root apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq libusb-1.0-0 >/dev/null
     else
-        echo "[setup] WARNING: libusb-1.0-0 is missing and this user cannot install it;" \
-             "Open3D will not import. Install the Debian package libusb-1.0-0." >&2
+        echo "[setup] ERROR: the system library libusb-1.0 is missing and this user cannot" \
+             "install it; Open3D will not import. Ask an administrator to run:" \
+             "sudo apt-get install libusb-1.0-0   (Fedora: sudo dnf install libusb1)" >&2
+        exit 1
     fi
 fi
 
 # The fast ICP engine compiles a small C++/OpenMP kernel at first use (it falls back to torch
 # without a compiler, much slower).
-if ! command -v g++ >/dev/null && [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
-    echo "[setup] installing g++ (fast ICP engine kernel)"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq g++ >/dev/null
+if ! command -v g++ >/dev/null; then
+    if command -v apt-get >/dev/null && as_root true; then
+        echo "[setup] installing g++ (fast ICP engine kernel)"
+        as_root apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq g++ >/dev/null
+    else
+        echo "[setup] NOTE: no C++ compiler; the fast ICP engine will use its slower torch path." \
+             "To build its kernel: sudo apt-get install g++" >&2
+    fi
 fi
 
 if [ ! -x "$VENV/bin/python" ]; then
@@ -33,15 +55,28 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 
 stamp="$VENV/.neucov-installed"
-want="$(sha1sum pyproject.toml | cut -c1-12)-$EXTRAS-$TORCH_VERSION"
+want="$(cat pyproject.toml scripts/requirements.lock 2>/dev/null | sha1sum | cut -c1-12)-$EXTRAS-$TORCH_VERSION"
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
     exit 0
 fi
 # An unpinned torch would pull a multi-GB CUDA build; the CPU build is pinned first.
+# Where a local CPU wheel exists pip finds it (--no-index: the local wheel folders only);
+# elsewhere the official CPU index has the build (PyPI's default torch is the CUDA one).
+TORCH_INDEX_URL="${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}"
 if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$TORCH_VERSION')" 2>/dev/null; then
-    echo "[setup] installing torch==$TORCH_VERSION (CPU build)"
-    "$VENV/bin/pip" install -q "torch==$TORCH_VERSION"
+    if "$VENV/bin/pip" install -q --no-index "torch==$TORCH_VERSION" 2>/dev/null; then
+        echo "[setup] installed torch==$TORCH_VERSION from a local wheel"
+    else
+        echo "[setup] installing torch==$TORCH_VERSION (CPU build) from $TORCH_INDEX_URL"
+        "$VENV/bin/pip" install -q "torch==$TORCH_VERSION" --index-url "$TORCH_INDEX_URL"
+    fi
+fi
+# scripts/requirements.lock pins every other package to the versions the suite passed with
+# (constraints: a package the lock does not list still installs). NEUCOV_UNLOCKED=1 skips it.
+lock=()
+if [ -z "${NEUCOV_UNLOCKED:-}" ] && [ -f scripts/requirements.lock ]; then
+    lock=(-c scripts/requirements.lock)
 fi
 echo "[setup] installing neucov[$EXTRAS]"
-"$VENV/bin/pip" install -q -e ".[$EXTRAS]"
+"$VENV/bin/pip" install -q "${lock[@]}" -e ".[$EXTRAS]"
 echo "$want" > "$stamp"

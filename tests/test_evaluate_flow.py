@@ -41,7 +41,7 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
 ):
     import mlflow
 
-    from flows.evaluate import evaluate_kalman
+    from neucov.flows.evaluate import evaluate_kalman
 
     kw = dict(
         dataset="sim",

@@ -30,7 +30,7 @@ def _rows(catalog):
 
 
 def _flow_run(catalog, runner, **extra):
-    from flows.generate import generate_covariances
+    from neucov.flows.generate import generate_covariances
 
     overrides = {
         **OVERRIDES,

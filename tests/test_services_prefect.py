@@ -151,7 +151,7 @@ def test_a_served_flow_still_validates_after_pickling_by_value(sim_root, catalog
     names. Parameter annotations must still resolve there (string annotations do not)."""
     import cloudpickle
 
-    from flows.generate import generate_covariances
+    from neucov.flows.generate import generate_covariances
 
     shipped = cloudpickle.loads(cloudpickle.dumps(generate_covariances))
     assert shipped.fn.__code__.co_filename == "<dynamic-code>"  # by value, as the runner ships it

@@ -185,7 +185,7 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
 
 def test_train_flow_body_calls_the_library(world):
     """The flow's body (without the Prefect engine) trains, logs and registers a model."""
-    from flows.train import train_covariance_model as train_flow
+    from neucov.flows.train import train_covariance_model as train_flow
 
     catalog, _ = world
     out = train_flow.fn(
