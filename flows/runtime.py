@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
@@ -47,8 +48,12 @@ def quiet_defaults(log_level: str = "INFO") -> None:
         os.environ["PREFECT_LOGGING_EXTRA_LOGGERS"] = ",".join([*extra, "neucov"])
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW", "ignore")
-    # MLflow: no progress bars for artifact uploads in logs.
+    # MLflow: no progress bars for artifact uploads in logs; a dead or silent tracking server
+    # fails within seconds instead of 7 retries of up to 120 s each (measured: 4 min 20 s).
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
 
 
 class _NeucovConsole(logging.StreamHandler):
@@ -120,6 +125,44 @@ def watch_parent_from_env() -> bool:
         return False
     watch_parent(os.getppid())
     return True
+
+
+# -- the tracking server ------------------------------------------------------------------------
+
+
+def check_tracking_server(uri: str, timeout_s: float = 5.0, attempts: int = 2) -> None:
+    """For an http(s) tracking URI: GET /health, `attempts` times with `timeout_s` each; a
+    ConfigError naming the URI and what happened when it does not answer 200 (a local SQLite
+    store needs no check). At most attempts * timeout_s + 1 s."""
+    from neucov.errors import ConfigError
+
+    if not uri.startswith(("http://", "https://")):
+        return
+    url = uri.rstrip("/") + "/health"
+    problem = ""
+    for attempt in range(attempts):
+        try:
+            with urllib.request.urlopen(url, timeout=timeout_s) as resp:
+                if resp.status == 200:
+                    return
+                problem = f"HTTP {resp.status}"
+        except urllib.error.HTTPError as exc:
+            problem = f"HTTP {exc.code}"
+            if exc.code in (401, 403):  # up, but asks for credentials: MLflow will send them
+                return
+        except (OSError, ValueError) as exc:
+            reason = getattr(exc, "reason", exc)
+            problem = (
+                f"no answer within {timeout_s:.0f} s"
+                if isinstance(reason, TimeoutError) or isinstance(exc, TimeoutError)
+                else f"{type(reason).__name__}: {reason}"
+            )
+        if attempt + 1 < attempts:
+            time.sleep(1.0)
+    raise ConfigError(
+        f"MLflow tracking server {uri} is not reachable ({problem}); start it, or set "
+        "MLFLOW_TRACKING_URI to a running server or to sqlite:///PATH for a local store"
+    )
 
 
 # -- one temporary Prefect server per command ---------------------------------------------------

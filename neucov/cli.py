@@ -420,7 +420,12 @@ def schedule_generate(
 
 
 def _flow_kwargs(profile: str, overrides: list[str] | None) -> dict:
+    """The flows' common arguments; the tracking server is checked first (the commands that
+    take these all log to MLflow), so a dead one is a clear error in seconds."""
     from neucov.config import parse_overrides
+    from neucov.flows.runtime import check_tracking_server
+
+    check_tracking_server(_catalog().tracking_uri)
 
     return {
         "profile": profile,
@@ -440,10 +445,11 @@ def pretrain(
 ) -> None:
     """Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels."""
 
+    kwargs = _flow_kwargs(profile, overrides)
     with _prefect():
         from neucov.flows.train import pretrain_segmentation_flow
 
-        result = pretrain_segmentation_flow(dataset=dataset, **_flow_kwargs(profile, overrides))
+        result = pretrain_segmentation_flow(dataset=dataset, **kwargs)
     out.print(f"backbone weights: {result['weights']}\nmodel URI: {result['model_uri']}")
 
 
@@ -466,12 +472,11 @@ def train(
 
     if init_from:
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
+    kwargs = _flow_kwargs(profile, overrides)
     with _prefect():
         from neucov.flows.train import train_covariance_model
 
-        result = train_covariance_model(
-            dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
-        )
+        result = train_covariance_model(dataset=dataset, run_name=run_name, resume=resume, **kwargs)
     out.print(
         f"model {result['model_uri']} (version {result['version']}, champion: "
         f"{result['champion']}), best val KL {result['best_val_kl']:.4g}, "
@@ -499,12 +504,11 @@ def evaluate_model_command(
             uris = dict(m.split("=", 1) for m in model)
         except ValueError:
             raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
+    kwargs = _flow_kwargs(profile, overrides)
     with _prefect():
         from neucov.flows.train import evaluate_covariance_model
 
-        result = evaluate_covariance_model(
-            dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
-        )
+        result = evaluate_covariance_model(dataset=dataset, model_uris=uris, **kwargs)
     _print_markdown(result["markdown"])
 
 
@@ -529,6 +533,7 @@ def evaluate_kalman_command(
 
     sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
     ranges = _frame_ranges(sequence, frames)
+    kwargs = _flow_kwargs(profile, overrides)
     with _prefect():
         from neucov.flows.evaluate import evaluate_kalman
 
@@ -538,7 +543,7 @@ def evaluate_kalman_command(
             frame_ranges=ranges,
             model_uri=model_uri,
             strategies=strategies.split(",") if strategies else None,
-            **_flow_kwargs(profile, overrides),
+            **kwargs,
         )
     _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
@@ -557,10 +562,11 @@ def demo(
     Table 2 -> Kalman filter (Table 3) -> summary."""
 
     t0 = time.perf_counter()
+    kwargs = _flow_kwargs(profile, overrides)
     with _prefect():
         from neucov.flows.pipeline import neucov_pipeline
 
-        result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
+        result = neucov_pipeline(sequence=sequence, **kwargs)
     _print_markdown(result["markdown"])
     out.print(f"\ndone in {time.perf_counter() - t0:.0f} s")
 
