@@ -17,18 +17,20 @@ from neucov.config import NeucovConfig, deep_update
 from neucov.evaluation.tracking import log_evaluation_run
 
 
-def _predictor(model_uri: str | None, catalog: Catalog, dataset: str) -> Any | None:
+def _predictor(
+    model_uri: str | None, catalog: Catalog, dataset: str, data_hash: str | None = None
+) -> Any | None:
     """The MLflow-backed covariance predictor for `model_uri`.
 
     An explicit URI that does not load is a ConfigError naming it; with no URI the catalog's
-    registered model at its alias is used, and None (the strategy is then reported as skipped)
-    when nothing is registered yet.
+    registered model at its per-data alias (the champion trained on `data_hash`'s covariances)
+    is used, and None (the strategy is then reported as skipped) when there is none yet.
     """
     from neucov.errors import ConfigError
     from neucov.training.predictor import CovariancePredictor
 
     try:
-        return CovariancePredictor(catalog, model_uri, dataset=dataset)
+        return CovariancePredictor(catalog, model_uri, dataset=dataset, data_hash=data_hash)
     except Exception as exc:  # MLflow raises its own types for a missing model or alias
         if model_uri is None:
             get_run_logger().warning("no registered covariance model to predict with: %s", exc)
@@ -113,7 +115,7 @@ def evaluate_kalman(
     cfg = catalog.config(profile, overrides)
     options = evaluation.kalman_options(cfg.kalman)
     if predictor is None and "predicted" in options.strategies:
-        predictor = _predictor(model_uri, catalog, dataset)
+        predictor = _predictor(model_uri, catalog, dataset, cfg.result_hash())
     params = evaluation_params(cfg, options, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
     sequences = sequences or catalog.sequences(dataset)

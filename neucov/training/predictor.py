@@ -14,13 +14,19 @@ class CovariancePredictor:
     Parameters
     ----------
     catalog : where the scans (``dataset``) and the tracking URI come from.
-    model_uri : an MLflow model URI; by default ``models:/<covariance_model name>@<alias>``.
+    model_uri : an MLflow model URI; by default ``models:/<covariance_model name>@<alias>``,
+        or ``@<alias>-<data_hash>`` (the champion trained on those covariances) with data_hash.
     dataset : catalog dataset of the scans.
     batch_size : scans per forward pass.
     """
 
     def __init__(
-        self, catalog, model_uri: str | None = None, dataset: str = "sim", batch_size: int = 16
+        self,
+        catalog,
+        model_uri: str | None = None,
+        dataset: str = "sim",
+        batch_size: int = 16,
+        data_hash: str | None = None,
     ):
         import mlflow
 
@@ -28,9 +34,10 @@ class CovariancePredictor:
 
         tracking.use_catalog(catalog)
         entry = catalog.entry("covariance_model")
-        self.model_uri = (
-            model_uri or f"models:/{entry.get('name')}@{entry.get('alias', 'champion')}"
-        )
+        alias = str(entry.get("alias", "champion"))
+        if data_hash:  # the champion among the models trained on these covariances
+            alias = tracking.champion_alias(alias, data_hash)
+        self.model_uri = model_uri or f"models:/{entry.get('name')}@{alias}"
         self.model = mlflow.pyfunc.load_model(self.model_uri)
         self.catalog, self.dataset, self.batch_size = catalog, dataset, batch_size
         self._readers: dict[str, object] = {}

@@ -115,59 +115,122 @@ class LoggedModel:
     champion: bool
 
 
+def model_requirements() -> list[str]:
+    """What the logged model needs in a fresh environment: the versions of this one (torch as
+    its public version: the CPU build's local label is not on PyPI)."""
+    from importlib.metadata import version
+
+    names = ["mlflow", "torch", "numpy", "pandas", "scipy", "pyarrow", "pydantic", "pyyaml"]
+    return [f"{n}=={version(n).split('+')[0]}" for n in names]
+
+
+def input_example(preparer: ScanPreparer, n_scans: int = 2, n_points: int = 256):
+    """Two small synthetic scans (a batch of 2: the model takes any batch size)."""
+    import numpy as np
+
+    from neucov.training.pyfunc import scans_frame
+
+    rng = np.random.default_rng(0)
+    scans = []
+    for _ in range(n_scans):
+        points = rng.uniform(-20.0, 20.0, size=(n_points, 3)) * np.array([1.0, 1.0, 0.1])
+        scans.append((points, rng.uniform(0.0, 1.0, n_points)))
+    return scans_frame(scans)
+
+
 def log_covariance_model(
     model: CovarianceNet,
     preparer: ScanPreparer,
     registered_name: str | None,
     name: str = "model",
 ) -> LoggedModel:
-    """Log the model as a pyfunc (weights.pt + `CovariancePyfunc`), registered when a name is
-    given. Returns its URI (models:/m-...) and version."""
+    """Log the model from code (`neucov/training/pyfunc_model.py` + the neucov package +
+    weights.pt), with its real requirements, signature and an input example; registered when a
+    name is given. Returns its URI (models:/m-...) and version."""
     import mlflow
 
-    from neucov.training.pyfunc import WEIGHTS, CovariancePyfunc, save_weights, signature
+    import neucov
+    from neucov.training.pyfunc import WEIGHTS, save_weights, signature
 
+    package = Path(neucov.__file__).resolve().parent
     with tempfile.TemporaryDirectory() as tmp:
         weights = save_weights(model, preparer, Path(tmp) / "weights.pt")
         info = mlflow.pyfunc.log_model(
             name=name,
-            python_model=CovariancePyfunc(),
+            python_model=str(package / "training" / "pyfunc_model.py"),
+            code_paths=[str(package)],
             artifacts={WEIGHTS: str(weights)},
             signature=signature(),
+            input_example=input_example(preparer),
             registered_model_name=registered_name,
-            pip_requirements=[],
+            pip_requirements=model_requirements(),
         )
     version = None if info.registered_model_version is None else str(info.registered_model_version)
     return LoggedModel(info.model_uri, registered_name or "", version, False)
 
 
-def champion_metric(client, name: str, alias: str) -> tuple[str | None, float]:
-    """(version, best_val_kl) of the version the alias points at; (None, inf) when none."""
+def champion_alias(alias: str, data_hash: str) -> str:
+    """The alias of the best model trained on one dataset: `champion-<data hash>`.
+
+    A model is only comparable with models trained and validated on the same covariance rows
+    (the same config hash, which includes the start-distribution regime and the engine), so each
+    data hash has its own champion; a simulator model never dethrones a KITTI one."""
+    return f"{alias}-{data_hash}"
+
+
+def champion_metric(client, name: str, alias: str) -> tuple[str | None, float, str | None]:
+    """(version, best_val_kl, data hash tag) of the version the alias points at; (None, inf,
+    None) when none."""
     from mlflow.exceptions import MlflowException
 
     try:
         mv = client.get_model_version_by_alias(name, alias)
     except MlflowException:
-        return None, float("inf")
+        return None, float("inf"), None
     metrics = client.get_run(mv.run_id).data.metrics
-    return str(mv.version), float(metrics.get(BEST_METRIC, float("inf")))
+    data_hash = (mv.tags or {}).get("neucov.data_hash")
+    if data_hash is None:  # versions registered before the tag existed: the run has it
+        data_hash = client.get_run(mv.run_id).data.tags.get("neucov.data_hash")
+    return str(mv.version), float(metrics.get(BEST_METRIC, float("inf"))), data_hash
 
 
-def promote_if_better(name: str, alias: str, version: str, val_kl: float) -> bool:
-    """Move ``alias`` to ``version`` when its validation KL beats the current champion's."""
+def tag_version(name: str, version: str, tags: dict[str, str]) -> None:
+    """Tags on the model version itself (data hash, regime, variant, ...), so the registry can
+    be searched and compared without opening runs."""
     from mlflow import MlflowClient
 
     client = MlflowClient()
-    current, current_kl = champion_metric(client, name, alias)
+    for key, value in tags.items():
+        client.set_model_version_tag(name, version, key, str(value))
+
+
+def promote_if_better(name: str, alias: str, version: str, val_kl: float, data_hash: str) -> bool:
+    """Move `champion-<data_hash>` to ``version`` when its validation KL beats that alias's
+    current version (trained on the same data). The plain ``alias`` follows only when it is
+    unset or points at a version trained on the same data; True when the per-data alias moved.
+    """
+    from mlflow import MlflowClient
+
+    client = MlflowClient()
+    per_data = champion_alias(alias, data_hash)
+    current, current_kl, _ = champion_metric(client, name, per_data)
     if current is not None and not val_kl < current_kl:
         log.info(
             "%s@%s stays at version %s (its val KL %.4g; version %s has %.4g)",
-            name, alias, current, current_kl, version, val_kl,
+            name, per_data, current, current_kl, version, val_kl,
         )  # fmt: skip
         return False
-    client.set_registered_model_alias(name, alias, version)
+    client.set_registered_model_alias(name, per_data, version)
     log.info(
         "%s@%s -> version %s (val KL %.4g; previous champion %s had %.4g)",
-        name, alias, version, val_kl, current, current_kl,
+        name, per_data, version, val_kl, current, current_kl,
     )  # fmt: skip
+    plain, _, plain_hash = champion_metric(client, name, alias)
+    if plain is None or plain_hash == data_hash:
+        client.set_registered_model_alias(name, alias, version)
+    else:
+        log.info(
+            "%s@%s stays at version %s: trained on other data (%s, not %s)",
+            name, alias, plain, plain_hash, data_hash,
+        )  # fmt: skip
     return True

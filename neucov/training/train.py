@@ -224,7 +224,22 @@ def train_covariance_model(
         mlflow.set_tag("neucov.model_uri", logged.model_uri)
         champion = False
         if register and logged.version is not None:
-            champion = tracking.promote_if_better(name, alias, logged.version, result.best_val_kl)
+            tracking.tag_version(
+                name,
+                logged.version,
+                {
+                    "neucov.data_hash": cfg.result_hash(),
+                    "neucov.config_hash": tracking.config_hash(cfg),
+                    "neucov.variant": variant,
+                    "neucov.dataset": dataset,
+                    "neucov.engine": cfg.icp.engine,
+                    "neucov.regime": _regime(cfg),
+                    "neucov.best_val_kl": f"{result.best_val_kl:.6g}",
+                },
+            )
+            champion = tracking.promote_if_better(
+                name, alias, logged.version, result.best_val_kl, cfg.result_hash()
+            )
     return TrainingRun(
         run_id=run_id,
         variant=variant,
@@ -239,6 +254,18 @@ def train_covariance_model(
         skipped={s: r.total for s, r in data.skipped.items()},
         checkpoint_dir=checkpoint_dir,
         warm_start=warm,
+    )
+
+
+def _regime(cfg: NeucovConfig) -> str:
+    """The start distribution the covariances describe, as its sigmas (m, deg): it decides
+    what a model learnt (DESIGN.md, start-distribution regimes)."""
+    p = cfg.perturbation
+    return (
+        "sigma_m="
+        + ",".join(f"{v:g}" for v in p.sigma_m)
+        + ";sigma_deg="
+        + ",".join(f"{v:g}" for v in p.sigma_deg)
     )
 
 
