@@ -90,7 +90,7 @@ def evaluation_params(
     }
 
 
-@flow(name="evaluate_kalman", log_prints=True)
+@flow(name="evaluate_kalman", log_prints=True, flow_run_name="kalman {dataset} {profile}")
 def evaluate_kalman(
     dataset: str = "sim",
     sequences: list[str] | None = None,

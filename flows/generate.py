@@ -9,7 +9,11 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_markdown_artifact
+from prefect.artifacts import (
+    create_markdown_artifact,
+    create_progress_artifact,
+    update_progress_artifact,
+)
 from prefect.tasks import exponential_backoff
 
 from neucov import generate
@@ -52,22 +56,41 @@ def generate_shards(
     """Map the shards over the task runner; a shard that still fails after its retries is reported,
     the others go on."""
     shard_task = run_shard.with_options(
+        timeout_seconds=cfg.generation.shard_timeout_s,
         retries=cfg.generation.retries,
         retry_delay_seconds=exponential_backoff(backoff_factor=cfg.generation.retry_delay_s)
         if cfg.generation.retries
         else 0,
     )
     futures = [shard_task.submit(s, cfg, dataset, catalog_file, data_root) for s in shards]
+    # The run's progress in the UI (deployed runs have no console): percent of shards finished.
+    progress = create_progress_artifact(
+        0.0, key="generation-progress", description=f"{len(shards)} shards"
+    )
     reports, errors = [], []
-    for shard, future in zip(shards, futures, strict=True):
+    for i, (shard, future) in enumerate(zip(shards, futures, strict=True), 1):
         try:
             reports.append(future.result())
         except Exception as exc:  # reported below; the other shards' work is kept
             errors.append(f"{shard.sequence}:{shard.shard_id}: {type(exc).__name__}: {exc}")
+        update_progress_artifact(
+            progress,
+            100.0 * i / max(len(shards), 1),
+            description=f"{i}/{len(shards)} shards, {len(errors)} failed",
+        )
     return reports, errors
 
 
-@flow(name="generate_covariances", log_prints=True)
+def _run_name() -> str:
+    """`generate sim:00,01 demo` rather than a random adjective-animal pair."""
+    from prefect.runtime import flow_run
+
+    p = flow_run.parameters
+    seqs = ",".join(p.get("sequences") or ["all"])
+    return f"generate {p.get('dataset')}:{seqs} {p.get('profile')}"
+
+
+@flow(name="generate_covariances", log_prints=True, flow_run_name=_run_name)
 def generate_covariances(
     dataset: str = "sim",
     sequences: list[str] | None = None,

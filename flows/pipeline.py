@@ -46,7 +46,9 @@ def simulate_task(
     }
 
 
-@flow(name="neucov_pipeline", log_prints=True)
+@flow(
+    name="neucov_pipeline", log_prints=True, flow_run_name="pipeline {dataset}:{sequence} {profile}"
+)
 def neucov_pipeline(
     profile: str = "demo",
     dataset: str = "sim",

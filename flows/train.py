@@ -21,7 +21,7 @@ def _setup(profile: str, overrides: dict[str, Any] | None, catalog_file, data_ro
     return catalog, catalog.config(profile, overrides)
 
 
-@flow(name="pretrain_segmentation", log_prints=True)
+@flow(name="pretrain_segmentation", log_prints=True, flow_run_name="pretrain {dataset} {profile}")
 def pretrain_segmentation_flow(
     dataset: str = "sim",
     profile: str = "demo",
@@ -41,7 +41,7 @@ def pretrain_segmentation_flow(
     }
 
 
-@flow(name="train_covariance_model", log_prints=True)
+@flow(name="train_covariance_model", log_prints=True, flow_run_name="train {dataset} {profile}")
 def train_covariance_model(
     dataset: str = "sim",
     profile: str = "demo",
@@ -68,7 +68,7 @@ def train_covariance_model(
     }
 
 
-@flow(name="evaluate_covariance_model", log_prints=True)
+@flow(name="evaluate_covariance_model", log_prints=True, flow_run_name="table2 {dataset} {profile}")
 def evaluate_covariance_model(
     dataset: str = "sim",
     profile: str = "demo",

@@ -388,14 +388,26 @@ def schedule_generate(
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
     name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
+    downstream: Annotated[
+        bool,
+        typer.Option(
+            "--downstream/--no-downstream",
+            help="Also serve training and the Kalman evaluation, each triggered when the stage "
+            "before it completes.",
+        ),
+    ] = False,
 ) -> None:
     """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
-    PREFECT_API_URL; the temporary server of a single run cannot schedule)."""
+    PREFECT_API_URL; the temporary server of a single run cannot schedule).
+
+    Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
+    would start while the previous one still holds the slot (a nightly cron on a job of many
+    hours) is cancelled instead of stacking on the same shards."""
     import os
 
     from neucov.config import parse_overrides
     from neucov.errors import ConfigError
-    from neucov.flows.generate import generate_covariances
+    from neucov.flows.deployments import serve_deployments
 
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
@@ -403,17 +415,24 @@ def schedule_generate(
             "PREFECT_API_URL=http://127.0.0.1:4200/api"
         )
     catalog = _catalog()
-    params = {
-        "dataset": dataset,
-        "sequences": sequence,
-        "frame_ranges": _frame_ranges(sequence, frames),
+    common = {
         "profile": profile,
         "overrides": parse_overrides(overrides or []),
         "catalog_file": str(catalog.file),
         "data_root": str(state.data_root) if state.data_root else None,
     }
-    out.print(f"serving deployment generate_covariances/{name} on cron {cron!r} (Ctrl-C stops)")
-    generate_covariances.serve(name=name, cron=cron, parameters=params)
+    generation = {
+        "dataset": dataset,
+        "sequences": sequence,
+        "frame_ranges": _frame_ranges(sequence, frames),
+        **common,
+    }
+    out.print(
+        f"serving deployment generate_covariances/{name} on cron {cron!r}"
+        + (" with training and evaluation downstream" if downstream else "")
+        + " (Ctrl-C stops)"
+    )
+    serve_deployments(name, cron, generation, common if downstream else None, dataset)
 
 
 # -- learning and evaluation ------------------------------------------------------------------

@@ -108,6 +108,10 @@ class GenerationConfig(_Section):
     retry_delay_s: float = Field(2.0, ge=0)
     icp_threads: int = Field(1, ge=1)
     store_trials: bool = True
+    # A shard task still running after this is failed (and retried): a hung worker does not
+    # hold a deployment's concurrency slot for ever. The paper's 1000 trials take 3-6 min per
+    # scan per core, so the default covers 16-scan shards with room to spare.
+    shard_timeout_s: float = Field(4 * 3600.0, gt=0)
 
 
 class ModelConfig(_Section):
