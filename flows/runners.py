@@ -45,5 +45,8 @@ def make_task_runner(gen: GenerationConfig):
             raise ConfigError(
                 "task_runner 'ray' needs the extra: pip install 'neucov[ray]'"
             ) from exc
-        return RayTaskRunner(address=gen.ray_address) if gen.ray_address else RayTaskRunner()
+        if gen.ray_address:
+            return RayTaskRunner(address=gen.ray_address)
+        # A local cluster of max_workers CPUs; no dashboard (it would listen on a port).
+        return RayTaskRunner(init_kwargs={"num_cpus": gen.max_workers, "include_dashboard": False})
     raise ConfigError(f"generation.task_runner: unknown runner {gen.task_runner!r}")
