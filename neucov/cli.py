@@ -139,6 +139,43 @@ def _prefect():
     return temporary_server()
 
 
+# -- doctor and config -------------------------------------------------------------------------
+
+config_app = typer.Typer(no_args_is_help=True, help="The resolved configuration.")
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+@handle_errors
+def config_show(profile: ProfileOpt = "demo", overrides: SetOpt = None) -> None:
+    """The profile with its overrides, as every stage sees it, and its hashes."""
+    import yaml
+
+    from neucov.training.tracking import config_hash
+
+    cfg = _config(profile, overrides)
+    sys.stdout.write(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    sys.stdout.write(
+        f"# result hash (the covariance rows' config_hash): {cfg.result_hash()}\n"
+        f"# config hash (every section, as logged with a run): {config_hash(cfg)}\n"
+    )
+
+
+@app.command()
+@handle_errors
+def doctor() -> None:
+    """Check what a run needs: libusb, Open3D, the compiler and fast kernel, the Prefect API,
+    the tracking URI and the data paths. One line per check; exit 1 when one fails."""
+    from neucov.doctor import run_checks
+
+    results = run_checks(_catalog())
+    colour = {"ok": "green", "warn": "yellow", "fail": "red"}
+    for c in results:
+        out.print(f"[{colour[c.status]}]{c.status:4}[/] {c.name}: {c.detail}", highlight=False)
+    if any(c.status == "fail" for c in results):
+        raise typer.Exit(1)
+
+
 # -- simulate ---------------------------------------------------------------------------------
 
 
