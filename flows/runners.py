@@ -3,8 +3,11 @@ and Ray. Optional runners are imported where they are used, with the extra to in
 
 from __future__ import annotations
 
+import os
+
 from neucov.config import GenerationConfig
 from neucov.errors import ConfigError
+from neucov.flows.runtime import watch_parent
 
 
 def make_task_runner(gen: GenerationConfig):
@@ -15,7 +18,10 @@ def make_task_runner(gen: GenerationConfig):
     if gen.task_runner == "threads":
         return ThreadPoolTaskRunner(max_workers=gen.max_workers)
     if gen.task_runner == "processes":
-        return ProcessPoolTaskRunner(max_workers=gen.max_workers)
+        # Each worker dies with the command that started it (a `kill -9` leaves none behind).
+        return ProcessPoolTaskRunner(
+            max_workers=gen.max_workers, initializer=watch_parent, initargs=(os.getpid(),)
+        )
     if gen.task_runner == "dask":
         try:
             from prefect_dask import DaskTaskRunner
@@ -39,5 +45,8 @@ def make_task_runner(gen: GenerationConfig):
             raise ConfigError(
                 "task_runner 'ray' needs the extra: pip install 'neucov[ray]'"
             ) from exc
-        return RayTaskRunner(address=gen.ray_address) if gen.ray_address else RayTaskRunner()
+        if gen.ray_address:
+            return RayTaskRunner(address=gen.ray_address)
+        # A local cluster of max_workers CPUs; no dashboard (it would listen on a port).
+        return RayTaskRunner(init_kwargs={"num_cpus": gen.max_workers, "include_dashboard": False})
     raise ConfigError(f"generation.task_runner: unknown runner {gen.task_runner!r}")

@@ -25,8 +25,9 @@ app = typer.Typer(
 )
 schedule_app = typer.Typer(no_args_is_help=True, help="Serve flows as scheduled deployments.")
 app.add_typer(schedule_app, name="schedule")
-console = Console(stderr=True)
-out = Console()
+# soft_wrap: messages are never hard-wrapped (paths and values stay whole, greppable).
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 
 class _State:
@@ -101,6 +102,12 @@ def main(
     data_root: Annotated[
         Path | None, typer.Option("--data-root", help="Root of ${data_root} in the catalog.")
     ] = None,
+    log_level: Annotated[
+        str,
+        typer.Option(
+            "--log-level", help="Level of neucov's log lines on the console: DEBUG, INFO, WARNING."
+        ),
+    ] = "INFO",
     version: Annotated[
         bool,
         typer.Option(
@@ -111,8 +118,63 @@ def main(
         ),
     ] = False,
 ) -> None:
+    import logging
+
+    if not isinstance(logging.getLevelName(log_level.upper()), int):
+        raise typer.BadParameter(
+            f"{log_level!r}: expected DEBUG, INFO, WARNING or ERROR", param_hint="--log-level"
+        )
+    from neucov.flows.runtime import configure_logging, quiet_defaults
+
+    quiet_defaults(log_level)  # before anything imports Prefect: it reads these at import
+    configure_logging(log_level)
     state.catalog_path = catalog
     state.data_root = data_root
+
+
+def _prefect():
+    """The Prefect API for a command that runs flows: $PREFECT_API_URL, or one temporary server
+    for the whole command, shared by its worker processes, gone when the command ends or dies."""
+    from neucov.flows.runtime import temporary_server
+
+    return temporary_server()
+
+
+# -- doctor and config -------------------------------------------------------------------------
+
+config_app = typer.Typer(no_args_is_help=True, help="The resolved configuration.")
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+@handle_errors
+def config_show(profile: ProfileOpt = "demo", overrides: SetOpt = None) -> None:
+    """The profile with its overrides, as every stage sees it, and its hashes."""
+    import yaml
+
+    from neucov.training.tracking import config_hash
+
+    cfg = _config(profile, overrides)
+    sys.stdout.write(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    sys.stdout.write(
+        f"# result hash (the covariance rows' config_hash): {cfg.result_hash()}\n"
+        f"# config hash (every section, as logged with a run): {config_hash(cfg)}\n"
+    )
+
+
+@app.command()
+@handle_errors
+def doctor() -> None:
+    """Check what a run needs: libusb, Open3D, the compiler and fast kernel, the Prefect API,
+    the tracking URI and the data paths. One line per check; exit 1 when one fails."""
+    from neucov.doctor import run_checks
+
+    results = run_checks(_catalog())
+    colour = {"ok": "green", "warn": "yellow", "fail": "red"}
+    for c in results:
+        out.print(f"[{colour[c.status]}]{c.status:4}[/] {c.name}: {c.detail}", highlight=False)
+    if any(c.status == "fail" for c in results):
+        raise typer.Exit(1)
 
 
 # -- simulate ---------------------------------------------------------------------------------
@@ -180,7 +242,7 @@ def info(
         return
     entry = catalog.entry(name)
     if entry.type == "kitti_odometry":
-        sequences = [sequence] if sequence else catalog.sequences(name)
+        sequences = catalog.require_sequences(name, [sequence] if sequence else None)
         table = Table("sequence", "poses", "scans", "labels", "imu", "duration s", title=name)
         for seq in sequences:
             reader = catalog.open_sequence(name, seq)
@@ -200,9 +262,9 @@ def info(
         out.print(table)
     elif entry.type == "delta_table":
         from neucov import tables
-        from neucov.sql import catalog_tables, connect, connection_errors
+        from neucov.sql import catalog_tables, connection_errors, open_read_only
 
-        con = connect(catalog_tables(catalog))
+        con = open_read_only(catalog_tables(catalog))
         if name in connection_errors(con):
             raise DataError(connection_errors(con)[name])
         extra = (
@@ -251,12 +313,32 @@ def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | Non
         first, last = (int(x) for x in frames.split(":"))
     except ValueError:
         raise ConfigError(f"--frames {frames!r}: expected FIRST:LAST, e.g. 20:30") from None
+    if first < 0 or last < first:
+        raise ConfigError(f"--frames {frames}: FIRST must be >= 0 and <= LAST (inclusive range)")
     return {sequences[0]: (first, last)}
+
+
+def _check_frame_range(reader, frame_range: tuple[int, int] | None) -> None:
+    """A clear error when --frames lies outside the sequence's scans."""
+    from neucov.errors import ConfigError
+
+    if frame_range is None:
+        return
+    scans = [f for f in reader.frames if reader.has_scan(f)]
+    first, last = frame_range
+    if not scans:
+        raise ConfigError(f"sequence {reader.sequence}: no scans at all")
+    if last < scans[0] or first > scans[-1]:
+        raise ConfigError(
+            f"--frames {first}:{last}: sequence {reader.sequence} has scans of frames "
+            f"{scans[0]}..{scans[-1]} only"
+        )
 
 
 def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
     """Run fn() in a thread and show progress from the rows that appear in the tables (works for
     every task runner, Dask workers on other machines included)."""
+    import contextvars
     import threading
 
     from rich.progress import BarColumn, Progress, TimeElapsedColumn
@@ -284,7 +366,8 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
         return n
 
     start = count()
-    thread = threading.Thread(target=target, daemon=True)
+    # The flow's thread sees this thread's Prefect settings (the command's API URL).
+    thread = threading.Thread(target=contextvars.copy_context().run, args=(target,), daemon=True)
     with Progress(
         "[progress.description]{task.description}",
         BarColumn(),
@@ -322,41 +405,50 @@ def generate(
     ] = False,
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
-    from flows.generate import generate_covariances
     from neucov import generate as gen
     from neucov.config import parse_overrides
     from neucov.errors import ConfigError
 
     catalog = _catalog()
     cfg = _config(profile, overrides)
+    sequences = catalog.require_sequences(dataset, sequence)
     ranges = _frame_ranges(sequence, frames)
     readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
-    if not readers:
-        raise ConfigError(f"dataset {dataset!r} at {catalog.path(dataset)} holds no sequence")
-    shards, _ = gen.plan(readers, cfg, sequence, ranges)
-    sequences = sequence or list(readers)
+    for seq in sequences:
+        _check_frame_range(readers[seq], (ranges or {}).get(seq))
+    shards, _ = gen.plan(readers, cfg, sequences, ranges)
     total = sum(len(s.frames) for s in shards)
+    if total == 0:
+        raise ConfigError(
+            f"nothing to do: no reference frame with a scan in {dataset}:{','.join(sequences)}"
+            + (f" frames {frames}" if frames else "")
+            + f" (local map of {cfg.local_map.n_prev} previous and {cfg.local_map.n_next} next "
+            f"scans, edge policy {cfg.local_map.edge_policy})"
+        )
     roots = {name: catalog.table_uri(name) for name in gen.TABLES}
     if dry_run:
-        out.print(gen.dry_run(shards, cfg, roots, retry_failed).markdown(), soft_wrap=True)
+        _print_markdown(gen.dry_run(shards, cfg, roots, retry_failed).markdown())
         return
-    summary = _run_with_table_progress(
-        lambda: generate_covariances(
-            dataset=dataset,
-            sequences=sequences,
-            frame_ranges=ranges,
-            profile=profile,
-            overrides=parse_overrides(overrides or []),
-            catalog_file=str(catalog.file),
-            data_root=str(state.data_root) if state.data_root else None,
-            retry_failed=retry_failed,
-        ),
-        roots,
-        sequences,
-        total,
-        f"covariances {dataset}:{','.join(sequences)}",
-    )
-    out.print(summary["markdown"])
+    with _prefect():
+        from neucov.flows.generate import generate_covariances
+
+        summary = _run_with_table_progress(
+            lambda: generate_covariances(
+                dataset=dataset,
+                sequences=sequences,
+                frame_ranges=ranges,
+                profile=profile,
+                overrides=parse_overrides(overrides or []),
+                catalog_file=str(catalog.file),
+                data_root=str(state.data_root) if state.data_root else None,
+                retry_failed=retry_failed,
+            ),
+            roots,
+            sequences,
+            total,
+            f"covariances {dataset}:{','.join(sequences)}",
+        )
+    _print_markdown(summary["markdown"])
 
 
 @schedule_app.command("generate")
@@ -369,14 +461,26 @@ def schedule_generate(
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
     name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
+    downstream: Annotated[
+        bool,
+        typer.Option(
+            "--downstream/--no-downstream",
+            help="Also serve training and the Kalman evaluation, each triggered when the stage "
+            "before it completes.",
+        ),
+    ] = False,
 ) -> None:
     """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
-    PREFECT_API_URL; the temporary server of a single run cannot schedule)."""
+    PREFECT_API_URL; the temporary server of a single run cannot schedule).
+
+    Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
+    would start while the previous one still holds the slot (a nightly cron on a job of many
+    hours) is cancelled instead of stacking on the same shards."""
     import os
 
-    from flows.generate import generate_covariances
     from neucov.config import parse_overrides
     from neucov.errors import ConfigError
+    from neucov.flows.deployments import serve_deployments
 
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
@@ -384,24 +488,36 @@ def schedule_generate(
             "PREFECT_API_URL=http://127.0.0.1:4200/api"
         )
     catalog = _catalog()
-    params = {
-        "dataset": dataset,
-        "sequences": sequence,
-        "frame_ranges": _frame_ranges(sequence, frames),
+    common = {
         "profile": profile,
         "overrides": parse_overrides(overrides or []),
         "catalog_file": str(catalog.file),
         "data_root": str(state.data_root) if state.data_root else None,
     }
-    out.print(f"serving deployment generate_covariances/{name} on cron {cron!r} (Ctrl-C stops)")
-    generate_covariances.serve(name=name, cron=cron, parameters=params)
+    generation = {
+        "dataset": dataset,
+        "sequences": sequence,
+        "frame_ranges": _frame_ranges(sequence, frames),
+        **common,
+    }
+    out.print(
+        f"serving deployment generate_covariances/{name} on cron {cron!r}"
+        + (" with training and evaluation downstream" if downstream else "")
+        + " (Ctrl-C stops)"
+    )
+    serve_deployments(name, cron, generation, common if downstream else None, dataset)
 
 
 # -- learning and evaluation ------------------------------------------------------------------
 
 
 def _flow_kwargs(profile: str, overrides: list[str] | None) -> dict:
+    """The flows' common arguments; the tracking server is checked first (the commands that
+    take these all log to MLflow), so a dead one is a clear error in seconds."""
     from neucov.config import parse_overrides
+    from neucov.flows.runtime import check_tracking_server
+
+    check_tracking_server(_catalog().tracking_uri)
 
     return {
         "profile": profile,
@@ -420,9 +536,12 @@ def pretrain(
     dataset: DatasetOpt = "sim", profile: ProfileOpt = "demo", overrides: SetOpt = None
 ) -> None:
     """Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels."""
-    from flows.train import pretrain_segmentation_flow
 
-    result = pretrain_segmentation_flow(dataset=dataset, **_flow_kwargs(profile, overrides))
+    kwargs = _flow_kwargs(profile, overrides)
+    with _prefect():
+        from neucov.flows.train import pretrain_segmentation_flow
+
+        result = pretrain_segmentation_flow(dataset=dataset, **kwargs)
     out.print(f"backbone weights: {result['weights']}\nmodel URI: {result['model_uri']}")
 
 
@@ -449,15 +568,16 @@ def train(
     ] = None,
 ) -> None:
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
-    from flows.train import train_covariance_model
 
     if init_from:
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
     if table_version is not None:
         overrides = [*(overrides or []), f"train.table_version={table_version}"]
-    result = train_covariance_model(
-        dataset=dataset, run_name=run_name, resume=resume, **_flow_kwargs(profile, overrides)
-    )
+    kwargs = _flow_kwargs(profile, overrides)
+    with _prefect():
+        from neucov.flows.train import train_covariance_model
+
+        result = train_covariance_model(dataset=dataset, run_name=run_name, resume=resume, **kwargs)
     out.print(
         f"model {result['model_uri']} (version {result['version']}, champion: "
         f"{result['champion']}), best val KL {result['best_val_kl']:.4g}, "
@@ -477,7 +597,6 @@ def evaluate_model_command(
     ] = None,
 ) -> None:
     """KL and MAE on the test split (the paper's Table 2) next to the baselines."""
-    from flows.train import evaluate_covariance_model
     from neucov.errors import ConfigError
 
     uris = None
@@ -486,10 +605,12 @@ def evaluate_model_command(
             uris = dict(m.split("=", 1) for m in model)
         except ValueError:
             raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
-    result = evaluate_covariance_model(
-        dataset=dataset, model_uris=uris, **_flow_kwargs(profile, overrides)
-    )
-    out.print(result["markdown"])
+    kwargs = _flow_kwargs(profile, overrides)
+    with _prefect():
+        from neucov.flows.train import evaluate_covariance_model
+
+        result = evaluate_covariance_model(dataset=dataset, model_uris=uris, **kwargs)
+    _print_markdown(result["markdown"])
 
 
 @app.command("evaluate-kalman")
@@ -509,18 +630,23 @@ def evaluate_kalman_command(
     ] = None,
 ) -> None:
     """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""
-    from flows.evaluate import evaluate_kalman
     from neucov.evaluation import table_markdown
 
-    rows = evaluate_kalman(
-        dataset=dataset,
-        sequences=sequence,
-        frame_ranges=_frame_ranges(sequence, frames),
-        model_uri=model_uri,
-        strategies=strategies.split(",") if strategies else None,
-        **_flow_kwargs(profile, overrides),
-    )
-    out.print(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
+    sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
+    ranges = _frame_ranges(sequence, frames)
+    kwargs = _flow_kwargs(profile, overrides)
+    with _prefect():
+        from neucov.flows.evaluate import evaluate_kalman
+
+        rows = evaluate_kalman(
+            dataset=dataset,
+            sequences=sequence,
+            frame_ranges=ranges,
+            model_uri=model_uri,
+            strategies=strategies.split(",") if strategies else None,
+            **kwargs,
+        )
+    _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
         if r.get("skipped_reason"):
             out.print(f"- {r['sequence']} {r['strategy']}: skipped, {r['skipped_reason']}")
@@ -535,11 +661,14 @@ def demo(
 ) -> None:
     """The whole pipeline on the built-in simulator: simulate -> covariances -> train ->
     Table 2 -> Kalman filter (Table 3) -> summary."""
-    from flows.pipeline import neucov_pipeline
 
     t0 = time.perf_counter()
-    result = neucov_pipeline(sequence=sequence, **_flow_kwargs(profile, overrides))
-    out.print(result["markdown"])
+    kwargs = _flow_kwargs(profile, overrides)
+    with _prefect():
+        from neucov.flows.pipeline import neucov_pipeline
+
+        result = neucov_pipeline(sequence=sequence, **kwargs)
+    _print_markdown(result["markdown"])
     out.print(f"\ndone in {time.perf_counter() - t0:.0f} s")
 
 
@@ -557,18 +686,33 @@ def _print_arrow(table, title: str | None = None, max_rows: int = 200) -> None:
         out.print(f"... {table.num_rows - max_rows} more rows (use --format csv)")
 
 
-def _fmt(value) -> str:
+LIST_HEAD = 4  # a list longer than this shows its first values, an ellipsis, the last and its size
+
+
+def _fmt(value, digits: int = 6) -> str:
+    """One cell of the table format. Lists (a 36-double covariance) are compact: 4 significant
+    digits, and beyond LIST_HEAD values `[a, b, c, d, ..., z] (n=36)`; --format csv/json give them
+    whole."""
     if isinstance(value, float):
-        return f"{value:.6g}"
+        return f"{value:.{digits}g}"
     if isinstance(value, list):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+        items = [_fmt(v, 4) for v in value]
+        if len(items) > LIST_HEAD + 1:
+            return "[" + ", ".join(items[:LIST_HEAD]) + f", ..., {items[-1]}] (n={len(items)})"
+        return "[" + ", ".join(items) + "]"
     return "" if value is None else str(value)
+
+
+def _print_markdown(text: str) -> None:
+    """Markdown as it is, without the console's hard wraps at 80 columns (they break tables)."""
+    sys.stdout.write(text.rstrip("\n") + "\n")
+    sys.stdout.flush()
 
 
 @app.command("sql")
 @handle_errors
 def sql_command(
-    query: Annotated[str, typer.Argument(help="A DuckDB SELECT over the table views.")],
+    query: Annotated[str, typer.Argument(help="One DuckDB SELECT over the table views.")],
     fmt: Annotated[
         str, typer.Option("--format", "-f", help="table, csv, json or parquet.")
     ] = "table",
@@ -581,20 +725,28 @@ def sql_command(
         ),
     ] = None,
 ) -> None:
-    """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB)."""
+    """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB).
+
+    Read-only: one SELECT statement; anything else (COPY, CREATE, INSERT, ATTACH, INSTALL, SET,
+    a second statement) is refused before it runs, and the connection reads only the tables."""
     import duckdb
 
     from neucov import tables
     from neucov.errors import ConfigError, DataError
-    from neucov.sql import catalog_tables, connect, connection_errors
+    from neucov.sql import catalog_tables, check_read_only, connection_errors, open_read_only
 
+    if fmt not in ("table", "csv", "json", "parquet"):
+        raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
+    if fmt == "parquet" and output is None:
+        raise ConfigError("--format parquet needs --output FILE")
+    statement = check_read_only(query)
     roots = catalog_tables(_catalog())
     versions = _parse_versions(table_version or [], roots)
-    con = connect(roots, versions)
+    con = open_read_only(roots, versions)
     for name, why in connection_errors(con).items():
         console.print(f"[yellow]warning:[/] table {name} left empty: {why}", highlight=False)
     try:
-        result = con.sql(query)
+        table = con.sql(statement).to_arrow_table()
     except duckdb.Error as exc:
         damaged = {n: tables.damaged_files(r) for n, r in roots.items()}
         damaged = {n: f for n, f in damaged.items() if f}
@@ -603,23 +755,15 @@ def sql_command(
                 f"damaged data file(s): {damaged}; the query failed with: {exc}"
             ) from None
         raise ConfigError(f"SQL error: {exc}") from None
-    if result is None:
-        raise ConfigError("the statement returned no rows; `neucov sql` runs queries (SELECT)")
-    table = result.to_arrow_table()
     if fmt == "table":
         _print_arrow(table)
         return
-    if fmt not in ("csv", "json", "parquet"):
-        raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
     if fmt == "parquet":
-        if output is None:
-            raise ConfigError("--format parquet needs --output FILE")
         import pyarrow.parquet as pq
 
         pq.write_table(table, output)
         return
-    con.register("_result", table)
-    text = _render_text(con, fmt)
+    text = _render_text(table, fmt)
     if output:
         output.write_text(text)
     else:
@@ -642,19 +786,18 @@ def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
     return versions
 
 
-def _render_text(con, fmt: str) -> str:
+def _render_text(table, fmt: str) -> str:
     import csv
     import io
     import json
 
-    rows = con.sql("SELECT * FROM _result").fetchall()
-    cols = [d[0] for d in con.sql("SELECT * FROM _result").description]
+    rows = table.to_pylist()
     if fmt == "json":
-        return json.dumps([dict(zip(cols, r, strict=True)) for r in rows], default=str) + "\n"
+        return json.dumps(rows, default=str) + "\n"
     buf = io.StringIO()
     writer = csv.writer(buf)
-    writer.writerow(cols)
-    writer.writerows(rows)
+    writer.writerow(table.column_names)
+    writer.writerows(list(r.values()) for r in rows)
     return buf.getvalue()
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -62,6 +63,8 @@ class PerturbationConfig(_Section):
     @field_validator("sigma_m", "sigma_deg")
     @classmethod
     def _non_negative(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(s) for s in v):
+            raise ValueError(f"standard deviations must be finite, got {v}")
         if any(s < 0 for s in v):
             raise ValueError(f"standard deviations must be >= 0, got {v}")
         return v
@@ -106,6 +109,10 @@ class GenerationConfig(_Section):
     retry_delay_s: float = Field(2.0, ge=0)
     icp_threads: int = Field(1, ge=1)
     store_trials: bool = True
+    # A shard task still running after this is failed (and retried): a hung worker does not
+    # hold a deployment's concurrency slot for ever. The paper's 1000 trials take 3-6 min per
+    # scan per core, so the default covers 16-scan shards with room to spare.
+    shard_timeout_s: float = Field(4 * 3600.0, gt=0)
 
 
 class ModelConfig(_Section):
