@@ -65,6 +65,7 @@ def evaluate_sequence_task(
         use_reader_imu=options.use_reader_imu,
         sim_imu=options.sim_imu,
         seed=cfg.seed,
+        regime=cfg.perturbation.regime,
     )
     get_run_logger().info(
         "sequence %s: %s", sequence, {r.strategy: round(r.ade_m, 5) for r in result.results}

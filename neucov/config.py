@@ -53,11 +53,26 @@ class LocalMapConfig(_Section):
 
 
 class PerturbationConfig(_Section):
-    """Initial-pose perturbation xi ~ N(0, diag(sigma^2)); order x, y, z, roll, pitch, yaw."""
+    """Initial-pose perturbation xi ~ N(0, diag(sigma^2)); order x, y, z, roll, pitch, yaw.
 
+    ``regime`` names what the start distribution stands for (DESIGN.md, "Start-distribution
+    regimes"): "paper" is the paper's recovery from a far start (1 m / 5 deg, wrong minima
+    included), "deployment" is the filter's own one-step prediction error (a few centimetres,
+    `neucov.regime.measure_prediction_error` measures it). The name is hashed with the sigmas, so
+    each regime has its own config hash, and stages refuse to mix regimes.
+
+    A trial counts as a wrong minimum when its final error exceeds ``wrong_minimum_m`` in
+    translation or ``wrong_minimum_deg`` in rotation (norms of the twist's halves); the
+    covariances table stores the covariance of the other (converged) trials beside the paper's Y
+    and the fraction of wrong minima as ``p_wrong_minimum``.
+    """
+
+    regime: Literal["paper", "deployment"] = "paper"
     n_trials: int = Field(1000, ge=2)
     sigma_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
     sigma_deg: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    wrong_minimum_m: float = Field(0.5, gt=0)
+    wrong_minimum_deg: float = Field(2.0, gt=0)
 
     @field_validator("sigma_m", "sigma_deg")
     @classmethod
@@ -85,12 +100,26 @@ class IcpConfig(_Section):
 
 
 class SplitConfig(_Section):
-    """Random disjoint train/validation/test selection of reference scans (paper counts)."""
+    """Disjoint train/validation/test selection of reference scans (`neucov.splits`).
 
+    ``mode``: "random" is the paper's random frame split (leaks: neighbours share geometry);
+    "sequence" holds out whole sequences (``val_sequences``, ``test_sequences``, or a seeded
+    choice in proportion to the counts); "block" cuts every sequence into contiguous blocks of
+    ``block_frames`` frames, assigned to splits at random in proportion to the counts, with a
+    buffer of at least the local-map window (``buffer_frames``, default n_prev + n_next) left
+    out between blocks of different splits; "leak_free" is "sequence" when the dataset has
+    several sequences and "block" otherwise. The counts are caps (scaled down to what exists).
+    """
+
+    mode: Literal["random", "sequence", "block", "leak_free"] = "random"
     seed: int = 0
     n_train: int = Field(10_000, ge=0)
     n_val: int = Field(2_500, ge=0)
     n_test: int = Field(5_000, ge=0)
+    val_sequences: tuple[str, ...] = ()
+    test_sequences: tuple[str, ...] = ()
+    block_frames: int = Field(20, ge=1)
+    buffer_frames: int | None = Field(None, ge=0)
 
 
 class GenerationConfig(_Section):
@@ -128,8 +157,11 @@ class TrainConfig(_Section):
     """Training of the covariance model and of the segmentation pre-training.
 
     Loss: alpha * KL + beta * Huber_delta (paper: alpha 0.1, beta 0.9). ``samples_per_epoch``
-    draws (with replacement, probability proportional to max |Y_ij|); 0 means the size of the
-    training split. ``patience`` epochs without a better validation KL stop the run.
+    draws with replacement; 0 means the size of the training split. ``sampling``: "paper" draws
+    with probability proportional to max |Y_ij|, "tempered" proportional to max |Y_ij|^gamma
+    (``sampling_gamma``) mixed with the uniform law (``sampling_uniform_mix``), "uniform" gives
+    every scan the same weight; the effective sample size of the weights is logged.
+    ``patience`` epochs without a better validation KL stop the run.
     ``init_from`` is an MLflow model URI or a checkpoint path whose backbone weights start the
     run. ``num_threads`` 0 leaves torch's default.
     """
@@ -138,6 +170,9 @@ class TrainConfig(_Section):
     epochs: int = Field(30, ge=1)
     batch_size: int = Field(8, ge=1)
     samples_per_epoch: int = Field(0, ge=0)
+    sampling: Literal["paper", "tempered", "uniform"] = "paper"
+    sampling_gamma: float = Field(0.5, ge=0)
+    sampling_uniform_mix: float = Field(0.0, ge=0, le=1)
     lr: float = Field(1e-3, gt=0)
     weight_decay: float = Field(0.0, ge=0)
     alpha: float = Field(0.1, ge=0)
@@ -158,7 +193,13 @@ class TrainConfig(_Section):
 
 class KalmanConfig(_Section):
     """Kalman filter evaluation: measurement mode, strategies, IMU noise model, initial
-    uncertainty, and the floor added to every measurement covariance (neucov.evaluation)."""
+    uncertainty, and the floor added to every measurement covariance (neucov.evaluation).
+
+    ``floor_sensitivity``: factors of the floor for extra rows of the oracle strategy (e.g.
+    (0.1, 10.0)), so a reader sees how much the floor decides. ``map_pose_noise_m`` /
+    ``map_pose_noise_deg``: the prior map of the filter is built from ground-truth poses with this
+    (seeded, per-scan) pose noise, so the map is not ground truth; 0 keeps the old exact map.
+    """
 
     measurement_mode: Literal["shared", "closed_loop"] = "shared"
     strategies: tuple[Literal["fixed", "predicted", "oracle", "hessian", "censi"], ...] = (
@@ -176,6 +217,9 @@ class KalmanConfig(_Section):
     init_sigma_accel_bias_mps2: float = Field(0.05, gt=0)
     cov_floor_m: float = Field(0.01, ge=0)
     cov_floor_rad: float = Field(0.001, ge=0)
+    floor_sensitivity: tuple[float, ...] = ()
+    map_pose_noise_m: float = Field(0.0, ge=0)
+    map_pose_noise_deg: float = Field(0.0, ge=0)
     alpha: float = Field(0.05, gt=0, lt=1)
     use_reader_imu: bool = True
     sim_imu_accel_noise_mps2: float = Field(0.05, ge=0)

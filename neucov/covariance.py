@@ -30,6 +30,11 @@ class CovarianceEstimate:
         exceeds off_deg (ICP ended in a wrong minimum).
     mean_fitness : mean Open3D fitness (inlier fraction) of the final poses.
     mean_iterations : mean ICP iterations per trial.
+    cov_converged : (6, 6) Y of the converged trials only, 1/(n_c - 1) sum xi xi^T over the
+        trials that are not "off" (uncentred like Y); NaN when fewer than 2 converged.
+    n_converged : number of converged trials n_c.
+    p_wrong_minimum : estimated probability that ICP ends in a wrong minimum from this start
+        distribution: the fraction of "off" trials (the criterion of frac_off, which it equals).
     """
 
     cov: np.ndarray
@@ -39,6 +44,9 @@ class CovarianceEstimate:
     frac_off: float
     mean_fitness: float
     mean_iterations: float
+    cov_converged: np.ndarray | None = None
+    n_converged: int = 0
+    p_wrong_minimum: float = float("nan")
 
 
 def trial_errors(T_gt: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
@@ -95,9 +103,10 @@ def estimate_covariance(
             f"must both be ({n},)"
         )
     cov = xi.T @ xi / (n - 1)
-    off = (np.linalg.norm(xi[:, :3], axis=1) > off_m) | (
-        np.linalg.norm(xi[:, 3:], axis=1) > np.deg2rad(off_deg)
-    )
+    off = wrong_minimum(xi, off_m, off_deg)
+    good = xi[~off]
+    n_c = len(good)
+    cov_converged = good.T @ good / (n_c - 1) if n_c >= 2 else np.full((6, 6), np.nan)
     return CovarianceEstimate(
         cov=0.5 * (cov + cov.T),
         mean=xi.mean(axis=0),
@@ -106,6 +115,21 @@ def estimate_covariance(
         frac_off=float(off.mean()),
         mean_fitness=float(fitness.mean()),
         mean_iterations=float(iterations.mean()),
+        cov_converged=0.5 * (cov_converged + cov_converged.T),
+        n_converged=n_c,
+        p_wrong_minimum=float(off.mean()),
+    )
+
+
+def wrong_minimum(xi_err: np.ndarray, off_m: float = 0.5, off_deg: float = 2.0) -> np.ndarray:
+    """(n,) bool: the trial ended in a wrong minimum, |u| > off_m or |omega| > off_deg.
+
+    The documented criterion of ``p_wrong_minimum``: norms of the translation (metres) and
+    rotation (axis-angle, compared in degrees) halves of the error twist [u; omega].
+    """
+    xi = np.asarray(xi_err, dtype=np.float64)
+    return (np.linalg.norm(xi[:, :3], axis=1) > off_m) | (
+        np.linalg.norm(xi[:, 3:], axis=1) > np.deg2rad(off_deg)
     )
 
 

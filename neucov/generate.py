@@ -85,10 +85,9 @@ def plan_generation(
 
     Returns the shards and the counts per split actually used.
     """
-    from neucov.splits import assign_splits
+    from neucov.splits import plan_splits
 
-    keys = [(seq, int(f)) for seq, frames in candidates.items() for f in frames]
-    plan = assign_splits(keys, cfg.split.n_train, cfg.split.n_val, cfg.split.n_test, cfg.split.seed)
+    plan = plan_splits(candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next)
     shards: list[Shard] = []
     for seq in candidates:
         chosen = sorted(f for (s, f) in plan.assignment if s == seq)
@@ -200,7 +199,13 @@ def process_frame(
             pt_cfg.sigma_deg,
         )
         t0 = time.perf_counter()
-        mc = montecarlo.run_trials(problem, engine, xi_init)
+        mc = montecarlo.run_trials(
+            problem,
+            engine,
+            xi_init,
+            off_m=pt_cfg.wrong_minimum_m,
+            off_deg=pt_cfg.wrong_minimum_deg,
+        )
         seconds = time.perf_counter() - t0
         stage = "baselines"
         T_gt = np.eye(4)
@@ -219,6 +224,10 @@ def process_frame(
         "cov_centered": est.cov_centered,
         "cov_hessian": np.asarray(cov_hessian.cov),
         "cov_censi": np.asarray(cov_censi.cov),
+        "regime": pt_cfg.regime,
+        "cov_converged": est.cov_converged,
+        "n_converged": est.n_converged,
+        "p_wrong_minimum": est.p_wrong_minimum,
         "n_scan_points": len(scan_reduced),
         "n_map_points": len(lmap.points),
         "n_map_scans": lmap.n_scans_used,

@@ -1,10 +1,19 @@
-"""Random train / val / test selection of reference scans (the paper: 10,000 / 2,500 / 5,000)."""
+"""Train / val / test selection of reference scans: the paper's random frame split and two
+leak-free ones.
+
+The paper draws 10,000 / 2,500 / 5,000 reference scans at random. Neighbouring scans share their
+geometry (a local map is made of the n_prev previous and n_next next scans), so a random frame
+split leaks: at the paper's counts a training frame sits at +-1 of most test frames. Two modes
+avoid it: whole held-out sequences, and for a single sequence contiguous blocks with a buffer of
+at least the local-map window between blocks of different splits (:func:`plan_splits`).
+"""
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -97,3 +106,177 @@ def assign_splits(
         n_keys=len(unique),
         scaled=counts != requested,
     )
+
+
+MODES = ("random", "sequence", "block", "leak_free")
+#: Which split gives up its frames at a boundary: the lower priority (train, then val).
+_PRIORITY = {"test": 2, "val": 1, "train": 0}
+
+
+def plan_splits(
+    candidates: Mapping[str, Sequence[int]], split: Any, n_prev: int, n_next: int
+) -> SplitPlan:
+    """The split plan of a dataset: a pure function of its candidate frames, the split section
+    and the local-map window, so it is the same whatever frames or sequences a run processes.
+
+    Parameters
+    ----------
+    candidates : sequence -> every candidate reference frame of the dataset (all sequences).
+    split : the `split` config section (neucov.config.SplitConfig): mode, seed, counts,
+        val_sequences, test_sequences, block_frames, buffer_frames.
+    n_prev, n_next : the local-map window (scans before and after a reference scan).
+
+    Modes (SplitConfig explains them): "random" is :func:`assign_splits` over all keys;
+    "sequence" assigns whole sequences; "block" assigns contiguous blocks of every sequence with
+    a buffer; "leak_free" is "sequence" with several sequences and "block" with one. In the
+    leak-free modes the counts are caps on each split (a seeded subset is kept when a split has
+    more frames) and their ratio sets how many sequences or blocks each split gets.
+
+    Guarantee of "block": two kept frames of different splits are more than `buffer_frames`
+    (default n_prev + n_next) frames apart, so no local-map window of one split holds a frame of
+    another, and the windows of a training and a test frame share no scan.
+    """
+    mode = split.mode
+    if mode not in MODES:
+        raise NeucovError(f"plan_splits: unknown split mode {mode!r}; known {list(MODES)}")
+    cands = {str(s): sorted({int(f) for f in frames}) for s, frames in candidates.items()}
+    requested = (int(split.n_train), int(split.n_val), int(split.n_test))
+    if mode == "random":
+        keys = [(s, f) for s, frames in cands.items() for f in frames]
+        return assign_splits(keys, *requested, split.seed)
+    if mode == "leak_free":
+        mode = "sequence" if len([s for s in cands if cands[s]]) > 1 else "block"
+    if mode == "sequence":
+        by_split = _sequence_assignment(cands, split, requested)
+    else:
+        buffer = n_prev + n_next if split.buffer_frames is None else int(split.buffer_frames)
+        by_split = _block_assignment(cands, split, requested, buffer)
+    return _capped(by_split, requested, split.seed, sum(len(v) for v in cands.values()))
+
+
+def _shares(requested: tuple[int, int, int], n_units: int) -> tuple[int, int, int]:
+    """Units (sequences or blocks) per split in proportion to the counts; every split asked
+    for gets at least one when there are enough units, train gets the rest."""
+    total = sum(requested)
+    if total == 0:
+        return 0, 0, 0
+    wanted = [c > 0 for c in requested]
+    if n_units < sum(wanted):
+        raise NeucovError(
+            f"plan_splits: {n_units} sequences/blocks cannot hold the {sum(wanted)} splits "
+            f"asked for (counts {requested}); use more sequences, smaller blocks or mode random"
+        )
+    exact = [c * n_units / total for c in requested]
+    counts = [int(np.floor(e)) for e in exact]
+    order = sorted(range(3), key=lambda i: (-(exact[i] - counts[i]), i))
+    for i in order[: n_units - sum(counts)]:
+        counts[i] += 1
+    for i in (2, 1):  # a requested split with no unit takes one from the largest
+        if wanted[i] and counts[i] == 0:
+            donor = max(range(3), key=lambda j: counts[j])
+            counts[donor] -= 1
+            counts[i] += 1
+    return counts[0], counts[1], counts[2]
+
+
+def _sequence_assignment(
+    cands: dict[str, list[int]], split: Any, requested: tuple[int, int, int]
+) -> dict[str, list[tuple[str, int]]]:
+    seqs = sorted(s for s in cands if cands[s])
+    val, test = [str(s) for s in split.val_sequences], [str(s) for s in split.test_sequences]
+    unknown = [s for s in val + test if s not in cands]
+    if unknown:
+        raise NeucovError(f"plan_splits: held-out sequences {unknown} are not in {sorted(cands)}")
+    if set(val) & set(test):
+        raise NeucovError(f"plan_splits: sequences {sorted(set(val) & set(test))} in val and test")
+    if not val and not test:
+        if len(seqs) < 2:
+            raise NeucovError(
+                f"plan_splits: mode 'sequence' needs at least 2 sequences, got {seqs}"
+            )
+        n_tr, n_va, n_te = _shares(requested, len(seqs))
+        order = [seqs[i] for i in np.random.default_rng(split.seed).permutation(len(seqs))]
+        test, val = order[:n_te], order[n_te : n_te + n_va]
+    train = [s for s in seqs if s not in val and s not in test]
+    return {
+        name: [(s, f) for s in group for f in cands[s]]
+        for name, group in (("train", train), ("val", val), ("test", test))
+    }
+
+
+def _block_assignment(
+    cands: dict[str, list[int]], split: Any, requested: tuple[int, int, int], buffer: int
+) -> dict[str, list[tuple[str, int]]]:
+    size = int(split.block_frames)
+    blocks: list[tuple[str, int]] = []  # (sequence, block index)
+    for s in sorted(cands):
+        if cands[s]:
+            first = cands[s][0]
+            blocks += sorted({(s, (f - first) // size) for f in cands[s]})
+    counts = _shares(requested, len(blocks))
+    order = np.random.default_rng(split.seed).permutation(len(blocks))
+    block_split: dict[tuple[str, int], str] = {}
+    start = 0
+    for name, count in zip(SPLITS, counts, strict=True):
+        for i in order[start : start + count]:
+            block_split[blocks[i]] = name
+        start += count
+    out: dict[str, list[tuple[str, int]]] = {name: [] for name in SPLITS}
+    for s in sorted(cands):
+        if not cands[s]:
+            continue
+        first = cands[s][0]
+        assigned = {f: block_split.get((s, (f - first) // size)) for f in cands[s]}
+        assigned = {f: name for f, name in assigned.items() if name is not None}
+        frames = sorted(assigned)
+        for f in frames:
+            name = assigned[f]
+            lo, hi = np.searchsorted(frames, [f - buffer, f + buffer + 1])
+            near = {assigned[g] for g in frames[lo:hi]} - {name}
+            # The lower-priority side of a boundary gives up its frames (the buffer).
+            if not any(_PRIORITY[n] > _PRIORITY[name] for n in near):
+                out[name].append((s, f))
+    return out
+
+
+def _capped(
+    by_split: dict[str, list[tuple[str, int]]],
+    requested: tuple[int, int, int],
+    seed: int,
+    n_keys: int,
+) -> SplitPlan:
+    assignment: dict[tuple[str, int], str] = {}
+    used = []
+    for i, (name, cap) in enumerate(zip(SPLITS, requested, strict=True)):
+        keys = sorted(by_split.get(name, []))
+        if len(keys) > cap:
+            rng = np.random.default_rng([int(seed), i])
+            keys = sorted(keys[j] for j in rng.choice(len(keys), size=cap, replace=False))
+        assignment.update({k: name for k in keys})
+        used.append(len(keys))
+    return SplitPlan(
+        assignment=assignment,
+        n_train=used[0],
+        n_val=used[1],
+        n_test=used[2],
+        n_requested=requested,
+        n_keys=n_keys,
+        scaled=tuple(used) != requested,
+    )
+
+
+def window_leaks(
+    assignment: Mapping[tuple[str, int], str], n_prev: int, n_next: int, split: str = "test"
+) -> list[tuple[tuple[str, int], tuple[str, int]]]:
+    """(frame of `split`, training frame inside its local-map window) pairs: the leaks of a plan.
+
+    The window of frame k is k - n_prev .. k + n_next of the same sequence (neucov.localmap).
+    """
+    train = {k for k, v in assignment.items() if v == "train"}
+    return [
+        ((s, k), (s, j))
+        for (s, k), v in sorted(assignment.items())
+        if v == split
+        for j in range(k - n_prev, k + n_next + 1)
+        if j != k and (s, j) in train
+    ]

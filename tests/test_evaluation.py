@@ -97,6 +97,7 @@ def write_cov_rows(root: Path, sequence: str, covs: dict[int, np.ndarray]) -> No
         {
             "frame": f, "split": "test", "n_trials": 10, "cov": C, "mean": np.zeros(6),
             "cov_centered": C, "cov_hessian": 0.5 * C, "cov_censi": 2.0 * C,
+            "regime": "paper", "cov_converged": C, "n_converged": 10, "p_wrong_minimum": 0.0,
             "n_scan_points": 1, "n_map_points": 1, "n_map_scans": 1, "edge_policy": "partial",
             "partial_map": False, "frac_off": 0.0, "mean_fitness": 1.0, "mean_inlier_rmse": 0.0,
             "mean_iterations": 1.0, "engine": "open3d", "config_hash": "h", "seconds": 0.0,
@@ -270,6 +271,26 @@ def test_a_perfect_predictor_matches_the_oracle_and_a_failing_one_is_a_clear_err
 
     with pytest.raises(DataError, match=r"'predicted', sequence 00: expected covariances \(7, 6"):
         evaluate(reader, localizer, strategies=["predicted"], predictor=WrongShape(), **kw)
+
+
+def test_a_filter_fed_with_covariances_of_another_regime_is_refused(reader, localizer, tmp_path):
+    from neucov.regime import RegimeMismatchError
+
+    rng = np.random.default_rng(4)
+    write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 50)})
+    kw = dict(frame_range=(45, 49), covariances_root=tmp_path / "cov")
+    with pytest.raises(RegimeMismatchError, match="covariances table .*'deployment'"):
+        evaluate(reader, localizer, strategies=["oracle"], regime="deployment", **kw)
+    ok = evaluate(reader, localizer, strategies=["oracle"], regime="paper", **kw)
+    assert np.isfinite(ok.result("oracle").ade_m)
+
+    class PaperModel(TablePredictor):
+        regime = "paper"
+        model_uri = "models:/m/1"
+
+    with pytest.raises(RegimeMismatchError, match="model models:/m/1 .*'deployment'"):
+        evaluate(reader, localizer, strategies=["predicted"], regime="deployment",
+                 predictor=PaperModel(tmp_path / "cov"), frame_range=(45, 49))  # fmt: skip
 
 
 # -- motion model ----------------------------------------------------------------------------

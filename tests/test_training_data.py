@@ -39,6 +39,7 @@ def write_covariances(root, rows_spec, drop_split: bool = False):
             {
                 "frame": frame, "split": split, "n_trials": 12, "cov": Y, "mean": np.zeros(6),
                 "cov_centered": Y, "cov_hessian": Y, "cov_censi": Y, "n_scan_points": 100,
+                "regime": "paper", "cov_converged": Y, "n_converged": 12, "p_wrong_minimum": 0.0,
                 "n_map_points": 100, "n_map_scans": 6, "edge_policy": "partial",
                 "partial_map": False, "frac_off": 0.0, "mean_fitness": 1.0,
                 "mean_inlier_rmse": 0.1, "mean_iterations": 5.0, "engine": "open3d",

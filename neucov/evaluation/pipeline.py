@@ -86,6 +86,7 @@ def evaluate(
     use_reader_imu: bool = True,
     sim_imu: dict[str, float] | None = None,
     seed: int = 0,
+    regime: str | None = None,
 ) -> SequenceEvaluation:
     """Evaluate one sequence: ICP only and a filter per strategy. Writes nothing.
 
@@ -100,13 +101,24 @@ def evaluate(
     settings : the filter settings and measurement mode.
     oxts_root, use_reader_imu, sim_imu, seed : the IMU source (neucov.evaluation.motion; sim_imu
         holds motion_input's sim_* keyword arguments).
+    regime : the start-distribution regime of the configuration; the table's rows and the
+        predictor's model (its optional ``regime`` attribute) must have been made under it.
 
     Raises
     ------
     DataError : no IMU and no ground truth, a covariance that is not positive definite (naming
         strategy, sequence and frame), too few frames.
     NeucovError : the predictor failed.
+    RegimeMismatchError : the table's rows or the model come from another regime.
     """
+    from neucov.regime import check_regime
+
+    if regime is not None and predictor is not None:
+        check_regime(
+            regime,
+            getattr(predictor, "regime", None),
+            f"covariance model {getattr(predictor, 'model_uri', type(predictor).__name__)}",
+        )
     frames = evaluation_frames(reader, frame_range)
     motion = motion_input(
         reader,
@@ -123,6 +135,10 @@ def evaluate(
         if covariances_root is None
         else load_table_covariances(covariances_root, reader.sequence, config_hash, engine_name)
     )
+    if regime is not None and table is not None:
+        check_regime(
+            regime, table.regimes, f"covariances table {covariances_root} ({reader.sequence})"
+        )
     covariances = build_strategies(
         strategies, reader.sequence, measured, table, predictor, settings.floor_variances()
     )

@@ -70,6 +70,7 @@ class TableCovariances:
     cov: np.ndarray
     cov_hessian: np.ndarray
     cov_censi: np.ndarray
+    regimes: tuple[str | None, ...] = ()
 
 
 def load_table_covariances(
@@ -96,8 +97,11 @@ def load_table_covariances(
         if value is not None:
             where.append(f"{column} = ?")
             params.append(value)
+    has_regime = "regime" in {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
     sql = (
-        "SELECT frame, cov, cov_hessian, cov_censi FROM covariances WHERE "
+        "SELECT frame, cov, cov_hessian, cov_censi, "
+        + ("regime" if has_regime else "NULL")
+        + " FROM covariances WHERE "
         + " AND ".join(where)
         + " QUALIFY row_number() OVER (PARTITION BY frame ORDER BY created_at DESC) = 1"
         " ORDER BY frame"
@@ -108,7 +112,13 @@ def load_table_covariances(
     def stack(i: int) -> np.ndarray:
         return np.array([r[i] for r in rows], dtype=float).reshape(-1, 6, 6)
 
-    return TableCovariances(np.array([r[0] for r in rows], dtype=int), stack(1), stack(2), stack(3))
+    return TableCovariances(
+        np.array([r[0] for r in rows], dtype=int),
+        stack(1),
+        stack(2),
+        stack(3),
+        tuple(r[4] for r in rows),
+    )
 
 
 def check_positive_definite(

@@ -222,9 +222,13 @@ def evaluate_model(
     Y_gt = np.stack([t.Y for t in test])
     rows, files = [], []
     tracking.use_catalog(catalog)
+    from neucov.regime import check_regime
+    from neucov.training.predictor import model_regime
+
     for variant, uri in (
         model_uris if model_uris is not None else find_models(catalog, cfg)
     ).items():
+        check_regime(cfg.perturbation.regime, model_regime(uri), f"model {uri}")
         model = mlflow.pyfunc.load_model(uri)
         # Raw float64 scans straight from the readers (the store keeps float32 copies).
         raw = [

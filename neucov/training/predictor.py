@@ -7,6 +7,17 @@ from collections.abc import Sequence
 import numpy as np
 
 
+def model_regime(model_uri: str) -> str | None:
+    """The start-distribution regime a logged model was trained under (its run's
+    ``neucov.regime`` tag), or None for a model logged before regimes were recorded."""
+    import mlflow
+
+    info = mlflow.models.get_model_info(model_uri)
+    if not info.run_id:
+        return None
+    return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.regime")
+
+
 class CovariancePredictor:
     """``predict(sequence, frames)`` -> (F, 6, 6) Y_hat [m^2, rad^2], twist order [u; omega],
     the error covariance of an ICP pose of each frame's scan (LiDAR frame).
@@ -17,6 +28,9 @@ class CovariancePredictor:
     model_uri : an MLflow model URI; by default ``models:/<covariance_model name>@<alias>``.
     dataset : catalog dataset of the scans.
     batch_size : scans per forward pass.
+
+    ``regime`` is the start-distribution regime the model was trained under (None when its run
+    does not record one); the evaluation refuses a model of another regime.
     """
 
     def __init__(
@@ -32,6 +46,7 @@ class CovariancePredictor:
             model_uri or f"models:/{entry.get('name')}@{entry.get('alias', 'champion')}"
         )
         self.model = mlflow.pyfunc.load_model(self.model_uri)
+        self.regime = model_regime(self.model_uri)
         self.catalog, self.dataset, self.batch_size = catalog, dataset, batch_size
         self._readers: dict[str, object] = {}
 

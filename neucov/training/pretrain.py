@@ -3,7 +3,8 @@
 The labels the simulator (or SemanticKITTI) writes are mapped to 19 contiguous train ids plus 0
 (ignored) by the official learning map (semantic-kitti.yaml, ``learning_map``), moving classes
 folded into their static ones. Frames in the covariance table's validation or test split are
-left out, so pre-training never sees a scan the covariance metrics are computed on. The
+left out, and so are the scans of their local-map windows (k - n_prev .. k + n_next), so
+pre-training never sees a scan the covariance metrics are computed on or that their maps hold. The
 backbone weights go to the checkpoints folder and to MLflow (experiment "neucov-pretrain") as
 a neucov pyfunc model whose URI `train.init_from` accepts.
 """
@@ -64,7 +65,11 @@ def _frames(catalog, cfg: NeucovConfig, dataset: str) -> list[tuple[str, int]]:
             targets, _ = load_targets(catalog.path("covariances"), split, cfg.result_hash())
         except DataError:
             targets = []
-        held_out |= {(t.sequence, t.frame) for t in targets}
+        held_out |= {
+            (t.sequence, t.frame + d)
+            for t in targets
+            for d in range(-cfg.local_map.n_prev, cfg.local_map.n_next + 1)
+        }
     keys = []
     for seq in catalog.sequences(dataset):
         reader = catalog.open_sequence(dataset, seq)

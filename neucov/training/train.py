@@ -166,6 +166,7 @@ def train_covariance_model(
                 {
                     "neucov.variant": variant,
                     "neucov.data_hash": cfg.result_hash(),
+                    "neucov.regime": cfg.perturbation.regime,
                     "neucov.engine": cfg.icp.engine,
                     "neucov.training_key": key,
                     "neucov.device": str(device),
