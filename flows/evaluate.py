@@ -38,7 +38,7 @@ def _predictor(model_uri: str | None, catalog: Catalog, dataset: str) -> Any | N
         ) from None
 
 
-@task(name="evaluate_sequence", task_run_name="kalman {sequence}")
+@task(name="evaluate_sequence", task_run_name="kalman {sequence} seed {seed}")
 def evaluate_sequence_task(
     sequence: str,
     dataset: str,
@@ -48,12 +48,14 @@ def evaluate_sequence_task(
     catalog_file: str,
     data_root: str | None,
     predictor: Any | None = None,
+    seed: int | None = None,
 ) -> evaluation.SequenceEvaluation:
     catalog = Catalog.load(catalog_file, data_root)
     reader = catalog.open_sequence(dataset, sequence)
+    seed = cfg.seed if seed is None else seed
     result = evaluation.evaluate(
         reader,
-        evaluation.make_localizer(reader, cfg),
+        evaluation.make_localizer(reader, cfg, seed=seed),
         frame_range=frame_range,
         strategies=options.strategies,
         covariances_root=catalog.path("covariances"),
@@ -64,8 +66,9 @@ def evaluate_sequence_task(
         oxts_root=catalog.entry(dataset).get("oxts_root"),
         use_reader_imu=options.use_reader_imu,
         sim_imu=options.sim_imu,
-        seed=cfg.seed,
+        seed=seed,
         regime=cfg.perturbation.regime,
+        floor_factors=cfg.kalman.floor_sensitivity,
     )
     get_run_logger().info(
         "sequence %s: %s", sequence, {r.strategy: round(r.ade_m, 5) for r in result.results}
@@ -118,14 +121,18 @@ def evaluate_kalman(
     params = evaluation_params(cfg, options, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
     sequences = sequences or catalog.sequences(dataset)
+    seeds = list(cfg.kalman.seeds) or [cfg.seed]
     results = [
         evaluate_sequence_task(
             seq, dataset, cfg, options, (frame_ranges or {}).get(seq), str(catalog.file),
-            data_root, predictor,
+            data_root, predictor, seed,
         )
         for seq in sequences
+        for seed in seeds
     ]  # fmt: skip
-    rows, artifacts = write_outputs(catalog, results, config_hash, model_uri, params)
+    rows, artifacts = write_outputs(
+        catalog, results, config_hash, model_uri, params, cfg.perturbation.regime
+    )
     table = evaluation.results_table(results, config_hash)
     create_markdown_artifact(markdown=table, key="kalman-evaluation", description="Table 3")
     logger.info("config %s\n%s", config_hash, table)
@@ -149,17 +156,26 @@ def write_outputs(
     config_hash: str,
     model_uri: str | None,
     params: dict[str, Any],
+    regime: str | None = None,
 ) -> tuple[list[dict[str, Any]], list[Path]]:
-    """kf_results files (one per sequence and hash), plots and the markdown table."""
+    """kf_results files (one per sequence, seed and hash, each row with the strategy's summary
+    over all runs), plots and the markdown table."""
     root = catalog.path("kf_results")
     reports = catalog.path("reports") / "kalman" / config_hash
+    summary = evaluation.run_summary(
+        [r for ev in results for r in evaluation.kf_rows(ev, config_hash, model_uri)]
+    )
     rows, artifacts = [], []
+    several = len({ev.seed for ev in results}) > 1
     for ev in results:
-        evaluation.write_kf_results(root, ev, config_hash, model_uri, {"params": params})
+        evaluation.write_kf_results(
+            root, ev, config_hash, model_uri, {"params": params}, summary, regime
+        )
         rows += [
-            {**r, "sequence": ev.sequence} for r in evaluation.kf_rows(ev, config_hash, model_uri)
+            {**r, "sequence": ev.sequence}
+            for r in evaluation.kf_rows(ev, config_hash, model_uri, summary, regime)
         ]
-        artifacts += plots.plot_evaluation(ev, reports)
+        artifacts += plots.plot_evaluation(ev, reports / f"seed{ev.seed}" if several else reports)
     table_path = reports / "table3.md"
     table_path.write_text(evaluation.results_table(results, config_hash) + "\n")
     artifacts.append(table_path)

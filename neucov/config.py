@@ -195,6 +195,9 @@ class KalmanConfig(_Section):
     """Kalman filter evaluation: measurement mode, strategies, IMU noise model, initial
     uncertainty, and the floor added to every measurement covariance (neucov.evaluation).
 
+    ``seeds``: repetitions of every evaluated sequence (the seed of the mapping-pose noise and of
+    an IMU simulated from ground truth); empty means the config seed alone. Table 3 reports each
+    strategy's mean over sequences x seeds with a 95% t-interval.
     ``floor_sensitivity``: factors of the floor for extra rows of the oracle strategy (e.g.
     (0.1, 10.0)), so a reader sees how much the floor decides. ``map_pose_noise_m`` /
     ``map_pose_noise_deg``: the prior map of the filter is built from ground-truth poses with this
@@ -202,8 +205,10 @@ class KalmanConfig(_Section):
     """
 
     measurement_mode: Literal["shared", "closed_loop"] = "shared"
-    strategies: tuple[Literal["fixed", "predicted", "oracle", "hessian", "censi"], ...] = (
-        "fixed", "predicted", "oracle", "hessian", "censi")  # fmt: skip
+    strategies: tuple[
+        Literal["fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"], ...
+    ] = ("fixed", "predicted", "oracle", "hessian", "censi")  # fmt: skip
+    seeds: tuple[int, ...] = ()
     gyro_noise_radps: float = Field(0.01, ge=0)
     accel_noise_mps2: float = Field(0.3, ge=0)
     estimate_biases: bool = False

@@ -18,10 +18,12 @@ RESOLUTION_VAR = diag((1 mm)^2 x 3, (0.1 mrad)^2 x 3) is the resolution below wh
 Carlo targets carry no information: trials that converge to the same minimum end on the same pose
 to machine precision, so the uncentred Y of a scan is often rank-deficient (eigenvalues of 1e-22
 next to 1e-2 were measured on simulated streets) and a KL against it would only measure the
-jitter (values of 1e9 and more). Every KL in neucov (the loss, the metrics, Table 2) uses the same
-floor, for every method alike; pass ``resolution_var=None`` for the bare KL. The relative jitter
-(1e-12 of the mean variance) and the absolute 1e-18 only keep an all-zero matrix factorisable. A
-prediction given by its factor L_hat (what the head outputs) is used as it is.
+jitter (values of 1e9 and more). Every KL in neucov (the loss, the metrics, Table 2) uses this
+one regularisation, on both sides, for every method alike: the loss floors the prediction
+L_hat L_hat^T exactly as the metrics do, so the number the optimiser lowers is the number Table 2
+reports (one regularisation for loss and metrics). Pass ``resolution_var=None`` for the bare KL.
+The relative jitter (1e-12 of the mean variance) and the absolute 1e-18 only keep an all-zero
+matrix factorisable.
 """
 
 from __future__ import annotations
@@ -126,13 +128,16 @@ def covariance_loss(
 ) -> CovarianceLoss:
     """The paper's loss for (B, 6, 6) predicted factors L_hat (Y_hat = L_hat L_hat^T) and Y_gt.
 
-    Y_gt is in [m^2, rad^2], twist order [u; omega]; it is regularised as the module says.
+    Y_gt is in [m^2, rad^2], twist order [u; omega]. Both Y_hat = L_hat L_hat^T and Y_gt are
+    regularised as the module says (the same regularisation as :func:`covariance_metrics`), so
+    ``kl`` equals the metrics' KL of the same prediction.
     """
     if L_hat.shape != Y_gt.shape:
         raise ValueError(f"L_hat {tuple(L_hat.shape)} and Y_gt {tuple(Y_gt.shape)} differ")
     L_hat = L_hat.double()
-    kl = gaussian_kl_cholesky(L_hat, regularised_cholesky(Y_gt)).mean()
-    huber = huber_upper(L_hat @ L_hat.mT, Y_gt, delta).mean()
+    Y_hat = L_hat @ L_hat.mT
+    kl = gaussian_kl(Y_hat, Y_gt).mean()
+    huber = huber_upper(Y_hat, Y_gt, delta).mean()
     return CovarianceLoss(alpha * kl + beta * huber, kl, huber)
 
 

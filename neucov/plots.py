@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.evaluation.report import LABELS
+from neucov.evaluation.report import LABELS, label
 from neucov.evaluation.run import SequenceEvaluation
 
 _COLOURS = {
@@ -60,7 +60,9 @@ def plot_trajectories(
     ax.plot(gt[:, 0], gt[:, 1], "k-", lw=2.5, alpha=0.4, label="ground truth")
     for r in _ran(evaluation, strategies):
         p = r.poses[:, :3, 3]
-        ax.plot(p[:, 0], p[:, 1], "-", lw=1, color=_COLOURS[r.strategy], label=LABELS[r.strategy])
+        ax.plot(
+            p[:, 0], p[:, 1], "-", lw=1, color=_COLOURS.get(r.strategy), label=label(r.strategy)
+        )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -80,7 +82,7 @@ def plot_position_errors(
     for r in _ran(evaluation, strategies):
         # Floored at 1 micrometre so the log axis can show an exact estimate.
         err = np.maximum(np.linalg.norm(r.poses[:, :3, 3] - gt, axis=1), 1e-6)
-        ax.plot(t, err, "-", lw=1.2, color=_COLOURS[r.strategy], label=f"{LABELS[r.strategy]}")
+        ax.plot(t, err, "-", lw=1.2, color=_COLOURS.get(r.strategy), label=label(r.strategy))
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position error (m)")
     ax.set_yscale("log")

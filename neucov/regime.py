@@ -158,3 +158,34 @@ def plot_prediction_error(error: PredictionError, path: str | Path, title: str =
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: float = 9.80665):
+    """The filter's own one-step prediction error: ICP of scan k starts from the previous ICP
+    pose propagated with the IMU (neucov.evaluation.fusion.icp_chain, the measurements every
+    strategy shares); the error of that start against ground truth is what the deployment
+    regime's trials must be drawn like. Returns a :class:`PredictionError` over the frames
+    after the first two (whose start uses the true initial state).
+
+    Parameters
+    ----------
+    reader : the sequence (ground truth); localizer : ICP against its prior maps;
+    motion : IMU records of exactly `frames` (neucov.evaluation.motion_input);
+    frames : (F,) consecutive frames, F >= 4.
+    """
+    from neucov.evaluation.fusion import icp_chain
+    from neucov.kalman import velocities_from_poses
+    from neucov.lie import se3_inv, se3_log
+
+    frames = [int(f) for f in frames]
+    T_gt = np.stack([reader.pose(f) for f in frames])
+    t = np.asarray(motion.imu.times_s, dtype=float)
+    v0 = velocities_from_poses(T_gt @ motion.T_velo_imu, t)[0]
+    chain = icp_chain(localizer, motion, frames, T_gt[0], v0, gravity_mps2)
+    xi = [
+        se3_log(se3_inv(T_gt[k]) @ m.T_init_world_velo)
+        for k, m in enumerate(chain.measurements)
+        if k >= 2 and m is not None
+    ]
+    xi = np.asarray(xi)
+    return PredictionError(xi, xi.T @ xi / len(xi))

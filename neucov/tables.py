@@ -114,6 +114,12 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("model_uri", pa.string()),
             ("config_hash", pa.string()),
             ("created_at", _TS),
+            ("seed", pa.int32()),
+            ("regime", pa.string()),
+            ("n_runs", pa.int32()),
+            ("ade_mean_runs_m", pa.float64()),
+            ("ade_ci95_low_m", pa.float64()),
+            ("ade_ci95_high_m", pa.float64()),
         ]
     ),
 }

@@ -95,12 +95,41 @@ def load_targets(
     return targets, skipped
 
 
-def sampling_weights(Y: np.ndarray) -> np.ndarray:
-    """(B,) probabilities proportional to max_ij |Y_ij| (the paper's sampling with replacement)."""
-    w = np.abs(np.asarray(Y).reshape(len(Y), -1)).max(axis=1)
-    if not np.all(np.isfinite(w)) or w.sum() <= 0:
+SAMPLING_MODES = ("paper", "tempered", "uniform")
+
+
+def sampling_weights(
+    Y: np.ndarray, mode: str = "paper", gamma: float = 1.0, uniform_mix: float = 0.0
+) -> np.ndarray:
+    """(B,) sampling probabilities of the training scans.
+
+    mode "paper": proportional to m_i = max_jk |Y_i,jk| (the paper's sampling with replacement);
+    "tempered": (1 - uniform_mix) * m_i^gamma / sum m^gamma + uniform_mix / B, so gamma < 1
+    flattens the paper's law (one degenerate scan metres wide otherwise outweighs thousands of
+    centimetre-level streets) and the uniform part keeps every scan drawable; "uniform": 1 / B.
+    """
+    if mode not in SAMPLING_MODES:
+        raise DataError(f"sampling mode {mode!r}: expected one of {SAMPLING_MODES}")
+    m = np.abs(np.asarray(Y).reshape(len(Y), -1)).max(axis=1)
+    if not np.all(np.isfinite(m)) or m.sum() <= 0:
         raise DataError("sampling weights: covariances must be finite and not all zero")
-    return w / w.sum()
+    if mode == "uniform":
+        return np.full(len(m), 1.0 / len(m))
+    if mode == "paper":
+        return m / m.sum()
+    if gamma < 0 or not 0 <= uniform_mix <= 1:
+        raise DataError(
+            f"tempered sampling: gamma {gamma} >= 0, uniform_mix {uniform_mix} in [0, 1]"
+        )
+    # m^gamma in logs: the maxima span ten decades, and m / max(m) keeps the powers in range.
+    w = np.where(m > 0, np.exp(gamma * np.log(np.where(m > 0, m / m.max(), 1.0))), 0.0)
+    return (1.0 - uniform_mix) * w / w.sum() + uniform_mix / len(m)
+
+
+def effective_sample_size(p: np.ndarray) -> float:
+    """Kish's effective sample size of sampling probabilities, 1 / sum p_i^2 (B for uniform)."""
+    p = np.asarray(p, dtype=np.float64)
+    return float(1.0 / np.sum((p / p.sum()) ** 2))
 
 
 def random_planar_transform(

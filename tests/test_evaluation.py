@@ -381,11 +381,14 @@ def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer,
     # the per-frame oracle only distrusts the field frames.
     assert ade["oracle"] < ade["fixed"]
     assert ade["predicted"] == ade["oracle"]
+    # The mean of a perfect predictor's covariances is the table's mean: the paper's two
+    # readings of "fixed" agree when the predictor is perfect.
+    assert ade["fixed_predicted"] == pytest.approx(ade["fixed"], rel=1e-9)
     for r in ev.results[1:]:
         assert r.nees is not None and np.isfinite(r.nees.mean_nees) and r.nis.n_steps == 35
     rows = kf_rows(ev, "abc", model_uri="models:/m@champion")
     assert [r["strategy"] for r in rows] == [
-        "icp_only", "fixed", "predicted", "oracle", "hessian", "censi"
+        "icp_only", "fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"
     ]  # fmt: skip
     tables.to_table("kf_results", rows)  # fits the schema
     assert "| 00 | Oracle (Monte Carlo) covariance |" in table and "0.05609 / 0.05321" in table

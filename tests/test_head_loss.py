@@ -85,13 +85,34 @@ def test_kl_is_finite_for_near_singular_ground_truth():
     torch.testing.assert_close(
         regularised_cholesky(Y), torch.linalg.cholesky(Y + F), rtol=1e-6, atol=0
     )
-    # a rank-deficient target: the KL of a prediction at the floor stays small
-    at_floor = covariance_loss(
-        torch.linalg.cholesky(F).expand(1, 6, 6), torch.zeros(1, 6, 6, dtype=torch.float64)
+    # a rank-deficient target: a prediction below the resolution costs nothing, since both
+    # sides are floored alike
+    below = covariance_loss(
+        1e-9 * torch.eye(6, dtype=torch.float64).expand(1, 6, 6),
+        torch.zeros(1, 6, 6, dtype=torch.float64),
     )
-    assert float(at_floor.kl) < 1e-6
+    assert float(below.kl) < 1e-6
     with pytest.raises(DataError, match="not positive definite"):
         regularised_cholesky(-torch.eye(6, dtype=torch.float64)[None])
+
+
+def test_loss_and_metrics_share_one_regularisation():
+    """The KL the loss minimises is the KL the metrics report, for near-singular targets too,
+    and both equal torch.distributions' KL of the floored Gaussians."""
+    gen = torch.Generator().manual_seed(9)
+    Q, _ = torch.linalg.qr(torch.randn(6, 6, generator=gen, dtype=torch.float64))
+    singular = Q @ torch.diag(torch.tensor([0, 1e-20, 1e-8, 1e-6, 1e-4, 1e-2])).double() @ Q.T
+    Y_gt = torch.cat([random_spd(5, 10), singular[None]])
+    L_hat = torch.linalg.cholesky(random_spd(6, 11, log_std=(-5.0, -1.0)))
+    loss = covariance_loss(L_hat, Y_gt)
+    metrics = covariance_metrics(L_hat @ L_hat.mT, Y_gt)
+    assert float(loss.kl) == pytest.approx(metrics.kl, rel=1e-12)
+    F = torch.diag(torch.tensor(RESOLUTION_VAR, dtype=torch.float64))
+    zero = torch.zeros(6, 6, dtype=torch.float64)[:, 0]
+    expected = kl_divergence(
+        MultivariateNormal(zero, L_hat @ L_hat.mT + F), MultivariateNormal(zero, Y_gt + F)
+    ).mean()
+    assert float(loss.kl) == pytest.approx(float(expected), rel=1e-6)
 
 
 def test_huber_and_loss_weights_against_elementwise_formula():

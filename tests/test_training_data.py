@@ -126,6 +126,30 @@ def test_weighted_sampling_draws_in_proportion_to_the_largest_element():
     assert np.array_equal(draws, epoch_indices(np.random.default_rng(2), Y, 40_000))
 
 
+def test_tempered_sampling_and_its_effective_sample_size_against_closed_forms():
+    from scipy.stats import chisquare
+
+    from neucov.training.data import SamplingSpec
+    from neucov.trainset import effective_sample_size
+
+    m = np.array([1e-6, 1e-4, 1e-2, 1.0])  # the maxima of four scans, as diagonal covariances
+    Y = np.stack([np.eye(6) * v for v in m])
+    gamma, mix = 0.5, 0.2
+    tempered = (1 - mix) * m**gamma / np.sum(m**gamma) + mix / 4
+    p = sampling_weights(Y, "tempered", gamma, mix)
+    np.testing.assert_allclose(p, tempered, rtol=1e-12)
+    np.testing.assert_allclose(sampling_weights(Y, "uniform"), 0.25)
+    # Kish's ESS: 1 / sum p^2; the paper's law on these scans is about one scan.
+    assert effective_sample_size(p) == pytest.approx(1 / np.sum(tempered**2), rel=1e-12)
+    assert effective_sample_size(sampling_weights(Y)) < 1.03
+    assert effective_sample_size(sampling_weights(Y, "uniform")) == pytest.approx(4.0)
+    draws = epoch_indices(np.random.default_rng(3), Y, 20_000, SamplingSpec("tempered", gamma, mix))
+    counts = np.bincount(draws, minlength=4)
+    assert chisquare(counts, 20_000 * tempered).pvalue > 1e-3
+    with pytest.raises(DataError, match="sampling mode"):
+        sampling_weights(Y, "flat")
+
+
 def test_voxel_reduce_keeps_one_point_per_occupied_voxel():
     rng = np.random.default_rng(0)
     pts = rng.uniform(-10, 10, (5000, 3))

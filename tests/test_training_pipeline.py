@@ -138,7 +138,14 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     catalog, cfg = world
     tiny = {"train": {"epochs": 1, "pretrain_epochs": 1, "num_threads": 1}}
     pre = pretrain_segmentation(catalog, catalog.config("test", {**DATA, **tiny}))
-    assert pre.n_train + pre.n_val == 100 - 18  # val and test frames are held out
+    # Val and test frames are held out, and so are the scans of their local-map windows.
+    held = (
+        load_targets(catalog.path("covariances"), "val", cfg.result_hash())[0]
+        + load_targets(catalog.path("covariances"), "test", cfg.result_hash())[0]
+    )
+    window = {t.frame + d for t in held for d in range(-6, 3 + 1)}
+    assert pre.n_train + pre.n_val == len(set(range(100)) - window)
+    assert pre.n_train + pre.n_val < 100 - 18
     assert np.isfinite(pre.history[0]["pretrain_val_miou"])
     warm_cfg = catalog.config(
         "test", {**DATA, "train": {**tiny["train"], "init_from": pre.model_uri}}
@@ -161,8 +168,11 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     methods = [r.method for r in ev.rows]
     assert methods[:2] == ["Cylinder3D", "Cylinder3D pretrained"]
     assert methods[2:] == ["mean covariance (train)", "Hessian (closed form)",
-                           "Censi (closed form)"]  # fmt: skip
+                           "Censi (closed form)", "noise reference (MC half vs half)"]  # fmt: skip
     by_name = {r.method: r for r in ev.rows}
+    noise = by_name["noise reference (MC half vs half)"]
+    assert noise.kind == "reference" and np.isfinite(noise.kl_median) and noise.n_scans == 10
+    assert "| method | KL median | KL mean | bare KL median |" in ev.markdown
     assert by_name["Cylinder3D"].kl == pytest.approx(small_run.test.kl, rel=1e-6)
     assert by_name["Cylinder3D"].paper_kl == 6.612
     assert "| Cylinder3D pretrained |" in ev.markdown
@@ -176,6 +186,7 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     # The Kalman stage's predictor gives what the champion predicts for those frames.
     frames = [f for name, f, _ in rows if name == "cylinder3d"]
     predictor = CovariancePredictor(catalog)
+    assert predictor.regime == "paper"  # recorded with the run, checked by the Kalman stage
     Y = predictor.predict("00", frames)
     champion_name = "cylinder3d" if champion == "1" else "cylinder3d-pretrained"
     expected = np.stack([np.reshape(c, (6, 6)) for n, _, c in rows if n == champion_name])

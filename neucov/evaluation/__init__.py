@@ -18,7 +18,10 @@ from neucov.evaluation.pipeline import (
 from neucov.evaluation.report import (
     evaluation_hash,
     kf_rows,
+    label,
     results_table,
+    run_summary,
+    summary_markdown,
     table_markdown,
     write_kf_results,
 )
@@ -61,6 +64,9 @@ __all__ = [
     "evaluation_hash",
     "imu_extrinsic",
     "kf_rows",
+    "label",
+    "run_summary",
+    "summary_markdown",
     "load_table_covariances",
     "make_localizer",
     "motion_input",

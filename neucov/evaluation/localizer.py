@@ -10,6 +10,12 @@ It is therefore a prior map made from ground truth, and ICP runs in the map fram
 
 which is the same problem as ICP against the map in world coordinates, with small coordinates.
 The measurement's error log(T_gt^-1 T_meas) is the covariances table's error convention.
+
+A prior map made from ground truth is a toy: real maps come from a mapping trajectory with its
+own errors. With ``map_pose_noise_m`` / ``map_pose_noise_rad`` every scan f gets one noisy
+mapping pose T_map_f = T_gt_f Exp(n_f), n_f ~ N(0, diag(sigma^2)) seeded by (seed, sequence, f),
+used by every map that holds scan f; the map of k is anchored at k's true pose, so its scans are
+misplaced by their mapping errors relative to it.
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ class MapLocalizer:
     engine : the ICP engine (neucov.generate.make_engine builds the configured one).
     n_prev, n_next, map_voxel_m, scan_voxel_m, normal_radius_m, normal_max_nn, edge_policy :
         the local-map settings of generation (neucov.config.LocalMapConfig).
+    map_pose_noise_m, map_pose_noise_rad, seed : noise of the mapping poses (module docstring).
     """
 
     def __init__(
@@ -66,6 +73,9 @@ class MapLocalizer:
         normal_radius_m: float,
         normal_max_nn: int,
         edge_policy: str = "partial",
+        map_pose_noise_m: float = 0.0,
+        map_pose_noise_rad: float = 0.0,
+        seed: int = 0,
     ):
         self.reader = reader
         self.engine = engine
@@ -73,6 +83,8 @@ class MapLocalizer:
         self.map_voxel_m, self.scan_voxel_m = map_voxel_m, scan_voxel_m
         self.normal_radius_m, self.normal_max_nn = normal_radius_m, normal_max_nn
         self.edge_policy = edge_policy
+        self.map_pose_noise_m, self.map_pose_noise_rad = map_pose_noise_m, map_pose_noise_rad
+        self.seed = seed
         self._available = [f for f in reader.frames if reader.has_scan(f)]
         self._scans: dict[int, np.ndarray] = {}
         self._problems: dict[int, IcpProblem | None] = {}
@@ -81,6 +93,22 @@ class MapLocalizer:
         if frame not in self._scans:
             self._scans[frame] = self.reader.scan(frame).points_velo
         return self._scans[frame]
+
+    def map_pose(self, frame: int) -> np.ndarray:
+        """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
+        seeded noise (the same for every map that holds the scan)."""
+        T = self.reader.pose(frame)
+        if self.map_pose_noise_m == 0 and self.map_pose_noise_rad == 0:
+            return T
+        import zlib
+
+        from neucov.lie import se3_exp
+
+        rng = np.random.default_rng(
+            [int(self.seed), zlib.crc32(self.reader.sequence.encode()), int(frame), 0x6D6170]
+        )
+        sigma = np.array([self.map_pose_noise_m] * 3 + [self.map_pose_noise_rad] * 3)
+        return T @ se3_exp(rng.standard_normal(6) * sigma)
 
     def problem(self, frame: int) -> IcpProblem | None:
         """The reduced scan and its local map (map frame = scan k's frame); None without a map."""
@@ -94,7 +122,8 @@ class MapLocalizer:
         problem = None
         if neighbours is not None and self.reader.has_scan(frame):
             scans = {f: self._scan(f) for f in neighbours}
-            poses = {f: self.reader.pose(f) for f in [frame, *neighbours]}
+            poses = {f: self.map_pose(f) for f in neighbours}
+            poses[frame] = self.reader.pose(frame)
             lmap = localmap.build_local_map(
                 frame,
                 scans,

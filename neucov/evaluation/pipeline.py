@@ -6,9 +6,11 @@ frames -> IMU (motion model) -> prior maps -> strategy covariances -> filters ->
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from neucov.config import KalmanConfig, NeucovConfig, build_config
 from neucov.datasets.base import SequenceReader
@@ -25,16 +27,21 @@ from neucov.evaluation.strategies import (
     CovariancePredictor,
     build_strategies,
     load_table_covariances,
+    table_strategy,
 )
 from neucov.icp.base import IcpEngine
 from neucov.kalman import ImuNoise
 
 
 def make_localizer(
-    reader: SequenceReader, cfg: NeucovConfig, engine: IcpEngine | None = None
+    reader: SequenceReader,
+    cfg: NeucovConfig,
+    engine: IcpEngine | None = None,
+    seed: int | None = None,
 ) -> MapLocalizer:
     """The localizer with generation's local-map settings and ICP engine (reads cfg.local_map,
-    and cfg.icp through neucov.generate.make_engine)."""
+    cfg.icp through neucov.generate.make_engine, and the prior map's pose noise from
+    cfg.kalman); ``seed`` (default cfg.seed) seeds the mapping-pose noise."""
     from neucov.generate import make_engine
 
     lm = cfg.local_map
@@ -48,6 +55,9 @@ def make_localizer(
         normal_radius_m=lm.normal_radius_m,
         normal_max_nn=lm.normal_max_nn,
         edge_policy=lm.edge_policy,
+        map_pose_noise_m=cfg.kalman.map_pose_noise_m,
+        map_pose_noise_rad=float(np.deg2rad(cfg.kalman.map_pose_noise_deg)),
+        seed=cfg.seed if seed is None else seed,
     )
 
 
@@ -87,6 +97,7 @@ def evaluate(
     sim_imu: dict[str, float] | None = None,
     seed: int = 0,
     regime: str | None = None,
+    floor_factors: Sequence[float] = (),
 ) -> SequenceEvaluation:
     """Evaluate one sequence: ICP only and a filter per strategy. Writes nothing.
 
@@ -103,6 +114,8 @@ def evaluate(
         holds motion_input's sim_* keyword arguments).
     regime : the start-distribution regime of the configuration; the table's rows and the
         predictor's model (its optional ``regime`` attribute) must have been made under it.
+    floor_factors : extra oracle rows ``oracle_floor_x<f>`` with the floor scaled by f (the
+        floor's sensitivity row).
 
     Raises
     ------
@@ -139,10 +152,14 @@ def evaluate(
         check_regime(
             regime, table.regimes, f"covariances table {covariances_root} ({reader.sequence})"
         )
-    covariances = build_strategies(
-        strategies, reader.sequence, measured, table, predictor, settings.floor_variances()
-    )
-    return evaluate_sequence(reader, frames, localizer, motion, covariances, settings)
+    floor = settings.floor_variances()
+    covariances = build_strategies(strategies, reader.sequence, measured, table, predictor, floor)
+    if table is not None:
+        for factor in floor_factors:
+            oracle = table_strategy("oracle", table, reader.sequence, measured, floor * factor)
+            covariances.append(replace(oracle, name=f"oracle_floor_x{factor:g}"))
+    ev = evaluate_sequence(reader, frames, localizer, motion, covariances, settings)
+    return replace(ev, seed=seed)
 
 
 @dataclass(frozen=True)

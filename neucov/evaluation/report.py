@@ -18,6 +18,7 @@ from neucov.evaluation.run import SequenceEvaluation
 LABELS = {
     "icp_only": "ICP only",
     "fixed": "Fixed covariance (sequence mean)",
+    "fixed_predicted": "Fixed covariance (mean of the predicted)",
     "predicted": "Predicted covariance",
     "oracle": "Oracle (Monte Carlo) covariance",
     "hessian": "Hessian (closed form)",
@@ -31,6 +32,75 @@ PAPER = {
 }
 
 
+def label(strategy: str) -> str:
+    """The table label of a strategy (floor-sensitivity rows: oracle_floor_x<f>)."""
+    if strategy.startswith("oracle_floor_x"):
+        return f"Oracle, floor x{strategy[len('oracle_floor_x') :]}"
+    return LABELS.get(strategy, strategy)
+
+
+def _rank(strategy: str) -> tuple[int, str]:
+    names = list(LABELS)
+    return (names.index(strategy) if strategy in names else len(names), strategy)
+
+
+def run_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per strategy, over the runs (sequences x seeds) in `rows` that ran: the number of runs,
+    mean ADE and FDE with 95% Student-t intervals, mean NEES and the fraction of runs whose mean
+    NEES lies inside its chi-square bounds. Intervals are NaN with a single run."""
+    from scipy import stats
+
+    out: dict[str, dict[str, Any]] = {}
+    for strategy in sorted({r["strategy"] for r in rows}, key=_rank):
+        runs = [r for r in rows if r["strategy"] == strategy and r.get("skipped_reason") is None]
+        runs = [r for r in runs if math.isfinite(r["ade_m"])]
+        if not runs:
+            continue
+        entry: dict[str, Any] = {"n_runs": len(runs)}
+        for key in ("ade_m", "fde_m", "nees_mean"):
+            x = [float(r[key]) for r in runs if math.isfinite(r[key])]
+            n = len(x)
+            mean = sum(x) / n if n else math.nan
+            half = math.nan
+            if n > 1:
+                sd = math.sqrt(sum((v - mean) ** 2 for v in x) / (n - 1))
+                half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+            entry[key] = (mean, mean - half, mean + half)
+        inside = [
+            r["nees_lower"] <= r["nees_mean"] <= r["nees_upper"]
+            for r in runs
+            if math.isfinite(r["nees_mean"])
+        ]
+        entry["nees_runs_inside"] = (sum(inside), len(inside))
+        out[strategy] = entry
+    return out
+
+
+def summary_markdown(summary: Mapping[str, Mapping[str, Any]]) -> str:
+    """Table 3 over repeated runs: each strategy's mean and 95% interval."""
+
+    def ci(v: tuple[float, float, float], fmt: str = ".4f") -> str:
+        mean, lo, hi = v
+        if not math.isfinite(mean):
+            return "-"
+        if not math.isfinite(lo):
+            return format(mean, fmt)
+        return f"{mean:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+    lines = [
+        "| strategy | runs | ADE mean [95% CI] (m) | FDE mean [95% CI] (m) | NEES mean [95% CI] "
+        "| runs with NEES inside bounds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for strategy, e in summary.items():
+        k, n = e["nees_runs_inside"]
+        lines.append(
+            f"| {label(strategy)} | {e['n_runs']} | {ci(e['ade_m'])} | {ci(e['fde_m'])} "
+            f"| {ci(e['nees_mean'], '.2f')} | {f'{k}/{n}' if n else '-'} |"
+        )
+    return "\n".join(lines)
+
+
 def evaluation_hash(parts: Mapping[str, Any]) -> str:
     """16 hex digits over everything that changes the evaluation's numbers (settings, frames,
     covariance config hash, model URI)."""
@@ -38,12 +108,18 @@ def evaluation_hash(parts: Mapping[str, Any]) -> str:
 
 
 def kf_rows(
-    evaluation: SequenceEvaluation, config_hash: str, model_uri: str | None = None
+    evaluation: SequenceEvaluation,
+    config_hash: str,
+    model_uri: str | None = None,
+    summary: Mapping[str, Mapping[str, Any]] | None = None,
+    regime: str | None = None,
 ) -> list[dict[str, Any]]:
     """kf_results rows (without the sequence, which is the partition), one per strategy.
 
     The NEES and NIS columns are NaN for ICP only, which claims no covariance, and every metric is
-    NaN for a skipped strategy, whose row says why in `skipped_reason`.
+    NaN for a skipped strategy, whose row says why in `skipped_reason`. With a `summary`
+    (:func:`run_summary` of all runs) every row also carries its strategy's number of runs,
+    mean ADE and 95% interval.
     """
     now = dt.datetime.now(dt.UTC)
     nan = math.nan
@@ -71,9 +147,25 @@ def kf_rows(
                 "model_uri": model_uri if r.strategy == "predicted" else None,
                 "config_hash": config_hash,
                 "created_at": now,
+                "seed": int(evaluation.seed),
+                "regime": regime,
+                **_summary_columns((summary or {}).get(r.strategy)),
             }
         )
     return rows
+
+
+def _summary_columns(entry: Mapping[str, Any] | None) -> dict[str, Any]:
+    if not entry:
+        return {"n_runs": 0, "ade_mean_runs_m": math.nan, "ade_ci95_low_m": math.nan,
+                "ade_ci95_high_m": math.nan}  # fmt: skip
+    mean, lo, hi = entry["ade_m"]
+    return {"n_runs": entry["n_runs"], "ade_mean_runs_m": mean, "ade_ci95_low_m": lo,
+            "ade_ci95_high_m": hi}  # fmt: skip
+
+
+def seed_tag(row: Mapping[str, Any]) -> str:
+    return f" (seed {row['seed']})" if row.get("seed") else ""
 
 
 def _num(x: Any, fmt: str = ".5f") -> str:
@@ -100,8 +192,11 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], notes: Sequence[str] = ())
         "| paper ADE / FDE |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    rank = list(LABELS)
-    for r in sorted(rows, key=lambda r: (str(r.get("sequence", "")), rank.index(r["strategy"]))):
+
+    def order(r: Mapping[str, Any]) -> tuple:
+        return (str(r.get("sequence", "")), int(r.get("seed") or 0), _rank(r["strategy"]))
+
+    for r in sorted(rows, key=order):
         finite = math.isfinite(r["nees_mean"])
         nees = (
             f"{r['nees_mean']:.2f} [{r['nees_lower']:.2f}, {r['nees_upper']:.2f}]"
@@ -110,7 +205,7 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], notes: Sequence[str] = ())
         )
         ref = PAPER.get(r["strategy"])
         lines.append(
-            f"| {r.get('sequence', '')} | {LABELS[r['strategy']]} | {_num(r['ade_m'])} "
+            f"| {r.get('sequence', '')}{seed_tag(r)} | {label(r['strategy'])} | {_num(r['ade_m'])} "
             f"| {_num(r['fde_m'])} | {nees} | {_num(r['nees_frac_inside'], '.2f')} "
             f"| {_num(r.get('nis_mean'), '.2f')} "
             f"| {f'{ref[0]:.5f} / {ref[1]:.5f}' if ref else ''} |"
@@ -127,8 +222,17 @@ def results_table(evaluations: Sequence[SequenceEvaluation], config_hash: str = 
             for row in kf_rows(ev, config_hash)
             if row["skipped_reason"] is None
         ]
+    if len(evaluations) > 1:
+        notes = [
+            "",
+            f"Over {len(evaluations)} runs (sequences x seeds), mean and 95% t-interval:",
+            "",
+            summary_markdown(run_summary(rows)),
+            "",
+        ] + notes
+    for ev in evaluations:
         notes += [
-            f"- {ev.sequence} {LABELS[r.strategy]}: skipped, {r.skipped}"
+            f"- {ev.sequence} {label(r.strategy)}: skipped, {r.skipped}"
             for r in ev.results
             if r.skipped is not None
         ]
@@ -146,20 +250,23 @@ def write_kf_results(
     config_hash: str,
     model_uri: str | None = None,
     metadata: Mapping[str, Any] | None = None,
+    summary: Mapping[str, Mapping[str, Any]] | None = None,
+    regime: str | None = None,
 ) -> Path:
-    """Write one sequence's kf_results rows as one Parquet file, atomically.
+    """Write one run's kf_results rows (a sequence and seed) as one Parquet file, atomically.
 
-    The file is ``root/sequence=<seq>/kf-<config_hash>.parquet``: a re-run with the same hash
-    replaces it whole, so a (sequence, config hash) never has duplicate rows.
+    The file is ``root/sequence=<seq>/kf-<config_hash>[-s<seed>].parquet``: a re-run with the
+    same hash replaces it whole, so a (sequence, seed, config hash) never has duplicate rows.
     """
     from neucov import tables
 
-    rows = kf_rows(evaluation, config_hash, model_uri)
+    rows = kf_rows(evaluation, config_hash, model_uri, summary, regime)
     meta = {"config_hash": config_hash, **dict(metadata or {})}
+    stem = f"kf-{config_hash}" + (f"-s{evaluation.seed}" if evaluation.seed else "")
     return tables.write_partition_file(
         Path(root),
         evaluation.sequence,
-        f"kf-{config_hash}",
+        stem,
         tables.to_table("kf_results", rows),
         meta,
     )

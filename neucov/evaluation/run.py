@@ -135,6 +135,7 @@ class SequenceEvaluation:
     extrinsic_source: str
     measurement_mode: str
     seconds: float
+    seed: int = 0
 
     def result(self, strategy: str) -> StrategyResult:
         for r in self.results:

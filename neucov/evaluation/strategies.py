@@ -6,6 +6,9 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
     fixed      the mean of the sequence's Monte Carlo covariances (the table's ``cov``, the
                paper's uncentred Y) over all its rows for the config hash: one matrix for every
                frame, the paper's "fixed covariance"
+    fixed_predicted  the mean of the predictor's covariances over the measured frames: the
+               fixed covariance as the paper's last sentence reads it (needs no Monte Carlo
+               covariance of the test sequence)
     predicted  a CovariancePredictor (the lead's MLflow-backed model, or any object with
                ``predict(sequence, frames)``)
     oracle     each frame's own Monte Carlo covariance from the table
@@ -37,7 +40,7 @@ import numpy as np
 
 from neucov.errors import DataError, NeucovError
 
-STRATEGIES = ("fixed", "predicted", "oracle", "hessian", "censi")
+STRATEGIES = ("fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi")
 _TABLE_COLUMNS = {"oracle": "cov", "hessian": "cov_hessian", "censi": "cov_censi"}
 
 
@@ -209,6 +212,24 @@ def predicted_strategy(
     NeucovError : the predictor raised (the message names it, the sequence and the cause).
     DataError : its output has the wrong shape or is not positive definite.
     """
+    raw = raw_predictions(predictor, sequence, frames)
+    if raw.covariances is None:
+        return raw
+    return StrategyCovariances(
+        "predicted",
+        check_positive_definite("predicted", sequence, frames, _floored(raw.covariances, floor)),
+    )
+
+
+def raw_predictions(
+    predictor: CovariancePredictor | None, sequence: str, frames: Sequence[int]
+) -> StrategyCovariances:
+    """The predictor's covariances as they come (no floor, not checked), or why there are none.
+
+    Raises
+    ------
+    NeucovError : the predictor raised (the message names it, the sequence and the cause).
+    """
     if predictor is None:
         return StrategyCovariances("predicted", None, "no covariance predictor (model) given")
     try:
@@ -218,9 +239,7 @@ def predicted_strategy(
             f"strategy 'predicted', sequence {sequence}: predictor {type(predictor).__name__} "
             f"failed on {len(frames)} frames: {type(exc).__name__}: {exc}"
         ) from exc
-    return StrategyCovariances(
-        "predicted", check_positive_definite("predicted", sequence, frames, _floored(C, floor))
-    )
+    return StrategyCovariances("predicted", np.asarray(C, dtype=float))
 
 
 def build_strategies(
@@ -239,9 +258,30 @@ def build_strategies(
     if unknown:
         raise NeucovError(f"unknown covariance strategies {unknown}; known: {list(STRATEGIES)}")
     out = []
+    predicted = None
+    if "predicted" in names or "fixed_predicted" in names:
+        predicted = raw_predictions(predictor, sequence, frames)
     for name in names:
         if name == "predicted":
-            out.append(predicted_strategy(predictor, sequence, frames, floor))
+            C = predicted.covariances
+            out.append(
+                StrategyCovariances("predicted", None, predicted.skipped)
+                if C is None
+                else StrategyCovariances(
+                    "predicted", check_positive_definite(name, sequence, frames, _floored(C, floor))
+                )
+            )
+        elif name == "fixed_predicted":
+            C = predicted.covariances
+            if C is None:
+                out.append(StrategyCovariances(name, None, predicted.skipped))
+                continue
+            mean = np.broadcast_to(C.mean(axis=0), C.shape).copy()
+            out.append(
+                StrategyCovariances(
+                    name, check_positive_definite(name, sequence, frames, _floored(mean, floor))
+                )
+            )
         elif table is None:
             out.append(StrategyCovariances(name, None, "no covariances table given"))
         else:

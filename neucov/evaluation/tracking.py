@@ -1,8 +1,9 @@
 """MLflow logging of a Kalman filter evaluation (optional: a missing mlflow is reported, not fatal).
 
 One run per call in the experiment (default "neucov-kalman"): the parameters, one metric per
-(sequence, strategy, quantity) named ``<sequence>.<strategy>.<ade_m|fde_m|nees_mean|nis_mean>``,
-and the files given as artifacts (plots, the markdown table).
+(sequence, strategy, quantity) named ``<sequence>[.s<seed>].<strategy>.<ade_m|fde_m|nees_mean|
+nis_mean>``, the repetition summary ``runs.<strategy>.<n_runs|ade_mean_runs_m|ade_ci95_low_m|
+ade_ci95_high_m>``, and the files given as artifacts (plots, the markdown table).
 """
 
 from __future__ import annotations
@@ -23,10 +24,16 @@ def metric_items(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     """Finite metrics of kf_results-like rows (with "sequence" and optional "nis_mean")."""
     out = {}
     for r in rows:
+        run = str(r.get("sequence", "all")) + (f".s{r['seed']}" if r.get("seed") else "")
         for key in ("ade_m", "fde_m", "nees_mean", "nees_frac_inside", "nis_mean"):
             value = r.get(key)
             if value is not None and math.isfinite(value):
-                out[f"{r.get('sequence', 'all')}.{r['strategy']}.{key}"] = float(value)
+                out[f"{run}.{r['strategy']}.{key}"] = float(value)
+        # Repetition summary (the same on every run's row): mean over runs and 95% interval.
+        for key in ("n_runs", "ade_mean_runs_m", "ade_ci95_low_m", "ade_ci95_high_m"):
+            value = r.get(key)
+            if value is not None and math.isfinite(value):
+                out[f"runs.{r['strategy']}.{key}"] = float(value)
     return out
 
 

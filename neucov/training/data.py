@@ -66,10 +66,25 @@ def fixed_size(
     return points[idx], reflectance[idx]
 
 
-def epoch_indices(rng: np.random.Generator, Y: np.ndarray, n_samples: int) -> np.ndarray:
-    """(n_samples,) indices drawn with replacement, P(i) proportional to max_jk |Y_i,jk|
-    (the paper's sampling; the same law as torch's WeightedRandomSampler)."""
-    return rng.choice(len(Y), size=n_samples, replace=True, p=sampling_weights(Y))
+@dataclass(frozen=True)
+class SamplingSpec:
+    """The training sampling law (neucov.trainset.sampling_weights): mode, gamma, uniform mix."""
+
+    mode: str = "paper"
+    gamma: float = 1.0
+    uniform_mix: float = 0.0
+
+    def weights(self, Y: np.ndarray) -> np.ndarray:
+        return sampling_weights(Y, self.mode, self.gamma, self.uniform_mix)
+
+
+def epoch_indices(
+    rng: np.random.Generator, Y: np.ndarray, n_samples: int, sampling: SamplingSpec | None = None
+) -> np.ndarray:
+    """(n_samples,) indices drawn with replacement; by default P(i) proportional to
+    max_jk |Y_i,jk| (the paper's sampling; the same law as torch's WeightedRandomSampler)."""
+    p = (sampling or SamplingSpec()).weights(Y)
+    return rng.choice(len(Y), size=n_samples, replace=True, p=p)
 
 
 @dataclass(frozen=True)
@@ -176,11 +191,12 @@ class SplitData:
         n_samples: int,
         preparer: ScanPreparer,
         aug: AugmentSpec | None,
+        sampling: SamplingSpec | None = None,
     ) -> Iterator[Batch]:
-        """One epoch of the paper's sampling: n_samples drawn with replacement, probability
-        proportional to max |Y_ij|, from a generator seeded by (seed, epoch)."""
+        """One epoch: n_samples drawn with replacement under `sampling` (default the paper's,
+        probability proportional to max |Y_ij|), from a generator seeded by (seed, epoch)."""
         rng = np.random.default_rng([seed, epoch])
-        indices = epoch_indices(rng, self.Y, n_samples)
+        indices = epoch_indices(rng, self.Y, n_samples, sampling)
         for start in range(0, n_samples, batch_size):
             yield self.batch(indices[start : start + batch_size].tolist(), preparer, rng, aug)
 

@@ -37,8 +37,8 @@ class Table2Row:
     """One method on the test split (KL and MAE as in `neucov.losses`)."""
 
     method: str
-    kind: str  # "model" or "baseline"
-    kl: float
+    kind: str  # "model", "baseline" or "reference"
+    kl: float  # mean, floored (the loss's regularisation)
     mae: float
     mae_x: float
     mae_y: float
@@ -47,6 +47,10 @@ class Table2Row:
     n_invalid: int
     paper_kl: float | None = None
     model_uri: str | None = None
+    kl_median: float = float("nan")
+    kl_bare_mean: float = float("nan")
+    kl_bare_median: float = float("nan")
+    kl_per_scan: np.ndarray | None = None  # (B,) floored, NaN where invalid
 
 
 @dataclass(frozen=True)
@@ -64,11 +68,17 @@ class Evaluation:
 def row_for(method: str, kind: str, Y_hat: np.ndarray, Y_gt: np.ndarray, **extra) -> Table2Row:
     """Metrics of (B, 6, 6) predictions; scans whose prediction is not a finite positive
     definite matrix are left out of every metric and counted in ``n_invalid``."""
+    from neucov.training.table2 import kl_per_scan
+
     valid = np.array([_usable(y) for y in Y_hat], dtype=bool)
     if not valid.any():
         nan = float("nan")
         return Table2Row(method, kind, nan, nan, nan, nan, nan, len(Y_hat), len(Y_hat), **extra)
     p, g = torch.as_tensor(Y_hat[valid]), torch.as_tensor(Y_gt[valid])
+    per_scan = np.full(len(Y_hat), np.nan)
+    per_scan[valid] = kl_per_scan(Y_hat[valid], Y_gt[valid])
+    bare = kl_per_scan(Y_hat[valid], Y_gt[valid], floored=False)
+    bare = bare[np.isfinite(bare)]
     return Table2Row(
         method,
         kind,
@@ -79,6 +89,10 @@ def row_for(method: str, kind: str, Y_hat: np.ndarray, Y_gt: np.ndarray, **extra
         float(mae_axis(p, g, "yaw")),
         int(valid.sum()),
         int((~valid).sum()),
+        kl_median=float(np.nanmedian(per_scan)),
+        kl_bare_mean=float(bare.mean()) if len(bare) else float("nan"),
+        kl_bare_median=float(np.median(bare)) if len(bare) else float("nan"),
+        kl_per_scan=per_scan,
         **extra,
     )
 
@@ -119,12 +133,14 @@ def markdown_table(rows: list[Table2Row]) -> str:
         return "" if v is None else ("nan" if v != v else f"{v:.4g}")
 
     lines = [
-        "| method | KL | MAE | MAE x | MAE y | MAE yaw | scans (invalid) | paper KL |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | KL median | KL mean | bare KL median | bare KL mean | MAE | MAE x | MAE y "
+        "| MAE yaw | scans (invalid) | paper KL |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r.method} | {f(r.kl)} | {f(r.mae)} | {f(r.mae_x)} | {f(r.mae_y)} | "
+            f"| {r.method} | {f(r.kl_median)} | {f(r.kl)} | {f(r.kl_bare_median)} "
+            f"| {f(r.kl_bare_mean)} | {f(r.mae)} | {f(r.mae_x)} | {f(r.mae_y)} | "
             f"{f(r.mae_yaw)} | {r.n_scans} ({r.n_invalid}) | {f(r.paper_kl)} |"
         )
     return "\n".join(lines)
@@ -260,9 +276,30 @@ def evaluate_model(
     rows.append(
         row_for("Censi (closed form)", "baseline", closed_form(root, test, "cov_censi"), Y_gt)
     )
+    from neucov.training import table2
+
+    keys = [(t.sequence, t.frame) for t in test]
+    Y_even, Y_odd = table2.trial_halves(catalog.path("trials"), keys, h, engine)
+    if np.isfinite(Y_even).all(axis=(1, 2)).any():
+        rows.append(row_for("noise reference (MC half vs half)", "reference", Y_even, Y_odd))
     eig = np.linalg.eigvalsh(0.5 * (Y_gt + Y_gt.transpose(0, 2, 1)))
     n_singular = int(np.sum(eig[:, 0] < SINGULAR_RATIO * eig[:, -1]))
-    text = markdown_table(rows)
+    text = (
+        f"Regime `{cfg.perturbation.regime}` (start sigma {list(cfg.perturbation.sigma_m)} m, "
+        f"{list(cfg.perturbation.sigma_deg)} deg), split mode `{cfg.split.mode}`, "
+        f"{len(test)} test scans.\n\n" + markdown_table(rows)
+    )
+    segments = [table2.frame_segments(catalog.path(dataset), t.sequence).get(t.frame) for t in test]
+    seg_text = table2.segment_markdown(
+        {r.method: r.kl_per_scan for r in rows if r.kl_per_scan is not None}, segments
+    )
+    if seg_text:
+        text += "\n\nMedian KL (floored) per segment (scans):\n\n" + seg_text
+    text += (
+        "\n\nKL is KL(N(0, Y_hat) || N(0, Y)); 'floored' adds diag((1 mm)^2, (0.1 mrad)^2) to "
+        "both sides, the loss's own regularisation. The noise reference compares two halves of "
+        "each scan's Monte Carlo trials: the disagreement of two equally good estimates."
+    )
     if n_singular:
         text += (
             f"\n\n{n_singular} of {len(Y_gt)} test targets are singular (smallest eigenvalue "

@@ -18,7 +18,7 @@ from neucov.config import TrainConfig
 from neucov.losses import CovarianceMetrics, covariance_loss
 from neucov.models import covariance_from_cholesky, fit_axis_scale
 from neucov.training import checkpoint as ckpt
-from neucov.training.data import AugmentSpec, ScanPreparer, SplitData
+from neucov.training.data import AugmentSpec, SamplingSpec, ScanPreparer, SplitData
 from neucov.training.inference import metrics_of, model_device, predict_cholesky
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,7 @@ class LoopSettings:
     patience: int
     seed: int
     augment: AugmentSpec | None
+    sampling: SamplingSpec = SamplingSpec()
 
     @classmethod
     def from_config(cls, t: TrainConfig) -> LoopSettings:
@@ -55,6 +56,11 @@ class LoopSettings:
             t.patience,
             t.seed,
             aug,
+            SamplingSpec(
+                t.sampling,
+                1.0 if t.sampling == "paper" else t.sampling_gamma,
+                t.sampling_uniform_mix if t.sampling == "tempered" else 0.0,
+            ),
         )
 
 
@@ -150,7 +156,7 @@ def fit(
         model.train()
         losses, Y_hats, Ys = [], [], []
         for batch in train.epoch_batches(
-            epoch, s.seed, s.batch_size, n_samples, preparer, s.augment
+            epoch, s.seed, s.batch_size, n_samples, preparer, s.augment, s.sampling
         ):
             batch = batch.to(device)
             L, loss = _loss(model, batch, s)

@@ -174,7 +174,14 @@ def train_covariance_model(
             )
             skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
             sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
-            tracking.log_metrics({**skipped, **sizes})
+            ess = sampling_ess(cfg, data["train"].Y)
+            log.info(
+                "sampling %s: effective sample size %.1f of %d training scans",
+                cfg.train.sampling,
+                ess,
+                len(data["train"]),
+            )
+            tracking.log_metrics({**skipped, **sizes, "sampling_ess": ess})
             if warm:
                 import json
 
@@ -241,6 +248,13 @@ def train_covariance_model(
         checkpoint_dir=checkpoint_dir,
         warm_start=warm,
     )
+
+
+def sampling_ess(cfg: NeucovConfig, Y_train: np.ndarray) -> float:
+    """Kish's effective sample size of the configured sampling law over the training targets."""
+    from neucov.trainset import effective_sample_size
+
+    return effective_sample_size(LoopSettings.from_config(cfg.train).sampling.weights(Y_train))
 
 
 def mean_covariance(Y_train: np.ndarray) -> np.ndarray:
