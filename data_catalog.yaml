@@ -9,7 +9,6 @@ datasets:
   sim:
     type: kitti_odometry
     path: ${data_root}/sim
-    sequences: ["00"]
     description: >-
       Sequences written by the built-in LiDAR simulator (`neucov simulate`), in the KITTI odometry
       layout with SemanticKITTI labels and OXTS-format IMU records; the embedded default data.
@@ -86,21 +85,59 @@ profiles:
     train: {epochs: 30, batch_size: 8, lr: 1.0e-3, alpha: 0.1, beta: 0.9, huber_delta: 1.0,
             patience: 5, augment: true, max_translation_m: 2.0, max_yaw_deg: 180.0,
             pretrain_epochs: 10}
-  # Small enough that the whole pipeline runs in minutes on a 2-core machine.
+  # Small enough that the whole pipeline runs in minutes on a 2-core machine. The deployment
+  # regime: trials start from the filter's one-step prediction error (measured on training
+  # sequence 00 by the pipeline's regime stage and printed beside these values), scans at 10 Hz,
+  # eight simulated sequences held out whole (00-03 train, 04 validation, 05-07 test), a prior
+  # map built from noisy mapping poses (1 cm / 0.05 deg per scan), Table 3 over the three test
+  # sequences. The Kalman settings (gyro noise matching the measured one-step yaw error, the
+  # floor) were chosen on sequence 00, never on a test sequence.
   demo:
     seed: 0
-    sim: {seed: 0, n_scans: 120, scan_rate_hz: 2.0, speed_mps: 10.0, n_azimuth: 1024}
-    local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial}
-    perturbation: {n_trials: 100, sigma_m: [1.0, 1.0, 1.0], sigma_deg: [5.0, 5.0, 5.0]}
+    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], seed: 0, n_scans: 60,
+          scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024}
+    local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
+                pose_noise_m: 0.01, pose_noise_deg: 0.05}
+    perturbation: {regime: deployment, n_trials: 30, sigma_m: [0.022, 0.016, 0.010],
+                   sigma_deg: [0.05, 0.05, 0.17]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
-    # Every frame of the 120-scan drive, so the Kalman stage has a covariance for each.
-    split: {seed: 0, n_train: 80, n_val: 15, n_test: 25}
+    # Whole sequences held out; the training split is a seeded subset of the four training
+    # sequences' frames, the test sequences have every frame (the oracle needs each one).
+    split: {mode: sequence, seed: 0, n_train: 160, n_val: 40, n_test: 1000,
+            val_sequences: ["04"], test_sequences: ["05", "06", "07"]}
     # One shard at a time, the fast engine's kernel on both cores.
-    generation: {shard_size: 10, task_runner: threads, max_workers: 1, icp_threads: 2}
+    generation: {shard_size: 20, task_runner: threads, max_workers: 1, icp_threads: 2}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048}
-    train: {epochs: 12, batch_size: 8, lr: 3.0e-3, patience: 4, max_translation_m: 2.0,
+    train: {epochs: 8, batch_size: 8, lr: 3.0e-3, patience: 4, max_translation_m: 2.0,
+            max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered, sampling_gamma: 0.5,
+            sampling_uniform_mix: 0.1}
+    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
+             gyro_noise_radps: 0.03,
+             accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
+             floor_sensitivity: [0.25, 4.0]}
+  # The same data in the paper's regime (1 m / 5 deg starts, wrong minima included): its Table 2
+  # beside the deployment regime's (`neucov demo --profile demo-paper`).
+  demo-paper:
+    seed: 0
+    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], seed: 0, n_scans: 60,
+          scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024}
+    local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
+                pose_noise_m: 0.01, pose_noise_deg: 0.05}
+    perturbation: {regime: paper, n_trials: 30, sigma_m: [1.0, 1.0, 1.0],
+                   sigma_deg: [5.0, 5.0, 5.0]}
+    icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
+    split: {mode: sequence, seed: 0, n_train: 160, n_val: 40, n_test: 1000,
+            val_sequences: ["04"], test_sequences: ["05", "06", "07"]}
+    generation: {shard_size: 20, task_runner: threads, max_workers: 1, icp_threads: 2}
+    model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
+            n_points: 2048}
+    train: {epochs: 8, batch_size: 8, lr: 3.0e-3, patience: 4, max_translation_m: 2.0,
             max_yaw_deg: 180.0, pretrain_epochs: 4}
+    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
+             gyro_noise_radps: 0.03,
+             accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
+             floor_sensitivity: [0.25, 4.0]}
   # Tiny runs for the test suite.
   test:
     seed: 0

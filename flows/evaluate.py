@@ -55,7 +55,7 @@ def evaluate_sequence_task(
     seed = cfg.seed if seed is None else seed
     result = evaluation.evaluate(
         reader,
-        evaluation.make_localizer(reader, cfg, seed=seed),
+        evaluation.make_localizer(reader, cfg),
         frame_range=frame_range,
         strategies=options.strategies,
         covariances_root=catalog.path("covariances"),

@@ -46,19 +46,90 @@ def simulate_task(
     }
 
 
+@task(name="measure_regime", task_run_name="regime {sequence}")
+def measure_regime_task(
+    dataset: str, sequence: str, cfg, catalog_file: str, data_root: str | None
+) -> dict[str, Any]:
+    """The filter's one-step prediction error on a training sequence (the deployment regime's
+    start distribution), against the configured one; a JSON file and a plot in the reports."""
+    from neucov import evaluation
+    from neucov.regime import chain_prediction_errors, plot_prediction_error
+
+    catalog = Catalog.load(catalog_file, data_root)
+    reader = catalog.open_sequence(dataset, sequence)
+    options = evaluation.kalman_options(cfg.kalman)
+    frames = evaluation.evaluation_frames(reader)
+    motion = evaluation.motion_input(
+        reader, frames, oxts_root=catalog.entry(dataset).get("oxts_root"),
+        use_reader_imu=options.use_reader_imu, seed=cfg.seed,
+        gravity_mps2=options.settings.noise.gravity_mps2, **options.sim_imu,
+    )  # fmt: skip
+    error = chain_prediction_errors(
+        reader, evaluation.make_localizer(reader, cfg), motion, frames,
+        options.settings.noise.gravity_mps2,
+    )  # fmt: skip
+    folder = catalog.path("reports") / "regime" / cfg.result_hash()
+    plot = plot_prediction_error(error, folder / f"prediction_error_{sequence}.png")
+    out = {
+        "sequence": sequence,
+        "n_steps": len(error.errors),
+        "measured_sigma_m": error.sigma_m,
+        "measured_sigma_deg": error.sigma_deg,
+        "configured_sigma_m": list(cfg.perturbation.sigma_m),
+        "configured_sigma_deg": list(cfg.perturbation.sigma_deg),
+        "cov": error.cov.tolist(),
+        "plot": str(plot),
+    }
+    (folder / f"prediction_error_{sequence}.json").write_text(json.dumps(out, indent=1))
+    get_run_logger().info(
+        "one-step prediction error on %s: sigma %s m, %s deg (configured %s m, %s deg)",
+        sequence, [round(v, 4) for v in error.sigma_m], [round(v, 3) for v in error.sigma_deg],
+        out["configured_sigma_m"], out["configured_sigma_deg"],
+    )  # fmt: skip
+    return out
+
+
+def split_sequences(catalog: Catalog, dataset: str, sequences: list[str], cfg) -> dict[str, list]:
+    """Which sequences hold each split under the configured plan ("train", "val", "test"), and
+    "held_out_test": the sequences whose every planned frame is a test frame."""
+    from neucov import generate
+    from neucov.splits import plan_splits
+
+    candidates = {
+        seq: generate.candidate_frames(
+            catalog.open_sequence(dataset, seq), None, cfg.local_map.n_prev,
+            cfg.local_map.n_next, cfg.local_map.edge_policy,
+        )
+        for seq in sequences
+    }  # fmt: skip
+    plan = plan_splits(candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next)
+    by_seq: dict[str, set[str]] = {}
+    for (seq, _), name in plan.assignment.items():
+        by_seq.setdefault(seq, set()).add(name)
+    out = {name: sorted(s for s, v in by_seq.items() if name in v) for name in plan.counts}
+    out["held_out_test"] = sorted(s for s, v in by_seq.items() if v == {"test"})
+    return out
+
+
 @flow(name="neucov_pipeline", log_prints=True)
 def neucov_pipeline(
     profile: str = "demo",
     dataset: str = "sim",
-    sequence: str = "00",
+    sequence: str | None = None,
     overrides: dict[str, Any] | None = None,
     simulate: bool = True,
     catalog_file: str | None = None,
     data_root: str | None = None,
 ) -> dict[str, Any]:
-    """Run every stage on one sequence and return the summary (Tables 2 and 3, where to look)."""
+    """Run every stage and return the summary (Tables 2 and 3, where to look).
+
+    The sequences are ``sequence`` alone when given, else the profile's ``sim.sequences``. The
+    Kalman stage runs on the held-out test sequences of the split plan (the sequences whose
+    every frame is a test frame), or on the processed sequences when none is held out.
+    """
     catalog = Catalog.load(catalog_file, data_root)
     cfg = catalog.config(profile, overrides)
+    sequences = [sequence] if sequence else list(cfg.sim.sequences)
     common = {
         "profile": profile,
         "overrides": overrides,
@@ -66,44 +137,59 @@ def neucov_pipeline(
         "data_root": data_root,
     }
     stages: dict[str, float] = {}
+    n_stages = 5 + (cfg.perturbation.regime == "deployment")
 
     def stage(name: str, fn, *args, **kwargs):
-        print(f"[neucov] stage {len(stages) + 1}/5: {name}")
+        print(f"[neucov] stage {len(stages) + 1}/{n_stages}: {name}")
         t0 = time.perf_counter()
         out = fn(*args, **kwargs)
         stages[name] = time.perf_counter() - t0
         return out
 
     if simulate:
-        stage(
-            "simulate",
-            simulate_task,
+
+        def simulate_all():
+            return [
+                simulate_task(dataset, seq, cfg.sim_kwargs(), str(catalog.file), data_root)
+                for seq in sequences
+            ]
+
+        stage(f"simulate {len(sequences)} sequence(s)", simulate_all)
+    else:
+        stages["simulate (skipped)"] = 0.0
+    held = split_sequences(catalog, dataset, sequences, cfg)
+    regime = None
+    if cfg.perturbation.regime == "deployment":
+        regime = stage(
+            "measure the deployment regime (one-step prediction error)",
+            measure_regime_task,
             dataset,
-            sequence,
-            cfg.sim.model_dump(),
+            held["train"][0],
+            cfg,
             str(catalog.file),
             data_root,
         )
-    else:
-        stages["simulate (skipped)"] = 0.0
     generated = stage(
         "generate covariances",
         generate_covariances,
         dataset=dataset,
-        sequences=[sequence],
+        sequences=sequences,
         **common,
     )
     trained = stage("train covariance model", train_covariance_model, dataset=dataset, **common)
     models = stage("evaluate model (Table 2)", evaluate_covariance_model, dataset=dataset, **common)
+    kalman_sequences = held["held_out_test"] or sequences
     kf_rows = stage(
         "Kalman filter (Table 3)",
         evaluate_kalman,
         dataset=dataset,
-        sequences=[sequence],
+        sequences=kalman_sequences,
         model_uri=trained["model_uri"],
         **common,
     )
-    summary = summarise(catalog, generated, trained, models, kf_rows, stages)
+    summary = summarise(
+        catalog, generated, trained, models, kf_rows, stages, cfg, held, kalman_sequences, regime
+    )
     create_markdown_artifact(markdown=summary, key="neucov-pipeline", description="Summary")
     return {
         "markdown": summary,
@@ -112,13 +198,50 @@ def neucov_pipeline(
         "table2": models["markdown"],
         "kf_rows": kf_rows,
         "stage_seconds": stages,
+        "splits": held,
+        "regime": regime,
     }
 
 
-def summarise(catalog: Catalog, generated, trained, models, kf_rows, stages) -> str:
-    from neucov.evaluation import table_markdown
+def summarise(
+    catalog: Catalog,
+    generated,
+    trained,
+    models,
+    kf_rows,
+    stages,
+    cfg=None,
+    held=None,
+    kalman_sequences=(),
+    regime=None,
+) -> str:
+    from neucov.evaluation import run_summary, summary_markdown, table_markdown
 
-    table3 = table_markdown([r for r in kf_rows if r.get("skipped_reason") is None])
+    ran = [r for r in kf_rows if r.get("skipped_reason") is None]
+    table3 = table_markdown(ran)
+    if len({(r.get("sequence"), r.get("seed")) for r in ran}) > 1:
+        table3 = (
+            f"Over {len({(r.get('sequence'), r.get('seed')) for r in ran})} runs (held-out "
+            f"sequences {list(kalman_sequences)} x seeds), mean and 95% t-interval:\n\n"
+            + summary_markdown(run_summary(ran))
+            + "\n\nPer run:\n\n"
+            + table3
+        )
+    setup = []
+    if cfg is not None:
+        p = cfg.perturbation
+        setup.append(
+            f"Regime `{p.regime}`: trials start from N(0, diag({list(p.sigma_m)} m, "
+            f"{list(p.sigma_deg)} deg)), {p.n_trials} per scan. Split mode `{cfg.split.mode}`"
+            + (f": train {held['train']}, val {held['val']}, test {held['test']}." if held else ".")
+        )
+    if regime:
+        sig_m = [round(v, 4) for v in regime["measured_sigma_m"]]
+        sig_deg = [round(v, 3) for v in regime["measured_sigma_deg"]]
+        setup.append(
+            f"Measured one-step prediction error of the filter on {regime['sequence']} "
+            f"({regime['n_steps']} steps): sigma {sig_m} m, {sig_deg} deg (plot {regime['plot']})."
+        )
     skipped = [
         f"- {r['strategy']}: skipped, {r['skipped_reason']}"
         for r in kf_rows
@@ -131,17 +254,21 @@ def summarise(catalog: Catalog, generated, trained, models, kf_rows, stages) -> 
         [
             "# neucov pipeline",
             "",
+            *setup,
+            "",
             f"Covariances: {generated['done']} scans done, {generated['failed']} failed, "
             f"{generated['skipped']} already there (config `{generated['config_hash']}`), "
             f"splits {generated['splits']}.",
             f"Model: {trained['model_uri']} (best validation KL {trained['best_val_kl']:.4g}, "
             f"test KL {trained['test_kl']:.4g}).",
             "",
-            "## Table 2: covariance prediction on the test split",
+            "## Table 2: covariance prediction on the test split"
+            + (f" (regime {cfg.perturbation.regime})" if cfg is not None else ""),
             "",
             models["markdown"],
             "",
-            "## Table 3: Kalman filter with each measurement covariance",
+            "## Table 3: Kalman filter with each measurement covariance"
+            + (f" (held-out sequences {list(kalman_sequences)})" if kalman_sequences else ""),
             "",
             table3,
             *skipped,

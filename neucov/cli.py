@@ -138,7 +138,7 @@ def simulate(
         def tick(done: int, total: int) -> None:
             progress.update(task, completed=done, total=total)
 
-        result = simulate_sequence(root, sequence, progress=tick, **cfg.sim.model_dump())
+        result = simulate_sequence(root, sequence, progress=tick, **cfg.sim_kwargs())
     segs = ", ".join(f"{k}: {len(v)}" for k, v in result.segments.items())
     out.print(
         f"wrote {result.n_scans} scans to {root}/sequences/{sequence} "
@@ -483,7 +483,12 @@ def evaluate_kalman_command(
 def demo(
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
-    sequence: Annotated[str, typer.Option(help="Sequence to simulate and process.")] = "00",
+    sequence: Annotated[
+        str | None,
+        typer.Option(
+            help="One sequence to simulate and process (default: the profile's sim.sequences)."
+        ),
+    ] = None,
 ) -> None:
     """The whole pipeline on the built-in simulator: simulate -> covariances -> train ->
     Table 2 -> Kalman filter (Table 3) -> summary."""

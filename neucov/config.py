@@ -22,8 +22,14 @@ class _Section(BaseModel):
 
 
 class SimConfig(_Section):
-    """Built-in LiDAR simulator: world, drive, sensor and IMU noise."""
+    """Built-in LiDAR simulator: world, drive, sensor and IMU noise.
 
+    ``sequences``: the sequences the pipeline simulates (each name enters the seed, so every
+    sequence has its own world, drive and IMU noise); the other fields are simulate_sequence's
+    keyword arguments.
+    """
+
+    sequences: tuple[str, ...] = ("00",)
     seed: int = 0
     n_scans: int = Field(100, ge=2)
     # KITTI's 10 Hz; the demo profile drives at 2 Hz so 120 scans cover 600 m, enough for a
@@ -41,7 +47,13 @@ class SimConfig(_Section):
 
 
 class LocalMapConfig(_Section):
-    """Local map of a reference scan (paper: 20 previous, 10 next, 1 m map, 0.1 m scan)."""
+    """Local map of a reference scan (paper: 20 previous, 10 next, 1 m map, 0.1 m scan).
+
+    ``pose_noise_m`` / ``pose_noise_deg``: the map is a prior map built from a noisy mapping
+    trajectory (neucov.localmap.mapping_pose), not from ground truth; generation and the
+    Kalman filter's localizer build the same map, so the covariance describes ICP against the
+    map the filter uses. 0 (the paper) builds maps from ground truth.
+    """
 
     n_prev: int = Field(20, ge=0)
     n_next: int = Field(10, ge=0)
@@ -50,6 +62,8 @@ class LocalMapConfig(_Section):
     normal_radius_m: float = Field(3.0, gt=0)
     normal_max_nn: int = Field(30, ge=3)
     edge_policy: Literal["skip", "partial"] = "skip"
+    pose_noise_m: float = Field(0.0, ge=0)
+    pose_noise_deg: float = Field(0.0, ge=0)
 
 
 class PerturbationConfig(_Section):
@@ -195,13 +209,12 @@ class KalmanConfig(_Section):
     """Kalman filter evaluation: measurement mode, strategies, IMU noise model, initial
     uncertainty, and the floor added to every measurement covariance (neucov.evaluation).
 
-    ``seeds``: repetitions of every evaluated sequence (the seed of the mapping-pose noise and of
-    an IMU simulated from ground truth); empty means the config seed alone. Table 3 reports each
+    ``seeds``: repetitions of every evaluated sequence (the seed of an IMU simulated from ground
+    truth, `use_reader_imu: false`); empty means the config seed alone. Table 3 reports each
     strategy's mean over sequences x seeds with a 95% t-interval.
     ``floor_sensitivity``: factors of the floor for extra rows of the oracle strategy (e.g.
-    (0.1, 10.0)), so a reader sees how much the floor decides. ``map_pose_noise_m`` /
-    ``map_pose_noise_deg``: the prior map of the filter is built from ground-truth poses with this
-    (seeded, per-scan) pose noise, so the map is not ground truth; 0 keeps the old exact map.
+    (0.1, 10.0)), so a reader sees how much the floor decides. The prior map's pose noise is
+    local_map.pose_noise_m / pose_noise_deg.
     """
 
     measurement_mode: Literal["shared", "closed_loop"] = "shared"
@@ -223,8 +236,6 @@ class KalmanConfig(_Section):
     cov_floor_m: float = Field(0.01, ge=0)
     cov_floor_rad: float = Field(0.001, ge=0)
     floor_sensitivity: tuple[float, ...] = ()
-    map_pose_noise_m: float = Field(0.0, ge=0)
-    map_pose_noise_deg: float = Field(0.0, ge=0)
     alpha: float = Field(0.05, gt=0, lt=1)
     use_reader_imu: bool = True
     sim_imu_accel_noise_mps2: float = Field(0.05, ge=0)
@@ -258,6 +269,10 @@ class NeucovConfig(_Section):
             "icp": self.icp.model_dump(mode="json", exclude={"engine"}),
         }
         return stable_hash(relevant)
+
+    def sim_kwargs(self) -> dict[str, Any]:
+        """simulate_sequence's keyword arguments (the sim section without its sequence list)."""
+        return self.sim.model_dump(exclude={"sequences"})
 
     def to_json(self) -> str:
         return self.model_dump_json()

@@ -175,7 +175,16 @@ def process_frame(
         scans = {f: p for f in neighbours if (p := cache.get(f)) is not None}
         if not scans:
             raise DataError("no readable neighbour scan for the local map", frame=frame)
-        poses = {f: cache.reader.pose(f) for f in [frame, *scans]}
+        # The prior map: neighbours at their mapping poses (ground truth unless the map is
+        # built from a noisy trajectory), anchored at scan k's true pose.
+        poses = {
+            f: localmap.mapping_pose(
+                cache.reader.pose(f), cfg.seed, cache.reader.sequence, f,
+                lm_cfg.pose_noise_m, np.deg2rad(lm_cfg.pose_noise_deg),
+            )
+            for f in scans
+        }  # fmt: skip
+        poses[frame] = cache.reader.pose(frame)
         lmap = localmap.build_local_map(
             frame,
             scans,

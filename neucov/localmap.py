@@ -83,6 +83,31 @@ def voxel_down_sample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return np.asarray(cloud.voxel_down_sample(voxel_m).points, dtype=np.float64)
 
 
+def mapping_pose(
+    T_world_velo: np.ndarray,
+    seed: int,
+    sequence: str,
+    frame: int,
+    sigma_m: float,
+    sigma_rad: float,
+) -> np.ndarray:
+    """(4, 4) the pose a scan has in a prior map built from a noisy mapping trajectory:
+    T_world_velo Exp(n), n ~ N(0, diag(sigma_m^2 x 3, sigma_rad^2 x 3)), [u; omega], drawn from a
+    generator seeded by (seed, sequence, frame), so every map that holds the scan (generation's
+    and the filter's alike) places it the same way. sigma 0 returns the pose itself.
+    """
+    T = np.asarray(T_world_velo, dtype=np.float64)
+    if sigma_m == 0 and sigma_rad == 0:
+        return T
+    import zlib
+
+    from neucov.lie import se3_exp
+
+    rng = np.random.default_rng([int(seed), zlib.crc32(sequence.encode()), int(frame), 0x6D6170])
+    sigma = np.array([sigma_m] * 3 + [sigma_rad] * 3, dtype=np.float64)
+    return T @ se3_exp(rng.standard_normal(6) * sigma)
+
+
 def local_map_frames(
     k: int,
     available_frames: Iterable[int],

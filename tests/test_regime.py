@@ -73,3 +73,73 @@ def test_a_regime_mismatch_is_refused_and_a_match_or_unknown_passes():
     check_regime("deployment", [None, "deployment"], "table")
     with pytest.raises(RegimeMismatchError, match="regime \\['paper'\\].*'deployment'"):
         check_regime("deployment", ["deployment", "paper"], "covariances table")
+
+
+def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) -> np.ndarray:
+    """Per frame: the Monte Carlo covariance Y of `regime`, and one independent ICP run from a
+    start drawn like the deployment's (a different seed than the trials). Returns (F, 2): the
+    NEES of each error against Y plus the floor, and the effective rank tr((Y + F)^-1 Y)."""
+    from neucov import generate
+    from neucov.datasets import KittiOdometryReader
+    from neucov.losses import RESOLUTION_VAR
+    from neucov.montecarlo import run_trials
+    from neucov.perturb import sample_perturbations
+
+    cfg = build_config({
+        "local_map": {"n_prev": 4, "n_next": 2, "scan_voxel_m": 0.5, "edge_policy": "partial"},
+        "perturbation": {"regime": regime, "n_trials": n_trials, "sigma_m": sigma_m,
+                         "sigma_deg": sigma_deg},
+        "icp": {"engine": "fast", "max_iterations": 30},
+        "generation": {"icp_threads": 1, "store_trials": False},
+    })  # fmt: skip
+    reader = KittiOdometryReader(sim_root, "00")
+    frames = [f for f in reader.frames if reader.has_scan(f)]
+    engine = generate.make_engine(cfg)
+    cache = generate._ScanCache(reader)
+    values = []
+    for frame in frames[4:24]:
+        row, _ = generate.process_frame(frame, cache, frames, cfg, engine)
+        Y = np.asarray(row["cov"]).reshape(6, 6) + np.diag(RESOLUTION_VAR)
+        # The deployment start: the same law as the deployment trials, an independent draw.
+        xi0 = sample_perturbations(99, "00", frame, 1, DEPLOY_M, DEPLOY_DEG)
+        from neucov import localmap
+        from neucov.icp.base import IcpProblem
+
+        lm = cfg.local_map
+        nb = localmap.local_map_frames(frame, frames, lm.n_prev, lm.n_next, lm.edge_policy)
+        lmap = localmap.build_local_map(
+            frame, {f: cache.get(f) for f in nb}, {f: reader.pose(f) for f in [frame, *nb]}, nb,
+            lm.map_voxel_m, lm.normal_radius_m, lm.normal_max_nn, edge_policy=lm.edge_policy,
+            n_requested=lm.n_prev + lm.n_next,
+        )  # fmt: skip
+        problem = IcpProblem(localmap.voxel_down_sample(cache.get(frame), lm.scan_voxel_m),
+                             lmap.points, lmap.normals)  # fmt: skip
+        e = run_trials(problem, engine, np.vstack([xi0, xi0])).xi_err[0]
+        Y_raw = np.asarray(row["cov"]).reshape(6, 6)
+        values.append(
+            (float(e @ np.linalg.solve(Y, e)), float(np.trace(np.linalg.solve(Y, Y_raw))))
+        )
+    return np.asarray(values)
+
+
+DEPLOY_M, DEPLOY_DEG = (0.05, 0.05, 0.02), (0.3, 0.3, 0.5)
+
+
+def test_with_the_start_distribution_matched_the_oracle_nees_is_inside_its_bounds(sim_root):
+    """ICP errors from deployment-like starts, normalised by the deployment regime's Monte Carlo
+    covariance (plus the resolution floor), are inside the chi-square bounds of that covariance.
+
+    The Monte Carlo covariances are nearly rank-deficient (trials from centimetre starts end on
+    one minimum), so the expected NEES of a frame is its covariance's effective rank
+    tr((Y + F)^-1 Y), 6 only when Y is full rank; the bounds are chi-square with the summed
+    ranks as degrees of freedom (scipy.stats.chi2).
+    """
+    from scipy.stats import chi2
+
+    deploy = _measurement_nees(sim_root, "deployment", DEPLOY_M, DEPLOY_DEG, 100)
+    n = len(deploy)
+    lower, upper = chi2.ppf([0.025, 0.975], deploy[:, 1].sum()) / n
+    assert lower <= deploy[:, 0].mean() <= upper, (deploy.round(2), lower, upper)
+    # The bounds can fail: the same errors against a covariance 100 x too wide fall below them.
+    assert deploy[:, 0].mean() / 100 < lower
+

@@ -96,19 +96,13 @@ class MapLocalizer:
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
-        seeded noise (the same for every map that holds the scan)."""
-        T = self.reader.pose(frame)
-        if self.map_pose_noise_m == 0 and self.map_pose_noise_rad == 0:
-            return T
-        import zlib
+        seeded noise (neucov.localmap.mapping_pose: the same in every map, generation's too)."""
+        from neucov.localmap import mapping_pose
 
-        from neucov.lie import se3_exp
-
-        rng = np.random.default_rng(
-            [int(self.seed), zlib.crc32(self.reader.sequence.encode()), int(frame), 0x6D6170]
-        )
-        sigma = np.array([self.map_pose_noise_m] * 3 + [self.map_pose_noise_rad] * 3)
-        return T @ se3_exp(rng.standard_normal(6) * sigma)
+        return mapping_pose(
+            self.reader.pose(frame), self.seed, self.reader.sequence, frame,
+            self.map_pose_noise_m, self.map_pose_noise_rad,
+        )  # fmt: skip
 
     def problem(self, frame: int) -> IcpProblem | None:
         """The reduced scan and its local map (map frame = scan k's frame); None without a map."""

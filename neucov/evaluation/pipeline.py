@@ -40,8 +40,8 @@ def make_localizer(
     seed: int | None = None,
 ) -> MapLocalizer:
     """The localizer with generation's local-map settings and ICP engine (reads cfg.local_map,
-    cfg.icp through neucov.generate.make_engine, and the prior map's pose noise from
-    cfg.kalman); ``seed`` (default cfg.seed) seeds the mapping-pose noise."""
+    its prior-map pose noise, and cfg.icp through neucov.generate.make_engine); ``seed``
+    (default cfg.seed, generation's) seeds the mapping-pose noise."""
     from neucov.generate import make_engine
 
     lm = cfg.local_map
@@ -55,8 +55,8 @@ def make_localizer(
         normal_radius_m=lm.normal_radius_m,
         normal_max_nn=lm.normal_max_nn,
         edge_policy=lm.edge_policy,
-        map_pose_noise_m=cfg.kalman.map_pose_noise_m,
-        map_pose_noise_rad=float(np.deg2rad(cfg.kalman.map_pose_noise_deg)),
+        map_pose_noise_m=lm.pose_noise_m,
+        map_pose_noise_rad=float(np.deg2rad(lm.pose_noise_deg)),
         seed=cfg.seed if seed is None else seed,
     )
 
