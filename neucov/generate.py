@@ -133,13 +133,16 @@ def plan_generation(
     The split plan is drawn over `dataset_candidates`, every candidate frame of every sequence of
     the dataset, never over what one run asks for: the split of a frame depends only on the
     dataset and the split settings (which are in the config hash), so runs over different frame
-    ranges, sequences or shard sizes agree. `requested` (default: all of them) picks the frames
-    this run processes. Returns the shards and the counts per split of the whole plan.
+    ranges, sequences or shard sizes agree. `requested` maps the sequences of this run to the
+    frames asked for explicitly (processed all, those outside the plan with split "unassigned")
+    or to None (the plan's frames); by default every sequence, the plan's frames.
+    Returns the shards and the counts per split of the whole plan.
     """
-    from neucov.splits import assign_splits
+    from neucov.splits import plan_splits
 
-    keys = [(seq, int(f)) for seq, frames in dataset_candidates.items() for f in frames]
-    plan = assign_splits(keys, cfg.split.n_train, cfg.split.n_val, cfg.split.n_test, cfg.split.seed)
+    plan = plan_splits(
+        dataset_candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next
+    )
     shards: list[Shard] = []
     if requested is None:
         requested = dict.fromkeys(dataset_candidates)
@@ -313,7 +316,16 @@ def process_frame(
             raise DataError("no readable neighbour scan for the local map", frame=frame)
         if not len(scan):
             raise DataError("the reference scan has no finite point", frame=frame)
-        poses = {f: cache.reader.pose(f) for f in [frame, *scans]}
+        # The prior map: neighbours at their mapping poses (ground truth unless the map is
+        # built from a noisy trajectory), anchored at scan k's true pose.
+        poses = {
+            f: localmap.mapping_pose(
+                cache.reader.pose(f), cfg.seed, cache.reader.sequence, f,
+                lm_cfg.pose_noise_m, np.deg2rad(lm_cfg.pose_noise_deg),
+            )
+            for f in scans
+        }  # fmt: skip
+        poses[frame] = cache.reader.pose(frame)
         lmap = localmap.build_local_map(
             frame,
             scans,
@@ -345,7 +357,13 @@ def process_frame(
             pt_cfg.sigma_deg,
         )
         t0 = time.perf_counter()
-        mc = montecarlo.run_trials(problem, engine, xi_init)
+        mc = montecarlo.run_trials(
+            problem,
+            engine,
+            xi_init,
+            off_m=pt_cfg.wrong_minimum_m,
+            off_deg=pt_cfg.wrong_minimum_deg,
+        )
         seconds = time.perf_counter() - t0
         stage = "baselines"
         T_gt = np.eye(4)
@@ -364,6 +382,10 @@ def process_frame(
         "cov_centered": est.cov_centered,
         "cov_hessian": np.asarray(cov_hessian.cov),
         "cov_censi": np.asarray(cov_censi.cov),
+        "regime": pt_cfg.regime,
+        "cov_converged": est.cov_converged,
+        "n_converged": est.n_converged,
+        "p_wrong_minimum": est.p_wrong_minimum,
         "n_scan_points": len(scan_reduced),
         "n_map_points": len(lmap.points),
         "n_map_scans": lmap.n_scans_used,

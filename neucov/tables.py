@@ -67,6 +67,10 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("cov_centered", _fixed(36)),
             ("cov_hessian", _fixed(36)),
             ("cov_censi", _fixed(36)),
+            ("regime", pa.string()),
+            ("cov_converged", _fixed(36)),
+            ("n_converged", pa.int32()),
+            ("p_wrong_minimum", pa.float64()),
             ("n_scan_points", pa.int32()),
             ("n_map_points", pa.int32()),
             ("n_map_scans", pa.int32()),
@@ -143,6 +147,12 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("model_uri", pa.string()),
             ("config_hash", pa.string()),
             ("created_at", _TS),
+            ("seed", pa.int32()),
+            ("regime", pa.string()),
+            ("n_runs", pa.int32()),
+            ("ade_mean_runs_m", pa.float64()),
+            ("ade_ci95_low_m", pa.float64()),
+            ("ade_ci95_high_m", pa.float64()),
         ]
     ),
     # Not partitioned: one row per config hash, the configuration that produced it (JSON).
@@ -163,7 +173,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "trials": ("sequence", "frame", "trial", "config_hash", "engine"),
     "failures": ("sequence", "frame", "config_hash", "engine"),
     "predictions": ("sequence", "frame", "model_uri"),
-    "kf_results": ("sequence", "strategy", "config_hash"),
+    "kf_results": ("sequence", "strategy", "config_hash", "seed"),
     "configs": ("config_hash",),
 }
 

@@ -6,9 +6,11 @@ frames -> IMU (motion model) -> prior maps -> strategy covariances -> filters ->
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from neucov.config import KalmanConfig, NeucovConfig, build_config
 from neucov.datasets.base import SequenceReader
@@ -25,16 +27,21 @@ from neucov.evaluation.strategies import (
     CovariancePredictor,
     build_strategies,
     load_table_covariances,
+    table_strategy,
 )
 from neucov.icp.base import IcpEngine
 from neucov.kalman import ImuNoise
 
 
 def make_localizer(
-    reader: SequenceReader, cfg: NeucovConfig, engine: IcpEngine | None = None
+    reader: SequenceReader,
+    cfg: NeucovConfig,
+    engine: IcpEngine | None = None,
+    seed: int | None = None,
 ) -> MapLocalizer:
     """The localizer with generation's local-map settings and ICP engine (reads cfg.local_map,
-    and cfg.icp through neucov.generate.make_engine)."""
+    its prior-map pose noise, and cfg.icp through neucov.generate.make_engine); ``seed``
+    (default cfg.seed, generation's) seeds the mapping-pose noise."""
     from neucov.generate import make_engine
 
     lm = cfg.local_map
@@ -48,6 +55,9 @@ def make_localizer(
         normal_radius_m=lm.normal_radius_m,
         normal_max_nn=lm.normal_max_nn,
         edge_policy=lm.edge_policy,
+        map_pose_noise_m=lm.pose_noise_m,
+        map_pose_noise_rad=float(np.deg2rad(lm.pose_noise_deg)),
+        seed=cfg.seed if seed is None else seed,
     )
 
 
@@ -86,6 +96,8 @@ def evaluate(
     use_reader_imu: bool = True,
     sim_imu: dict[str, float] | None = None,
     seed: int = 0,
+    regime: str | None = None,
+    floor_factors: Sequence[float] = (),
 ) -> SequenceEvaluation:
     """Evaluate one sequence: ICP only and a filter per strategy. Writes nothing.
 
@@ -100,13 +112,26 @@ def evaluate(
     settings : the filter settings and measurement mode.
     oxts_root, use_reader_imu, sim_imu, seed : the IMU source (neucov.evaluation.motion; sim_imu
         holds motion_input's sim_* keyword arguments).
+    regime : the start-distribution regime of the configuration; the table's rows and the
+        predictor's model (its optional ``regime`` attribute) must have been made under it.
+    floor_factors : extra oracle rows ``oracle_floor_x<f>`` with the floor scaled by f (the
+        floor's sensitivity row).
 
     Raises
     ------
     DataError : no IMU and no ground truth, a covariance that is not positive definite (naming
         strategy, sequence and frame), too few frames.
     NeucovError : the predictor failed.
+    RegimeMismatchError : the table's rows or the model come from another regime.
     """
+    from neucov.regime import check_regime
+
+    if regime is not None and predictor is not None:
+        check_regime(
+            regime,
+            getattr(predictor, "regime", None),
+            f"covariance model {getattr(predictor, 'model_uri', type(predictor).__name__)}",
+        )
     frames = evaluation_frames(reader, frame_range)
     motion = motion_input(
         reader,
@@ -123,10 +148,18 @@ def evaluate(
         if covariances_root is None
         else load_table_covariances(covariances_root, reader.sequence, config_hash, engine_name)
     )
-    covariances = build_strategies(
-        strategies, reader.sequence, measured, table, predictor, settings.floor_variances()
-    )
-    return evaluate_sequence(reader, frames, localizer, motion, covariances, settings)
+    if regime is not None and table is not None:
+        check_regime(
+            regime, table.regimes, f"covariances table {covariances_root} ({reader.sequence})"
+        )
+    floor = settings.floor_variances()
+    covariances = build_strategies(strategies, reader.sequence, measured, table, predictor, floor)
+    if table is not None:
+        for factor in floor_factors:
+            oracle = table_strategy("oracle", table, reader.sequence, measured, floor * factor)
+            covariances.append(replace(oracle, name=f"oracle_floor_x{factor:g}"))
+    ev = evaluate_sequence(reader, frames, localizer, motion, covariances, settings)
+    return replace(ev, seed=seed)
 
 
 @dataclass(frozen=True)

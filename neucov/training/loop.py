@@ -18,7 +18,7 @@ from neucov.config import TrainConfig
 from neucov.losses import CovarianceMetrics, covariance_loss
 from neucov.models import covariance_from_cholesky, fit_axis_scale
 from neucov.training import checkpoint as ckpt
-from neucov.training.data import AugmentSpec, ScanPreparer, SplitData
+from neucov.training.data import AugmentSpec, SamplingSpec, ScanPreparer, SplitData
 from neucov.training.inference import metrics_of, model_device, predict_cholesky
 from neucov.training.progress import StepProgress, eta_s
 
@@ -40,6 +40,7 @@ class LoopSettings:
     patience: int
     seed: int
     augment: AugmentSpec | None
+    sampling: SamplingSpec = SamplingSpec()
 
     @classmethod
     def from_config(cls, t: TrainConfig) -> LoopSettings:
@@ -56,6 +57,11 @@ class LoopSettings:
             t.patience,
             t.seed,
             aug,
+            SamplingSpec(
+                t.sampling,
+                1.0 if t.sampling == "paper" else t.sampling_gamma,
+                t.sampling_uniform_mix if t.sampling == "tempered" else 0.0,
+            ),
         )
 
 
@@ -152,7 +158,10 @@ def fit(
         losses, Y_hats, Ys = [], [], []
         progress = StepProgress(log, "train", epoch, -(-n_samples // s.batch_size))
         for step, batch in enumerate(
-            train.epoch_batches(epoch, s.seed, s.batch_size, n_samples, preparer, s.augment), 1
+            train.epoch_batches(
+                epoch, s.seed, s.batch_size, n_samples, preparer, s.augment, s.sampling
+            ),
+            1,
         ):
             batch = batch.to(device)
             L, loss = _loss(model, batch, s)

@@ -167,6 +167,7 @@ def train_covariance_model(
                 {
                     "neucov.variant": variant,
                     "neucov.data_hash": cfg.result_hash(),
+                    "neucov.regime": cfg.perturbation.regime,
                     "neucov.engine": cfg.icp.engine,
                     "neucov.training_key": key,
                     "neucov.device": str(device),
@@ -180,7 +181,14 @@ def train_covariance_model(
             )
             skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
             sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
-            tracking.log_metrics({**skipped, **sizes})
+            ess = sampling_ess(cfg, data["train"].Y)
+            log.info(
+                "sampling %s: effective sample size %.1f of %d training scans",
+                cfg.train.sampling,
+                ess,
+                len(data["train"]),
+            )
+            tracking.log_metrics({**skipped, **sizes, "sampling_ess": ess})
             if warm:
                 import json
 
@@ -274,6 +282,13 @@ def _regime(cfg: NeucovConfig) -> str:
         + ";sigma_deg="
         + ",".join(f"{v:g}" for v in p.sigma_deg)
     )
+
+
+def sampling_ess(cfg: NeucovConfig, Y_train: np.ndarray) -> float:
+    """Kish's effective sample size of the configured sampling law over the training targets."""
+    from neucov.trainset import effective_sample_size
+
+    return effective_sample_size(LoopSettings.from_config(cfg.train).sampling.weights(Y_train))
 
 
 def mean_covariance(Y_train: np.ndarray) -> np.ndarray:
