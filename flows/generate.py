@@ -143,6 +143,9 @@ def generate_covariances(
         if removed:
             logger.info("removed %d file(s) a killed run left in %s", removed, root)
     logger.info("config %s: %d shards, splits %s", cfg.result_hash(), len(shards), counts)
+    # Reads what the tables hold for every shard first: a damaged table stops the run here,
+    # named, before any work (and the plan's ETA goes to the log).
+    logger.info("plan:\n%s", generate.dry_run(shards, cfg, roots, retry_failed).markdown())
     runner = make_task_runner(cfg.generation)
     reports, errors = generate_shards.with_options(task_runner=runner)(
         shards, cfg, dataset, str(catalog.file), data_root, retry_failed

@@ -268,6 +268,16 @@ _FINGERPRINTS: dict[tuple[str, int, int], str] = {}
 MIN_SCAN_POINTS = 6
 
 
+def one_blas_thread():
+    """BLAS on one thread while a frame is processed: its matrix products are (N, 3) x (3, 3)
+    transforms, which a threaded OpenBLAS runs up to 8x slower when the ICP kernel's OpenMP
+    threads (or other workers) hold the cores (measured: 30 scan transforms 0.84 s -> 0.11 s).
+    The rows of a product are computed alike on any thread count, so results are unchanged."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 class _ScanCache:
     """Loads each scan of a shard once; a scan that cannot be read is remembered as such."""
 
@@ -659,7 +669,8 @@ def process_shard(
 
     for frame, split in todo:
         try:
-            row, trials = process_frame(frame, cache, available, cfg, engine)
+            with one_blas_thread():
+                row, trials = process_frame(frame, cache, available, cfg, engine)
             row["split"] = split
             buf.rows["covariances"].append(row)
             buf.rows["trials"].extend(trials)
