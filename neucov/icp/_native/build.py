@@ -1,7 +1,10 @@
-"""Compile fast_icp.cpp once into a cached shared library and load it through ctypes.
+"""Load the fast ICP kernel through ctypes: the build made at install time, else one compiled
+at first use.
 
-The library has a plain C ABI (no Python or torch headers), so a first build takes a few seconds
-with the system's C++ compiler and OpenMP. The cache lives in $NEUCOV_NATIVE_CACHE, else
+The library has a plain C ABI (no Python or torch headers). `pip install` builds it beside this
+file (setup.py; `_fast_icp*.so` with the hash of its source in `_fast_icp.sha256`), and that
+build is used when its source hash matches the source here. Otherwise fast_icp.cpp is compiled
+once with the system's C++ compiler and OpenMP into a cache: $NEUCOV_NATIVE_CACHE, else
 $XDG_CACHE_HOME/neucov/native, else ~/.cache/neucov/native, under a name that hashes the source,
 the compiler flags and the machine, so an edited kernel or another CPU gets its own build.
 """
@@ -45,17 +48,41 @@ def _library_path(compiler: str) -> Path:
     return cache_dir() / f"fast_icp_{key.hexdigest()[:16]}.so"
 
 
+def installed_library() -> Path | None:
+    """The kernel built at install time, if it was built from this very source."""
+    stamp = SOURCE.with_name("_fast_icp.sha256")
+    built = sorted(SOURCE.parent.glob("_fast_icp*.so"))
+    if not built or not stamp.is_file():
+        return None
+    if stamp.read_text().strip() != hashlib.sha256(SOURCE.read_bytes()).hexdigest():
+        log.info("the installed fast ICP kernel is older than its source; not used")
+        return None
+    return built[0]
+
+
 @lru_cache(maxsize=1)
 def load() -> ctypes.CDLL:
-    """The compiled kernel, building it first if the cache has none.
+    """The kernel: the install-time build when current, else the cached first-use build,
+    compiling it first if the cache has none.
 
     Raises
     ------
-    NativeBuildError : when no C++ compiler is found or compilation fails.
+    NativeBuildError : when neither exists and no C++ compiler is found or compilation fails.
     """
+    installed = installed_library()
+    if installed is not None:
+        try:
+            lib = ctypes.CDLL(str(installed))
+            _declare(lib)
+            load.source = "installed"
+            return lib
+        except OSError as exc:
+            log.warning("cannot load the installed kernel %s (%s); building one", installed, exc)
     compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
     if compiler is None:
-        raise NativeBuildError("no C++ compiler (g++ or $CXX) on PATH")
+        raise NativeBuildError(
+            "no kernel built at install time and no C++ compiler (g++ or $CXX) on PATH"
+        )
     lib_path = _library_path(compiler)
     if not lib_path.is_file():
         lib_path.parent.mkdir(parents=True, exist_ok=True)
@@ -74,6 +101,7 @@ def load() -> ctypes.CDLL:
     except OSError as exc:
         raise NativeBuildError(f"cannot load {lib_path}: {exc}") from exc
     _declare(lib)
+    load.source = "first-use build"
     return lib
 
 
