@@ -271,8 +271,10 @@ MIN_SCAN_POINTS = 6
 def one_blas_thread():
     """BLAS on one thread while a frame is processed: its matrix products are (N, 3) x (3, 3)
     transforms, which a threaded OpenBLAS runs up to 8x slower when the ICP kernel's OpenMP
-    threads (or other workers) hold the cores (measured: 30 scan transforms 0.84 s -> 0.11 s).
-    The rows of a product are computed alike on any thread count, so results are unchanged."""
+    threads (or other workers) hold the cores (BENCHMARKS.md). The Monte Carlo covariance is
+    unchanged bit for bit; the closed forms' J^T J products, whose inner dimension a threaded
+    BLAS splits across threads, change in the last bit (<= 1e-15 relative) and no longer depend
+    on the machine's core count."""
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=1, user_api="blas")

@@ -40,9 +40,7 @@ def test_flow_on_a_local_ray_cluster_equals_an_in_process_run(
     ref = catalog_for(sim_root, catalog.file.parent / "ref")
     cfg = ref.config("test", {**OVERRIDES})
     reader = ref.open_sequence("sim", "00")
-    shards, _ = generate.plan_generation(
-        {"00": generate.candidate_frames(reader, (5, 24), 4, 2, "partial")}, cfg
-    )
+    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
     for s in shards:
         generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
     got, want = _rows(catalog), _rows(ref)

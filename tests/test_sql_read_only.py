@@ -22,12 +22,10 @@ runner = CliRunner()
 def data_root(tmp_path) -> Path:
     root = tmp_path / "data"
     covs = [np.diag(np.arange(1.0, 7.0)) * (f + 1) for f in range(3)]
-    tables.write_partition_file(
+    tables.write(
         root / "tables" / "covariances",
-        "00",
-        "a",
-        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)]),
-        {},
+        "covariances",
+        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)], "00"),
     )
     return root
 

@@ -52,7 +52,7 @@ def test_noise_reference_halves_from_the_trials_table(tmp_path):
         for i in range(len(xi))
     ]  # fmt: skip
     rng.shuffle(rows)  # the table's order is not the trial order
-    tables.write_partition_file(tmp_path, "00", "t", tables.to_table("trials", rows), {})
+    tables.write(tmp_path, "trials", tables.to_table("trials", rows, "00"))
     A, B = trial_halves(tmp_path, [("00", 7), ("00", 8)], "h", "fast")
     even, odd = xi[0::2], xi[1::2]
     np.testing.assert_allclose(A[0], even.T @ even / 99, rtol=1e-12)

@@ -230,8 +230,10 @@ def test_the_run_names_its_table_version_and_that_version_reads_the_same_trainin
     before = load_data(catalog, cfg, "sim")
     # More scans arrive later: a new training row for the same configuration.
     root = catalog.table_uri("covariances")
-    row = tables.read(root, "covariances").to_pylist()[0]
-    row.update(frame=10_000, split="train", created_at=dt.datetime.now(dt.UTC))
+    rows = tables.read(root, "covariances").to_pylist()
+    row, present = rows[0], {r["frame"] for r in rows}
+    new_frame = min(set(range(100)) - present)  # a scan on disk without a row yet
+    row.update(frame=new_frame, split="train", created_at=dt.datetime.now(dt.UTC))
     del row["sequence"]
     tables.write(root, "covariances", tables.to_table("covariances", [row], "00"))
     pinned = catalog.config("test", {**DATA, "train": {"table_version": version}})

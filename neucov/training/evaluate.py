@@ -291,7 +291,7 @@ def evaluate_model(
     from neucov.training import table2
 
     keys = [(t.sequence, t.frame) for t in test]
-    Y_even, Y_odd = table2.trial_halves(catalog.path("trials"), keys, h, engine)
+    Y_even, Y_odd = table2.trial_halves(catalog.table_uri("trials"), keys, h, engine)
     if np.isfinite(Y_even).all(axis=(1, 2)).any():
         rows.append(row_for("noise reference (MC half vs half)", "reference", Y_even, Y_odd))
     eig = np.linalg.eigvalsh(0.5 * (Y_gt + Y_gt.transpose(0, 2, 1)))

@@ -57,7 +57,7 @@ def half_covariances(xi_err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def trial_halves(
-    trials_root: Path,
+    trials_root: str | Path,
     keys: Sequence[tuple[str, int]],
     config_hash: str | None = None,
     engine: str | None = None,
@@ -66,10 +66,7 @@ def trial_halves(
     table; NaN for a scan without (at least 4) stored trials."""
     from neucov.sql import connect
 
-    if not any(Path(trials_root).glob("sequence=*/*.parquet")):
-        nan = np.full((len(keys), 6, 6), np.nan)
-        return nan, nan.copy()
-    con = connect({"trials": Path(trials_root)})
+    con = connect({"trials": trials_root})
     where, params = [], []
     for column, value in (("config_hash", config_hash), ("engine", engine)):
         if value is not None:
