@@ -19,6 +19,7 @@ from prefect.tasks import exponential_backoff
 from neucov import generate
 from neucov.catalog import Catalog
 from neucov.config import NeucovConfig
+from neucov.dataset_picture import dataset_picture
 from neucov.flows.runners import make_task_runner
 
 
@@ -122,6 +123,15 @@ def generate_covariances(
         shards, cfg, dataset, str(catalog.file), data_root
     )
     summary = summarise(reports, errors, cfg, counts)
+    picture = dataset_picture(
+        catalog.path("covariances"),
+        catalog.path("reports") / "dataset" / cfg.result_hash(),
+        cfg.result_hash(),
+    )
+    logger.info("dataset picture: %s", picture.files[0].parent)
+    create_markdown_artifact(
+        markdown=picture.markdown, key="covariance-dataset", description="The dataset, per sequence"
+    )
     create_markdown_artifact(
         markdown=summary["markdown"],
         key="covariance-generation",

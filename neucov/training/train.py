@@ -85,6 +85,36 @@ def load_data(catalog, cfg: NeucovConfig, dataset: str) -> TrainingData:
     )
 
 
+def _log_dataset(catalog, cfg: NeucovConfig, data: TrainingData, dataset: str) -> None:
+    """The run's input: the covariance rows it trains on (an MLflow dataset named by their
+    config hash, its source the table), and the dataset's picture (per-sequence sigma along the
+    drive, wrong-minimum fraction) as artifacts and metrics."""
+    import mlflow
+    import pandas as pd
+
+    from neucov.dataset_picture import dataset_picture
+
+    rows = pd.DataFrame(
+        [
+            {"sequence": t.sequence, "frame": t.frame, "split": split}
+            for split, d in data.splits.items()
+            for t in d.targets
+        ]
+    )
+    root = catalog.path("covariances")
+    mlflow.log_input(
+        mlflow.data.from_pandas(
+            rows, source=str(root), name=f"covariances-{cfg.result_hash()}-{cfg.icp.engine}"
+        ),
+        context="training",
+        tags={"dataset": dataset, "config_hash": cfg.result_hash()},
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        picture = dataset_picture(root, Path(tmp), cfg.result_hash())
+        mlflow.log_artifacts(tmp, "dataset")
+    tracking.log_metrics(picture.metrics())
+
+
 def _log_plots(model, data: TrainingData, preparer: ScanPreparer, Y_test, cfg) -> None:
     import mlflow
 
@@ -171,6 +201,7 @@ def train_covariance_model(
                     "neucov.device": str(device),
                 },
             )
+            _log_dataset(catalog, cfg, data, dataset)
             skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
             sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
             tracking.log_metrics({**skipped, **sizes})
