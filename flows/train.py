@@ -14,6 +14,29 @@ from prefect.artifacts import create_markdown_artifact
 from neucov.catalog import Catalog
 from neucov.training import evaluate_model, pretrain_segmentation
 from neucov.training import train_covariance_model as train_model
+from neucov.training.tracking import log_table2
+
+
+def _link_mlflow_run(run_id: str) -> None:
+    """Link the MLflow run and this Prefect flow run both ways: tags on the MLflow run (flow run
+    id, name and UI address) and a link artifact on the flow run."""
+    import mlflow
+    from prefect.artifacts import create_link_artifact
+    from prefect.runtime import flow_run
+
+    client = mlflow.MlflowClient()
+    client.set_tag(run_id, "prefect.flow_run_id", str(flow_run.id))
+    client.set_tag(run_id, "prefect.flow_run_name", str(flow_run.name))
+    if flow_run.ui_url:
+        client.set_tag(run_id, "prefect.flow_run_url", flow_run.ui_url)
+    run = client.get_run(run_id)
+    uri = mlflow.get_tracking_uri()
+    link = (
+        f"{uri.rstrip('/')}/#/experiments/{run.info.experiment_id}/runs/{run_id}"
+        if uri.startswith("http")
+        else f"{uri} run {run_id}"
+    )
+    create_link_artifact(link=link, link_text=f"MLflow run {run_id}", key="mlflow-run")
 
 
 def _setup(profile: str, overrides: dict[str, Any] | None, catalog_file, data_root):
@@ -32,6 +55,7 @@ def pretrain_segmentation_flow(
     """Segmentation pre-training of Cylinder3D; returns the backbone's model URI."""
     catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
     run = pretrain_segmentation(catalog, cfg, dataset)
+    _link_mlflow_run(run.run_id)
     print(f"pre-trained backbone: {run.model_uri} ({run.weights_path})")
     return {
         "run_id": run.run_id,
@@ -54,6 +78,7 @@ def train_covariance_model(
     """Train, log and register the configured covariance model."""
     catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
     run = train_model(catalog, cfg, dataset, run_name=run_name, resume=resume)
+    _link_mlflow_run(run.run_id)
     print(
         f"{run.variant}: best val KL {run.best_val_kl:.4g} (epoch {run.best_epoch}), test KL "
         f"{run.test.kl:.4g}; {run.model_uri} version {run.version} champion {run.champion}"
@@ -80,6 +105,8 @@ def evaluate_covariance_model(
     """Table 2 on the test split; predictions go to the predictions table."""
     catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
     result = evaluate_model(catalog, cfg, model_uris, dataset)
+    table2_run = log_table2(catalog, cfg, result.rows, dataset)
+    _link_mlflow_run(table2_run)
     create_markdown_artifact(
         markdown="# Covariance models (test split)\n\n" + result.markdown,
         key="covariance-models",

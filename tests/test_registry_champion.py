@@ -63,3 +63,37 @@ def test_champion_is_chosen_among_models_of_the_same_data(registry):
     assert _alias(client, "champion-kitti") == v4 and _alias(client, "champion") == v4
     assert _alias(client, "champion-sim") == v2
     assert client.get_model_version("m", v4).tags["neucov.data_hash"] == "kitti"
+
+
+def test_table2_metrics_are_logged_against_the_model_they_evaluate(registry, tmp_path):
+    import mlflow
+    import torch
+
+    from neucov.catalog import Catalog
+    from neucov.config import ModelConfig
+    from neucov.training import tracking
+    from neucov.training.data import ScanPreparer
+    from neucov.training.evaluate import Table2Row
+    from neucov.training.model import build_model
+
+    client, exp = registry
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8))
+    with mlflow.start_run(experiment_id=exp):
+        logged = tracking.log_covariance_model(model, ScanPreparer(0.8), None)
+    catalog = Catalog.load(None, tmp_path / "data")
+    cfg = catalog.config("test")
+    rows = [
+        Table2Row(
+            "Cylinder3D", "model", 6.5, 0.1, 0.2, 0.3, 0.4, 10, 0, model_uri=logged.model_uri
+        ),
+        Table2Row("mean covariance (train)", "baseline", 9.0, 1, 1, 1, 1, 10, 0),
+    ]
+    run_id = tracking.log_table2(catalog, cfg, rows, "sim")
+    on_model = mlflow.get_logged_model(logged.model_uri.removeprefix("models:/")).metrics
+    assert {m.key: m.value for m in on_model}["table2_kl"] == 6.5
+    assert {m.run_id for m in on_model} == {run_id}
+    metrics = client.get_run(run_id).data.metrics
+    assert (
+        metrics["Cylinder3D.table2_kl"] == 6.5 and metrics["mean_covariance_train.table2_kl"] == 9
+    )

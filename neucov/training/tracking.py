@@ -234,3 +234,36 @@ def promote_if_better(name: str, alias: str, version: str, val_kl: float, data_h
             name, alias, plain, plain_hash, data_hash,
         )  # fmt: skip
     return True
+
+
+TABLE2_EXPERIMENT = "neucov-table2"
+
+
+def _slug(text: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
+
+
+def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str) -> str:
+    """Table 2 in its own run: every row's metrics, and each model's row also against the model
+    it evaluates (MLflow's model-linked metrics: they show on the model's page). Returns the run
+    id."""
+    import mlflow
+
+    with run(catalog, TABLE2_EXPERIMENT, f"table2-{cfg.result_hash()}") as active:
+        mlflow.set_tags({"neucov.data_hash": cfg.result_hash(), "neucov.dataset": dataset})
+        for r in rows:
+            values = {
+                "table2_kl": r.kl,
+                "table2_mae": r.mae,
+                "table2_mae_x": r.mae_x,
+                "table2_mae_y": r.mae_y,
+                "table2_mae_yaw": r.mae_yaw,
+            }
+            log_metrics({f"{_slug(r.method)}.{k}": v for k, v in values.items()})
+            if r.model_uri:
+                model_id = mlflow.models.get_model_info(r.model_uri).model_id
+                finite = {k: float(v) for k, v in values.items() if v == v}
+                mlflow.log_metrics(finite, model_id=model_id)
+        return active.info.run_id
