@@ -51,6 +51,7 @@ def quiet_defaults(log_level: str = "INFO") -> None:
     # MLflow: no progress bars for artifact uploads in logs; a dead or silent tracking server
     # fails within seconds instead of 7 retries of up to 120 s each (measured: 4 min 20 s).
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")  # it would call out of the machine
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
