@@ -24,6 +24,8 @@ def _link_mlflow_run(run_id: str) -> None:
     from prefect.artifacts import create_link_artifact
     from prefect.runtime import flow_run
 
+    if flow_run.id is None:  # the flow's body called without the engine: no run to link
+        return
     client = mlflow.MlflowClient()
     client.set_tag(run_id, "prefect.flow_run_id", str(flow_run.id))
     client.set_tag(run_id, "prefect.flow_run_name", str(flow_run.name))
