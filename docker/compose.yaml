@@ -4,10 +4,11 @@
 # Every published port binds to ${BIND_ADDRESS} (127.0.0.1 by default).
 name: neucov
 
+# No env_file on the neucov services: each container gets only the variables named in its own
+# `environment` (the .env file feeds compose's interpolation, --env-file, not the containers).
 x-neucov: &neucov
   image: neucov:cpu
   build: {context: .., dockerfile: docker/Dockerfile.cpu}
-  env_file: [.env]
   environment:
     PREFECT_API_URL: http://prefect-server:4200/api
     MLFLOW_TRACKING_URI: http://mlflow:5000
@@ -17,11 +18,11 @@ x-neucov: &neucov
 services:
   postgres:
     image: postgres:16-bookworm
-    env_file: [.env]
     environment:
       POSTGRES_USER: ${POSTGRES_USER}
       POSTGRES_PASSWORD: ${POSTGRES_PASSWORD}
       POSTGRES_DB: ${POSTGRES_DB:-prefect}
+      MLFLOW_DB: ${MLFLOW_DB:-mlflow}
     volumes: ["pgdata:/var/lib/postgresql/data", "./initdb:/docker-entrypoint-initdb.d:ro"]
     healthcheck:
       test: ["CMD-SHELL", "pg_isready -U ${POSTGRES_USER}"]
@@ -47,10 +48,17 @@ services:
   mlflow:
     <<: *neucov
     entrypoint: ["mlflow", "server"]
+    # The backend URI (it holds the Postgres password) comes from the environment, never the
+    # command line (`ps` and `docker inspect ... Args` would show it).
+    environment:
+      MLFLOW_BACKEND_STORE_URI: >-
+        postgresql://${POSTGRES_USER}:${POSTGRES_PASSWORD}@postgres:5432/${MLFLOW_DB:-mlflow}
+      PREFECT_API_URL: http://prefect-server:4200/api
+      MLFLOW_TRACKING_URI: http://mlflow:5000
+      NEUCOV_DATA_ROOT: /data
     command:
       - --host=0.0.0.0
       - --port=5000
-      - --backend-store-uri=postgresql://${POSTGRES_USER}:${POSTGRES_PASSWORD}@postgres:5432/${MLFLOW_DB:-mlflow}
       - --artifacts-destination=/data/mlartifacts
       - --serve-artifacts
       - --allowed-hosts=mlflow,mlflow:5000,localhost,localhost:5000,127.0.0.1,127.0.0.1:5000

@@ -208,10 +208,16 @@ def test_the_port_check_rejects_ports_open_to_every_interface(compose, ports):
 def test_credentials_come_only_from_variables(compose, example_env):
     raw = COMPOSE.read_text()
     assert secret_problems(raw, compose["services"]) == []
-    # The variables holding them are the env file's, and every service that needs them reads it.
-    for svc in ("postgres", "prefect-worker", "mlflow"):
-        assert compose["services"][svc]["env_file"] == [".env"]
+    # The variables holding them are the env file's; no container gets the whole file, each
+    # only the variables its own `environment` names.
+    for name, svc in compose["services"].items():
+        assert "env_file" not in svc, name
     assert {"POSTGRES_USER", "POSTGRES_PASSWORD"} <= set(example_env)
+    # The MLflow backend URI (with the password) is not on a command line.
+    assert not [a for a in command(compose["services"]["mlflow"]) if "backend-store" in a]
+    assert "POSTGRES_PASSWORD" in environment(compose["services"]["mlflow"])[
+        "MLFLOW_BACKEND_STORE_URI"
+    ]
 
 
 @pytest.mark.parametrize(
@@ -282,7 +288,7 @@ def test_service_urls_name_services_of_the_stack_on_their_ports(resolved):
     )
     for url in (
         services["prefect-server"]["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"],
-        option(command(services["mlflow"]), "--backend-store-uri"),
+        environment(services["mlflow"])["MLFLOW_BACKEND_STORE_URI"],
     ):
         assert (urlsplit(url).hostname, urlsplit(url).port) == ("postgres", 5432)
     for name, svc in services.items():
@@ -413,7 +419,9 @@ def test_env_file_is_ignored_and_the_example_lists_every_variable(compose, examp
     assert set(used) <= set(example_env), sorted(set(used) - set(example_env))
     # The init scripts run inside postgres: what they read must reach that container.
     pg = compose["services"]["postgres"]
-    provided = set(environment(pg)) | (set(example_env) if ".env" in pg["env_file"] else set())
+    provided = set(environment(pg)) | (
+        set(example_env) if ".env" in pg.get("env_file", []) else set()
+    )
     for script in (DOCKER / "initdb").glob("*.sh"):
         assert set(variables(script.read_text())) <= provided, script.name
 
