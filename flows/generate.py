@@ -56,8 +56,11 @@ def generate_shards(
 ) -> tuple[list[generate.ShardReport], list[str]]:
     """Map the shards over the task runner; a shard that still fails after its retries is reported,
     the others go on."""
+    # Prefect enforces a task timeout only where the task runs in a process's main thread (the
+    # process pool, Ray); in a worker thread (threads, Dask) it would only warn at every shard.
+    enforceable = cfg.generation.task_runner in ("processes", "ray")
     shard_task = run_shard.with_options(
-        timeout_seconds=cfg.generation.shard_timeout_s,
+        timeout_seconds=cfg.generation.shard_timeout_s if enforceable else None,
         retries=cfg.generation.retries,
         retry_delay_seconds=exponential_backoff(backoff_factor=cfg.generation.retry_delay_s)
         if cfg.generation.retries

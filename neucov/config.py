@@ -110,7 +110,8 @@ class GenerationConfig(_Section):
     store_trials: bool = True
     # A shard task still running after this is failed (and retried): a hung worker does not
     # hold a deployment's concurrency slot for ever. The paper's 1000 trials take 3-6 min per
-    # scan per core, so the default covers 16-scan shards with room to spare.
+    # scan per core, so the default covers 16-scan shards with room to spare. Enforced by
+    # Prefect for the process and Ray runners only (a worker thread cannot be interrupted).
     shard_timeout_s: float = Field(4 * 3600.0, gt=0)
 
 
