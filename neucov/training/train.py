@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,13 +103,19 @@ def _log_dataset(catalog, cfg: NeucovConfig, data: TrainingData, dataset: str) -
         ]
     )
     root = catalog.path("covariances")
-    mlflow.log_input(
-        mlflow.data.from_pandas(
-            rows, source=str(root), name=f"covariances-{cfg.result_hash()}-{cfg.icp.engine}"
-        ),
-        context="training",
-        tags={"dataset": dataset, "config_hash": cfg.result_hash()},
-    )
+    with warnings.catch_warnings():
+        # MLflow registers its local source twice (an "interpreted in multiple ways" warning
+        # for any path) and hints that integer columns cannot hold missing values (frame never
+        # is missing): both say nothing about this dataset.
+        warnings.filterwarnings("ignore", message="The specified dataset source")
+        warnings.filterwarnings("ignore", message="Hint: Inferred schema contains integer")
+        mlflow.log_input(
+            mlflow.data.from_pandas(
+                rows, source=str(root), name=f"covariances-{cfg.result_hash()}-{cfg.icp.engine}"
+            ),
+            context="training",
+            tags={"dataset": dataset, "config_hash": cfg.result_hash()},
+        )
     with tempfile.TemporaryDirectory() as tmp:
         picture = dataset_picture(root, Path(tmp), cfg.result_hash())
         mlflow.log_artifacts(tmp, "dataset")
