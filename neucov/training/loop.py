@@ -150,7 +150,7 @@ def fit(
         t0 = time.perf_counter()
         model.train()
         losses, Y_hats, Ys = [], [], []
-        progress = StepProgress(log, "train", epoch, -(-n_samples // s.batch_size))
+        progress = StepProgress(log, "train", epoch + 1, -(-n_samples // s.batch_size))
         for step, batch in enumerate(
             train.epoch_batches(epoch, s.seed, s.batch_size, n_samples, preparer, s.augment), 1
         ):

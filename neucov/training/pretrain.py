@@ -140,7 +140,7 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
             net.train()
             losses = []
             perm = rng.permutation(len(train))
-            progress = StepProgress(log, "pretrain", epoch, -(-len(train) // t.batch_size))
+            progress = StepProgress(log, "pretrain", epoch + 1, -(-len(train) // t.batch_size))
             for start in range(0, len(train), t.batch_size):
                 batch = [train[i] for i in perm[start : start + t.batch_size]]
                 logits, labels = _step(net, batch, device)

@@ -7,7 +7,8 @@ import time
 
 
 class StepProgress:
-    """Log `what epoch e step i/n loss x, epoch ETA ...` while an epoch runs.
+    """Log `what epoch e step i/n loss x, epoch ETA ...` while an epoch runs (e counts from 1,
+    as the epoch lines do).
 
     The first line comes after `every_s` seconds, so short epochs print only their epoch line.
     """
