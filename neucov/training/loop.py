@@ -206,7 +206,7 @@ def fit(
             train_metrics.kl,
             val_metrics.kl,
             best_kl,
-            best_epoch,
+            best_epoch + 1,
             record.seconds,
             eta_s([h.seconds for h in history[resumed_from:]], s.epochs - epoch - 1),
         )
