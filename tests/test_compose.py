@@ -215,9 +215,10 @@ def test_credentials_come_only_from_variables(compose, example_env):
     assert {"POSTGRES_USER", "POSTGRES_PASSWORD"} <= set(example_env)
     # The MLflow backend URI (with the password) is not on a command line.
     assert not [a for a in command(compose["services"]["mlflow"]) if "backend-store" in a]
-    assert "POSTGRES_PASSWORD" in environment(compose["services"]["mlflow"])[
-        "MLFLOW_BACKEND_STORE_URI"
-    ]
+    assert (
+        "POSTGRES_PASSWORD"
+        in environment(compose["services"]["mlflow"])["MLFLOW_BACKEND_STORE_URI"]
+    )
 
 
 @pytest.mark.parametrize(
