@@ -19,6 +19,7 @@ from prefect.tasks import exponential_backoff
 from neucov import generate, tables
 from neucov.catalog import Catalog
 from neucov.config import NeucovConfig
+from neucov.dataset_picture import dataset_picture
 from neucov.flows.runners import make_task_runner
 
 
@@ -74,8 +75,11 @@ def generate_shards(
 ) -> tuple[list[generate.ShardReport], list[str]]:
     """Map the shards over the task runner; a shard that still fails after its retries is reported,
     the others go on. A write error is fatal: it is raised at once."""
+    # Prefect enforces a task timeout only where the task runs in a process's main thread (the
+    # process pool, Ray); in a worker thread (threads, Dask) it would only warn at every shard.
+    enforceable = cfg.generation.task_runner in ("processes", "ray")
     shard_task = run_shard.with_options(
-        timeout_seconds=cfg.generation.shard_timeout_s,
+        timeout_seconds=cfg.generation.shard_timeout_s if enforceable else None,
         retries=cfg.generation.retries,
         retry_delay_seconds=exponential_backoff(backoff_factor=cfg.generation.retry_delay_s)
         if cfg.generation.retries
@@ -151,6 +155,15 @@ def generate_covariances(
         shards, cfg, dataset, str(catalog.file), data_root, retry_failed
     )
     summary = summarise(reports, errors, cfg, counts)
+    picture = dataset_picture(
+        catalog.table_uri("covariances"),
+        catalog.path("reports") / "dataset" / cfg.result_hash(),
+        cfg.result_hash(),
+    )
+    logger.info("dataset picture: %s", picture.files[0].parent)
+    create_markdown_artifact(
+        markdown=picture.markdown, key="covariance-dataset", description="The dataset, per sequence"
+    )
     create_markdown_artifact(
         markdown=summary["markdown"],
         key="covariance-generation",

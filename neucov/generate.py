@@ -140,9 +140,7 @@ def plan_generation(
     """
     from neucov.splits import plan_splits
 
-    plan = plan_splits(
-        dataset_candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next
-    )
+    plan = plan_splits(dataset_candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next)
     shards: list[Shard] = []
     if requested is None:
         requested = dict.fromkeys(dataset_candidates)

@@ -156,7 +156,7 @@ def fit(
         t0 = time.perf_counter()
         model.train()
         losses, Y_hats, Ys = [], [], []
-        progress = StepProgress(log, "train", epoch, -(-n_samples // s.batch_size))
+        progress = StepProgress(log, "train", epoch + 1, -(-n_samples // s.batch_size))
         for step, batch in enumerate(
             train.epoch_batches(
                 epoch, s.seed, s.batch_size, n_samples, preparer, s.augment, s.sampling
@@ -215,7 +215,7 @@ def fit(
             train_metrics.kl,
             val_metrics.kl,
             best_kl,
-            best_epoch,
+            best_epoch + 1,
             record.seconds,
             eta_s([h.seconds for h in history[resumed_from:]], s.epochs - epoch - 1),
         )

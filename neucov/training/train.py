@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,6 +85,25 @@ def load_data(catalog, cfg: NeucovConfig, dataset: str) -> TrainingData:
         cfg.icp.engine,
         table_version=cfg.train.table_version,
     )
+
+
+def _log_dataset(catalog, cfg: NeucovConfig, data: TrainingData, dataset: str) -> None:
+    """The run's input: the covariances table at the version read (an MLflow dataset whose
+    source names the table and version), and the dataset's picture (per-sequence sigma along the
+    drive, wrong-minimum fraction) as artifacts and metrics."""
+    import mlflow
+
+    from neucov.dataset_picture import dataset_picture
+
+    root = catalog.table_uri("covariances")
+    tracking.log_table_input(
+        root, data.table_version, cfg.result_hash(), {s: len(d) for s, d in data.splits.items()}
+    )
+    mlflow.set_tag("neucov.dataset", dataset)
+    with tempfile.TemporaryDirectory() as tmp:
+        picture = dataset_picture(root, Path(tmp), cfg.result_hash())
+        mlflow.log_artifacts(tmp, "dataset")
+    tracking.log_metrics(picture.metrics())
 
 
 def _log_plots(model, data: TrainingData, preparer: ScanPreparer, Y_test, cfg) -> None:
@@ -173,12 +193,7 @@ def train_covariance_model(
                     "neucov.device": str(device),
                 },
             )
-            tracking.log_table_input(
-                catalog.table_uri("covariances"),
-                data.table_version,
-                cfg.result_hash(),
-                {s: len(d) for s, d in data.splits.items()},
-            )
+            _log_dataset(catalog, cfg, data, dataset)
             skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
             sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
             ess = sampling_ess(cfg, data["train"].Y)
