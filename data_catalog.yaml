@@ -109,9 +109,9 @@ profiles:
     generation: {shard_size: 20, task_runner: threads, max_workers: 1, icp_threads: 2}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048}
-    train: {epochs: 8, batch_size: 8, lr: 3.0e-3, patience: 4, max_translation_m: 2.0,
-            max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered, sampling_gamma: 0.5,
-            sampling_uniform_mix: 0.1}
+    train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
+            max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
+            sampling_gamma: 0.5, sampling_uniform_mix: 0.1}
     kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
              gyro_noise_radps: 0.03,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
@@ -132,8 +132,8 @@ profiles:
     generation: {shard_size: 20, task_runner: threads, max_workers: 1, icp_threads: 2}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048}
-    train: {epochs: 8, batch_size: 8, lr: 3.0e-3, patience: 4, max_translation_m: 2.0,
-            max_yaw_deg: 180.0, pretrain_epochs: 4}
+    train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
+            max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4}
     kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
              gyro_noise_radps: 0.03,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,

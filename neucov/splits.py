@@ -184,9 +184,8 @@ def _sequence_assignment(
 ) -> dict[str, list[tuple[str, int]]]:
     seqs = sorted(s for s in cands if cands[s])
     val, test = [str(s) for s in split.val_sequences], [str(s) for s in split.test_sequences]
-    unknown = [s for s in val + test if s not in cands]
-    if unknown:
-        raise NeucovError(f"plan_splits: held-out sequences {unknown} are not in {sorted(cands)}")
+    # Named held-out sequences that a run does not offer simply hold no frames here: a run over
+    # some sequences must give them the same split as the plan over all of them.
     if set(val) & set(test):
         raise NeucovError(f"plan_splits: sequences {sorted(set(val) & set(test))} in val and test")
     if not val and not test:
@@ -199,7 +198,7 @@ def _sequence_assignment(
         test, val = order[:n_te], order[n_te : n_te + n_va]
     train = [s for s in seqs if s not in val and s not in test]
     return {
-        name: [(s, f) for s in group for f in cands[s]]
+        name: [(s, f) for s in group if s in cands for f in cands[s]]
         for name, group in (("train", train), ("val", val), ("test", test))
     }
 

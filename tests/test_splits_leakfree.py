@@ -70,8 +70,11 @@ def test_sequence_split_holds_out_whole_sequences():
     )  # fmt: skip
     assert {s for (s, _), n in explicit.assignment.items() if n == "test"} == {"04", "05"}
     assert {s for (s, _), n in explicit.assignment.items() if n == "val"} == {"01"}
-    with pytest.raises(NeucovError, match="not in"):
-        plan_splits(cands, SplitConfig(mode="sequence", test_sequences=("99",)), 4, 2)
+    # A run over a subset of the sequences gives each the split of the full plan.
+    subset = plan_splits({"04": cands["04"], "02": cands["02"]}, SplitConfig(
+        mode="sequence", val_sequences=("01",), test_sequences=("04", "05")), 4, 2)  # fmt: skip
+    assert {explicit.assignment[k] for k in subset.assignment} == {"test", "train"}
+    assert all(subset.assignment[k] == explicit.assignment[k] for k in subset.assignment)
 
 
 def test_leak_free_with_one_sequence_is_blocks_and_caps_hold():
