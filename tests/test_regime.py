@@ -142,4 +142,3 @@ def test_with_the_start_distribution_matched_the_oracle_nees_is_inside_its_bound
     assert lower <= deploy[:, 0].mean() <= upper, (deploy.round(2), lower, upper)
     # The bounds can fail: the same errors against a covariance 100 x too wide fall below them.
     assert deploy[:, 0].mean() / 100 < lower
-
