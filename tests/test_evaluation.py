@@ -195,6 +195,12 @@ def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
         covariances_root=tmp_path / "cov",
         config_hash="h",
         strategies=["fixed", "oracle", "hessian", "censi", "predicted"],
+        floor_factors=(4.0,),
+    )
+    np.testing.assert_allclose(  # the floor's sensitivity row: the oracle with 4 x the floor
+        ev.result("oracle_floor_x4").measurement_covariances[1],
+        covs[46] + 4 * np.diag(floor),
+        rtol=1e-12,
     )
     mean = np.mean([covs[f] for f in frames], axis=0) + np.diag(floor)
     np.testing.assert_allclose(ev.result("fixed").measurement_covariances[3], mean, rtol=1e-12)
