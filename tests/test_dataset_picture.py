@@ -20,10 +20,10 @@ def test_picture_matches_numpy(tmp_path):
             row = _cov_row(f, np.diag(s**2))
             row["frac_off"] = 0.2 * (f % 2)
             rows.append(row)
-        tables.write_partition_file(root, seq, "a", tables.to_table("covariances", rows), {})
+        tables.write(root, "covariances", tables.to_table("covariances", rows, seq))
     # Rows of another config are left out.
     other = _cov_row(9, np.eye(6), config_hash="other")
-    tables.write_partition_file(root, "00", "b", tables.to_table("covariances", [other]), {})
+    tables.write(root, "covariances", tables.to_table("covariances", [other], "00"))
 
     pic = dataset_picture(root, tmp_path / "out", "h1")
     assert [p.sequence for p in pic.sequences] == ["00", "07"]
