@@ -560,8 +560,8 @@ def damaged_files(root: str | Path) -> list[str]:
         return []
     bad = []
     base = location(root)
-    for rel in dt.file_uris() if hasattr(dt, "file_uris") else dt.files():
-        path = rel if "://" in rel or rel.startswith("/") else os.path.join(base, rel)
+    for uri in dt.file_uris():
+        path = uri if "://" in uri or uri.startswith("/") else os.path.join(base, uri)
         if is_remote(path):
             continue
         try:

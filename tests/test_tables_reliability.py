@@ -177,8 +177,10 @@ def test_a_fixed_input_is_retried_and_its_failure_resolved(sim_copy, tmp_path):
     assert con.sql("SELECT frame FROM covariances ORDER BY frame").fetchall() == [
         (f,) for f in range(10, 15)
     ]
-    [(resolved,)] = con.sql("SELECT resolved_at FROM failures WHERE frame = 12").fetchall()
-    assert resolved is not None
+    [(created, resolved)] = con.sql(
+        "SELECT created_at, resolved_at FROM failures WHERE frame = 12"
+    ).fetchall()
+    assert resolved > created  # null until the frame succeeded
 
 
 def test_changed_inputs_make_rows_stale(sim_copy, tmp_path):
