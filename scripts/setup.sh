@@ -60,13 +60,20 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
     exit 0
 fi
 # An unpinned torch would pull a multi-GB CUDA build; the CPU build is pinned first.
-# Where a local CPU wheel exists pip finds it (--no-index: the local wheel folders only);
-# elsewhere the official CPU index has the build (PyPI's default torch is the CUDA one).
+# Where a local CPU wheel exists (pip's find-links) pip takes it, with its dependencies from the
+# usual indexes; elsewhere the official CPU index has the build (PyPI's default torch is the
+# CUDA one). The probe downloads torch alone from the local folders only (--no-index
+# --no-deps): installing with --no-index would fail on torch's dependencies, and the CPU index
+# as the only index would be asked for every dependency.
 TORCH_INDEX_URL="${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}"
 if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$TORCH_VERSION')" 2>/dev/null; then
-    if "$VENV/bin/pip" install -q --no-index "torch==$TORCH_VERSION" 2>/dev/null; then
-        echo "[setup] installed torch==$TORCH_VERSION from a local wheel"
+    probe="$(mktemp -d)"
+    if "$VENV/bin/pip" download -q --no-index --no-deps -d "$probe" "torch==$TORCH_VERSION" 2>/dev/null; then
+        rm -rf "$probe"
+        echo "[setup] installing torch==$TORCH_VERSION from a local wheel"
+        "$VENV/bin/pip" install -q "torch==$TORCH_VERSION"
     else
+        rm -rf "$probe"
         echo "[setup] installing torch==$TORCH_VERSION (CPU build) from $TORCH_INDEX_URL"
         "$VENV/bin/pip" install -q "torch==$TORCH_VERSION" --index-url "$TORCH_INDEX_URL"
     fi
