@@ -29,6 +29,18 @@ def _rows(catalog):
     return con.sql("SELECT frame, cov FROM covariances ORDER BY frame").fetchall()
 
 
+def _in_process_rows(catalog_for, sim_root, catalog, overrides=OVERRIDES):
+    """The rows of the same config run in this process, shard by shard, in a fresh data root:
+    the reference the flow runs must equal bit for bit."""
+    ref = catalog_for(sim_root, catalog.file.parent / "ref")
+    cfg = ref.config("test", overrides)
+    reader = ref.open_sequence("sim", "00")
+    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
+    for s in shards:
+        generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
+    return _rows(ref)
+
+
 def _flow_run(catalog, runner, **extra):
     from neucov.flows.generate import generate_covariances
 
@@ -75,13 +87,7 @@ def test_flow_on_a_local_dask_cluster_of_two_worker_processes(
         assert len(cluster.workers) == 2
     assert summary["done"] == 10 and summary["shards_failed"] == 0
     # Same config, same seed: the Dask run equals a plain in-process run bit for bit.
-    ref = catalog_for(sim_root, catalog.file.parent / "ref")
-    cfg = ref.config("test", {**OVERRIDES})
-    reader = ref.open_sequence("sim", "00")
-    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
-    for s in shards:
-        generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
-    got, want = _rows(catalog), _rows(ref)
+    got, want = _rows(catalog), _in_process_rows(catalog_for, sim_root, catalog)
     assert [r[0] for r in got] == [r[0] for r in want]
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
 
@@ -143,12 +149,8 @@ def test_killed_job_resumes_without_duplicates_or_gaps(prefect_harness, sim_root
     frames = [r[0] for r in rows]
     assert len(frames) == 10 and len(set(frames)) == 10  # no duplicates, no gaps
     # The same covariances as an uninterrupted run of the same config.
-    ref = catalog_for(sim_root, catalog.file.parent / "ref")
-    cfg = ref.config("test", {**OVERRIDES, "generation": {"shard_size": 2}})
-    reader = ref.open_sequence("sim", "00")
-    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
-    for s in shards:
-        generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
-    want = _rows(ref)
+    want = _in_process_rows(
+        catalog_for, sim_root, catalog, {**OVERRIDES, "generation": {"shard_size": 2}}
+    )
     assert frames == [r[0] for r in want]
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(rows, want, strict=True))

@@ -7,9 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from test_generate_flow import OVERRIDES, _flow_run, _rows
-
-from neucov import generate
+from test_generate_flow import _flow_run, _in_process_rows, _rows
 
 pytestmark = [pytest.mark.slow, pytest.mark.services]
 
@@ -37,12 +35,6 @@ def test_flow_on_a_local_ray_cluster_equals_an_in_process_run(
     assert pids and os.getpid() not in pids, (out.out + out.err)[-2000:]
     assert summary["done"] == 10 and summary["failed"] == 0 and summary["shards_failed"] == 0
 
-    ref = catalog_for(sim_root, catalog.file.parent / "ref")
-    cfg = ref.config("test", {**OVERRIDES})
-    reader = ref.open_sequence("sim", "00")
-    shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
-    for s in shards:
-        generate.process_shard(reader, s, cfg, {n: ref.path(n) for n in generate.TABLES})
-    got, want = _rows(catalog), _rows(ref)
+    got, want = _rows(catalog), _in_process_rows(catalog_for, sim_root, catalog)
     assert [r[0] for r in got] == [r[0] for r in want] and len(got) == 10
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
