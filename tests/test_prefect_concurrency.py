@@ -14,6 +14,7 @@ from test_services_prefect import (  # noqa: F401  (prefect_server is a fixture)
     REPO,
     _cron_in_12_hours,
     _env,
+    _serve_args,
     _wait_for,
     prefect_server,
 )
@@ -28,18 +29,6 @@ SETS = [
     "generation.shard_size=1",
     "generation.task_runner=sequential",
 ]
-
-
-def _args(catalog, cron: str) -> list[str]:
-    import sys
-
-    args = [sys.executable, "-m", "neucov.cli", "--catalog", str(catalog.file)]
-    args += ["--data-root", str(catalog.file.parent / "data")]
-    args += ["schedule", "generate", "--cron", cron, "--name", DEPLOYMENT]
-    args += ["--dataset", "sim", "--sequence", "00", "--profile", "test"]
-    for item in SETS:
-        args += ["--set", item]
-    return args
 
 
 @pytest.mark.services
@@ -61,7 +50,7 @@ def test_a_second_run_does_not_start_while_the_first_holds_the_limit(
     cron, _ = _cron_in_12_hours(dt.datetime.now(dt.UTC))
     log = tmp_path / "serve.log"
     env = _env(home, PREFECT_API_URL=api_url, PREFECT_RUNNER_POLL_FREQUENCY="1")
-    serve = start_group(_args(catalog, cron), env, REPO, log)
+    serve = start_group(_serve_args(catalog, cron, DEPLOYMENT, SETS), env, REPO, log)
     try:
         with (
             temporary_settings(updates={PREFECT_API_URL: api_url}),

@@ -81,12 +81,13 @@ def _cron_in_12_hours(now: dt.datetime) -> tuple[str, list[dt.datetime]]:
     return f"{at.minute} {at.hour} * * *", [first + dt.timedelta(days=i) for i in range(3)]
 
 
-def _serve_args(catalog, cron: str) -> list[str]:
+def _serve_args(catalog, cron: str, name: str = DEPLOYMENT, sets: list[str] = SETS) -> list[str]:
+    """`neucov schedule generate` serving deployment `name` on `cron` with the `--set`s."""
     args = [sys.executable, "-m", "neucov.cli", "--catalog", str(catalog.file)]
     args += ["--data-root", str(catalog.file.parent / "data")]
-    args += ["schedule", "generate", "--cron", cron, "--name", DEPLOYMENT]
+    args += ["schedule", "generate", "--cron", cron, "--name", name]
     args += ["--dataset", "sim", "--sequence", "00", "--profile", "test"]
-    for item in SETS:
+    for item in sets:
         args += ["--set", item]
     return args
 
