@@ -35,7 +35,7 @@ def run(tree: Path, work: Path, label: str) -> dict:
     catalog = work / "data_catalog.yaml"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "NEUCOV_"))}
     env.update(PYTHONPATH=str(tree), PREFECT_HOME=str(work / f"ph-{label}"), OMP_NUM_THREADS="1")
-    args = [sys.executable, "-m", "neucov.cli", "--catalog", str(catalog), "--data-root",
+    args = [sys.executable, "-m", "neucov.flows.cli", "--catalog", str(catalog), "--data-root",
             str(work / f"data-{label}"), "generate", "--profile", "test", "-s", "00"]  # fmt: skip
     for item in ("split.n_train=1", "split.n_val=0", "split.n_test=0", "perturbation.n_trials=2",
                  "generation.task_runner=processes", "generation.max_workers=1"):  # fmt: skip

@@ -1,5 +1,5 @@
 """The per-scan path outside the ICP trials (local map, normals, closed forms), side by side with
-BLAS threads at their default and at one (neucov.generate.one_blas_thread), on real KITTI frames.
+BLAS threads at their default and at one (neucov.generation.job.one_blas_thread), on real KITTI frames.
 
 Each frame runs both ways back to back, alternating which goes first; covariances and closed
 forms must be bit-identical. Prints the non-ICP seconds per frame and their medians.
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov import generate
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import job as generate
 
 
 def main() -> None:

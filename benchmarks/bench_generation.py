@@ -1,6 +1,6 @@
 """Scans per hour of covariance generation on real KITTI, side by side over execution settings.
 
-Each setting runs the library's own per-scan path (neucov.generate.process_frame: local map,
+Each setting runs the library's own per-scan path (neucov.generation.job.process_frame: local map,
 reduced scan, n Monte Carlo trials, covariance, Hessian and Censi baselines) on the same frames,
 in one run, so the numbers compare:
 
@@ -44,8 +44,8 @@ def _cfg(engine: str, n_trials: int, threads: int):
 
 def _worker(args) -> list[dict]:
     root, frames, engine, n_trials, threads = args
-    from neucov import generate
     from neucov.datasets import KittiOdometryReader
+    from neucov.generation import job as generate
 
     cfg = _cfg(engine, n_trials, threads)
     reader = KittiOdometryReader(Path(root), "00")

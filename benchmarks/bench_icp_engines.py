@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.covariance import kl_gaussian
+from neucov.generation.covariance import kl_gaussian
 from neucov.icp.base import IcpParams, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.lie import se3_exp, se3_log
@@ -36,7 +36,7 @@ SIGMA = np.r_[1.0, 1.0, 1.0, np.deg2rad([5.0, 5.0, 5.0])]
 def kitti_problem(root: Path, k: int) -> IcpProblem:
     """Scan k at 0.1 m against its paper-size local map, built by the library's own code."""
     from neucov.datasets import KittiOdometryReader
-    from neucov.localmap import build_local_map, local_map_frames, voxel_down_sample
+    from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
 
     reader = KittiOdometryReader(root, "00")
     available = [f for f in reader.frames if reader.has_scan(f)]

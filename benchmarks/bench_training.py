@@ -52,10 +52,10 @@ def run_one(backbone: str, size: str, steps: int, batch_size: int, threads: int,
     import torch
 
     from neucov.config import ModelConfig
-    from neucov.losses import covariance_loss
-    from neucov.training.data import ScanPreparer
-    from neucov.training.inference import choose_device
-    from neucov.training.model import build_model
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.inference import choose_device
+    from neucov.learning.loss import covariance_loss
+    from neucov.learning.model import build_model
 
     torch.set_num_threads(threads)
     device = choose_device()

@@ -41,7 +41,7 @@ def simulated_problem(seed: int = 0) -> tuple[IcpProblem, str]:
 
 
 def _problem(reader, k: int) -> IcpProblem:
-    from neucov.localmap import build_local_map, local_map_frames, voxel_down_sample
+    from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
 
     available = [f for f in reader.frames if reader.has_scan(f)]
     frames = local_map_frames(k, available, 20, 10, "skip")

@@ -11,10 +11,11 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 
-from neucov import evaluation, plots
-from neucov.catalog import Catalog
+from neucov import evaluation
 from neucov.config import NeucovConfig, deep_update
-from neucov.evaluation.tracking import log_evaluation_run
+from neucov.evaluation import trajectory_plots as plots
+from neucov.flows.catalog import Catalog
+from neucov.flows.kalman_tracking import log_evaluation_run
 
 
 def _predictor(
@@ -27,7 +28,7 @@ def _predictor(
     is used, and None (the strategy is then reported as skipped) when there is none yet.
     """
     from neucov.errors import ConfigError
-    from neucov.training.predictor import CovariancePredictor
+    from neucov.learning.predictor import CovariancePredictor
 
     try:
         return CovariancePredictor(catalog, model_uri, dataset=dataset, data_hash=data_hash)

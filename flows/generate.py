@@ -16,11 +16,12 @@ from prefect.artifacts import (
 )
 from prefect.tasks import exponential_backoff
 
-from neucov import generate, tables
-from neucov.catalog import Catalog
+from neucov import tables
 from neucov.config import NeucovConfig
-from neucov.dataset_picture import dataset_picture
+from neucov.flows.catalog import Catalog
 from neucov.flows.runners import make_task_runner
+from neucov.generation import job as generate
+from neucov.generation.dataset_picture import dataset_picture
 
 
 def table_roots(catalog: Catalog) -> dict[str, str]:

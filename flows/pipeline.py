@@ -13,7 +13,7 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 
-from neucov.catalog import Catalog
+from neucov.flows.catalog import Catalog
 from neucov.flows.evaluate import evaluate_kalman
 from neucov.flows.generate import generate_covariances
 from neucov.flows.train import evaluate_covariance_model, train_covariance_model
@@ -53,7 +53,7 @@ def measure_regime_task(
     """The filter's one-step prediction error on a training sequence (the deployment regime's
     start distribution), against the configured one; a JSON file and a plot in the reports."""
     from neucov import evaluation
-    from neucov.regime import chain_prediction_errors, plot_prediction_error
+    from neucov.generation.regime import chain_prediction_errors, plot_prediction_error
 
     catalog = Catalog.load(catalog_file, data_root)
     reader = catalog.open_sequence(dataset, sequence)
@@ -92,8 +92,8 @@ def measure_regime_task(
 def split_sequences(catalog: Catalog, dataset: str, sequences: list[str], cfg) -> dict[str, list]:
     """Which sequences hold each split under the configured plan ("train", "val", "test"), and
     "held_out_test": the sequences whose every planned frame is a test frame."""
-    from neucov import generate
-    from neucov.splits import plan_splits
+    from neucov.generation import job as generate
+    from neucov.generation.splits import plan_splits
 
     candidates = {
         seq: generate.candidate_frames(

@@ -1,7 +1,7 @@
 """Covariance-model flows: pre-train the backbone, train the covariance model, evaluate.
 
 Each flow reads the catalog and a profile at its entry and calls one neucov function; the work,
-the tracking and the registration happen in `neucov.training`.
+the tracking and the registration happen in `neucov.learning`.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from typing import Any
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
-from neucov.catalog import Catalog
-from neucov.training import evaluate_model, pretrain_segmentation
-from neucov.training import train_covariance_model as train_model
-from neucov.training.tracking import log_table2
+from neucov.flows.catalog import Catalog
+from neucov.flows.tracking import log_table2
+from neucov.learning import evaluate_model, pretrain_segmentation
+from neucov.learning import train_covariance_model as train_model
 
 
 def _link_mlflow_run(run_id: str) -> None:

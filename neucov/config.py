@@ -51,7 +51,7 @@ class LocalMapConfig(_Section):
     """Local map of a reference scan (paper: 20 previous, 10 next, 1 m map, 0.1 m scan).
 
     ``pose_noise_m`` / ``pose_noise_deg``: the map is a prior map built from a noisy mapping
-    trajectory (neucov.localmap.mapping_pose), not from ground truth; generation and the
+    trajectory (neucov.generation.localmap.mapping_pose), not from ground truth; generation and the
     Kalman filter's localizer build the same map, so the covariance describes ICP against the
     map the filter uses. 0 (the paper) builds maps from ground truth.
     """
@@ -73,7 +73,7 @@ class PerturbationConfig(_Section):
     ``regime`` names what the start distribution stands for (DESIGN.md, "Start-distribution
     regimes"): "paper" is the paper's recovery from a far start (1 m / 5 deg, wrong minima
     included), "deployment" is the filter's own one-step prediction error (a few centimetres,
-    `neucov.regime.measure_prediction_error` measures it). The name is hashed with the sigmas, so
+    `neucov.generation.regime.measure_prediction_error` measures it). The name is hashed with the sigmas, so
     each regime has its own config hash, and stages refuse to mix regimes.
 
     A trial counts as a wrong minimum when its final error exceeds ``wrong_minimum_m`` in
@@ -117,7 +117,7 @@ class IcpConfig(_Section):
 
 
 class SplitConfig(_Section):
-    """Disjoint train/validation/test selection of reference scans (`neucov.splits`).
+    """Disjoint train/validation/test selection of reference scans (`neucov.generation.splits`).
 
     ``mode``: "random" is the paper's random frame split (leaks: neighbours share geometry);
     "sequence" holds out whole sequences (``val_sequences``, ``test_sequences``, or a seeded
@@ -162,7 +162,7 @@ class GenerationConfig(_Section):
 class ModelConfig(_Section):
     """Covariance network: backbone, size and the scan reduction it is fed.
 
-    ``size`` picks the widths (`neucov.training.model` holds the tables): "paper" is the
+    ``size`` picks the widths (`neucov.learning.model` holds the tables): "paper" is the
     official Cylinder3D (w = 32, 480 x 360 x 32 grid) or PointNet++ SSG with 3 levels, "small"
     trains in minutes on a CPU, "tiny" is for tests. ``covariance_from`` is Cylinder3D's level
     the head pools ("bottleneck" skips the decoder, about 2.5x faster). ``n_points`` is the

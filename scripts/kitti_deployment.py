@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov import generate
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.evaluation import (
@@ -30,8 +29,9 @@ from neucov.evaluation import (
     summary_markdown,
     table_markdown,
 )
-from neucov.regime import chain_prediction_errors
-from neucov.training.table2 import kl_per_scan, trial_halves
+from neucov.generation import job as generate
+from neucov.generation.regime import chain_prediction_errors
+from neucov.learning.table2 import kl_per_scan, trial_halves
 
 BASE = {
     "local_map": {"n_prev": 10, "n_next": 5, "map_voxel_m": 1.0, "scan_voxel_m": 0.2,

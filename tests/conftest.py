@@ -47,7 +47,7 @@ def sim_copy(sim_root, tmp_path) -> Path:
 def catalog_for(tmp_path, monkeypatch):
     """A catalog over the shipped data_catalog.yaml with ${data_root} in tmp and `sim` pointing at
     the given folder."""
-    from neucov.catalog import Catalog
+    from neucov.flows.catalog import Catalog
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     monkeypatch.delenv("PREFECT_API_URL", raising=False)

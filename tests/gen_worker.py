@@ -6,9 +6,9 @@ simulated dataset, then every shard of the asked range, through the library (no 
 
 import sys
 
-from neucov import generate
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import job as generate
 
 CFG = {
     "local_map": {"n_prev": 4, "n_next": 2, "scan_voxel_m": 0.5, "edge_policy": "partial"},

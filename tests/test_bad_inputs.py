@@ -11,10 +11,10 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from neucov.catalog import Catalog
-from neucov.cli import app
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import ConfigError, DataError
+from neucov.flows.catalog import Catalog
+from neucov.flows.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -158,9 +158,9 @@ class _Payload:
 
 
 def test_a_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
-    from neucov.training import checkpoint as ckpt
-    from neucov.training.pyfunc import load_weights
-    from neucov.training.warmstart import source_state_dict
+    from neucov.flows.mlflow_model import load_weights
+    from neucov.learning import checkpoint as ckpt
+    from neucov.learning.warmstart import source_state_dict
 
     marker = tmp_path / "code-ran"
     crafted = tmp_path / "last.pt"
@@ -177,7 +177,7 @@ def test_a_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
 
 
 def test_init_from_a_file_that_is_not_a_neucov_checkpoint(tmp_path):
-    from neucov.training.warmstart import source_state_dict
+    from neucov.learning.warmstart import source_state_dict
 
     other = tmp_path / "other.pt"
     torch.save([1, 2, 3], other)
@@ -190,7 +190,7 @@ def test_training_checkpoints_still_round_trip_with_weights_only(tmp_path):
     """The RNG states are stored as tensors and plain lists, so a real checkpoint loads."""
     import random
 
-    from neucov.training import checkpoint as ckpt
+    from neucov.learning import checkpoint as ckpt
 
     np.random.seed(3)
     random.seed(4)

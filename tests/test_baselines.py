@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from test_open3d_engine import room
 
-from neucov.baselines import (
+from neucov.errors import NeucovError
+from neucov.generation.closed_forms import (
     censi_covariance,
     find_correspondences,
     hessian_covariance,
     mixed_derivatives,
 )
-from neucov.covariance import is_psd, kl_gaussian
-from neucov.errors import NeucovError
+from neucov.generation.covariance import is_psd, kl_gaussian
 from neucov.icp.base import IcpParams, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp, se3_log

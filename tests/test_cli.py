@@ -11,7 +11,7 @@ from test_tables_sql import _cov_row
 from typer.testing import CliRunner
 
 from neucov import tables
-from neucov.cli import app
+from neucov.flows.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -4,9 +4,9 @@ from pathlib import Path
 
 import pytest
 
-from neucov.catalog import Catalog
 from neucov.config import NeucovConfig, build_config, parse_overrides
 from neucov.errors import ConfigError
+from neucov.flows.catalog import Catalog
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -5,7 +5,7 @@ import numpy as np
 from test_tables_sql import _cov_row
 
 from neucov import tables
-from neucov.dataset_picture import dataset_picture
+from neucov.generation.dataset_picture import dataset_picture
 
 
 def test_picture_matches_numpy(tmp_path):

@@ -7,8 +7,8 @@ import yaml
 from service_utils import free_port
 from typer.testing import CliRunner
 
-from neucov.cli import app
 from neucov.config import parse_overrides
+from neucov.flows.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from test_evaluation import BrokenPredictor, TablePredictor
 
-from neucov import generate, tables
+from neucov import tables
+from neucov.generation import job as generate
 from neucov.sql import connect
 
 pytestmark = pytest.mark.slow

@@ -2,7 +2,7 @@
 
 The simulated drive (2 Hz, 10 m/s, 60 scans: 300 m with a tunnel at frames 8-22, a turn at
 26-31 and a field at 35-52) gives real ICP problems with known ground truth; covariance rows come
-from neucov.generate.process_shard or are written here when the point is the table handling.
+from neucov.generation.job.process_shard or are written here when the point is the table handling.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neucov import generate, tables
+from neucov import tables
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import DataError, NeucovError
@@ -35,6 +35,7 @@ from neucov.evaluation import (
     results_table,
 )
 from neucov.evaluation.fusion import to_imu_covariance
+from neucov.generation import job as generate
 from neucov.kalman import run_filter, simulate_imu, velocities_from_poses
 from neucov.lie import se3_adjoint, se3_exp, se3_inv, se3_log
 
@@ -279,7 +280,7 @@ def test_a_perfect_predictor_matches_the_oracle_and_a_failing_one_is_a_clear_err
 
 
 def test_a_filter_fed_with_covariances_of_another_regime_is_refused(reader, localizer, tmp_path):
-    from neucov.regime import RegimeMismatchError
+    from neucov.generation.regime import RegimeMismatchError
 
     rng = np.random.default_rng(4)
     write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 50)})
@@ -416,7 +417,11 @@ def _evaluation_with(C: np.ndarray, T_gt: np.ndarray) -> SequenceEvaluation:
 
 
 def test_ellipses_are_the_world_frame_two_sigma_bounds(tmp_path):
-    from neucov.plots import ellipse_points, plot_evaluation, world_xy_covariances
+    from neucov.evaluation.trajectory_plots import (
+        ellipse_points,
+        plot_evaluation,
+        world_xy_covariances,
+    )
 
     C = np.diag([4.0, 1.0, 1.0, 1e-4, 1e-4, 1e-4])
     pts = ellipse_points(C[:2, :2], n_sigma=2.0, n=400)

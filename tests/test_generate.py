@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from neucov import generate, tables
+from neucov import tables
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import job as generate
 from neucov.sql import connect
 
 TEST_CFG = {

@@ -4,9 +4,9 @@ along the unobservable directions, as the physics says, and small on a street.""
 import numpy as np
 import pytest
 
-from neucov import generate
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import job as generate
 from neucov.sim import simulate_sequence
 
 pytestmark = pytest.mark.slow
@@ -69,7 +69,7 @@ def test_tunnel_and_field_are_uncertain_along_their_free_axes(long_drive):
 def test_fast_engine_matches_open3d_on_the_degenerate_stretches(long_drive):
     """The fidelity bar on the simulator's tunnel and field: from identical initial poses, at
     least 99% of trials end within 1 cm and 0.05 deg of Open3D's result."""
-    from neucov import localmap, perturb
+    from neucov.generation import localmap, perturb
     from neucov.icp.base import IcpParams, IcpProblem
     from neucov.icp.fast_engine import FastEngine
     from neucov.icp.open3d_engine import Open3dEngine

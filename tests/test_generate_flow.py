@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from neucov import generate, tables
+from neucov import tables
+from neucov.generation import job as generate
 from neucov.sql import connect
 
 pytestmark = pytest.mark.slow
@@ -103,7 +104,7 @@ def _cli(catalog):
     args = [
         sys.executable,
         "-m",
-        "neucov.cli",
+        "neucov.flows.cli",
         "--catalog",
         str(catalog.file),
         "generate",

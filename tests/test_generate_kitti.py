@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from neucov import generate
-from neucov.cli import app
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.flows.cli import app
+from neucov.generation import job as generate
 from neucov.sql import connect
 
 pytestmark = [pytest.mark.kitti, pytest.mark.slow]

@@ -8,7 +8,7 @@ import torch
 from torch.distributions import MultivariateNormal, kl_divergence
 
 from neucov.errors import DataError
-from neucov.losses import (
+from neucov.learning.loss import (
     RESOLUTION_VAR,
     covariance_loss,
     covariance_metrics,

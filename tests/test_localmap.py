@@ -10,8 +10,8 @@ from scipy.spatial import cKDTree
 
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import ConfigError, DataError
+from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
 from neucov.lie import se3_exp, se3_inv
-from neucov.localmap import build_local_map, local_map_frames, voxel_down_sample
 
 
 def test_frames_interior_exclude_k():

@@ -19,9 +19,9 @@ def test_logged_model_predicts_in_a_fresh_environment(tmp_path, monkeypatch):
     import torch
 
     from neucov.config import ModelConfig
-    from neucov.training import tracking
-    from neucov.training.data import ScanPreparer
-    from neucov.training.model import build_model
+    from neucov.flows import tracking
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.model import build_model
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)

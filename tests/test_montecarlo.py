@@ -7,13 +7,19 @@ import pytest
 import torch
 from test_open3d_engine import T_TRUE, room_problem
 
-from neucov.covariance import estimate_covariance, is_pd, is_psd, kl_gaussian, trial_errors
 from neucov.errors import NeucovError
+from neucov.generation.covariance import (
+    estimate_covariance,
+    is_pd,
+    is_psd,
+    kl_gaussian,
+    trial_errors,
+)
+from neucov.generation.montecarlo import run_trials
+from neucov.generation.perturb import initial_poses, sample_perturbations
 from neucov.icp.base import IcpBatchResult, IcpParams, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp
-from neucov.montecarlo import run_trials
-from neucov.perturb import initial_poses, sample_perturbations
 
 SIGMA_M = np.array([0.3, 0.3, 0.1])
 SIGMA_DEG = np.array([1.0, 1.0, 3.0])

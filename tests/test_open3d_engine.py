@@ -10,10 +10,10 @@ import open3d as o3d
 import pytest
 
 from neucov.datasets import KittiOdometryReader
+from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
 from neucov.icp.base import IcpParams, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine, set_open3d_threads, set_single_thread
 from neucov.lie import se3_exp, se3_inv, se3_log
-from neucov.localmap import build_local_map, local_map_frames, voxel_down_sample
 
 LO = np.array([-8.0, -5.0, -1.5])
 HI = np.array([12.0, 7.0, 3.5])

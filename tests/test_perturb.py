@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from neucov.generation.perturb import initial_poses, sample_perturbations
 from neucov.lie import se3_exp
-from neucov.perturb import initial_poses, sample_perturbations
 
 SIGMA_M = np.array([1.0, 0.5, 0.2])
 SIGMA_DEG = np.array([5.0, 2.0, 1.0])
@@ -40,7 +40,7 @@ def test_seed_sequence_and_frame_all_change_the_draw(other):
 
 def test_draws_are_identical_in_a_fresh_process_with_another_hash_seed():
     code = (
-        "import numpy as np; from neucov.perturb import sample_perturbations as s;"
+        "import numpy as np; from neucov.generation.perturb import sample_perturbations as s;"
         "print(' '.join(v.hex() for v in s(3, 'sim_street', 9, 4, [1, 1, 1], [5, 5, 5]).ravel()))"
     )
     env = dict(os.environ, PYTHONHASHSEED="12345")

@@ -43,7 +43,7 @@ def _env(tmp_path: Path) -> dict[str, str]:
 
 
 def _generate_args(catalog, *sets: str) -> list[str]:
-    args = [sys.executable, "-m", "neucov.cli", "--catalog", str(catalog.file)]
+    args = [sys.executable, "-m", "neucov.flows.cli", "--catalog", str(catalog.file)]
     args += ["--data-root", str(catalog.file.parent / "data"), "generate"]
     args += ["--dataset", "sim", "--sequence", "00", "--profile", "test"]
     for item in sets:
@@ -151,7 +151,7 @@ def test_log_level_option_puts_library_lines_on_the_console(tmp_path, capsys):
 
     from typer.testing import CliRunner
 
-    from neucov.cli import app
+    from neucov.flows.cli import app
 
     runner = CliRunner()
     catalog = ["--catalog", str(REPO / "data_catalog.yaml"), "--data-root", str(tmp_path)]

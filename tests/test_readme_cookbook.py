@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neucov import generate
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import job as generate
 from neucov.sql import connect
 
 README = Path(__file__).resolve().parents[1] / "README.md"

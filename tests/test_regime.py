@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from neucov.config import build_config
-from neucov.covariance import estimate_covariance
-from neucov.regime import RegimeMismatchError, check_regime, prediction_errors
+from neucov.generation.covariance import estimate_covariance
+from neucov.generation.regime import RegimeMismatchError, check_regime, prediction_errors
 
 
 def test_each_regime_has_its_own_config_hash():
@@ -79,11 +79,11 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
     """Per frame: the Monte Carlo covariance Y of `regime`, and one independent ICP run from a
     start drawn like the deployment's (a different seed than the trials). Returns (F, 2): the
     NEES of each error against Y plus the floor, and the effective rank tr((Y + F)^-1 Y)."""
-    from neucov import generate
     from neucov.datasets import KittiOdometryReader
-    from neucov.losses import RESOLUTION_VAR
-    from neucov.montecarlo import run_trials
-    from neucov.perturb import sample_perturbations
+    from neucov.generation import job as generate
+    from neucov.generation.montecarlo import run_trials
+    from neucov.generation.perturb import sample_perturbations
+    from neucov.learning.loss import RESOLUTION_VAR
 
     cfg = build_config({
         "local_map": {"n_prev": 4, "n_next": 2, "scan_voxel_m": 0.5, "edge_policy": "partial"},
@@ -102,7 +102,7 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
         Y = np.asarray(row["cov"]).reshape(6, 6) + np.diag(RESOLUTION_VAR)
         # The deployment start: the same law as the deployment trials, an independent draw.
         xi0 = sample_perturbations(99, "00", frame, 1, DEPLOY_M, DEPLOY_DEG)
-        from neucov import localmap
+        from neucov.generation import localmap
         from neucov.icp.base import IcpProblem
 
         lm = cfg.local_map

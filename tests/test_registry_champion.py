@@ -22,7 +22,7 @@ def registry(tmp_path, monkeypatch):
 def _version(client, exp, val_kl: float, data_hash: str) -> str:
     import mlflow
 
-    from neucov.training import tracking
+    from neucov.flows import tracking
 
     with mlflow.start_run(experiment_id=exp) as run:
         mlflow.log_metric(tracking.BEST_METRIC, val_kl)
@@ -44,7 +44,7 @@ def _alias(client, alias: str) -> str | None:
 
 
 def test_champion_is_chosen_among_models_of_the_same_data(registry):
-    from neucov.training.tracking import promote_if_better
+    from neucov.flows.tracking import promote_if_better
 
     client, exp = registry
     v1 = _version(client, exp, 5.0, "kitti")
@@ -69,12 +69,12 @@ def test_table2_metrics_are_logged_against_the_model_they_evaluate(registry, tmp
     import mlflow
     import torch
 
-    from neucov.catalog import Catalog
     from neucov.config import ModelConfig
-    from neucov.training import tracking
-    from neucov.training.data import ScanPreparer
-    from neucov.training.evaluate import Table2Row
-    from neucov.training.model import build_model
+    from neucov.flows import tracking
+    from neucov.flows.catalog import Catalog
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.model import build_model
+    from neucov.learning.scoring import Table2Row
 
     client, exp = registry
     torch.manual_seed(0)

@@ -8,7 +8,7 @@ import sys
 import pytest
 from service_utils import free_port, start_group, stop_tree, tail, wait_json
 
-from neucov import generate
+from neucov.generation import job as generate
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
@@ -57,7 +57,7 @@ def mlflow_server(tmp_path):
 def test_training_against_a_real_mlflow_server(mlflow_server, sim_root, catalog_for, monkeypatch):
     import mlflow
 
-    from neucov.training import train_covariance_model
+    from neucov.learning import train_covariance_model
 
     url, log = mlflow_server
     monkeypatch.setenv("MLFLOW_TRACKING_URI", url)

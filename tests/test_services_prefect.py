@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from service_utils import free_port, start_group, stop_tree, tail, wait_json
 
-from neucov import generate
 from neucov.config import parse_overrides
+from neucov.generation import job as generate
 from neucov.sql import connect
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,7 +83,7 @@ def _cron_in_12_hours(now: dt.datetime) -> tuple[str, list[dt.datetime]]:
 
 def _serve_args(catalog, cron: str, name: str = DEPLOYMENT, sets: list[str] = SETS) -> list[str]:
     """`neucov schedule generate` serving deployment `name` on `cron` with the `--set`s."""
-    args = [sys.executable, "-m", "neucov.cli", "--catalog", str(catalog.file)]
+    args = [sys.executable, "-m", "neucov.flows.cli", "--catalog", str(catalog.file)]
     args += ["--data-root", str(catalog.file.parent / "data")]
     args += ["schedule", "generate", "--cron", cron, "--name", name]
     args += ["--dataset", "sim", "--sequence", "00", "--profile", "test"]

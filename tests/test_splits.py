@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from neucov.errors import NeucovError
-from neucov.splits import assign_splits, scaled_counts
+from neucov.generation.splits import assign_splits, scaled_counts
 
 
 def _keys(n_per_seq: int = 40) -> list[tuple[str, int]]:

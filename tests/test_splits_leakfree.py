@@ -13,7 +13,7 @@ import pytest
 
 from neucov.config import SplitConfig
 from neucov.errors import NeucovError
-from neucov.splits import plan_splits, window_leaks
+from neucov.generation.splits import plan_splits, window_leaks
 
 
 def _min_gap_between_splits(assignment) -> int:

@@ -10,8 +10,8 @@ from test_tables_sql import _cov_row
 from typer.testing import CliRunner
 
 from neucov import tables
-from neucov.cli import _fmt, app
 from neucov.errors import ConfigError
+from neucov.flows.cli import _fmt, app
 from neucov.sql import check_read_only, open_read_only
 
 REPO = Path(__file__).resolve().parents[1]
@@ -121,7 +121,7 @@ def test_compact_list_format():
 
 
 def test_markdown_is_not_hard_wrapped(monkeypatch, capsys):
-    from neucov import cli
+    from neucov.flows import cli
 
     line = "| " + " | ".join(f"column {i}" for i in range(20)) + " |"
     cli._print_markdown(line)

@@ -9,8 +9,8 @@ import torch
 from torch.distributions import MultivariateNormal, kl_divergence
 
 from neucov import tables
-from neucov.losses import RESOLUTION_VAR
-from neucov.training.table2 import (
+from neucov.learning.loss import RESOLUTION_VAR
+from neucov.learning.table2 import (
     half_covariances,
     kl_per_scan,
     segment_markdown,

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neucov import generate, tables
+from neucov import tables
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import ConfigError, DataError
+from neucov.generation import job as generate
 from neucov.sql import connect, connection_errors
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -49,7 +49,7 @@ def silent_server():
 def _train(tmp_path: Path, uri: str) -> tuple[subprocess.CompletedProcess, float]:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
     env["MLFLOW_TRACKING_URI"] = uri
-    args = [sys.executable, "-m", "neucov.cli", "--catalog", str(REPO / "data_catalog.yaml")]
+    args = [sys.executable, "-m", "neucov.flows.cli", "--catalog", str(REPO / "data_catalog.yaml")]
     args += ["--data-root", str(tmp_path), "train", "--profile", "test"]
     t0 = time.monotonic()
     proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=120, check=False)

@@ -13,15 +13,20 @@ import pytest
 from neucov import tables
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import DataError
-from neucov.lie import se3_adjoint, se3_exp
-from neucov.training.data import (
+from neucov.learning.data import (
     ScanPreparer,
     epoch_indices,
     fixed_size,
     load_training_data,
     voxel_reduce,
 )
-from neucov.trainset import augment, load_targets, random_planar_transform, sampling_weights
+from neucov.learning.trainset import (
+    augment,
+    load_targets,
+    random_planar_transform,
+    sampling_weights,
+)
+from neucov.lie import se3_adjoint, se3_exp
 
 
 def _random_cov(rng: np.random.Generator) -> np.ndarray:
@@ -60,11 +65,11 @@ def write_covariances(root, rows_spec, drop_split: bool = False):
 def test_augmentation_matches_monte_carlo_on_the_moved_problem(sim_root):
     """Moving scan and map by T and the initial perturbations by the adjoint (xi' = Ad_T xi)
     gives the Monte Carlo covariance Ad_T Y Ad_T^T, which is what `augment` returns."""
+    from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
+    from neucov.generation.montecarlo import run_trials
+    from neucov.generation.perturb import sample_perturbations
     from neucov.icp.base import IcpParams, IcpProblem
     from neucov.icp.open3d_engine import Open3dEngine
-    from neucov.localmap import build_local_map, local_map_frames, voxel_down_sample
-    from neucov.montecarlo import run_trials
-    from neucov.perturb import sample_perturbations
 
     reader = KittiOdometryReader(sim_root, "00")
     k = 12
@@ -130,8 +135,8 @@ def test_weighted_sampling_draws_in_proportion_to_the_largest_element():
 def test_tempered_sampling_and_its_effective_sample_size_against_closed_forms():
     from scipy.stats import chisquare
 
-    from neucov.training.data import SamplingSpec
-    from neucov.trainset import effective_sample_size
+    from neucov.learning.data import SamplingSpec
+    from neucov.learning.trainset import effective_sample_size
 
     m = np.array([1e-6, 1e-4, 1e-2, 1.0])  # the maxima of four scans, as diagonal covariances
     Y = np.stack([np.eye(6) * v for v in m])
@@ -214,7 +219,7 @@ def test_fixed_size_of_empty_scan_is_a_clear_error():
 
 
 def test_scan_store_stays_within_its_memory_budget_and_rereads_what_it_evicted(sim_root):
-    from neucov.trainset import ScanStore
+    from neucov.learning.trainset import ScanStore
 
     reader = KittiOdometryReader(sim_root, "00")
     one = reader.scan(0).points_velo.astype(np.float32).nbytes

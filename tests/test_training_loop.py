@@ -14,14 +14,14 @@ import torch
 from neucov.config import ModelConfig
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import DataError
-from neucov.training import checkpoint as ckpt
-from neucov.training.data import AugmentSpec, ScanPreparer, SplitData
-from neucov.training.inference import predict_covariances
-from neucov.training.loop import LoopSettings, evaluate_split, fit
-from neucov.training.model import build_model
-from neucov.training.pyfunc import CovariancePyfunc, save_weights, scans_frame
-from neucov.training.warmstart import load_backbone
-from neucov.trainset import ScanStore, Target
+from neucov.flows.mlflow_model import CovariancePyfunc, save_weights, scans_frame
+from neucov.learning import checkpoint as ckpt
+from neucov.learning.data import AugmentSpec, ScanPreparer, SplitData
+from neucov.learning.inference import predict_covariances
+from neucov.learning.loop import LoopSettings, evaluate_split, fit
+from neucov.learning.model import build_model
+from neucov.learning.trainset import ScanStore, Target
+from neucov.learning.warmstart import load_backbone
 
 SETTINGS = LoopSettings(
     epochs=3, batch_size=4, samples_per_epoch=8, lr=3e-3, weight_decay=0.0, alpha=0.1,
@@ -76,7 +76,7 @@ def test_early_stopping_returns_the_best_epoch_and_the_fitted_scale(splits, tmp_
     train, val = splits
     prep = ScanPreparer(0.8)
     s = replace(SETTINGS, epochs=6, patience=1, lr=0.05)
-    with caplog.at_level("INFO", logger="neucov.training.loop"):
+    with caplog.at_level("INFO", logger="neucov.learning.loop"):
         result = fit(_model(), train, val, prep, s, tmp_path)
     kls = [h.val.kl for h in result.history]
     # One progress line per epoch, with its number of the total, its val KL and the time left.
@@ -161,7 +161,7 @@ def test_model_sizes_are_one_setting_apart():
 def test_step_progress_reports_step_loss_and_time_left(caplog, monkeypatch):
     import logging
 
-    from neucov.training import progress
+    from neucov.learning import progress
 
     clock = iter([0.0, 5.0, 20.0, 21.0, 40.0])
     monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))

@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 import torch
 
-from neucov import generate
-from neucov.covariance import kl_gaussian
-from neucov.sim import simulate_sequence
-from neucov.training import (
+from neucov.flows.mlflow_model import scans_frame
+from neucov.generation import job as generate
+from neucov.generation.covariance import kl_gaussian
+from neucov.learning import (
     CovariancePredictor,
     evaluate_model,
     pretrain_segmentation,
     train_covariance_model,
 )
-from neucov.training.pyfunc import scans_frame
-from neucov.trainset import load_targets
+from neucov.learning.trainset import load_targets
+from neucov.sim import simulate_sequence
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +42,7 @@ def world(tmp_path_factory):
     """100 scans at 2 Hz, 10 m/s (street, tunnel, turn, field) and 48 covariances."""
     from pathlib import Path
 
-    from neucov.catalog import Catalog
+    from neucov.flows.catalog import Catalog
 
     REPO = Path(__file__).resolve().parents[1]
 
@@ -74,13 +74,13 @@ def small_run(world):
 
 
 def test_small_cylinder3d_beats_the_mean_covariance(world, small_run):
-    from neucov.training.train import load_data
+    from neucov.learning.fit import load_data
 
     catalog, cfg = world
     data = load_data(catalog, cfg, "sim")
     Y_train, Y_test = data["train"].Y, data["test"].Y
-    # The baseline with the numpy KL of neucov.covariance (a second implementation), after
-    # the regularisation neucov.losses documents: most 12-trial targets here are singular
+    # The baseline with the numpy KL of neucov.generation.covariance (a second implementation), after
+    # the regularisation neucov.learning.loss documents: most 12-trial targets here are singular
     # (trials that end in the same minimum agree to 1e-11 m), so the KL is huge for every
     # method and the jitter 1e-12 * mean variance sets its scale.
     eps = 1e-12 * np.diagonal(Y_test, axis1=1, axis2=2).mean(1) + 1e-18
@@ -97,7 +97,7 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     import mlflow
     from mlflow import MlflowClient
 
-    from neucov.training.train import load_data
+    from neucov.learning.fit import load_data
 
     catalog, cfg = world
     client = MlflowClient()
@@ -107,7 +107,7 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     test = data["test"]
     raw = [store_scan(catalog, t) for t in test.targets]
     Y_hat = np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6)
-    from neucov.training.inference import metrics_of
+    from neucov.learning.inference import metrics_of
 
     m = metrics_of(Y_hat, test.Y)
     logged = run.data.metrics
@@ -218,7 +218,7 @@ def test_the_run_names_its_table_version_and_that_version_reads_the_same_trainin
     from mlflow import MlflowClient
 
     from neucov import tables
-    from neucov.training.train import load_data
+    from neucov.learning.fit import load_data
 
     catalog, cfg = world
     run = MlflowClient().get_run(small_run.run_id)

@@ -8,13 +8,6 @@ stages in order, the config factory), report (kf_results rows, the paper's Table
 
 from neucov.evaluation.localizer import IcpMeasurement, MapLocalizer
 from neucov.evaluation.motion import MotionInput, imu_extrinsic, motion_input, read_imu_to_velo
-from neucov.evaluation.pipeline import (
-    KalmanOptions,
-    evaluate,
-    evaluation_frames,
-    kalman_options,
-    make_localizer,
-)
 from neucov.evaluation.report import (
     evaluation_hash,
     kf_rows,
@@ -25,12 +18,19 @@ from neucov.evaluation.report import (
     table_markdown,
     write_kf_results,
 )
-from neucov.evaluation.run import (
+from neucov.evaluation.sequence import (
     MEASUREMENT_MODES,
     FilterSettings,
     SequenceEvaluation,
     StrategyResult,
     evaluate_sequence,
+)
+from neucov.evaluation.stage import (
+    KalmanOptions,
+    evaluate,
+    evaluation_frames,
+    kalman_options,
+    make_localizer,
 )
 from neucov.evaluation.strategies import (
     STRATEGIES,

@@ -1,4 +1,4 @@
-"""The measurements and the filter runs behind the evaluation (see neucov.evaluation.run).
+"""The measurements and the filter runs behind the evaluation (see neucov.evaluation.sequence).
 
 Frames: the filter's body is the IMU, T_world_imu = T_world_velo @ T_velo_imu. A LiDAR
 measurement T_meas = T_true Exp(n) becomes T_meas @ T_velo_imu = T_true_imu Exp(Ad(T_imu_velo) n),

@@ -1,6 +1,6 @@
 """Map-based localisation of one scan: point-to-plane ICP of the reduced scan against a prior map.
 
-The map of scan k is built as in dataset generation (neucov.localmap): the n_prev previous and
+The map of scan k is built as in dataset generation (neucov.generation.localmap): the n_prev previous and
 n_next next scans moved with ground truth into scan k's LiDAR frame, voxel-reduced, with normals.
 It is therefore a prior map made from ground truth, and ICP runs in the map frame of k:
 
@@ -55,7 +55,7 @@ class MapLocalizer:
     Parameters
     ----------
     reader : the sequence (scans and ground-truth poses).
-    engine : the ICP engine (neucov.generate.make_engine builds the configured one).
+    engine : the ICP engine (neucov.generation.job.make_engine builds the configured one).
     n_prev, n_next, map_voxel_m, scan_voxel_m, normal_radius_m, normal_max_nn, edge_policy :
         the local-map settings of generation (neucov.config.LocalMapConfig).
     map_pose_noise_m, map_pose_noise_rad, seed : noise of the mapping poses (module docstring).
@@ -96,8 +96,8 @@ class MapLocalizer:
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
-        seeded noise (neucov.localmap.mapping_pose: the same in every map, generation's too)."""
-        from neucov.localmap import mapping_pose
+        seeded noise (neucov.generation.localmap.mapping_pose: the same in every map, generation's too)."""
+        from neucov.generation.localmap import mapping_pose
 
         return mapping_pose(
             self.reader.pose(frame), self.seed, self.reader.sequence, frame,
@@ -106,7 +106,7 @@ class MapLocalizer:
 
     def problem(self, frame: int) -> IcpProblem | None:
         """The reduced scan and its local map (map frame = scan k's frame); None without a map."""
-        from neucov import localmap
+        from neucov.generation import localmap
 
         if frame in self._problems:
             return self._problems[frame]

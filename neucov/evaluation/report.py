@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from neucov.config import stable_hash
-from neucov.evaluation.run import SequenceEvaluation
+from neucov.evaluation.sequence import SequenceEvaluation
 
 LABELS = {
     "icp_only": "ICP only",

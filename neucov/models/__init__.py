@@ -3,7 +3,7 @@ regression head, and the sparse convolutions Cylinder3D runs on (CPU and CUDA al
 
 Every model takes plain tensors, is configured by a frozen dataclass (widths, grids) and returns
 a frozen output dataclass whose ``chol`` is the (B, 6, 6) lower-triangular factor L of the
-predicted covariance Y_hat = L L^T (twist order [u; omega]); `neucov.losses.covariance_loss`
+predicted covariance Y_hat = L L^T (twist order [u; omega]); `neucov.learning.loss.covariance_loss`
 takes L directly.
 """
 

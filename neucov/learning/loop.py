@@ -15,12 +15,12 @@ import numpy as np
 import torch
 
 from neucov.config import TrainConfig
-from neucov.losses import CovarianceMetrics, covariance_loss
+from neucov.learning import checkpoint as ckpt
+from neucov.learning.data import AugmentSpec, SamplingSpec, ScanPreparer, SplitData
+from neucov.learning.inference import metrics_of, model_device, predict_cholesky
+from neucov.learning.loss import CovarianceMetrics, covariance_loss
+from neucov.learning.progress import StepProgress, eta_s
 from neucov.models import covariance_from_cholesky, fit_axis_scale
-from neucov.training import checkpoint as ckpt
-from neucov.training.data import AugmentSpec, SamplingSpec, ScanPreparer, SplitData
-from neucov.training.inference import metrics_of, model_device, predict_cholesky
-from neucov.training.progress import StepProgress, eta_s
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from neucov.evaluation.report import LABELS, label
-from neucov.evaluation.run import SequenceEvaluation
+from neucov.evaluation.sequence import SequenceEvaluation
 
 _COLOURS = {
     "icp_only": "tab:red",

@@ -20,8 +20,8 @@ import torch
 from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.errors import DataError
-from neucov.losses import gaussian_kl, mae_axis, mae_upper
-from neucov.trainset import ScanStore, Target, load_targets
+from neucov.learning.loss import gaussian_kl, mae_axis, mae_upper
+from neucov.learning.trainset import ScanStore, Target, load_targets
 
 SINGULAR_RATIO = 1e-12
 PAPER_KL = {"pointnet2": 7.435, "cylinder3d": 6.612, "cylinder3d-pretrained": 6.173}
@@ -34,7 +34,7 @@ LABELS = {
 
 @dataclass(frozen=True)
 class Table2Row:
-    """One method on the test split (KL and MAE as in `neucov.losses`)."""
+    """One method on the test split (KL and MAE as in `neucov.learning.loss`)."""
 
     method: str
     kind: str  # "model", "baseline" or "reference"
@@ -68,7 +68,7 @@ class Evaluation:
 def row_for(method: str, kind: str, Y_hat: np.ndarray, Y_gt: np.ndarray, **extra) -> Table2Row:
     """Metrics of (B, 6, 6) predictions; scans whose prediction is not a finite positive
     definite matrix are left out of every metric and counted in ``n_invalid``."""
-    from neucov.training.table2 import kl_per_scan
+    from neucov.learning.table2 import kl_per_scan
 
     valid = np.array([_usable(y) for y in Y_hat], dtype=bool)
     if not valid.any():
@@ -101,7 +101,7 @@ def _usable(Y: np.ndarray) -> bool:
     if not np.all(np.isfinite(Y)):
         return False
     try:
-        from neucov.losses import regularised_cholesky
+        from neucov.learning.loss import regularised_cholesky
 
         regularised_cholesky(torch.as_tensor(Y))
     except DataError:
@@ -183,7 +183,7 @@ def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
     of the covariance experiment trained on this configuration's data."""
     import mlflow
 
-    from neucov.training import tracking
+    from neucov.flows import tracking
 
     tracking.use_catalog(catalog)
     exp = mlflow.get_experiment_by_name(tracking.EXPERIMENT)
@@ -229,8 +229,8 @@ def evaluate_model(
     """
     import mlflow
 
-    from neucov.training import tracking
-    from neucov.training.pyfunc import scans_frame
+    from neucov.flows import tracking
+    from neucov.flows.mlflow_model import scans_frame
 
     root = catalog.table_uri("covariances")
     h, engine = cfg.result_hash(), cfg.icp.engine
@@ -246,8 +246,8 @@ def evaluate_model(
     Y_gt = np.stack([t.Y for t in test])
     rows, files = [], []
     tracking.use_catalog(catalog)
-    from neucov.regime import check_regime
-    from neucov.training.predictor import model_regime
+    from neucov.generation.regime import check_regime
+    from neucov.learning.predictor import model_regime
 
     for variant, uri in (
         model_uris if model_uris is not None else find_models(catalog, cfg)
@@ -288,7 +288,7 @@ def evaluate_model(
     rows.append(
         row_for("Censi (closed form)", "baseline", closed_form(root, test, "cov_censi"), Y_gt)
     )
-    from neucov.training import table2
+    from neucov.learning import table2
 
     keys = [(t.sequence, t.frame) for t in test]
     Y_even, Y_odd = table2.trial_halves(catalog.table_uri("trials"), keys, h, engine)
@@ -316,6 +316,6 @@ def evaluate_model(
         text += (
             f"\n\n{n_singular} of {len(Y_gt)} test targets are singular (smallest eigenvalue "
             f"< {SINGULAR_RATIO:g} x largest); every KL here is taken above the resolution "
-            "floor diag((1 mm)^2, (0.1 mrad)^2) of neucov.losses, for every method alike."
+            "floor diag((1 mm)^2, (0.1 mrad)^2) of neucov.learning.loss, for every method alike."
         )
     return Evaluation(rows, text, files, n_singular)

@@ -9,13 +9,13 @@ import numpy as np
 
 def model_regime(model_uri: str) -> str | None:
     """The start-distribution regime a logged model was trained under (its run's
-    ``neucov.regime`` tag), or None for a model logged before regimes were recorded."""
+    ``neucov.generation.regime`` tag), or None for a model logged before regimes were recorded."""
     import mlflow
 
     info = mlflow.models.get_model_info(model_uri)
     if not info.run_id:
         return None
-    return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.regime")
+    return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.generation.regime")
 
 
 class CovariancePredictor:
@@ -44,7 +44,7 @@ class CovariancePredictor:
     ):
         import mlflow
 
-        from neucov.training import tracking
+        from neucov.flows import tracking
 
         tracking.use_catalog(catalog)
         entry = catalog.entry("covariance_model")
@@ -64,7 +64,7 @@ class CovariancePredictor:
 
     def predict(self, sequence: str, frames: Sequence[int]) -> np.ndarray:
         """(F, 6, 6) predicted covariances of the given frames, in their order."""
-        from neucov.training.pyfunc import scans_frame
+        from neucov.flows.mlflow_model import scans_frame
 
         reader = self._reader(sequence)
         out = []

@@ -21,7 +21,7 @@ from neucov.errors import ConfigError
 
 _VAR = re.compile(r"\$\{([^${}]+)\}")
 _PACKAGE_DIR = Path(__file__).resolve().parent
-# In the checkout neucov/data_catalog.yaml is a link to the top-level file; a wheel holds a copy.
+# In the checkout flows/data_catalog.yaml is a link to the top-level file; a wheel holds a copy.
 _SHIPPED = _PACKAGE_DIR / "data_catalog.yaml"
 
 DATASET_TYPES = {

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from neucov.covariance import CovarianceEstimate, estimate_covariance, trial_errors
+from neucov.generation.covariance import CovarianceEstimate, estimate_covariance, trial_errors
+from neucov.generation.perturb import initial_poses
 from neucov.icp.base import IcpEngine, IcpProblem
-from neucov.perturb import initial_poses
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ def run_trials(
     ----------
     problem : scan and map (for a local map, the map frame is the scan's frame).
     engine : any IcpEngine.
-    xi_init : (n, 6) perturbations from :func:`neucov.perturb.sample_perturbations`, n >= 2.
+    xi_init : (n, 6) perturbations from :func:`neucov.generation.perturb.sample_perturbations`, n >= 2.
     T_gt : (4, 4) ground-truth T_map_scan; the identity (the default) for a local map.
     off_m, off_deg : thresholds of a trial that ended in a wrong minimum (estimate.frac_off).
     """

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from neucov.errors import DataError
-from neucov.trainset import (
+from neucov.learning.trainset import (
     SPLITS,
     ScanStore,
     SkipReport,
@@ -68,7 +68,7 @@ def fixed_size(
 
 @dataclass(frozen=True)
 class SamplingSpec:
-    """The training sampling law (neucov.trainset.sampling_weights): mode, gamma, uniform mix."""
+    """The training sampling law (neucov.learning.trainset.sampling_weights): mode, gamma, uniform mix."""
 
     mode: str = "paper"
     gamma: float = 1.0

@@ -5,10 +5,10 @@ Entry points (the CLI commands `neucov train`, `neucov pretrain`, `neucov evalua
 `CovariancePredictor`.
 """
 
-from neucov.training.evaluate import Evaluation, Table2Row, evaluate_model
-from neucov.training.predictor import CovariancePredictor
-from neucov.training.pretrain import PretrainRun, pretrain_segmentation
-from neucov.training.train import TrainingRun, train_covariance_model
+from neucov.learning.fit import TrainingRun, train_covariance_model
+from neucov.learning.predictor import CovariancePredictor
+from neucov.learning.pretrain import PretrainRun, pretrain_segmentation
+from neucov.learning.scoring import Evaluation, Table2Row, evaluate_model
 
 __all__ = [
     "CovariancePredictor",

@@ -22,11 +22,11 @@ import torch.nn.functional as F
 
 from neucov.config import NeucovConfig
 from neucov.errors import DataError
-from neucov.training import tracking
-from neucov.training.data import voxel_indices
-from neucov.training.inference import choose_device
-from neucov.training.model import build_model
-from neucov.training.progress import StepProgress, eta_s
+from neucov.flows import tracking
+from neucov.learning.data import voxel_indices
+from neucov.learning.inference import choose_device
+from neucov.learning.model import build_model
+from neucov.learning.progress import StepProgress, eta_s
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ class PretrainRun:
 
 
 def _frames(catalog, cfg: NeucovConfig, dataset: str) -> list[tuple[str, int]]:
-    from neucov.trainset import load_targets
+    from neucov.learning.trainset import load_targets
 
     held_out: set[tuple[str, int]] = set()
     for split in ("val", "test"):
@@ -184,8 +184,8 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
                 record["epoch_seconds"],
                 eta_s([h["epoch_seconds"] for h in history], t.pretrain_epochs - epoch - 1),
             )
-        from neucov.training.pyfunc import save_weights
-        from neucov.training.train import preparer_for
+        from neucov.flows.mlflow_model import save_weights
+        from neucov.learning.fit import preparer_for
 
         folder = catalog.path("checkpoints") / f"pretrain-{r.info.run_id}"
         folder.mkdir(parents=True, exist_ok=True)

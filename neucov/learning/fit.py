@@ -16,14 +16,14 @@ import numpy as np
 import torch
 
 from neucov.config import NeucovConfig, stable_hash
-from neucov.losses import CovarianceMetrics
-from neucov.training import tracking
-from neucov.training.data import ScanPreparer, TrainingData, load_training_data
-from neucov.training.inference import choose_device, metrics_dict
-from neucov.training.loop import EpochRecord, LoopSettings, evaluate_split, fit
-from neucov.training.model import build_model
-from neucov.training.plots import plot_scan_ellipses, plot_variances
-from neucov.training.warmstart import WarmStart, load_backbone
+from neucov.flows import tracking
+from neucov.learning.data import ScanPreparer, TrainingData, load_training_data
+from neucov.learning.inference import choose_device, metrics_dict
+from neucov.learning.loop import EpochRecord, LoopSettings, evaluate_split, fit
+from neucov.learning.loss import CovarianceMetrics
+from neucov.learning.model import build_model
+from neucov.learning.prediction_plots import plot_scan_ellipses, plot_variances
+from neucov.learning.warmstart import WarmStart, load_backbone
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +92,7 @@ def _log_dataset(catalog, cfg: NeucovConfig, data: TrainingData, dataset: str) -
     drive, wrong-minimum fraction) as artifacts and metrics."""
     import mlflow
 
-    from neucov.dataset_picture import dataset_picture
+    from neucov.generation.dataset_picture import dataset_picture
 
     root = catalog.table_uri("covariances")
     tracking.log_table_input(
@@ -117,7 +117,7 @@ def _log_plots(model, data: TrainingData, preparer: ScanPreparer, Y_test, cfg) -
         val = data["val"]
         n = min(cfg.train.n_plot_scans, len(val))
         if n:
-            from neucov.training.inference import predict_covariances
+            from neucov.learning.inference import predict_covariances
 
             scans = [val.scan(i) for i in range(n)]
             Y_hat = predict_covariances(model, [preparer.finish(*s) for s in scans])
@@ -140,7 +140,7 @@ def train_covariance_model(
 
     Parameters
     ----------
-    catalog : `neucov.catalog.Catalog` (tables, scans, checkpoints, tracking, model name).
+    catalog : `neucov.flows.catalog.Catalog` (tables, scans, checkpoints, tracking, model name).
     cfg : configuration; ``model`` and ``train`` sections choose the network and the loop,
         the covariance rows used are those of ``cfg.result_hash()`` and ``cfg.icp.engine``.
     dataset : catalog dataset the scans are read from.
@@ -149,7 +149,7 @@ def train_covariance_model(
     register : register the model under the catalog's ``covariance_model`` name and move its
         alias when this run's validation KL is the best.
     """
-    from neucov.training import checkpoint as ckpt
+    from neucov.learning import checkpoint as ckpt
 
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
@@ -186,7 +186,7 @@ def train_covariance_model(
                 {
                     "neucov.variant": variant,
                     "neucov.data_hash": cfg.result_hash(),
-                    "neucov.regime": cfg.perturbation.regime,
+                    "neucov.generation.regime": cfg.perturbation.regime,
                     "neucov.engine": cfg.icp.engine,
                     "neucov.training_key": key,
                     "neucov.device": str(device),
@@ -262,7 +262,7 @@ def train_covariance_model(
                     "neucov.variant": variant,
                     "neucov.dataset": dataset,
                     "neucov.engine": cfg.icp.engine,
-                    "neucov.regime": _regime(cfg),
+                    "neucov.generation.regime": _regime(cfg),
                     "neucov.best_val_kl": f"{result.best_val_kl:.6g}",
                 },
             )
@@ -300,7 +300,7 @@ def _regime(cfg: NeucovConfig) -> str:
 
 def sampling_ess(cfg: NeucovConfig, Y_train: np.ndarray) -> float:
     """Kish's effective sample size of the configured sampling law over the training targets."""
-    from neucov.trainset import effective_sample_size
+    from neucov.learning.trainset import effective_sample_size
 
     return effective_sample_size(LoopSettings.from_config(cfg.train).sampling.weights(Y_train))
 

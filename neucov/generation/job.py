@@ -69,7 +69,7 @@ def candidate_frames(
     edge_policy: str,
 ) -> list[int]:
     """Frames with a scan, inside the optional inclusive range, that the edge policy keeps."""
-    from neucov.localmap import local_map_frames
+    from neucov.generation.localmap import local_map_frames
 
     available = [f for f in reader.frames if reader.has_scan(f)]
     lo, hi = frame_range if frame_range else (min(available), max(available))
@@ -138,7 +138,7 @@ def plan_generation(
     or to None (the plan's frames); by default every sequence, the plan's frames.
     Returns the shards and the counts per split of the whole plan.
     """
-    from neucov.splits import plan_splits
+    from neucov.generation.splits import plan_splits
 
     plan = plan_splits(dataset_candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next)
     shards: list[Shard] = []
@@ -225,7 +225,7 @@ def inputs_hash(reader: SequenceReader, frame: int, available: Sequence[int], cf
     """Fingerprint of what a frame's row is built from: the bytes and poses of the reference
     scan and of every scan of its local-map window. A changed input changes it."""
     from neucov.config import stable_hash
-    from neucov.localmap import local_map_frames
+    from neucov.generation.localmap import local_map_frames
 
     lm = cfg.local_map
     window = local_map_frames(frame, available, lm.n_prev, lm.n_next, lm.edge_policy) or []
@@ -307,7 +307,8 @@ def process_frame(
 ) -> tuple[dict, list[dict]]:
     """One reference scan: local map, trials, covariance, baselines. Returns the covariance row
     (without split) and the trial rows. Raises on failure; `stage` is set on the exception."""
-    from neucov import baselines, localmap, montecarlo, perturb
+    from neucov.generation import closed_forms as baselines
+    from neucov.generation import localmap, montecarlo, perturb
 
     lm_cfg, pt_cfg = cfg.local_map, cfg.perturbation
     t_frame = time.perf_counter()

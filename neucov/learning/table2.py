@@ -3,7 +3,7 @@ and the per-segment breakdown.
 
 KL divergences between ICP covariances are heavy-tailed (DESIGN.md: two estimates of the same scan
 differ by KL 2 to 36), so a mean is set by a few scans; Table 2 reports the median beside the
-mean, each with the resolution floor of neucov.losses (the regularisation the loss uses) and bare
+mean, each with the resolution floor of neucov.learning.loss (the regularisation the loss uses) and bare
 (only the jitter that keeps a matrix factorisable).
 
 Noise reference: the trials of every test scan are split into two halves (even and odd trial
@@ -23,13 +23,13 @@ import numpy as np
 import torch
 
 from neucov.errors import DataError
-from neucov.losses import gaussian_kl
+from neucov.learning.loss import gaussian_kl
 
 
 def kl_per_scan(Y_hat: np.ndarray, Y_gt: np.ndarray, floored: bool = True) -> np.ndarray:
     """(B,) KL(N(0, Y_hat) || N(0, Y_gt)) of each scan; NaN where a matrix cannot be factorised.
 
-    floored : with the resolution floor of neucov.losses on both sides (the loss's
+    floored : with the resolution floor of neucov.learning.loss on both sides (the loss's
         regularisation), else bare (jitter only).
     """
     Y_hat = np.asarray(Y_hat, dtype=np.float64)

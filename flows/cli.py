@@ -47,7 +47,7 @@ SetOpt = Annotated[
 
 
 def _catalog():
-    from neucov.catalog import Catalog
+    from neucov.flows.catalog import Catalog
 
     return Catalog.load(state.catalog_path, state.data_root)
 
@@ -152,7 +152,7 @@ def config_show(profile: ProfileOpt = "demo", overrides: SetOpt = None) -> None:
     """The profile with its overrides, as every stage sees it, and its hashes."""
     import yaml
 
-    from neucov.training.tracking import config_hash
+    from neucov.flows.tracking import config_hash
 
     cfg = _config(profile, overrides)
     sys.stdout.write(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
@@ -167,7 +167,7 @@ def config_show(profile: ProfileOpt = "demo", overrides: SetOpt = None) -> None:
 def doctor() -> None:
     """Check what a run needs: libusb, Open3D, the compiler and fast kernel, the Prefect API,
     the tracking URI and the data paths. One line per check; exit 1 when one fails."""
-    from neucov.doctor import run_checks
+    from neucov.flows.doctor import run_checks
 
     results = run_checks(_catalog())
     colour = {"ok": "green", "warn": "yellow", "fail": "red"}
@@ -281,7 +281,7 @@ def info(
             raise DataError(tables.describe_read_error(catalog.table_uri(name), exc)) from exc
         _print_arrow(result, title=f"{name} (version {tables.version(catalog.table_uri(name))})")
         if name == "covariances" and dataset:
-            from neucov import generate as gen
+            from neucov.generation import job as gen
 
             readers = {s: catalog.open_sequence(dataset, s) for s in catalog.sequences(dataset)}
             stale = gen.stale_rows(readers, {n: catalog.table_uri(n) for n in gen.TABLES})
@@ -405,9 +405,9 @@ def generate(
     ] = False,
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
-    from neucov import generate as gen
     from neucov.config import parse_overrides
     from neucov.errors import ConfigError
+    from neucov.generation import job as gen
 
     catalog = _catalog()
     cfg = _config(profile, overrides)

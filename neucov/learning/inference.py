@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from neucov.losses import CovarianceMetrics, covariance_metrics
+from neucov.learning.loss import CovarianceMetrics, covariance_metrics
 from neucov.models import covariance_from_cholesky
 
 
@@ -50,7 +50,7 @@ def predict_covariances(
 
 
 def metrics_of(Y_hat: np.ndarray, Y_gt: np.ndarray) -> CovarianceMetrics:
-    """KL and MAE of (B, 6, 6) predictions against targets (see `neucov.losses`)."""
+    """KL and MAE of (B, 6, 6) predictions against targets (see `neucov.learning.loss`)."""
     return covariance_metrics(torch.as_tensor(Y_hat), torch.as_tensor(Y_gt))
 
 

@@ -79,7 +79,7 @@ class CovarianceNet(nn.Module):
     """A backbone with the covariance head: list of scans -> (B, 6, 6) Cholesky factors.
 
     ``forward(scans)`` takes [(points (N_b, 3), reflectance (N_b,)), ...] float32 tensors in
-    the LiDAR frame [m]; PointNet++ needs every N_b equal (see `neucov.training.data`). The
+    the LiDAR frame [m]; PointNet++ needs every N_b equal (see `neucov.learning.data`). The
     predicted covariance is Y_hat = L L^T in [m^2, rad^2], twist order [u; omega].
     """
 

@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 
 from neucov.errors import DataError
-from neucov.training.checkpoint import safe_load
-from neucov.training.model import HEAD_PREFIX, CovarianceNet, backbone_state
+from neucov.learning.checkpoint import safe_load
+from neucov.learning.model import HEAD_PREFIX, CovarianceNet, backbone_state
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,9 @@ import torch
 from mlflow.pyfunc import PythonModel
 
 from neucov.errors import DataError
-from neucov.training.data import ScanPreparer
-from neucov.training.inference import predict_covariances
-from neucov.training.model import CovarianceNet, model_from_spec
+from neucov.learning.data import ScanPreparer
+from neucov.learning.inference import predict_covariances
+from neucov.learning.model import CovarianceNet, model_from_spec
 
 WEIGHTS = "weights"
 
@@ -46,7 +46,7 @@ def save_weights(model: CovarianceNet, preparer: ScanPreparer, path: Path) -> Pa
 
 
 def load_weights(path: Path) -> tuple[CovarianceNet, ScanPreparer]:
-    from neucov.training.checkpoint import safe_load
+    from neucov.learning.checkpoint import safe_load
 
     blob = safe_load(path, "model weights file")
     if not isinstance(blob, dict) or not {"spec", "state_dict", "preparer"} <= set(blob):

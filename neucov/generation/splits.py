@@ -269,7 +269,7 @@ def window_leaks(
 ) -> list[tuple[tuple[str, int], tuple[str, int]]]:
     """(frame of `split`, training frame inside its local-map window) pairs: the leaks of a plan.
 
-    The window of frame k is k - n_prev .. k + n_next of the same sequence (neucov.localmap).
+    The window of frame k is k - n_prev .. k + n_next of the same sequence (neucov.generation.localmap).
     """
     train = {k for k, v in assignment.items() if v == "train"}
     return [

@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from neucov.config import NeucovConfig, stable_hash
-from neucov.training.data import ScanPreparer
-from neucov.training.model import CovarianceNet
+from neucov.learning.data import ScanPreparer
+from neucov.learning.model import CovarianceNet
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ def input_example(preparer: ScanPreparer, n_scans: int = 2, n_points: int = 256)
     """Two small synthetic scans (a batch of 2: the model takes any batch size)."""
     import numpy as np
 
-    from neucov.training.pyfunc import scans_frame
+    from neucov.flows.mlflow_model import scans_frame
 
     rng = np.random.default_rng(0)
     scans = []
@@ -144,20 +144,20 @@ def log_covariance_model(
     registered_name: str | None,
     name: str = "model",
 ) -> LoggedModel:
-    """Log the model from code (`neucov/training/pyfunc_model.py` + the neucov package +
+    """Log the model from code (`flows/mlflow_model_code.py` + the neucov package +
     weights.pt), with its real requirements, signature and an input example; registered when a
     name is given. Returns its URI (models:/m-...) and version."""
     import mlflow
 
     import neucov
-    from neucov.training.pyfunc import WEIGHTS, save_weights, signature
+    from neucov.flows.mlflow_model import WEIGHTS, save_weights, signature
 
     package = Path(neucov.__file__).resolve().parent
     with tempfile.TemporaryDirectory() as tmp:
         weights = save_weights(model, preparer, Path(tmp) / "weights.pt")
         info = mlflow.pyfunc.log_model(
             name=name,
-            python_model=str(package / "training" / "pyfunc_model.py"),
+            python_model=str(Path(__file__).resolve().parent / "mlflow_model_code.py"),
             code_paths=[str(package)],
             artifacts={WEIGHTS: str(weights)},
             signature=signature(),

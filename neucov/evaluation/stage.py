@@ -17,7 +17,7 @@ from neucov.datasets.base import SequenceReader
 from neucov.errors import DataError
 from neucov.evaluation.localizer import MapLocalizer
 from neucov.evaluation.motion import motion_input
-from neucov.evaluation.run import (
+from neucov.evaluation.sequence import (
     FilterSettings,
     SequenceEvaluation,
     evaluate_sequence,
@@ -40,9 +40,9 @@ def make_localizer(
     seed: int | None = None,
 ) -> MapLocalizer:
     """The localizer with generation's local-map settings and ICP engine (reads cfg.local_map,
-    its prior-map pose noise, and cfg.icp through neucov.generate.make_engine); ``seed``
+    its prior-map pose noise, and cfg.icp through neucov.generation.job.make_engine); ``seed``
     (default cfg.seed, generation's) seeds the mapping-pose noise."""
-    from neucov.generate import make_engine
+    from neucov.generation.job import make_engine
 
     lm = cfg.local_map
     return MapLocalizer(
@@ -124,7 +124,7 @@ def evaluate(
     NeucovError : the predictor failed.
     RegimeMismatchError : the table's rows or the model come from another regime.
     """
-    from neucov.regime import check_regime
+    from neucov.generation.regime import check_regime
 
     if regime is not None and predictor is not None:
         check_regime(

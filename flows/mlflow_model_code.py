@@ -8,6 +8,6 @@ registries you trust (README, "Trust").
 
 from mlflow.models import set_model
 
-from neucov.training.pyfunc import CovariancePyfunc
+from neucov.flows.mlflow_model import CovariancePyfunc
 
 set_model(CovariancePyfunc())
