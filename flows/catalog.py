@@ -149,6 +149,13 @@ class Catalog:
             raise ConfigError(f"{self.file}: table {name!r} has no path")
         return str(entry.get("path"))
 
+    def store(self, version: int | None = None):
+        """The covariance store over every table of the catalog (`neucov.store`)."""
+        from neucov.store import CovarianceStore
+
+        names = [n for n, e in self.entries.items() if e.type == "delta_table"]
+        return CovarianceStore({n: self.table_uri(n) for n in names}, version)
+
     def sequence_datasets(self) -> list[str]:
         return [n for n, e in self.entries.items() if e.type == "kitti_odometry"]
 

@@ -14,8 +14,9 @@ from prefect.artifacts import create_markdown_artifact
 from neucov import evaluation
 from neucov.config import NeucovConfig, deep_update
 from neucov.evaluation import trajectory_plots as plots
+from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
-from neucov.flows.kalman_tracking import log_evaluation_run
+from neucov.icp.factory import engine_name
 
 
 def _predictor(
@@ -28,10 +29,12 @@ def _predictor(
     is used, and None (the strategy is then reported as skipped) when there is none yet.
     """
     from neucov.errors import ConfigError
-    from neucov.learning.predictor import CovariancePredictor
+    from neucov.learning import SequencePredictor
 
+    tracking.use_catalog(catalog)
+    uri = model_uri or tracking.registered_model_uri(catalog, data_hash)
     try:
-        return CovariancePredictor(catalog, model_uri, dataset=dataset, data_hash=data_hash)
+        model = tracking.load_scan_model(uri)
     except Exception as exc:  # MLflow raises its own types for a missing model or alias
         if model_uri is None:
             get_run_logger().warning("no registered covariance model to predict with: %s", exc)
@@ -39,6 +42,7 @@ def _predictor(
         raise ConfigError(
             f"model URI {model_uri!r} does not load from {catalog.tracking_uri}: {exc}"
         ) from None
+    return SequencePredictor(model, lambda seq: catalog.open_sequence(dataset, seq))
 
 
 @task(name="evaluate_sequence", task_run_name="kalman {sequence} seed {seed}")
@@ -61,9 +65,9 @@ def evaluate_sequence_task(
         evaluation.make_localizer(reader, cfg),
         frame_range=frame_range,
         strategies=options.strategies,
-        covariances_root=catalog.table_uri("covariances"),
+        store=catalog.store(),
         config_hash=cfg.result_hash(),
-        engine_name=cfg.icp.engine,
+        engine_name=engine_name(cfg.icp),
         predictor=predictor,
         settings=options.settings,
         oxts_root=catalog.entry(dataset).get("oxts_root"),
@@ -87,7 +91,7 @@ def evaluation_params(
         "dataset": dataset,
         "profile": cfg.profile,
         "covariance_config_hash": cfg.result_hash(),
-        "engine": cfg.icp.engine,
+        "engine": engine_name(cfg.icp),
         "local_map": cfg.local_map.model_dump(mode="json"),
         "icp": cfg.icp.model_dump(mode="json"),
         "model_uri": model_uri,
@@ -140,13 +144,12 @@ def evaluate_kalman(
     create_markdown_artifact(markdown=table, key="kalman-evaluation", description="Table 3")
     logger.info("config %s\n%s", config_hash, table)
     try:
-        log_evaluation_run(
-            catalog.tracking_uri,
+        tracking.log_evaluation_run(
+            catalog,
             {**params, "config_hash": config_hash},
             rows,
             artifacts,
             run_name=f"kalman-{dataset}-{config_hash}",
-            artifact_location=catalog.artifact_location,
         )
     except Exception as exc:  # tracking is a report, not a result: the rows are written
         logger.warning("MLflow logging failed: %s: %s", type(exc).__name__, exc)

@@ -15,9 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pandas as pd
+
 from neucov.config import NeucovConfig, stable_hash
 from neucov.learning.data import ScanPreparer
 from neucov.learning.model import CovarianceNet
+from neucov.learning.predictor import RawScans, ScanCovarianceModel
 
 log = logging.getLogger(__name__)
 
@@ -67,19 +71,24 @@ def experiment_id(name: str, artifact_location: str | None) -> str:
 
 @contextmanager
 def run(
-    catalog, experiment: str, run_name: str | None = None, run_id: str | None = None
+    catalog,
+    experiment: str,
+    run_name: str | None = None,
+    run_id: str | None = None,
+    system_metrics: bool = True,
 ) -> Iterator[Any]:
-    """An active MLflow run with system metrics (CPU, memory, GPU when present) sampled."""
+    """An active MLflow run, by default with system metrics (CPU, memory, GPU when present)."""
     import mlflow
 
     use_catalog(catalog)
     exp = experiment_id(experiment, catalog.artifact_location)
-    mlflow.set_system_metrics_sampling_interval(2)
+    if system_metrics:
+        mlflow.set_system_metrics_sampling_interval(2)
     with mlflow.start_run(
         experiment_id=exp,
         run_name=None if run_id else run_name,
         run_id=run_id,
-        log_system_metrics=True,
+        log_system_metrics=system_metrics,
     ) as active:
         yield active
 
@@ -126,10 +135,6 @@ def model_requirements() -> list[str]:
 
 def input_example(preparer: ScanPreparer, n_scans: int = 2, n_points: int = 256):
     """Two small synthetic scans (a batch of 2: the model takes any batch size)."""
-    import numpy as np
-
-    from neucov.flows.mlflow_model import scans_frame
-
     rng = np.random.default_rng(0)
     scans = []
     for _ in range(n_scans):
@@ -150,7 +155,7 @@ def log_covariance_model(
     import mlflow
 
     import neucov
-    from neucov.flows.mlflow_model import WEIGHTS, save_weights, signature
+    from neucov.learning.checkpoint import WEIGHTS, save_weights
 
     package = Path(neucov.__file__).resolve().parent
     with tempfile.TemporaryDirectory() as tmp:
@@ -288,3 +293,346 @@ def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str) -> str:
                 finite = {k: float(v) for k, v in values.items() if v == v}
                 mlflow.log_metrics(finite, model_id=model_id)
         return active.info.run_id
+
+
+# -- the logged model's interface ---------------------------------------------------------------
+
+
+def scans_frame(scans: RawScans) -> pd.DataFrame:
+    """The pyfunc input for [(points (N, 3), reflectance (N,) or None), ...]."""
+    return pd.DataFrame(
+        {
+            "points": [np.asarray(p, dtype=np.float64).reshape(-1) for p, _ in scans],
+            "reflectance": [
+                np.zeros(len(p)) if r is None else np.asarray(r, dtype=np.float64).reshape(-1)
+                for p, r in scans
+            ],
+        }
+    )
+
+
+def signature():
+    """The logged model's signature (flows/mlflow_model_code.py documents it)."""
+    from mlflow.models import ModelSignature
+    from mlflow.types.schema import Array, ColSpec, Schema, TensorSpec
+
+    return ModelSignature(
+        inputs=Schema(
+            [
+                ColSpec(Array("double"), "points"),
+                ColSpec(Array("double"), "reflectance", required=False),
+            ]
+        ),
+        outputs=Schema([TensorSpec(np.dtype("float64"), (-1, 36))]),
+    )
+
+
+def model_regime(model_uri: str) -> str | None:
+    """The start-distribution regime a logged model was trained under (its run's
+    ``neucov.regime`` tag), or None for a model logged before regimes were recorded."""
+    import mlflow
+
+    info = mlflow.models.get_model_info(model_uri)
+    if not info.run_id:
+        return None
+    return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.regime")
+
+
+def load_scan_model(model_uri: str) -> ScanCovarianceModel:
+    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out)."""
+    import mlflow
+
+    model = mlflow.pyfunc.load_model(model_uri)
+    return ScanCovarianceModel(
+        model_uri,
+        model_regime(model_uri),
+        lambda raw: np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6),
+    )
+
+
+def registered_model_uri(catalog, data_hash: str | None = None) -> str:
+    """``models:/<name>@<alias>`` of the catalog's registered covariance model; with a data
+    hash the champion trained on those covariances (``@<alias>-<data_hash>``)."""
+    entry = catalog.entry("covariance_model")
+    alias = str(entry.get("alias", "champion"))
+    if data_hash:
+        alias = champion_alias(alias, data_hash)
+    return f"models:/{entry.get('name')}@{alias}"
+
+
+def init_state(source: str):
+    """The state dict ``train.init_from`` names: an MLflow model URI of a model logged by
+    neucov, or a checkpoint path (read by the library)."""
+    import torch
+
+    from neucov.errors import DataError
+    from neucov.learning.warmstart import checkpoint_state_dict, is_model_uri
+
+    if not is_model_uri(source):
+        return checkpoint_state_dict(source)
+    import mlflow
+
+    try:
+        wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
+    except Exception as exc:  # MLflow raises several types for an unknown URI
+        raise DataError(f"init_from: cannot load MLflow model {source!r}: {exc}") from exc
+    model = getattr(wrapper, "model", None)
+    if not isinstance(model, torch.nn.Module):
+        raise DataError(f"init_from: {source!r} is not a neucov model")
+    return model.state_dict()
+
+
+def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
+    """variant -> model URI of the run with the best validation KL per variant, among the runs
+    of the covariance experiment trained on this configuration's data."""
+    import mlflow
+
+    from neucov.learning.scoring import PAPER_KL
+
+    use_catalog(catalog)
+    exp = mlflow.get_experiment_by_name(EXPERIMENT)
+    if exp is None:
+        return {}
+    runs = mlflow.search_runs(
+        [exp.experiment_id],
+        filter_string=f"tags.`neucov.data_hash` = '{cfg.result_hash()}'",
+        output_format="list",
+    )
+    best: dict[str, tuple[float, str]] = {}
+    for r in runs:
+        variant, uri = r.data.tags.get("neucov.variant"), r.data.tags.get("neucov.model_uri")
+        kl = r.data.metrics.get(BEST_METRIC)
+        if variant and uri and kl is not None and kl < best.get(variant, (np.inf, ""))[0]:
+            best[variant] = (kl, uri)
+    return {v: best[v][1] for v in PAPER_KL if v in best}
+
+
+# -- the Kalman filter evaluation ---------------------------------------------------------------
+
+KALMAN_EXPERIMENT = "neucov-kalman"
+
+
+def metric_items(rows) -> dict[str, float]:
+    """Finite metrics of kf_results-like rows (with "sequence" and optional "nis_mean"), named
+    ``<sequence>[.s<seed>].<strategy>.<ade_m|fde_m|nees_mean|nees_frac_inside|nis_mean>``, and
+    the repetition summary ``runs.<strategy>.<n_runs|ade_mean_runs_m|ade_ci95_low_m|
+    ade_ci95_high_m>``."""
+    import math
+
+    out = {}
+    for r in rows:
+        name = str(r.get("sequence", "all")) + (f".s{r['seed']}" if r.get("seed") else "")
+        for key in ("ade_m", "fde_m", "nees_mean", "nees_frac_inside", "nis_mean"):
+            value = r.get(key)
+            if value is not None and math.isfinite(value):
+                out[f"{name}.{r['strategy']}.{key}"] = float(value)
+        # Repetition summary (the same on every run's row): mean over runs and 95% interval.
+        for key in ("n_runs", "ade_mean_runs_m", "ade_ci95_low_m", "ade_ci95_high_m"):
+            value = r.get(key)
+            if value is not None and math.isfinite(value):
+                out[f"runs.{r['strategy']}.{key}"] = float(value)
+    return out
+
+
+def log_evaluation_run(
+    catalog, params: dict[str, Any], rows, artifacts=(), run_name: str | None = None
+) -> str:
+    """One Kalman evaluation as a run of the "neucov-kalman" experiment: the flat parameters,
+    the metrics of :func:`metric_items` and the files given (plots, the markdown table).
+    Returns the run id."""
+    import mlflow
+
+    with run(catalog, KALMAN_EXPERIMENT, run_name, system_metrics=False) as active:
+        items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
+        for start in range(0, len(items), 90):  # log_batch takes at most 100 params
+            mlflow.log_params(dict(items[start : start + 90]))
+        log_metrics(metric_items(rows))
+        for path in artifacts:
+            mlflow.log_artifact(str(path))
+        return active.info.run_id
+
+
+# -- training and pre-training runs -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrainingRun:
+    """A tracked training run: the learning stage's result and where MLflow holds it."""
+
+    run_id: str
+    model_uri: str
+    registered_name: str
+    version: str | None
+    champion: bool
+    trained: Any  # neucov.learning.TrainedModel
+
+    def __getattr__(self, name: str):  # best_val_kl, test, history, ... of the trained model
+        return getattr(self.__dict__["trained"], name)
+
+
+def _log_dataset(catalog, cfg: NeucovConfig, data, dataset: str) -> None:
+    """The run's input: the covariances table at the version read (an MLflow dataset whose
+    source names the table and version), and the dataset's picture (per-sequence sigma along the
+    drive, wrong-minimum fraction) as artifacts and metrics."""
+    import mlflow
+
+    from neucov.generation.dataset_picture import dataset_picture
+
+    root = catalog.table_uri("covariances")
+    log_table_input(
+        root, data.table_version, cfg.result_hash(), {s: len(d) for s, d in data.splits.items()}
+    )
+    mlflow.set_tag("neucov.dataset", dataset)
+    with tempfile.TemporaryDirectory() as tmp:
+        picture = dataset_picture(root, Path(tmp), cfg.result_hash())
+        mlflow.log_artifacts(tmp, "dataset")
+    log_metrics(picture.metrics())
+
+
+def _epoch_metrics(r) -> None:
+    from neucov.learning.inference import metrics_dict
+
+    values = {
+        "train_loss": r.train_loss,
+        "val_loss": r.val_loss,
+        "epoch_seconds": r.seconds,
+        "samples_per_s": r.samples / r.seconds,
+    }
+    values.update(metrics_dict(r.train, "train"))
+    values.update(metrics_dict(r.val, "val"))
+    log_metrics(values, step=r.epoch)
+
+
+def track_training(
+    catalog,
+    cfg: NeucovConfig,
+    dataset: str = "sim",
+    run_name: str | None = None,
+    resume: bool = True,
+    register: bool = True,
+) -> TrainingRun:
+    """Train the configured covariance model (`neucov.learning.train_model`) inside an MLflow
+    run: parameters, the table version read, epoch metrics, test metrics, plots, the logged
+    model, its registration and the per-data `champion` alias when its validation KL is best.
+
+    ``run_name`` names the run and its checkpoint folder (default ``<variant>-<key>``); with
+    ``resume`` a checkpoint folder's ``last.pt`` and its MLflow run are continued.
+    """
+    import json
+
+    import mlflow
+
+    from neucov import learning
+    from neucov.icp.factory import engine_name
+
+    data = learning.load_data(catalog.store(), lambda seq: catalog.open_sequence(dataset, seq), cfg)
+    variant, key = learning.variant_name(cfg), learning.training_key(cfg)
+    run_name = run_name or f"{variant}-{key}"
+    checkpoint_dir = catalog.path("checkpoints") / run_name
+    previous_run = learning.previous_run_id(checkpoint_dir) if resume else None
+    state = init_state(cfg.train.init_from) if cfg.train.init_from else None
+    entry = catalog.entry("covariance_model")
+    name, alias = str(entry.get("name")), str(entry.get("alias", "champion"))
+    with run(catalog, EXPERIMENT, run_name, previous_run) as active:
+        run_id = active.info.run_id
+        if previous_run is None:
+            log_config(
+                cfg,
+                {
+                    "neucov.variant": variant,
+                    "neucov.data_hash": cfg.result_hash(),
+                    "neucov.regime": cfg.perturbation.regime,
+                    "neucov.engine": engine_name(cfg.icp),
+                    "neucov.training_key": key,
+                    "neucov.device": str(learning.choose_device(cfg.train.device)),
+                },
+            )
+            _log_dataset(catalog, cfg, data, dataset)
+            skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
+            sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
+            ess = learning.sampling_ess(cfg, data["train"].Y)
+            log_metrics({**skipped, **sizes, "sampling_ess": ess})
+        trained = learning.train_model(
+            data,
+            cfg,
+            checkpoint_dir,
+            resume=resume,
+            init_state=state,
+            on_epoch=_epoch_metrics,
+            checkpoint_extra={"mlflow_run_id": run_id},
+        )
+        warm = trained.warm_start
+        if warm and previous_run is None:
+            mlflow.log_text(json.dumps(warm.__dict__, indent=1), "init_from.json")
+            log_metrics(
+                {"init_loaded_keys": len(warm.loaded), "init_missing_keys": len(warm.missing)}
+            )
+        log_metrics(
+            {
+                BEST_METRIC: trained.best_val_kl,
+                "best_epoch": trained.best_epoch,
+                **learning.metrics_dict(trained.test, "test"),
+            }
+        )
+        with tempfile.TemporaryDirectory() as tmp:
+            for path in learning.training_plots(trained, data, Path(tmp), cfg.train.n_plot_scans):
+                mlflow.log_artifact(str(path), "plots")
+        logged = log_covariance_model(trained.model, trained.preparer, name if register else None)
+        mlflow.set_tag("neucov.model_uri", logged.model_uri)
+        champion = False
+        if register and logged.version is not None:
+            tag_version(
+                name,
+                logged.version,
+                {
+                    "neucov.data_hash": cfg.result_hash(),
+                    "neucov.config_hash": config_hash(cfg),
+                    "neucov.variant": variant,
+                    "neucov.dataset": dataset,
+                    "neucov.engine": engine_name(cfg.icp),
+                    "neucov.regime": learning.start_sigmas(cfg),
+                    "neucov.best_val_kl": f"{trained.best_val_kl:.6g}",
+                },
+            )
+            champion = promote_if_better(
+                name, alias, logged.version, trained.best_val_kl, cfg.result_hash()
+            )
+    return TrainingRun(
+        run_id, logged.model_uri, name if register else "", logged.version, champion, trained
+    )
+
+
+@dataclass(frozen=True)
+class PretrainRun:
+    run_id: str
+    model_uri: str
+    weights_path: Path
+    history: list[dict[str, float]]
+    n_train: int
+    n_val: int
+
+
+def track_pretraining(catalog, cfg: NeucovConfig, dataset: str = "sim") -> PretrainRun:
+    """Segmentation pre-training (`neucov.learning.pretrain_segmentation`) in an MLflow run of
+    the "neucov-pretrain" experiment; the backbone goes to the checkpoints folder and is logged
+    as a model whose URI `train.init_from` accepts."""
+    from neucov import learning
+    from neucov.learning.checkpoint import save_weights
+
+    with run(catalog, PRETRAIN_EXPERIMENT, f"pretrain-{cfg.model.size}") as r:
+        log_config(cfg, {"neucov.variant": "pretrain", "neucov.dataset": dataset})
+        result = learning.pretrain_segmentation(
+            catalog.store(),
+            lambda seq: catalog.open_sequence(dataset, seq),
+            catalog.sequences(dataset),
+            cfg,
+            on_epoch=lambda epoch, record: log_metrics(record, step=epoch),
+        )
+        preparer = learning.preparer_for(cfg)
+        folder = catalog.path("checkpoints") / f"pretrain-{r.info.run_id}"
+        folder.mkdir(parents=True, exist_ok=True)
+        weights = save_weights(result.model, preparer, folder / "weights.pt")
+        logged = log_covariance_model(result.model, preparer, None, name="backbone")
+    return PretrainRun(
+        r.info.run_id, logged.model_uri, weights, result.history, result.n_train, result.n_val
+    )

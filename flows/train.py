@@ -1,7 +1,8 @@
 """Covariance-model flows: pre-train the backbone, train the covariance model, evaluate.
 
-Each flow reads the catalog and a profile at its entry and calls one neucov function; the work,
-the tracking and the registration happen in `neucov.learning`.
+Each flow resolves the catalog and a profile at its entry, calls the learning stage
+(`neucov.learning`, which never tracks) and tracks what it returns (`neucov.flows.tracking`:
+the MLflow run, the logged and registered model, the champion alias).
 """
 
 from __future__ import annotations
@@ -11,10 +12,10 @@ from typing import Any
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
+from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
-from neucov.flows.tracking import log_table2
-from neucov.learning import evaluate_model, pretrain_segmentation
-from neucov.learning import train_covariance_model as train_model
+from neucov.learning import evaluate_model
+from neucov.learning.scoring import Table2
 
 
 def _link_mlflow_run(run_id: str) -> None:
@@ -56,7 +57,7 @@ def pretrain_segmentation_flow(
 ) -> dict[str, Any]:
     """Segmentation pre-training of Cylinder3D; returns the backbone's model URI."""
     catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
-    run = pretrain_segmentation(catalog, cfg, dataset)
+    run = tracking.track_pretraining(catalog, cfg, dataset)
     _link_mlflow_run(run.run_id)
     print(f"pre-trained backbone: {run.model_uri} ({run.weights_path})")
     return {
@@ -79,7 +80,7 @@ def train_covariance_model(
 ) -> dict[str, Any]:
     """Train, log and register the configured covariance model."""
     catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
-    run = train_model(catalog, cfg, dataset, run_name=run_name, resume=resume)
+    run = tracking.track_training(catalog, cfg, dataset, run_name=run_name, resume=resume)
     _link_mlflow_run(run.run_id)
     print(
         f"{run.variant}: best val KL {run.best_val_kl:.4g} (epoch {run.best_epoch}), test KL "
@@ -106,8 +107,8 @@ def evaluate_covariance_model(
 ) -> dict[str, Any]:
     """Table 2 on the test split; predictions go to the predictions table."""
     catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
-    result = evaluate_model(catalog, cfg, model_uris, dataset)
-    table2_run = log_table2(catalog, cfg, result.rows, dataset)
+    result = table2(catalog, cfg, model_uris, dataset)
+    table2_run = tracking.log_table2(catalog, cfg, result.rows, dataset)
     _link_mlflow_run(table2_run)
     create_markdown_artifact(
         markdown="# Covariance models (test split)\n\n" + result.markdown,
@@ -120,3 +121,21 @@ def evaluate_covariance_model(
         "rows": [r.__dict__ for r in result.rows],
         "prediction_files": [str(p) for p in result.prediction_files],
     }
+
+
+def table2(
+    catalog: Catalog, cfg, model_uris: dict[str, str] | None = None, dataset: str = "sim"
+) -> Table2:
+    """Table 2 of the given models (by default the best run of each variant in MLflow)."""
+    from neucov.learning.table2 import frame_segments
+
+    uris = model_uris if model_uris is not None else tracking.find_models(catalog, cfg)
+    tracking.use_catalog(catalog)
+    models = {variant: tracking.load_scan_model(uri) for variant, uri in uris.items()}
+    return evaluate_model(
+        catalog.store(),
+        lambda seq: catalog.open_sequence(dataset, seq),
+        cfg,
+        models,
+        segments_for=lambda seq: frame_segments(catalog.path(dataset), seq),
+    )

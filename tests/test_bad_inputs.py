@@ -158,9 +158,9 @@ class _Payload:
 
 
 def test_a_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
-    from neucov.flows.mlflow_model import load_weights
     from neucov.learning import checkpoint as ckpt
-    from neucov.learning.warmstart import source_state_dict
+    from neucov.learning.checkpoint import load_weights
+    from neucov.learning.warmstart import checkpoint_state_dict
 
     marker = tmp_path / "code-ran"
     crafted = tmp_path / "last.pt"
@@ -169,7 +169,7 @@ def test_a_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
     torch.load(crafted, weights_only=False)
     assert marker.exists()
     marker.unlink()
-    for load in (ckpt.load_checkpoint, lambda p: source_state_dict(str(p)), load_weights):
+    for load in (ckpt.load_checkpoint, checkpoint_state_dict, load_weights):
         with pytest.raises(DataError, match="refused to load") as err:
             load(crafted)
         assert str(crafted) in str(err.value)
@@ -177,12 +177,12 @@ def test_a_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
 
 
 def test_init_from_a_file_that_is_not_a_neucov_checkpoint(tmp_path):
-    from neucov.learning.warmstart import source_state_dict
+    from neucov.learning.warmstart import checkpoint_state_dict
 
     other = tmp_path / "other.pt"
     torch.save([1, 2, 3], other)
     with pytest.raises(DataError, match="not a neucov checkpoint") as err:
-        source_state_dict(str(other))
+        checkpoint_state_dict(other)
     assert str(other) in str(err.value)
 
 

@@ -38,6 +38,7 @@ from neucov.evaluation.fusion import to_imu_covariance
 from neucov.generation import job as generate
 from neucov.kalman import run_filter, simulate_imu, velocities_from_poses
 from neucov.lie import se3_adjoint, se3_exp, se3_inv, se3_log
+from neucov.store import CovarianceStore
 
 CFG = build_config(
     {
@@ -107,6 +108,15 @@ def write_cov_rows(root: Path, sequence: str, covs: dict[int, np.ndarray]) -> No
         for f, C in covs.items()
     ]  # fmt: skip
     tables.write(root, "covariances", tables.to_table("covariances", rows, sequence))
+
+
+def _store(root: Path) -> CovarianceStore:
+    return CovarianceStore({"covariances": str(root)})
+
+
+def _rows(root: Path) -> dict:
+    """evaluate()'s keywords for the rows write_cov_rows writes."""
+    return {"store": _store(root), "config_hash": "h", "engine_name": "open3d"}
 
 
 def random_spd(rng, scale: float = 1e-3) -> np.ndarray:
@@ -185,15 +195,16 @@ def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
     frames = list(range(45, 55))
     covs = {f: random_spd(rng) for f in frames}
     write_cov_rows(tmp_path / "cov", "00", covs)
-    table = load_table_covariances(tmp_path / "cov", "00", config_hash="h")
+    table = load_table_covariances(_store(tmp_path / "cov"), "00", "h", "open3d")
     np.testing.assert_array_equal(table.frames, frames)
     floor = FilterSettings().floor_variances()
     ev = evaluate(
         reader,
         localizer,
         frame_range=(frames[0], frames[-1]),
-        covariances_root=tmp_path / "cov",
+        store=_store(tmp_path / "cov"),
         config_hash="h",
+        engine_name="open3d",
         strategies=["fixed", "oracle", "hessian", "censi", "predicted"],
         floor_factors=(4.0,),
     )
@@ -208,9 +219,9 @@ def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
         ev.result("censi").measurement_covariances[2], 2 * covs[47] + np.diag(floor), rtol=1e-12
     )
     assert ev.result("predicted").skipped == "no covariance predictor (model) given"
-    other = load_table_covariances(tmp_path / "cov", "00", config_hash="other")
+    other = load_table_covariances(_store(tmp_path / "cov"), "00", "other", "open3d")
     assert len(other.frames) == 0
-    ev2 = evaluate(reader, localizer, frame_range=(44, 50), covariances_root=tmp_path / "cov",
+    ev2 = evaluate(reader, localizer, frame_range=(44, 50), **_rows(tmp_path / "cov"),
                    strategies=["oracle", "fixed"])  # fmt: skip
     assert "1 of 7 measured frames have no covariance row (first [44])" in (
         ev2.result("oracle").skipped
@@ -228,28 +239,28 @@ def test_a_covariance_that_is_not_positive_definite_names_strategy_sequence_and_
     with pytest.raises(
         DataError, match=r"frame 47: strategy 'oracle', sequence 00: .*not positive"
     ):
-        evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov",
+        evaluate(reader, localizer, frame_range=(45, 49), **_rows(tmp_path / "cov"),
                  strategies=["oracle"])  # fmt: skip
     # The floor turns a numerically singular (PSD) Monte Carlo covariance into a usable one.
     covs[47] = np.zeros((6, 6))
     write_cov_rows(tmp_path / "cov2", "00", covs)  # covariance rows are never replaced
-    ok = evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov2",
+    ok = evaluate(reader, localizer, frame_range=(45, 49), **_rows(tmp_path / "cov2"),
                   strategies=["oracle"])  # fmt: skip
     assert np.isfinite(ok.result("oracle").ade_m)
     strict = replace(FilterSettings(), cov_floor_m=0.0, cov_floor_rad=0.0)
     with pytest.raises(DataError, match="frame 47: strategy 'oracle'"):
-        evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov2",
+        evaluate(reader, localizer, frame_range=(45, 49), **_rows(tmp_path / "cov2"),
                  strategies=["oracle"], settings=strict)  # fmt: skip
 
 
 class TablePredictor:
     """Predicts what the covariances table holds (a perfect model)."""
 
-    def __init__(self, root: Path):
-        self.root = root
+    def __init__(self, root: Path, config_hash: str = "h", engine: str = "open3d"):
+        self.root, self.config_hash, self.engine = root, config_hash, engine
 
     def predict(self, sequence, frames):
-        table = load_table_covariances(self.root, sequence)
+        table = load_table_covariances(_store(self.root), sequence, self.config_hash, self.engine)
         index = {int(f): i for i, f in enumerate(table.frames)}
         return table.cov[[index[f] for f in frames]]
 
@@ -264,7 +275,7 @@ def test_a_perfect_predictor_matches_the_oracle_and_a_failing_one_is_a_clear_err
 ):
     rng = np.random.default_rng(3)
     write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 52)})
-    kw = dict(frame_range=(45, 51), covariances_root=tmp_path / "cov")
+    kw = dict(frame_range=(45, 51), **_rows(tmp_path / "cov"))
     ev = evaluate(reader, localizer, strategies=["oracle", "predicted"],
                   predictor=TablePredictor(tmp_path / "cov"), **kw)  # fmt: skip
     np.testing.assert_array_equal(ev.result("predicted").poses, ev.result("oracle").poses)
@@ -284,7 +295,7 @@ def test_a_filter_fed_with_covariances_of_another_regime_is_refused(reader, loca
 
     rng = np.random.default_rng(4)
     write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 50)})
-    kw = dict(frame_range=(45, 49), covariances_root=tmp_path / "cov")
+    kw = dict(frame_range=(45, 49), **_rows(tmp_path / "cov"))
     with pytest.raises(RegimeMismatchError, match="covariances table .*'deployment'"):
         evaluate(reader, localizer, strategies=["oracle"], regime="deployment", **kw)
     ok = evaluate(reader, localizer, strategies=["oracle"], regime="paper", **kw)
@@ -373,9 +384,10 @@ def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer,
         reader,
         localizer,
         frame_range=RANGE,
-        covariances_root=roots["covariances"],
+        store=_store(roots["covariances"]),
         config_hash=CFG.result_hash(),
-        predictor=TablePredictor(roots["covariances"]),
+        engine_name=CFG.icp.engine,
+        predictor=TablePredictor(roots["covariances"], CFG.result_hash(), CFG.icp.engine),
     )
     table = results_table([ev])
     with capsys.disabled():

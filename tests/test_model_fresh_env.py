@@ -38,7 +38,7 @@ def test_logged_model_predicts_in_a_fresh_environment(tmp_path, monkeypatch):
     requirements = (folder / "requirements.txt").read_text()
     assert "torch==" in requirements and "mlflow==" in requirements, requirements
     example = folder / "input_example.json"
-    assert example.is_file() and (folder / "pyfunc_model.py").is_file()
+    assert example.is_file() and (folder / "mlflow_model_code.py").is_file()
     here = np.asarray(
         mlflow.pyfunc.load_model(str(folder)).predict(tracking.input_example(ScanPreparer(0.8)))
     )

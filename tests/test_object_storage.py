@@ -105,7 +105,7 @@ def test_flows_sql_training_and_evaluation_on_s3(
     from flows.generate import generate_covariances
     from neucov import tables
     from neucov.flows.cli import app
-    from neucov.learning import train_covariance_model
+    from neucov.flows.tracking import track_training as train_covariance_model
 
     tables_root = f"{s3}/pipeline"
     monkeypatch.setenv("NEUCOV_TABLES_ROOT", tables_root)

@@ -12,7 +12,7 @@ from scipy import stats
 from neucov import tables
 from neucov.evaluation import run_summary, summary_markdown
 from neucov.evaluation.report import _summary_columns
-from neucov.flows.kalman_tracking import metric_items
+from neucov.flows.tracking import metric_items
 
 
 def _row(strategy, ade, nees=math.nan, seq="05", seed=0):

@@ -57,7 +57,7 @@ def mlflow_server(tmp_path):
 def test_training_against_a_real_mlflow_server(mlflow_server, sim_root, catalog_for, monkeypatch):
     import mlflow
 
-    from neucov.learning import train_covariance_model
+    from neucov.flows.tracking import track_training as train_covariance_model
 
     url, log = mlflow_server
     monkeypatch.setenv("MLFLOW_TRACKING_URI", url)

@@ -27,6 +27,7 @@ from neucov.learning.trainset import (
     sampling_weights,
 )
 from neucov.lie import se3_adjoint, se3_exp
+from neucov.store import CovarianceStore
 
 
 def _random_cov(rng: np.random.Generator) -> np.ndarray:
@@ -178,7 +179,9 @@ def test_table_without_split_column_is_a_clear_error(tmp_path):
     Y = _random_cov(np.random.default_rng(0))
     write_covariances(tmp_path / "cov", [("00", 1, "train", Y)], drop_split=True)
     with pytest.raises(DataError, match="no 'split' column") as err:
-        load_targets(tmp_path / "cov", "train")
+        load_targets(
+            CovarianceStore({"covariances": str(tmp_path / "cov")}), "train", "h", "open3d"
+        )
     assert str(tmp_path / "cov") in str(err.value)
 
 
@@ -191,9 +194,11 @@ def test_missing_scan_and_nonfinite_target_are_counted_skips(sim_copy, tmp_path)
     write_covariances(tmp_path / "cov", spec)
     (sim_copy / "sequences" / "00" / "velodyne" / "000005.bin").unlink()
     data = load_training_data(
-        tmp_path / "cov",
+        CovarianceStore({"covariances": str(tmp_path / "cov")}),
         lambda seq: KittiOdometryReader(sim_copy, seq),
         ScanPreparer(0.5),
+        "h",
+        "open3d",
         splits=("train", "val"),
     )
     assert [t.frame for t in data["train"].targets] == [3, 4, 6]
@@ -209,7 +214,11 @@ def test_no_usable_training_rows_is_a_clear_error(sim_copy, tmp_path):
     write_covariances(tmp_path / "cov", [("00", 3, "train", bad)])
     with pytest.raises(DataError, match="no usable training rows"):
         load_training_data(
-            tmp_path / "cov", lambda s: KittiOdometryReader(sim_copy, s), ScanPreparer(0.5)
+            CovarianceStore({"covariances": str(tmp_path / "cov")}),
+            lambda s: KittiOdometryReader(sim_copy, s),
+            ScanPreparer(0.5),
+            "h",
+            "open3d",
         )
 
 

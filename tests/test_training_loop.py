@@ -14,14 +14,16 @@ import torch
 from neucov.config import ModelConfig
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import DataError
-from neucov.flows.mlflow_model import CovariancePyfunc, save_weights, scans_frame
+from neucov.flows.mlflow_model_code import CovariancePyfunc
+from neucov.flows.tracking import scans_frame
 from neucov.learning import checkpoint as ckpt
+from neucov.learning.checkpoint import save_weights
 from neucov.learning.data import AugmentSpec, ScanPreparer, SplitData
 from neucov.learning.inference import predict_covariances
 from neucov.learning.loop import LoopSettings, evaluate_split, fit
 from neucov.learning.model import build_model
 from neucov.learning.trainset import ScanStore, Target
-from neucov.learning.warmstart import load_backbone
+from neucov.learning.warmstart import checkpoint_state_dict, load_backbone
 
 SETTINGS = LoopSettings(
     epochs=3, batch_size=4, samples_per_epoch=8, lr=3e-3, weight_decay=0.0, alpha=0.1,
@@ -108,7 +110,7 @@ def test_warm_start_loads_the_backbone_only(tmp_path):
     torch.save({"model": source.state_dict()}, tmp_path / "best.pt")
     target = _model(seed=2)
     head_before = {k: v.clone() for k, v in target.head.state_dict().items()}
-    warm = load_backbone(target, str(tmp_path))
+    warm = load_backbone(target, checkpoint_state_dict(tmp_path), str(tmp_path))
     assert warm.missing == () and warm.unexpected == ()
     src, dst = source.state_dict(), target.state_dict()
     assert set(warm.loaded) == {k for k in src if not k.startswith("net.covariance_head.")}
@@ -116,9 +118,9 @@ def test_warm_start_loads_the_backbone_only(tmp_path):
     assert all(torch.equal(head_before[k], v) for k, v in target.head.state_dict().items())
     bigger = _model(cfg=TINY.model_copy(update={"size": "small"}))
     with pytest.raises(DataError, match="has shape"):
-        load_backbone(bigger, str(tmp_path))
+        load_backbone(bigger, checkpoint_state_dict(tmp_path), str(tmp_path))
     with pytest.raises(DataError, match="no checkpoint file"):
-        load_backbone(target, str(tmp_path / "nothing"))
+        checkpoint_state_dict(tmp_path / "nothing")
 
 
 @pytest.mark.parametrize("backbone", ["cylinder3d", "pointnet2"])

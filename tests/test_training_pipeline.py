@@ -11,15 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from neucov.flows.mlflow_model import scans_frame
+from neucov.flows.tracking import scans_frame, track_pretraining, track_training
+from neucov.flows.train import table2
 from neucov.generation import job as generate
 from neucov.generation.covariance import kl_gaussian
-from neucov.learning import (
-    CovariancePredictor,
-    evaluate_model,
-    pretrain_segmentation,
-    train_covariance_model,
-)
 from neucov.learning.trainset import load_targets
 from neucov.sim import simulate_sequence
 
@@ -69,7 +64,7 @@ def world(tmp_path_factory):
 def small_run(world):
     catalog, cfg = world
     torch.set_num_threads(1)
-    run = train_covariance_model(catalog, catalog.config("test", {**DATA, **SMALL}))
+    run = track_training(catalog, catalog.config("test", {**DATA, **SMALL}))
     return run
 
 
@@ -77,7 +72,7 @@ def test_small_cylinder3d_beats_the_mean_covariance(world, small_run):
     from neucov.learning.fit import load_data
 
     catalog, cfg = world
-    data = load_data(catalog, cfg, "sim")
+    data = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg)
     Y_train, Y_test = data["train"].Y, data["test"].Y
     # The baseline with the numpy KL of neucov.generation.covariance (a second implementation), after
     # the regularisation neucov.learning.loss documents: most 12-trial targets here are singular
@@ -103,7 +98,7 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     client = MlflowClient()
     run = client.get_run(small_run.run_id)
     model = mlflow.pyfunc.load_model("models:/neucov-covariance@champion")
-    data = load_data(catalog, cfg, "sim")
+    data = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg)
     test = data["test"]
     raw = [store_scan(catalog, t) for t in test.targets]
     Y_hat = np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6)
@@ -137,11 +132,11 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
 
     catalog, cfg = world
     tiny = {"train": {"epochs": 1, "pretrain_epochs": 1, "num_threads": 1}}
-    pre = pretrain_segmentation(catalog, catalog.config("test", {**DATA, **tiny}))
+    pre = track_pretraining(catalog, catalog.config("test", {**DATA, **tiny}))
     # Val and test frames are held out, and so are the scans of their local-map windows.
     held = (
-        load_targets(catalog.path("covariances"), "val", cfg.result_hash())[0]
-        + load_targets(catalog.path("covariances"), "test", cfg.result_hash())[0]
+        load_targets(catalog.store(), "val", cfg.result_hash(), "open3d")[0]
+        + load_targets(catalog.store(), "test", cfg.result_hash(), "open3d")[0]
     )
     window = {t.frame + d for t in held for d in range(-6, 3 + 1)}
     assert pre.n_train + pre.n_val == len(set(range(100)) - window)
@@ -150,7 +145,7 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     warm_cfg = catalog.config(
         "test", {**DATA, "train": {**tiny["train"], "init_from": pre.model_uri}}
     )
-    warm = train_covariance_model(catalog, warm_cfg)
+    warm = track_training(catalog, warm_cfg)
     assert warm.variant == "cylinder3d-pretrained" and warm.version == "2"
     assert warm.warm_start.loaded and warm.warm_start.missing == ()
     # The alias points at the version with the lowest validation KL of the two.
@@ -164,7 +159,7 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     assert champion == min(kls, key=kls.get), kls
     assert warm.champion == (champion == "2")
 
-    ev = evaluate_model(catalog, cfg)
+    ev = table2(catalog, cfg)
     methods = [r.method for r in ev.rows]
     assert methods[:2] == ["Cylinder3D", "Cylinder3D pretrained"]
     assert methods[2:] == ["mean covariance (train)", "Hessian (closed form)",
@@ -177,7 +172,7 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     assert by_name["Cylinder3D"].paper_kl == 6.612
     assert "| Cylinder3D pretrained |" in ev.markdown
     print(ev.markdown)
-    test_targets, _ = load_targets(catalog.path("covariances"), "test")
+    test_targets, _ = load_targets(catalog.store(), "test", cfg.result_hash(), "open3d")
     eig = [np.linalg.eigvalsh(t.Y) for t in test_targets]
     assert ev.n_singular_targets == sum(e[0] < 1e-12 * e[-1] for e in eig)
     con = connect({"predictions": catalog.path("predictions")})
@@ -185,7 +180,11 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     assert len(rows) == 20 and len(ev.prediction_files) == 2
     # The Kalman stage's predictor gives what the champion predicts for those frames.
     frames = [f for name, f, _ in rows if name == "cylinder3d"]
-    predictor = CovariancePredictor(catalog)
+    from neucov.flows import tracking
+    from neucov.learning import SequencePredictor
+
+    model = tracking.load_scan_model(tracking.registered_model_uri(catalog))
+    predictor = SequencePredictor(model, lambda s: catalog.open_sequence("sim", s))
     assert predictor.regime == "paper"  # recorded with the run, checked by the Kalman stage
     Y = predictor.predict("00", frames)
     champion_name = "cylinder3d" if champion == "1" else "cylinder3d-pretrained"
@@ -227,7 +226,7 @@ def test_the_run_names_its_table_version_and_that_version_reads_the_same_trainin
     version = int(run.data.tags["neucov.table_version"])
     assert inp.dataset.source_type == "delta_table" and source["delta_table_version"] == version
     assert source["path"] == catalog.table_uri("covariances")
-    before = load_data(catalog, cfg, "sim")
+    before = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg)
     # More scans arrive later: a new training row for the same configuration.
     root = catalog.table_uri("covariances")
     rows = tables.read(root, "covariances").to_pylist()
@@ -237,7 +236,10 @@ def test_the_run_names_its_table_version_and_that_version_reads_the_same_trainin
     del row["sequence"]
     tables.write(root, "covariances", tables.to_table("covariances", [row], "00"))
     pinned = catalog.config("test", {**DATA, "train": {"table_version": version}})
-    again, newest = load_data(catalog, pinned, "sim"), load_data(catalog, cfg, "sim")
+    again, newest = (
+        load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), pinned),
+        load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg),
+    )
     key = [(t.sequence, t.frame) for t in before["train"].targets]
     assert [(t.sequence, t.frame) for t in again["train"].targets] == key
     assert np.array_equal(again["train"].Y, before["train"].Y)

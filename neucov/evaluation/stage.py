@@ -31,6 +31,7 @@ from neucov.evaluation.strategies import (
 )
 from neucov.icp.base import IcpEngine
 from neucov.kalman import ImuNoise
+from neucov.store import CovarianceStore
 
 
 def make_localizer(
@@ -40,14 +41,14 @@ def make_localizer(
     seed: int | None = None,
 ) -> MapLocalizer:
     """The localizer with generation's local-map settings and ICP engine (reads cfg.local_map,
-    its prior-map pose noise, and cfg.icp through neucov.generation.job.make_engine); ``seed``
+    its prior-map pose noise, and cfg.icp through neucov.icp.factory.make_engine); ``seed``
     (default cfg.seed, generation's) seeds the mapping-pose noise."""
-    from neucov.generation.job import make_engine
+    from neucov.icp.factory import make_engine
 
     lm = cfg.local_map
     return MapLocalizer(
         reader,
-        engine or make_engine(cfg),
+        engine or make_engine(cfg.icp, cfg.generation.icp_threads),
         n_prev=lm.n_prev,
         n_next=lm.n_next,
         map_voxel_m=lm.map_voxel_m,
@@ -87,7 +88,7 @@ def evaluate(
     *,
     frame_range: tuple[int, int] | None = None,
     strategies: Sequence[str] = STRATEGIES,
-    covariances_root: str | Path | None = None,
+    store: CovarianceStore | None = None,
     config_hash: str | None = None,
     engine_name: str | None = None,
     predictor: CovariancePredictor | None = None,
@@ -106,8 +107,8 @@ def evaluate(
     reader, localizer : the sequence and ICP against its prior maps (:func:`make_localizer`).
     frame_range : inclusive frame range (default: every frame with a scan).
     strategies : among neucov.evaluation.strategies.STRATEGIES, in the order reported.
-    covariances_root : the covariances table, for fixed, oracle, hessian and censi.
-    config_hash, engine_name : restrict the table's rows to this config hash / engine.
+    store : the covariance store, for fixed, oracle, hessian and censi.
+    config_hash, engine_name : the covariance rows of this config hash and engine.
     predictor : for "predicted" (skipped, with the reason, when None).
     settings : the filter settings and measurement mode.
     oxts_root, use_reader_imu, sim_imu, seed : the IMU source (neucov.evaluation.motion; sim_imu
@@ -145,12 +146,14 @@ def evaluate(
     measured = localizer.frames_with_map(frames)
     table = (
         None
-        if covariances_root is None
-        else load_table_covariances(covariances_root, reader.sequence, config_hash, engine_name)
+        if store is None
+        else load_table_covariances(store, reader.sequence, config_hash, engine_name)
     )
     if regime is not None and table is not None:
         check_regime(
-            regime, table.regimes, f"covariances table {covariances_root} ({reader.sequence})"
+            regime,
+            table.regimes,
+            f"covariances table {store.uri('covariances')} ({reader.sequence})",
         )
     floor = settings.floor_variances()
     covariances = build_strategies(strategies, reader.sequence, measured, table, predictor, floor)

@@ -33,12 +33,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from neucov.errors import DataError, NeucovError
+from neucov.store import CovarianceStore
 
 STRATEGIES = ("fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi")
 _TABLE_COLUMNS = {"oracle": "cov", "hessian": "cov_hessian", "censi": "cov_censi"}
@@ -77,50 +77,20 @@ class TableCovariances:
 
 
 def load_table_covariances(
-    covariances_root: str | Path,
-    sequence: str,
-    config_hash: str | None = None,
-    engine: str | None = None,
+    store: CovarianceStore, sequence: str, config_hash: str, engine: str
 ) -> TableCovariances:
-    """Read one sequence's rows from the covariances table (DuckDB over the Parquet files).
+    """One sequence's rows of ``config_hash`` and ``engine`` from the covariance store."""
+    rows = store.rows(config_hash, engine, sequence=sequence)
 
-    When several rows share a frame (two engines, two runs) the newest is kept.
-
-    Parameters
-    ----------
-    covariances_root : root of the covariances table.
-    sequence : the sequence.
-    config_hash, engine : keep only rows with this config hash / engine when given.
-    """
-    from neucov.sql import connect
-
-    con = connect({"covariances": covariances_root})
-    where, params = ["sequence = ?"], [sequence]
-    for column, value in (("config_hash", config_hash), ("engine", engine)):
-        if value is not None:
-            where.append(f"{column} = ?")
-            params.append(value)
-    has_regime = "regime" in {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
-    sql = (
-        "SELECT frame, cov, cov_hessian, cov_censi, "
-        + ("regime" if has_regime else "NULL")
-        + " FROM covariances WHERE "
-        + " AND ".join(where)
-        + " QUALIFY row_number() OVER (PARTITION BY frame ORDER BY created_at DESC) = 1"
-        " ORDER BY frame"
-    )
-    rows = con.execute(sql, params).fetchall()
-    con.close()
-
-    def stack(i: int) -> np.ndarray:
-        return np.array([r[i] for r in rows], dtype=float).reshape(-1, 6, 6)
+    def stack(values) -> np.ndarray:
+        return np.array(list(values), dtype=float).reshape(-1, 6, 6)
 
     return TableCovariances(
-        np.array([r[0] for r in rows], dtype=int),
-        stack(1),
-        stack(2),
-        stack(3),
-        tuple(r[4] for r in rows),
+        np.array([r.frame for r in rows], dtype=int),
+        stack(r.Y for r in rows),
+        stack(r.Y_hessian for r in rows),
+        stack(r.Y_censi for r in rows),
+        tuple(r.regime for r in rows),
     )
 
 

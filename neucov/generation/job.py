@@ -27,6 +27,7 @@ from neucov.config import NeucovConfig
 from neucov.datasets.base import SequenceReader
 from neucov.errors import ConfigError, DataError
 from neucov.icp.base import IcpEngine, IcpProblem
+from neucov.icp.factory import engine_name
 
 log = logging.getLogger(__name__)
 
@@ -181,23 +182,10 @@ def check_size(cfg: NeucovConfig, n_scans: int) -> None:
 
 
 def make_engine(cfg: NeucovConfig) -> IcpEngine:
-    """The ICP engine the configuration names (the only place that reads cfg.icp)."""
-    from neucov.icp.base import IcpParams
+    """The configured ICP engine on the configured number of threads."""
+    from neucov.icp.factory import make_engine as build
 
-    params = IcpParams(
-        max_correspondence_m=cfg.icp.max_correspondence_m,
-        max_iterations=cfg.icp.max_iterations,
-        relative_fitness=cfg.icp.relative_fitness,
-        relative_rmse=cfg.icp.relative_rmse,
-    )
-    if cfg.icp.engine == "open3d":
-        from neucov.icp.open3d_engine import Open3dEngine, set_open3d_threads
-
-        set_open3d_threads(cfg.generation.icp_threads)
-        return Open3dEngine(params)
-    from neucov.icp.fast_engine import FastEngine
-
-    return FastEngine(params, n_threads=cfg.generation.icp_threads)
+    return build(cfg.icp, cfg.generation.icp_threads)
 
 
 def _now() -> dt.datetime:
@@ -552,7 +540,7 @@ def dry_run(
     """The plan of a run and its ETA, without running anything."""
     import pyarrow.dataset as pads
 
-    cfg_hash, engine = cfg.result_hash(), cfg.icp.engine
+    cfg_hash, engine = cfg.result_hash(), engine_name(cfg.icp)
     done: dict[str, int] = {}
     failed: dict[str, int] = {}
     todo = 0

@@ -94,3 +94,35 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if not isinstance(blob, dict) or "model" not in blob:
         raise DataError("not a neucov training checkpoint (no 'model' state)", path=path)
     return blob
+
+
+#: The artifact name of a logged model's weights file.
+WEIGHTS = "weights"
+
+
+def save_weights(model, preparer, path: Path) -> Path:
+    """weights.pt: network spec, CPU state dict and the scan preparation (a `ScanPreparer`)."""
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    torch.save(
+        {
+            "spec": model.spec(),
+            "state_dict": state,
+            "preparer": {"scan_voxel_m": preparer.scan_voxel_m, "n_points": preparer.n_points},
+        },
+        path,
+    )
+    return path
+
+
+def load_weights(path: Path):
+    """(CovarianceNet in eval mode, ScanPreparer) from a weights.pt."""
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.model import model_from_spec
+
+    blob = safe_load(path, "model weights file")
+    if not isinstance(blob, dict) or not {"spec", "state_dict", "preparer"} <= set(blob):
+        raise DataError("not a neucov weights file (spec, state_dict, preparer)", path=path)
+    model = model_from_spec(blob["spec"])
+    model.load_state_dict(blob["state_dict"])
+    model.eval()
+    return model, ScanPreparer(**blob["preparer"])

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -19,7 +18,6 @@ from torch import Tensor
 
 from neucov.errors import DataError
 from neucov.learning.trainset import (
-    SPLITS,
     ScanStore,
     SkipReport,
     Target,
@@ -28,6 +26,7 @@ from neucov.learning.trainset import (
     random_planar_transform,
     sampling_weights,
 )
+from neucov.store import SPLITS, CovarianceStore
 
 
 def voxel_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -215,35 +214,35 @@ class TrainingData:
 
 
 def load_training_data(
-    covariances_root: str | Path,
+    store: CovarianceStore,
     reader_for: Callable[[str], object],
     preparer: ScanPreparer,
-    config_hash: str | None = None,
-    engine: str | None = None,
+    config_hash: str,
+    engine: str,
     splits: Sequence[str] = SPLITS,
-    table_version: int | None = None,
 ) -> TrainingData:
-    """Targets of the splits through DuckDB and their scans through the readers.
+    """Targets of the splits from the covariance store and their scans through the readers.
 
-    Every split is read from one version of the table: `table_version`, else the newest when
-    the call starts (recorded in the result), so rows committed meanwhile never mix in.
+    Every split is read from one version of the table: the store's version, else the newest
+    when the call starts (recorded in the result), so rows committed meanwhile never mix in.
     Rows with a non-finite covariance or a scan that cannot be read are counted in ``skipped``
     (never silently). Raises DataError when the training split ends up empty.
     """
     from neucov import tables
 
-    if table_version is None:
-        table_version = tables.version(covariances_root)
-    store = ScanStore(reader_for, preparer.reduce)
+    root = store.uri("covariances")
+    if store.version is None:
+        store = store.at_version(tables.version(root))
+    scans = ScanStore(reader_for, preparer.reduce)
     out, skipped = {}, {}
     for split in splits:
-        targets, report = load_targets(covariances_root, split, config_hash, engine, table_version)
-        out[split] = SplitData(split, store.check(targets, report), store)
+        targets, report = load_targets(store, split, config_hash, engine)
+        out[split] = SplitData(split, scans.check(targets, report), scans)
         skipped[split] = report
     if "train" in out and len(out["train"]) == 0:
         raise DataError(
             f"no usable training rows (config hash {config_hash}, engine {engine}; skipped "
             f"{skipped['train'].total})",
-            path=covariances_root,
+            path=root,
         )
-    return TrainingData(out, skipped, config_hash, table_version)
+    return TrainingData(out, skipped, config_hash, store.version)

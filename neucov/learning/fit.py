@@ -1,50 +1,56 @@
-"""`train_covariance_model`: covariance table + scans -> trained model, tracked and registered.
+"""`train_model`: training data + settings -> a trained covariance model (a frozen result).
 
-Reads like its stages: load the splits -> build the model (optionally from pre-trained
-backbone weights) -> fit with checkpoints -> test metrics -> plots -> log and register the
-model -> move the `champion` alias when the validation KL is the best so far.
+Reads like its stages: build the model (optionally from pre-trained backbone weights) -> fit
+with checkpoints -> test metrics. Nothing here tracks or registers: the edge
+(`neucov.flows.train`) opens the MLflow run, passes an ``on_epoch`` observer and logs the
+result.
 """
 
 from __future__ import annotations
 
 import logging
-import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from neucov.config import NeucovConfig, stable_hash
-from neucov.flows import tracking
+from neucov.icp.factory import engine_name
+from neucov.learning import checkpoint as ckpt
 from neucov.learning.data import ScanPreparer, TrainingData, load_training_data
-from neucov.learning.inference import choose_device, metrics_dict
+from neucov.learning.inference import choose_device, predict_covariances
 from neucov.learning.loop import EpochRecord, LoopSettings, evaluate_split, fit
 from neucov.learning.loss import CovarianceMetrics
-from neucov.learning.model import build_model
+from neucov.learning.model import CovarianceNet, build_model
 from neucov.learning.prediction_plots import plot_scan_ellipses, plot_variances
 from neucov.learning.warmstart import WarmStart, load_backbone
+from neucov.store import CovarianceStore
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class TrainingRun:
-    """What a training run produced (the model itself is in MLflow and in the checkpoints)."""
+class TrainedModel:
+    """What a training run produced: the best model (on the CPU), its scan preparation and its
+    numbers. ``Y_test`` are its predictions of the test split, in the split's order."""
 
-    run_id: str
+    model: CovarianceNet
+    preparer: ScanPreparer
     variant: str
-    model_uri: str
-    registered_name: str
-    version: str | None
-    champion: bool
+    training_key: str
     best_epoch: int
     best_val_kl: float
     test: CovarianceMetrics
+    Y_test: np.ndarray
     history: list[EpochRecord]
     skipped: dict[str, int]
+    sampling_ess: float
     checkpoint_dir: Path
     warm_start: WarmStart | None
+    device: str
 
 
 def preparer_for(cfg: NeucovConfig) -> ScanPreparer:
@@ -67,107 +73,66 @@ def training_key(cfg: NeucovConfig) -> str:
     return stable_hash(
         {
             "data": cfg.result_hash(),
-            "engine": cfg.icp.engine,
+            "engine": engine_name(cfg.icp),
             "model": cfg.model.model_dump(mode="json"),
             "train": train,
         }
     )
 
 
-def load_data(catalog, cfg: NeucovConfig, dataset: str) -> TrainingData:
-    """Splits of the covariances table made with this configuration's hash and engine."""
-    return load_training_data(
-        catalog.table_uri("covariances"),
-        lambda seq: catalog.open_sequence(dataset, seq),
-        preparer_for(cfg),
-        cfg.result_hash(),
-        cfg.icp.engine,
-        table_version=cfg.train.table_version,
-    )
-
-
-def _log_dataset(catalog, cfg: NeucovConfig, data: TrainingData, dataset: str) -> None:
-    """The run's input: the covariances table at the version read (an MLflow dataset whose
-    source names the table and version), and the dataset's picture (per-sequence sigma along the
-    drive, wrong-minimum fraction) as artifacts and metrics."""
-    import mlflow
-
-    from neucov.generation.dataset_picture import dataset_picture
-
-    root = catalog.table_uri("covariances")
-    tracking.log_table_input(
-        root, data.table_version, cfg.result_hash(), {s: len(d) for s, d in data.splits.items()}
-    )
-    mlflow.set_tag("neucov.dataset", dataset)
-    with tempfile.TemporaryDirectory() as tmp:
-        picture = dataset_picture(root, Path(tmp), cfg.result_hash())
-        mlflow.log_artifacts(tmp, "dataset")
-    tracking.log_metrics(picture.metrics())
-
-
-def _log_plots(model, data: TrainingData, preparer: ScanPreparer, Y_test, cfg) -> None:
-    import mlflow
-
-    with tempfile.TemporaryDirectory() as tmp:
-        test = data["test"]
-        mlflow.log_artifact(
-            str(plot_variances(Y_test, test.Y, Path(tmp) / "variance_test.png", "test split")),
-            "plots",
-        )
-        val = data["val"]
-        n = min(cfg.train.n_plot_scans, len(val))
-        if n:
-            from neucov.learning.inference import predict_covariances
-
-            scans = [val.scan(i) for i in range(n)]
-            Y_hat = predict_covariances(model, [preparer.finish(*s) for s in scans])
-            labels = [f"{t.sequence}:{t.frame}" for t in val.targets[:n]]
-            path = plot_scan_ellipses(
-                [p for p, _ in scans], Y_hat, val.Y[:n], labels, Path(tmp) / "ellipses_val.png"
-            )
-            mlflow.log_artifact(str(path), "plots")
-
-
-def train_covariance_model(
-    catalog,
+def load_data(
+    store: CovarianceStore,
+    reader_for: Callable[[str], object],
     cfg: NeucovConfig,
-    dataset: str = "sim",
-    run_name: str | None = None,
+) -> TrainingData:
+    """Splits of the covariance store made with this configuration's hash and engine, at the
+    configured table version (``train.table_version``, None: the newest)."""
+    if cfg.train.table_version is not None:
+        store = store.at_version(cfg.train.table_version)
+    return load_training_data(
+        store, reader_for, preparer_for(cfg), cfg.result_hash(), engine_name(cfg.icp)
+    )
+
+
+def previous_run_id(checkpoint_dir: Path) -> str | None:
+    """The tracking run id a resumable checkpoint folder was written under, if any."""
+    last = Path(checkpoint_dir) / ckpt.LAST
+    if not last.is_file():
+        return None
+    return ckpt.load_checkpoint(last).get("mlflow_run_id")
+
+
+def train_model(
+    data: TrainingData,
+    cfg: NeucovConfig,
+    checkpoint_dir: Path,
+    *,
     resume: bool = True,
-    register: bool = True,
-) -> TrainingRun:
-    """Train the configured covariance model on the catalog's covariances table.
+    init_state: dict[str, torch.Tensor] | None = None,
+    on_epoch: Callable[[EpochRecord], None] | None = None,
+    checkpoint_extra: dict[str, Any] | None = None,
+) -> TrainedModel:
+    """Train the configured covariance model on ``data``.
 
     Parameters
     ----------
-    catalog : `neucov.flows.catalog.Catalog` (tables, scans, checkpoints, tracking, model name).
-    cfg : configuration; ``model`` and ``train`` sections choose the network and the loop,
-        the covariance rows used are those of ``cfg.result_hash()`` and ``cfg.icp.engine``.
-    dataset : catalog dataset the scans are read from.
-    run_name : MLflow run name and checkpoint folder; by default ``<variant>-<key>``.
-    resume : go on from the checkpoint folder's ``last.pt`` (and its MLflow run) if present.
-    register : register the model under the catalog's ``covariance_model`` name and move its
-        alias when this run's validation KL is the best.
+    data : the splits (`load_data`).
+    cfg : the run spec; ``model`` and ``train`` choose the network and the loop.
+    checkpoint_dir : where ``last.pt`` / ``best.pt`` go; with ``resume`` a ``last.pt`` there
+        is continued.
+    init_state : backbone weights to start from (``train.init_from`` resolved by the caller).
+    on_epoch : called with every finished epoch's record (the edge logs it).
+    checkpoint_extra : stored in every checkpoint (e.g. the tracking run id).
     """
-    from neucov.learning import checkpoint as ckpt
-
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     device = choose_device(cfg.train.device)
     preparer = preparer_for(cfg)
-    data = load_data(catalog, cfg, dataset)
-    variant = variant_name(cfg)
-    key = training_key(cfg)
-    run_name = run_name or f"{variant}-{key}"
-    checkpoint_dir = catalog.path("checkpoints") / run_name
-    last = checkpoint_dir / ckpt.LAST
-    previous_run = None
-    if resume and last.is_file():
-        previous_run = ckpt.load_checkpoint(last).get("mlflow_run_id")
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg.model)
-    warm = load_backbone(model, cfg.train.init_from) if cfg.train.init_from else None
-    if warm:
+    warm = None
+    if init_state is not None:
+        warm = load_backbone(model, init_state, str(cfg.train.init_from))
         log.info(
             "init_from %s: %d backbone tensors loaded, %d missing, %d unexpected",
             warm.source,
@@ -176,117 +141,65 @@ def train_covariance_model(
             len(warm.unexpected),
         )
     model.to(device)
-    entry = catalog.entry("covariance_model")
-    name, alias = str(entry.get("name")), str(entry.get("alias", "champion"))
-    with tracking.run(catalog, tracking.EXPERIMENT, run_name, previous_run) as active:
-        run_id = active.info.run_id
-        if previous_run is None:
-            tracking.log_config(
-                cfg,
-                {
-                    "neucov.variant": variant,
-                    "neucov.data_hash": cfg.result_hash(),
-                    "neucov.generation.regime": cfg.perturbation.regime,
-                    "neucov.engine": cfg.icp.engine,
-                    "neucov.training_key": key,
-                    "neucov.device": str(device),
-                },
-            )
-            _log_dataset(catalog, cfg, data, dataset)
-            skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
-            sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
-            ess = sampling_ess(cfg, data["train"].Y)
-            log.info(
-                "sampling %s: effective sample size %.1f of %d training scans",
-                cfg.train.sampling,
-                ess,
-                len(data["train"]),
-            )
-            tracking.log_metrics({**skipped, **sizes, "sampling_ess": ess})
-            if warm:
-                import json
-
-                import mlflow
-
-                mlflow.log_text(json.dumps(warm.__dict__, indent=1), "init_from.json")
-                tracking.log_metrics(
-                    {"init_loaded_keys": len(warm.loaded), "init_missing_keys": len(warm.missing)}
-                )
-
-        def on_epoch(r: EpochRecord) -> None:
-            values = {
-                "train_loss": r.train_loss,
-                "val_loss": r.val_loss,
-                "epoch_seconds": r.seconds,
-                "samples_per_s": r.samples / r.seconds,
-            }
-            values.update(metrics_dict(r.train, "train"))
-            values.update(metrics_dict(r.val, "val"))
-            tracking.log_metrics(values, step=r.epoch)
-
-        result = fit(
-            model,
-            data["train"],
-            data["val"],
-            preparer,
-            LoopSettings.from_config(cfg.train),
-            checkpoint_dir,
-            resume=resume,
-            on_epoch=on_epoch,
-            checkpoint_extra={"config": cfg.model_dump(mode="json"), "mlflow_run_id": run_id},
-        )
-        settings = LoopSettings.from_config(cfg.train)
-        _, test_metrics, Y_test = evaluate_split(result.model, data["test"], preparer, settings)
-        tracking.log_metrics(
-            {
-                tracking.BEST_METRIC: result.best_val_kl,
-                "best_epoch": result.best_epoch,
-                **metrics_dict(test_metrics, "test"),
-            }
-        )
-        _log_plots(result.model, data, preparer, Y_test, cfg)
-        logged = tracking.log_covariance_model(
-            result.model.cpu(), preparer, name if register else None
-        )
-        import mlflow
-
-        mlflow.set_tag("neucov.model_uri", logged.model_uri)
-        champion = False
-        if register and logged.version is not None:
-            tracking.tag_version(
-                name,
-                logged.version,
-                {
-                    "neucov.data_hash": cfg.result_hash(),
-                    "neucov.config_hash": tracking.config_hash(cfg),
-                    "neucov.variant": variant,
-                    "neucov.dataset": dataset,
-                    "neucov.engine": cfg.icp.engine,
-                    "neucov.generation.regime": _regime(cfg),
-                    "neucov.best_val_kl": f"{result.best_val_kl:.6g}",
-                },
-            )
-            champion = tracking.promote_if_better(
-                name, alias, logged.version, result.best_val_kl, cfg.result_hash()
-            )
-    return TrainingRun(
-        run_id=run_id,
-        variant=variant,
-        model_uri=logged.model_uri,
-        registered_name=name if register else "",
-        version=logged.version,
-        champion=champion,
+    ess = sampling_ess(cfg, data["train"].Y)
+    log.info(
+        "sampling %s: effective sample size %.1f of %d training scans",
+        cfg.train.sampling,
+        ess,
+        len(data["train"]),
+    )
+    settings = LoopSettings.from_config(cfg.train)
+    result = fit(
+        model,
+        data["train"],
+        data["val"],
+        preparer,
+        settings,
+        checkpoint_dir,
+        resume=resume,
+        on_epoch=on_epoch,
+        checkpoint_extra={"config": cfg.model_dump(mode="json"), **(checkpoint_extra or {})},
+    )
+    _, test_metrics, Y_test = evaluate_split(result.model, data["test"], preparer, settings)
+    return TrainedModel(
+        model=result.model.cpu(),
+        preparer=preparer,
+        variant=variant_name(cfg),
+        training_key=training_key(cfg),
         best_epoch=result.best_epoch,
         best_val_kl=result.best_val_kl,
         test=test_metrics,
+        Y_test=Y_test,
         history=result.history,
         skipped={s: r.total for s, r in data.skipped.items()},
-        checkpoint_dir=checkpoint_dir,
+        sampling_ess=ess,
+        checkpoint_dir=Path(checkpoint_dir),
         warm_start=warm,
+        device=str(device),
     )
 
 
-def _regime(cfg: NeucovConfig) -> str:
+def training_plots(
+    trained: TrainedModel, data: TrainingData, folder: Path, n_plot_scans: int
+) -> list[Path]:
+    """The figures of a training run, written into ``folder``: predicted against target
+    variances of the test split, and the first validation scans with their ellipses."""
+    test, val = data["test"], data["val"]
+    paths = [plot_variances(trained.Y_test, test.Y, folder / "variance_test.png", "test split")]
+    n = min(n_plot_scans, len(val))
+    if n:
+        scans = [val.scan(i) for i in range(n)]
+        Y_hat = predict_covariances(trained.model, [trained.preparer.finish(*s) for s in scans])
+        labels = [f"{t.sequence}:{t.frame}" for t in val.targets[:n]]
+        paths.append(
+            plot_scan_ellipses(
+                [p for p, _ in scans], Y_hat, val.Y[:n], labels, folder / "ellipses_val.png"
+            )
+        )
+    return paths
+
+
+def start_sigmas(cfg: NeucovConfig) -> str:
     """The start distribution the covariances describe, as its sigmas (m, deg): it decides
     what a model learnt (DESIGN.md, start-distribution regimes)."""
     p = cfg.perturbation

@@ -1,71 +1,62 @@
-"""Predicted covariances for the Kalman filter stage, from a model in MLflow."""
+"""A trained covariance model as the later stages use it: raw scans in, covariances out.
+
+`ScanCovarianceModel` is what Table 2 takes (the edge, `neucov.flows.tracking`, loads one from
+MLflow); `SequencePredictor` adapts it to the Kalman stage's `CovariancePredictor` protocol,
+reading each frame's scan through the dataset's readers.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-
-def model_regime(model_uri: str) -> str | None:
-    """The start-distribution regime a logged model was trained under (its run's
-    ``neucov.generation.regime`` tag), or None for a model logged before regimes were recorded."""
-    import mlflow
-
-    info = mlflow.models.get_model_info(model_uri)
-    if not info.run_id:
-        return None
-    return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.generation.regime")
+#: Raw scans: [(points (N, 3) LiDAR frame [m], reflectance (N,) or None), ...].
+RawScans = list[tuple[np.ndarray, np.ndarray | None]]
 
 
-class CovariancePredictor:
-    """``predict(sequence, frames)`` -> (F, 6, 6) Y_hat [m^2, rad^2], twist order [u; omega],
-    the error covariance of an ICP pose of each frame's scan (LiDAR frame).
+@dataclass(frozen=True)
+class ScanCovarianceModel:
+    """``predict(raw scans)`` -> (B, 6, 6) Y_hat [m^2, rad^2], twist order [u; omega].
+
+    ``uri`` names the model (a tracking URI or a file); ``regime`` is the start-distribution
+    regime it was trained under (None when not recorded); stages refuse a model of another
+    regime.
+    """
+
+    uri: str
+    regime: str | None
+    predict: Callable[[RawScans], np.ndarray]
+
+
+class SequencePredictor:
+    """``predict(sequence, frames)`` -> (F, 6, 6) Y_hat of each frame's scan, in their order.
 
     Parameters
     ----------
-    catalog : where the scans (``dataset``) and the tracking URI come from.
-    model_uri : an MLflow model URI; by default ``models:/<covariance_model name>@<alias>``,
-        or ``@<alias>-<data_hash>`` (the champion trained on those covariances) with data_hash.
-    dataset : catalog dataset of the scans.
-    batch_size : scans per forward pass.
-
-    ``regime`` is the start-distribution regime the model was trained under (None when its run
-    does not record one); the evaluation refuses a model of another regime.
+    model : the loaded model.
+    reader_for : sequence -> SequenceReader of the scans.
+    batch_size : scans per call of the model.
     """
 
     def __init__(
         self,
-        catalog,
-        model_uri: str | None = None,
-        dataset: str = "sim",
+        model: ScanCovarianceModel,
+        reader_for: Callable[[str], object],
         batch_size: int = 16,
-        data_hash: str | None = None,
     ):
-        import mlflow
-
-        from neucov.flows import tracking
-
-        tracking.use_catalog(catalog)
-        entry = catalog.entry("covariance_model")
-        alias = str(entry.get("alias", "champion"))
-        if data_hash:  # the champion among the models trained on these covariances
-            alias = tracking.champion_alias(alias, data_hash)
-        self.model_uri = model_uri or f"models:/{entry.get('name')}@{alias}"
-        self.model = mlflow.pyfunc.load_model(self.model_uri)
-        self.regime = model_regime(self.model_uri)
-        self.catalog, self.dataset, self.batch_size = catalog, dataset, batch_size
+        self.model, self.batch_size = model, batch_size
+        self.model_uri, self.regime = model.uri, model.regime
+        self._reader_for = reader_for
         self._readers: dict[str, object] = {}
 
     def _reader(self, sequence: str):
         if sequence not in self._readers:
-            self._readers[sequence] = self.catalog.open_sequence(self.dataset, sequence)
+            self._readers[sequence] = self._reader_for(sequence)
         return self._readers[sequence]
 
     def predict(self, sequence: str, frames: Sequence[int]) -> np.ndarray:
-        """(F, 6, 6) predicted covariances of the given frames, in their order."""
-        from neucov.flows.mlflow_model import scans_frame
-
         reader = self._reader(sequence)
         out = []
         for start in range(0, len(frames), self.batch_size):
@@ -73,5 +64,45 @@ class CovariancePredictor:
                 (s.points_velo, s.reflectance)
                 for s in (reader.scan(int(f)) for f in frames[start : start + self.batch_size])
             ]
-            out.append(np.asarray(self.model.predict(scans_frame(scans))).reshape(-1, 6, 6))
+            out.append(self.model.predict(scans))
         return np.concatenate(out) if out else np.zeros((0, 6, 6))
+
+
+def parse_scans(points_cells, reflectance_cells=None) -> RawScans:
+    """Raw scans from column cells: each points cell a flat (3N,) or (N, 3) array of doubles,
+    each reflectance cell N doubles (zeros when absent or of another length).
+
+    Raises DataError naming the row whose coordinates are not N x 3."""
+    from neucov.errors import DataError
+
+    scans: RawScans = []
+    for i, cell in enumerate(points_cells):
+        points = np.asarray(cell, dtype=np.float64).reshape(-1)
+        if points.size % 3:
+            raise DataError(f"model input row {i}: {points.size} coordinates, not N x 3")
+        points = points.reshape(-1, 3)
+        refl = None if reflectance_cells is None else reflectance_cells[i]
+        refl = (
+            np.zeros(len(points))
+            if refl is None or np.size(refl) != len(points)
+            else np.asarray(refl, dtype=np.float64)
+        )
+        scans.append((points, refl))
+    return scans
+
+
+class WeightsModel:
+    """A model read from a weights.pt: ``predict(raw scans)`` -> (B, 6, 6), each scan reduced
+    exactly as in training, in batches of ``batch_size`` on the CPU."""
+
+    def __init__(self, path, batch_size: int = 8):
+        from neucov.learning.checkpoint import load_weights
+
+        self.model, self.preparer = load_weights(path)
+        self.batch_size = batch_size
+
+    def predict(self, scans: RawScans) -> np.ndarray:
+        from neucov.learning.inference import predict_covariances
+
+        prepared = [self.preparer(p, r) for p, r in scans]
+        return predict_covariances(self.model, prepared, self.batch_size)

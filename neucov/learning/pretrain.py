@@ -5,16 +5,16 @@ The labels the simulator (or SemanticKITTI) writes are mapped to 19 contiguous t
 folded into their static ones. Frames in the covariance table's validation or test split are
 left out, and so are the scans of their local-map windows (k - n_prev .. k + n_next), so
 pre-training never sees a scan the covariance metrics are computed on or that their maps hold. The
-backbone weights go to the checkpoints folder and to MLflow (experiment "neucov-pretrain") as
-a neucov pyfunc model whose URI `train.init_from` accepts.
+edge (`neucov.flows.tracking.track_pretraining`) writes the weights to the checkpoints folder and
+logs them to MLflow (experiment "neucov-pretrain") as a model whose URI `train.init_from` accepts.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,11 +22,11 @@ import torch.nn.functional as F
 
 from neucov.config import NeucovConfig
 from neucov.errors import DataError
-from neucov.flows import tracking
 from neucov.learning.data import voxel_indices
 from neucov.learning.inference import choose_device
-from neucov.learning.model import build_model
+from neucov.learning.model import CovarianceNet, build_model
 from neucov.learning.progress import StepProgress, eta_s
+from neucov.store import CovarianceStore
 
 log = logging.getLogger(__name__)
 
@@ -48,22 +48,25 @@ def learning_lut() -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class PretrainRun:
-    run_id: str
-    model_uri: str
-    weights_path: Path
+class Pretrained:
+    """A pre-trained backbone (inside a covariance model, on the CPU) and its epochs."""
+
+    model: CovarianceNet
     history: list[dict[str, float]]
     n_train: int
     n_val: int
 
 
-def _frames(catalog, cfg: NeucovConfig, dataset: str) -> list[tuple[str, int]]:
+def _frames(
+    store: CovarianceStore, reader_for, sequences: Sequence[str], cfg: NeucovConfig
+) -> list[tuple[str, int]]:
+    from neucov.icp.factory import engine_name
     from neucov.learning.trainset import load_targets
 
     held_out: set[tuple[str, int]] = set()
     for split in ("val", "test"):
         try:
-            targets, _ = load_targets(catalog.table_uri("covariances"), split, cfg.result_hash())
+            targets, _ = load_targets(store, split, cfg.result_hash(), engine_name(cfg.icp))
         except DataError:
             targets = []
         held_out |= {
@@ -72,14 +75,14 @@ def _frames(catalog, cfg: NeucovConfig, dataset: str) -> list[tuple[str, int]]:
             for d in range(-cfg.local_map.n_prev, cfg.local_map.n_next + 1)
         }
     keys = []
-    for seq in catalog.sequences(dataset):
-        reader = catalog.open_sequence(dataset, seq)
+    for seq in sequences:
+        reader = reader_for(seq)
         keys += [(seq, f) for f in reader.frames if reader.has_scan(f) and (seq, f) not in held_out]
     return keys
 
 
-def _load(catalog, dataset, key, voxel_m, lut):
-    reader = catalog.open_sequence(dataset, key[0])
+def _load(reader_for, key, voxel_m, lut):
+    reader = reader_for(key[0])
     labels = reader.labels(key[1])
     if labels is None:
         return None
@@ -115,8 +118,16 @@ def miou(pred: np.ndarray, labels: np.ndarray) -> float:
     return float(np.mean(ious)) if ious else float("nan")
 
 
-def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> PretrainRun:
-    """Train the configured Cylinder3D on segmentation; returns where its weights went."""
+def pretrain_segmentation(
+    store: CovarianceStore,
+    reader_for: Callable[[str], object],
+    sequences: Sequence[str],
+    cfg: NeucovConfig,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+) -> Pretrained:
+    """Train the configured Cylinder3D on segmentation over the labelled scans of
+    ``sequences``, leaving out the validation and test frames of the covariance store and their
+    local-map windows; ``on_epoch(epoch, record)`` sees every epoch's numbers."""
     if cfg.model.backbone != "cylinder3d":
         raise DataError(f"segmentation pre-training needs cylinder3d, not {cfg.model.backbone}")
     if cfg.train.num_threads:
@@ -124,10 +135,10 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
     t = cfg.train
     device = choose_device(t.device)
     lut = learning_lut()
-    keys = _frames(catalog, cfg, dataset)
-    samples = [s for k in keys if (s := _load(catalog, dataset, k, cfg.model.scan_voxel_m, lut))]
+    keys = _frames(store, reader_for, sequences, cfg)
+    samples = [s for k in keys if (s := _load(reader_for, k, cfg.model.scan_voxel_m, lut))]
     if len(samples) < 2:
-        raise DataError(f"dataset {dataset!r}: {len(samples)} labelled scans, need at least 2")
+        raise DataError(f"sequences {list(sequences)}: {len(samples)} labelled scans, need >= 2")
     rng = np.random.default_rng(t.seed)
     order = rng.permutation(len(samples))
     n_val = max(1, int(round(t.pretrain_val_frac * len(samples))))
@@ -138,57 +149,49 @@ def pretrain_segmentation(catalog, cfg: NeucovConfig, dataset: str = "sim") -> P
     net = model.net
     optimiser = torch.optim.Adam(net.parameters(), lr=t.pretrain_lr)
     history = []
-    with tracking.run(catalog, tracking.PRETRAIN_EXPERIMENT, f"pretrain-{cfg.model.size}") as r:
-        tracking.log_config(cfg, {"neucov.variant": "pretrain", "neucov.dataset": dataset})
-        for epoch in range(t.pretrain_epochs):
-            t0 = time.perf_counter()
-            net.train()
-            losses = []
-            perm = rng.permutation(len(train))
-            progress = StepProgress(log, "pretrain", epoch + 1, -(-len(train) // t.batch_size))
-            for start in range(0, len(train), t.batch_size):
-                batch = [train[i] for i in perm[start : start + t.batch_size]]
-                logits, labels = _step(net, batch, device)
-                loss = F.cross_entropy(logits, labels, ignore_index=0)
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                losses.append(float(loss.detach()))
-                progress.tick(len(losses), losses[-1])
-            net.eval()
-            with torch.no_grad():
-                preds, gts, val_losses = [], [], []
-                for start in range(0, len(val), t.batch_size):
-                    logits, labels = _step(net, val[start : start + t.batch_size], device)
-                    val_losses.append(float(F.cross_entropy(logits, labels, ignore_index=0)))
-                    preds.append(logits.argmax(1).cpu().numpy())
-                    gts.append(labels.cpu().numpy())
-            pred, gt = np.concatenate(preds), np.concatenate(gts)
-            record = {
-                "pretrain_train_loss": float(np.mean(losses)),
-                "pretrain_val_loss": float(np.mean(val_losses)),
-                "pretrain_val_miou": miou(pred, gt),
-                "pretrain_val_acc": float(np.mean(pred[gt > 0] == gt[gt > 0])),
-                "epoch_seconds": time.perf_counter() - t0,
-            }
-            history.append(record)
-            tracking.log_metrics(record, step=epoch)
-            log.info(
-                "pretrain epoch %d/%d: train loss %.4g, val loss %.4g, val mIoU %.3f, %.1f s, "
-                "ETA %.0f s",
-                epoch + 1,
-                t.pretrain_epochs,
-                record["pretrain_train_loss"],
-                record["pretrain_val_loss"],
-                record["pretrain_val_miou"],
-                record["epoch_seconds"],
-                eta_s([h["epoch_seconds"] for h in history], t.pretrain_epochs - epoch - 1),
-            )
-        from neucov.flows.mlflow_model import save_weights
-        from neucov.learning.fit import preparer_for
-
-        folder = catalog.path("checkpoints") / f"pretrain-{r.info.run_id}"
-        folder.mkdir(parents=True, exist_ok=True)
-        weights = save_weights(model.cpu(), preparer_for(cfg), folder / "weights.pt")
-        logged = tracking.log_covariance_model(model, preparer_for(cfg), None, name="backbone")
-    return PretrainRun(r.info.run_id, logged.model_uri, weights, history, len(train), len(val))
+    for epoch in range(t.pretrain_epochs):
+        t0 = time.perf_counter()
+        net.train()
+        losses = []
+        perm = rng.permutation(len(train))
+        progress = StepProgress(log, "pretrain", epoch + 1, -(-len(train) // t.batch_size))
+        for start in range(0, len(train), t.batch_size):
+            batch = [train[i] for i in perm[start : start + t.batch_size]]
+            logits, labels = _step(net, batch, device)
+            loss = F.cross_entropy(logits, labels, ignore_index=0)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            losses.append(float(loss.detach()))
+            progress.tick(len(losses), losses[-1])
+        net.eval()
+        with torch.no_grad():
+            preds, gts, val_losses = [], [], []
+            for start in range(0, len(val), t.batch_size):
+                logits, labels = _step(net, val[start : start + t.batch_size], device)
+                val_losses.append(float(F.cross_entropy(logits, labels, ignore_index=0)))
+                preds.append(logits.argmax(1).cpu().numpy())
+                gts.append(labels.cpu().numpy())
+        pred, gt = np.concatenate(preds), np.concatenate(gts)
+        record = {
+            "pretrain_train_loss": float(np.mean(losses)),
+            "pretrain_val_loss": float(np.mean(val_losses)),
+            "pretrain_val_miou": miou(pred, gt),
+            "pretrain_val_acc": float(np.mean(pred[gt > 0] == gt[gt > 0])),
+            "epoch_seconds": time.perf_counter() - t0,
+        }
+        history.append(record)
+        if on_epoch is not None:
+            on_epoch(epoch, record)
+        log.info(
+            "pretrain epoch %d/%d: train loss %.4g, val loss %.4g, val mIoU %.3f, %.1f s, "
+            "ETA %.0f s",
+            epoch + 1,
+            t.pretrain_epochs,
+            record["pretrain_train_loss"],
+            record["pretrain_val_loss"],
+            record["pretrain_val_miou"],
+            record["epoch_seconds"],
+            eta_s([h["epoch_seconds"] for h in history], t.pretrain_epochs - epoch - 1),
+        )
+    return Pretrained(model.cpu(), history, len(train), len(val))

@@ -11,6 +11,7 @@ that is singular for a scan (degenerate geometry) cannot enter the KL; such scan
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,8 +21,11 @@ import torch
 from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.errors import DataError
+from neucov.icp.factory import engine_name
 from neucov.learning.loss import gaussian_kl, mae_axis, mae_upper
+from neucov.learning.predictor import ScanCovarianceModel
 from neucov.learning.trainset import ScanStore, Target, load_targets
+from neucov.store import CovarianceStore
 
 SINGULAR_RATIO = 1e-12
 PAPER_KL = {"pointnet2": 7.435, "cylinder3d": 6.612, "cylinder3d-pretrained": 6.173}
@@ -54,7 +58,7 @@ class Table2Row:
 
 
 @dataclass(frozen=True)
-class Evaluation:
+class Table2:
     """Table 2 as rows and markdown; ``n_singular_targets`` counts test targets whose smallest
     eigenvalue is below 1e-12 of their largest (the KL of every method is then set by the
     loss's jitter, not by the prediction)."""
@@ -109,21 +113,10 @@ def _usable(Y: np.ndarray) -> bool:
     return True
 
 
-def closed_form(covariances_root: Path, targets: list[Target], column: str) -> np.ndarray:
-    """(B, 6, 6) the table's ``column`` (cov_hessian, cov_censi) for the given rows."""
-    from neucov.sql import connect
-
-    con = connect({"covariances": covariances_root})
-    keys = {(t.sequence, t.frame) for t in targets}
-    found = {
-        (seq, int(frame)): np.asarray(c, dtype=np.float64).reshape(6, 6)
-        for seq, frame, c in con.execute(
-            f"SELECT sequence, frame, {column} FROM covariances WHERE split = 'test'"
-        ).fetchall()
-        if (seq, int(frame)) in keys and c is not None
-    }
-    nan = np.full((6, 6), np.nan)
-    return np.stack([found.get((t.sequence, t.frame), nan) for t in targets])
+def closed_form(targets: list[Target], which: str) -> np.ndarray:
+    """(B, 6, 6) the targets' own closed-form estimate (``which``: "hessian" or "censi"), from
+    the same covariance-store rows as the targets (NaN where the table has none)."""
+    return np.stack([getattr(t, f"Y_{which}") for t in targets])
 
 
 def markdown_table(rows: list[Table2Row]) -> str:
@@ -178,31 +171,6 @@ def write_predictions(
     return [str(root)]
 
 
-def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
-    """variant -> model URI of the run with the best validation KL per variant, among the runs
-    of the covariance experiment trained on this configuration's data."""
-    import mlflow
-
-    from neucov.flows import tracking
-
-    tracking.use_catalog(catalog)
-    exp = mlflow.get_experiment_by_name(tracking.EXPERIMENT)
-    if exp is None:
-        return {}
-    runs = mlflow.search_runs(
-        [exp.experiment_id],
-        filter_string=f"tags.`neucov.data_hash` = '{cfg.result_hash()}'",
-        output_format="list",
-    )
-    best: dict[str, tuple[float, str]] = {}
-    for r in runs:
-        variant, uri = r.data.tags.get("neucov.variant"), r.data.tags.get("neucov.model_uri")
-        kl = r.data.metrics.get(tracking.BEST_METRIC)
-        if variant and uri and kl is not None and kl < best.get(variant, (np.inf, ""))[0]:
-            best[variant] = (kl, uri)
-    return {v: best[v][1] for v in PAPER_KL if v in best}
-
-
 #: Scans read and predicted at once by `evaluate_model`.
 PREDICT_BATCH = 64
 
@@ -216,50 +184,44 @@ def _raw_batches(store: ScanStore, targets: list[Target], size: int):
 
 
 def evaluate_model(
-    catalog,
+    store: CovarianceStore,
+    reader_for: Callable[[str], object],
     cfg: NeucovConfig,
-    model_uris: dict[str, str] | None = None,
-    dataset: str = "sim",
+    models: Mapping[str, ScanCovarianceModel],
+    segments_for: Callable[[str], Mapping[int, str]] | None = None,
     write: bool = True,
-) -> Evaluation:
+) -> Table2:
     """Test-split KL and MAE of the models and baselines; returns rows and markdown.
 
-    ``model_uris`` maps a variant (pointnet2, cylinder3d, cylinder3d-pretrained, or any label)
-    to an MLflow model URI; by default the best run of each variant is looked up.
+    ``models`` maps a variant (pointnet2, cylinder3d, cylinder3d-pretrained, or any label) to a
+    loaded model (the edge finds and loads them). ``segments_for(sequence)`` names each frame's
+    segment of the drive (the simulator's tunnel, field, ...) for the per-segment breakdown.
+    With ``write`` the predictions go to the store's predictions table.
     """
-    import mlflow
+    from neucov.generation.regime import check_regime
+    from neucov.learning import table2
 
-    from neucov.flows import tracking
-    from neucov.flows.mlflow_model import scans_frame
-
-    root = catalog.table_uri("covariances")
-    h, engine = cfg.result_hash(), cfg.icp.engine
-    test, skipped = load_targets(root, "test", h, engine)
+    h, engine = cfg.result_hash(), engine_name(cfg.icp)
+    root = store.uri("covariances")
+    test, skipped = load_targets(store, "test", h, engine)
     # Only the check that every test scan reads: nothing needs to stay cached.
-    store = ScanStore(lambda s: catalog.open_sequence(dataset, s), lambda p, r: (p, r), max_bytes=0)
-    test = store.check(test, skipped)
+    scans = ScanStore(reader_for, lambda p, r: (p, r), max_bytes=0)
+    test = scans.check(test, skipped)
     if not test:
         raise DataError(f"no test rows for config hash {h}, engine {engine}", path=root)
-    train, _ = load_targets(root, "train", h, engine)
+    train, _ = load_targets(store, "train", h, engine)
     if not train:
         raise DataError(f"no training rows for config hash {h} (mean baseline)", path=root)
     Y_gt = np.stack([t.Y for t in test])
     rows, files = [], []
-    tracking.use_catalog(catalog)
-    from neucov.generation.regime import check_regime
-    from neucov.learning.predictor import model_regime
-
-    for variant, uri in (
-        model_uris if model_uris is not None else find_models(catalog, cfg)
-    ).items():
-        check_regime(cfg.perturbation.regime, model_regime(uri), f"model {uri}")
-        model = mlflow.pyfunc.load_model(uri)
+    for variant, model in models.items():
+        check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
         Y_hat = np.concatenate(
             [
                 # Raw float64 scans straight from the readers, a batch at a time: memory stays
                 # bounded by the batch whatever the size of the test split.
-                np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6)
-                for raw in _raw_batches(store, test, PREDICT_BATCH)
+                model.predict(raw)
+                for raw in _raw_batches(scans, test, PREDICT_BATCH)
             ]
         )
         rows.append(
@@ -269,29 +231,21 @@ def evaluate_model(
                 Y_hat,
                 Y_gt,
                 paper_kl=PAPER_KL.get(variant),
-                model_uri=uri,
+                model_uri=model.uri,
             )
         )
         if write:
-            files += write_predictions(
-                catalog.table_uri("predictions"), test, Y_hat, uri, variant, h
-            )
+            files += write_predictions(store.uri("predictions"), test, Y_hat, model.uri, variant, h)
     mean = np.stack([t.Y for t in train]).mean(axis=0)
     rows.append(
         row_for(
             "mean covariance (train)", "baseline", np.broadcast_to(mean, Y_gt.shape).copy(), Y_gt
         )
     )
-    rows.append(
-        row_for("Hessian (closed form)", "baseline", closed_form(root, test, "cov_hessian"), Y_gt)
-    )
-    rows.append(
-        row_for("Censi (closed form)", "baseline", closed_form(root, test, "cov_censi"), Y_gt)
-    )
-    from neucov.learning import table2
-
+    rows.append(row_for("Hessian (closed form)", "baseline", closed_form(test, "hessian"), Y_gt))
+    rows.append(row_for("Censi (closed form)", "baseline", closed_form(test, "censi"), Y_gt))
     keys = [(t.sequence, t.frame) for t in test]
-    Y_even, Y_odd = table2.trial_halves(catalog.table_uri("trials"), keys, h, engine)
+    Y_even, Y_odd = table2.trial_halves(store.uri("trials"), keys, h, engine)
     if np.isfinite(Y_even).all(axis=(1, 2)).any():
         rows.append(row_for("noise reference (MC half vs half)", "reference", Y_even, Y_odd))
     eig = np.linalg.eigvalsh(0.5 * (Y_gt + Y_gt.transpose(0, 2, 1)))
@@ -301,12 +255,14 @@ def evaluate_model(
         f"{list(cfg.perturbation.sigma_deg)} deg), split mode `{cfg.split.mode}`, "
         f"{len(test)} test scans.\n\n" + markdown_table(rows)
     )
-    segments = [table2.frame_segments(catalog.path(dataset), t.sequence).get(t.frame) for t in test]
-    seg_text = table2.segment_markdown(
-        {r.method: r.kl_per_scan for r in rows if r.kl_per_scan is not None}, segments
-    )
-    if seg_text:
-        text += "\n\nMedian KL (floored) per segment (scans):\n\n" + seg_text
+    if segments_for is not None:
+        by_sequence = {s: segments_for(s) for s in sorted({t.sequence for t in test})}
+        segments = [by_sequence[t.sequence].get(t.frame) for t in test]
+        seg_text = table2.segment_markdown(
+            {r.method: r.kl_per_scan for r in rows if r.kl_per_scan is not None}, segments
+        )
+        if seg_text:
+            text += "\n\nMedian KL (floored) per segment (scans):\n\n" + seg_text
     text += (
         "\n\nKL is KL(N(0, Y_hat) || N(0, Y)); 'floored' adds diag((1 mm)^2, (0.1 mrad)^2) to "
         "both sides, the loss's own regularisation. The noise reference compares two halves of "
@@ -318,4 +274,4 @@ def evaluate_model(
             f"< {SINGULAR_RATIO:g} x largest); every KL here is taken above the resolution "
             "floor diag((1 mm)^2, (0.1 mrad)^2) of neucov.learning.loss, for every method alike."
         )
-    return Evaluation(rows, text, files, n_singular)
+    return Table2(rows, text, files, n_singular)

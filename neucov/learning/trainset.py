@@ -12,25 +12,16 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from neucov.errors import DataError
+from neucov.store import CovarianceRow, CovarianceStore
 
 log = logging.getLogger(__name__)
 
-SPLITS = ("train", "val", "test")
-
-
-@dataclass(frozen=True)
-class Target:
-    """One row of the covariances table: which scan, and its 6x6 covariance (cov, the paper's Y)."""
-
-    sequence: str
-    frame: int
-    split: str
-    Y: np.ndarray
+#: A training target is a row of the covariance store (`neucov.store`).
+Target = CovarianceRow
 
 
 @dataclass(frozen=True)
@@ -46,58 +37,26 @@ class SkipReport:
 
 
 def load_targets(
-    covariances_root: str | Path,
-    split: str,
-    config_hash: str | None = None,
-    engine: str | None = None,
-    table_version: int | None = None,
+    store: CovarianceStore, split: str, config_hash: str, engine: str
 ) -> tuple[list[Target], SkipReport]:
-    """Rows of one split from the covariances table, through DuckDB (at `table_version` when
-    given: the table as a training run read it, whatever was added since).
+    """Rows of one split from the covariance store (at the store's table version).
 
-    Raises DataError when the table has no rows or no split column; rows whose covariance is not
-    finite are skipped and counted in the SkipReport.
+    Raises DataError when the table has no split column; rows whose covariance is not finite are
+    skipped and counted in the SkipReport.
     """
-    from neucov.sql import connect
-
-    if split not in SPLITS:
-        raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
-    versions = None if table_version is None else {"covariances": int(table_version)}
-    con = connect({"covariances": covariances_root}, versions)
-    columns = {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
-    if "split" not in columns:
-        raise DataError(
-            "the covariances table has no 'split' column: it was not written by "
-            "`neucov generate` (train/val/test selection)",
-            path=covariances_root,
-        )
-    where = ["split = $split"]
-    params: dict[str, object] = {"split": split}
-    if config_hash:
-        where.append("config_hash = $config_hash")
-        params["config_hash"] = config_hash
-    if engine:
-        where.append("engine = $engine")
-        params["engine"] = engine
-    rows = con.execute(
-        f"SELECT sequence, frame, cov FROM covariances WHERE {' AND '.join(where)} "
-        "ORDER BY sequence, frame",
-        params,
-    ).fetchall()
     skipped = SkipReport()
     targets = []
-    for seq, frame, cov in rows:
-        Y = np.asarray(cov, dtype=np.float64).reshape(6, 6)
-        if not np.all(np.isfinite(Y)):
-            skipped.nonfinite_target.append((seq, int(frame)))
+    for row in store.rows(config_hash, engine, split=split):
+        if not np.all(np.isfinite(row.Y)):
+            skipped.nonfinite_target.append((row.sequence, row.frame))
             log.warning(
                 "%s: sequence %s frame %d: non-finite covariance, skipped",
-                covariances_root,
-                seq,
-                frame,
+                store.uri("covariances"),
+                row.sequence,
+                row.frame,
             )
             continue
-        targets.append(Target(seq, int(frame), split, Y))
+        targets.append(row)
     return targets, skipped
 
 

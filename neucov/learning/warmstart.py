@@ -29,47 +29,44 @@ class WarmStart:
     unexpected: tuple[str, ...]
 
 
-def source_state_dict(source: str) -> dict[str, Tensor]:
-    """The state dict a path or an MLflow model URI holds."""
+def is_model_uri(source: str) -> bool:
+    """Whether ``source`` names a tracked model (``models:/``, ``runs:/`` or another URI) rather
+    than a checkpoint file; the edge (neucov.flows.tracking) resolves those."""
+    return "://" in source or source.startswith(("models:/", "runs:/"))
+
+
+def checkpoint_state_dict(source: str | Path) -> dict[str, Tensor]:
+    """The state dict a checkpoint path holds (a training ``last.pt`` / ``best.pt``, a
+    ``weights.pt`` or a folder holding one)."""
     path = Path(source)
-    if "://" not in source and not source.startswith(("models:/", "runs:/")):
-        for candidate in (path, path / "best.pt", path / "weights.pt", path / "last.pt"):
-            if candidate.is_file():
-                blob = safe_load(candidate, "init_from checkpoint")
-                for key in ("state_dict", "model"):
-                    if isinstance(blob, dict) and key in blob:
-                        blob = blob[key]
-                        break
-                if not (
-                    isinstance(blob, dict)
-                    and blob
-                    and all(isinstance(k, str) and isinstance(v, Tensor) for k, v in blob.items())
-                ):
-                    raise DataError(
-                        "init_from: not a neucov checkpoint or weights file (expected a state "
-                        f"dict of tensors, found {type(blob).__name__})",
-                        path=candidate,
-                    )
-                return blob
-        raise DataError("init_from: no checkpoint file there", path=path)
-    import mlflow
-
-    try:
-        wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
-    except Exception as exc:  # MLflow raises several types for an unknown URI
-        raise DataError(f"init_from: cannot load MLflow model {source!r}: {exc}") from exc
-    model = getattr(wrapper, "model", None)
-    if not isinstance(model, torch.nn.Module):
-        raise DataError(f"init_from: {source!r} is not a neucov model")
-    return model.state_dict()
+    for candidate in (path, path / "best.pt", path / "weights.pt", path / "last.pt"):
+        if candidate.is_file():
+            blob = safe_load(candidate, "init_from checkpoint")
+            for key in ("state_dict", "model"):
+                if isinstance(blob, dict) and key in blob:
+                    blob = blob[key]
+                    break
+            if not (
+                isinstance(blob, dict)
+                and blob
+                and all(isinstance(k, str) and isinstance(v, Tensor) for k, v in blob.items())
+            ):
+                raise DataError(
+                    "init_from: not a neucov checkpoint or weights file (expected a state "
+                    f"dict of tensors, found {type(blob).__name__})",
+                    path=candidate,
+                )
+            return blob
+    raise DataError("init_from: no checkpoint file there", path=path)
 
 
-def load_backbone(model: CovarianceNet, source: str) -> WarmStart:
-    """Copy the backbone weights of ``source`` into ``model`` (the head is left alone).
+def load_backbone(model: CovarianceNet, state: dict[str, Tensor], source: str) -> WarmStart:
+    """Copy the backbone weights of ``state`` (read from ``source``) into ``model`` (the head
+    is left alone).
 
     Raises DataError naming the key when a tensor's shape differs (a different model size).
     """
-    incoming = backbone_state(source_state_dict(source))
+    incoming = backbone_state(state)
     own = {k: v for k, v in model.state_dict().items() if not k.startswith(f"net.{HEAD_PREFIX}")}
     for key, value in incoming.items():
         if key in own and own[key].shape != value.shape:

@@ -1,0 +1,109 @@
+"""The covariance store: the one reader of the covariances table, with one rule.
+
+Every stage that needs covariance rows (the training set, Table 2's closed-form rows, the Kalman
+strategies) reads them here: the rows of one configuration hash and one engine, the newest row
+per (sequence, frame) when a table holds several (rows are insert-only, so this only matters for
+tables written before the merge key existed). The store also names the companion tables
+(trials, predictions, kf_results, ...) so a stage takes one object instead of a catalog.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from neucov.errors import DataError
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class CovarianceRow:
+    """One reference scan's row: which scan, its split, the Monte Carlo covariance (the paper's
+    Y) and the closed-form estimates at the ground-truth pose, [u; omega] order, m^2 / rad^2.
+    A closed form the table lacks is NaN."""
+
+    sequence: str
+    frame: int
+    split: str
+    Y: np.ndarray
+    Y_hessian: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
+    Y_censi: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
+    regime: str | None = None
+
+
+def _matrix(value) -> np.ndarray:
+    if value is None:
+        return np.full((6, 6), np.nan)
+    return np.asarray(value, dtype=np.float64).reshape(6, 6)
+
+
+@dataclass(frozen=True)
+class CovarianceStore:
+    """The tables of one tables root, by name (``covariances``, ``trials``, ``predictions``,
+    ``kf_results``, ...), and the covariances table's Delta version to read (None: newest)."""
+
+    tables: Mapping[str, str]
+    version: int | None = None
+
+    def uri(self, name: str) -> str:
+        try:
+            return str(self.tables[name])
+        except KeyError:
+            raise DataError(f"the covariance store has no table {name!r}") from None
+
+    def at_version(self, version: int | None) -> CovarianceStore:
+        return CovarianceStore(self.tables, version)
+
+    def rows(
+        self,
+        config_hash: str,
+        engine: str,
+        *,
+        split: str | None = None,
+        sequence: str | None = None,
+    ) -> list[CovarianceRow]:
+        """The rows of ``config_hash`` and ``engine`` (optionally one split or one sequence),
+        ordered by sequence and frame, the newest row per (sequence, frame)."""
+        from neucov.sql import connect
+
+        if split is not None and split not in SPLITS:
+            raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
+        root = self.uri("covariances")
+        versions = None if self.version is None else {"covariances": int(self.version)}
+        con = connect({"covariances": root}, versions)
+        try:
+            columns = {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
+            if "split" not in columns:
+                raise DataError(
+                    "the covariances table has no 'split' column: it was not written by "
+                    "`neucov generate` (train/val/test selection)",
+                    path=root,
+                )
+            where = ["config_hash = $config_hash", "engine = $engine"]
+            params: dict[str, object] = {"config_hash": config_hash, "engine": engine}
+            for column, value in (("split", split), ("sequence", sequence)):
+                if value is not None:
+                    where.append(f"{column} = ${column}")
+                    params[column] = value
+            select = [
+                c if c in columns else f"NULL AS {c}"
+                for c in ("cov_hessian", "cov_censi", "regime")
+            ]
+            rows = con.execute(
+                f"SELECT sequence, frame, split, cov, {', '.join(select)} FROM covariances "
+                f"WHERE {' AND '.join(where)} QUALIFY row_number() OVER "
+                "(PARTITION BY sequence, frame ORDER BY created_at DESC) = 1 "
+                "ORDER BY sequence, frame",
+                params,
+            ).fetchall()
+        finally:
+            con.close()
+        return [
+            CovarianceRow(
+                seq, int(frame), split_, _matrix(cov), _matrix(hess), _matrix(censi), regime
+            )
+            for seq, frame, split_, cov, hess, censi, regime in rows
+        ]
