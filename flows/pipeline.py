@@ -53,7 +53,7 @@ def measure_regime_task(
     """The filter's one-step prediction error on a training sequence (the deployment regime's
     start distribution), against the configured one; a JSON file and a plot in the reports."""
     from neucov import evaluation
-    from neucov.generation.regime import chain_prediction_errors, plot_prediction_error
+    from neucov.evaluation import chain_prediction_errors, plot_prediction_error
 
     catalog = Catalog.load(catalog_file, data_root)
     reader = catalog.open_sequence(dataset, sequence)

@@ -30,7 +30,7 @@ from neucov.evaluation import (
     table_markdown,
 )
 from neucov.generation import job as generate
-from neucov.generation.regime import chain_prediction_errors
+from neucov.evaluation import chain_prediction_errors
 from neucov.learning.table2 import kl_per_scan, trial_halves
 
 BASE = {

@@ -291,7 +291,7 @@ def test_a_perfect_predictor_matches_the_oracle_and_a_failing_one_is_a_clear_err
 
 
 def test_a_filter_fed_with_covariances_of_another_regime_is_refused(reader, localizer, tmp_path):
-    from neucov.generation.regime import RegimeMismatchError
+    from neucov.generation import RegimeMismatchError
 
     rng = np.random.default_rng(4)
     write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 50)})

@@ -8,7 +8,8 @@ import pytest
 
 from neucov.config import build_config
 from neucov.generation.covariance import estimate_covariance
-from neucov.generation.regime import RegimeMismatchError, check_regime, prediction_errors
+from neucov.evaluation.prediction_error import prediction_errors
+from neucov.generation import RegimeMismatchError, check_regime
 
 
 def test_each_regime_has_its_own_config_hash():

@@ -2,12 +2,21 @@
 
 Modules: localizer (ICP of a scan against its prior local map), motion (IMU source and
 extrinsic), strategies (measurement covariances: fixed, predicted, oracle, hessian, censi),
-fusion (the shared ICP chain and the filter runs), run (one sequence, metrics), pipeline (the
-stages in order, the config factory), report (kf_results rows, the paper's Table 3).
+fusion (the shared ICP chain and the filter runs), sequence (one sequence, metrics), stage (the
+stages in order, the config factory), report (kf_results rows, the paper's Table 3),
+prediction_error (the filter's one-step prediction error: the deployment regime's start
+distribution), trajectory_plots (the figures).
 """
 
 from neucov.evaluation.localizer import IcpMeasurement, MapLocalizer
 from neucov.evaluation.motion import MotionInput, imu_extrinsic, motion_input, read_imu_to_velo
+from neucov.evaluation.prediction_error import (
+    PredictionError,
+    chain_prediction_errors,
+    plot_prediction_error,
+    pooled,
+    prediction_errors,
+)
 from neucov.evaluation.report import (
     evaluation_hash,
     kf_rows,
@@ -43,6 +52,11 @@ from neucov.evaluation.strategies import (
 )
 
 __all__ = [
+    "PredictionError",
+    "chain_prediction_errors",
+    "plot_prediction_error",
+    "pooled",
+    "prediction_errors",
     "KalmanOptions",
     "kalman_options",
     "MEASUREMENT_MODES",

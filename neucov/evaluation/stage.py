@@ -125,7 +125,7 @@ def evaluate(
     NeucovError : the predictor failed.
     RegimeMismatchError : the table's rows or the model come from another regime.
     """
-    from neucov.generation.regime import check_regime
+    from neucov.generation import check_regime
 
     if regime is not None and predictor is not None:
         check_regime(

@@ -198,7 +198,7 @@ def evaluate_model(
     segment of the drive (the simulator's tunnel, field, ...) for the per-segment breakdown.
     With ``write`` the predictions go to the store's predictions table.
     """
-    from neucov.generation.regime import check_regime
+    from neucov.generation import check_regime
     from neucov.learning import table2
 
     h, engine = cfg.result_hash(), engine_name(cfg.icp)
