@@ -149,12 +149,21 @@ class Catalog:
             raise ConfigError(f"{self.file}: table {name!r} has no path")
         return str(entry.get("path"))
 
+    def tables(self) -> dict[str, str]:
+        """Where the catalog's tables that neucov knows the schema of live, by name."""
+        from neucov.tables import SCHEMAS
+
+        return {
+            n: self.table_uri(n)
+            for n, e in self.entries.items()
+            if e.type == "delta_table" and n in SCHEMAS
+        }
+
     def store(self, version: int | None = None):
-        """The covariance store over every table of the catalog (`neucov.store`)."""
+        """The covariance store over the catalog's tables (`neucov.store`)."""
         from neucov.store import CovarianceStore
 
-        names = [n for n, e in self.entries.items() if e.type == "delta_table"]
-        return CovarianceStore({n: self.table_uri(n) for n in names}, version)
+        return CovarianceStore(self.tables(), version)
 
     def sequence_datasets(self) -> list[str]:
         return [n for n, e in self.entries.items() if e.type == "kitti_odometry"]

@@ -6,7 +6,6 @@ Every command reads datasets and parameters through the data catalog (--catalog,
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import sys
 import time
@@ -262,23 +261,12 @@ def info(
         out.print(table)
     elif entry.type == "delta_table":
         from neucov import tables
-        from neucov.sql import catalog_tables, connection_errors, open_read_only
+        from neucov.sql import connection_errors, open_read_only, table_summary
 
-        con = open_read_only(catalog_tables(catalog))
+        con = open_read_only(catalog.tables())
         if name in connection_errors(con):
             raise DataError(connection_errors(con)[name])
-        extra = (
-            ", count(DISTINCT config_hash) AS config_hashes"
-            if "config_hash" in tables.SCHEMAS[name].names and name != "configs"
-            else ""
-        )
-        group = "sequence" if name not in tables.UNPARTITIONED else "'-' AS sequence"
-        try:
-            result = con.sql(
-                f"SELECT {group}, count(*) AS rows{extra} FROM {name} GROUP BY ALL ORDER BY 1"
-            ).to_arrow_table()
-        except Exception as exc:  # a damaged data file: name it
-            raise DataError(tables.describe_read_error(catalog.table_uri(name), exc)) from exc
+        result = table_summary(con, name, catalog.table_uri(name))
         _print_arrow(result, title=f"{name} (version {tables.version(catalog.table_uri(name))})")
         if name == "covariances" and dataset:
             from neucov.generation import job as gen
@@ -318,23 +306,6 @@ def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | Non
     return {sequences[0]: (first, last)}
 
 
-def _check_frame_range(reader, frame_range: tuple[int, int] | None) -> None:
-    """A clear error when --frames lies outside the sequence's scans."""
-    from neucov.errors import ConfigError
-
-    if frame_range is None:
-        return
-    scans = [f for f in reader.frames if reader.has_scan(f)]
-    first, last = frame_range
-    if not scans:
-        raise ConfigError(f"sequence {reader.sequence}: no scans at all")
-    if last < scans[0] or first > scans[-1]:
-        raise ConfigError(
-            f"--frames {first}:{last}: sequence {reader.sequence} has scans of frames "
-            f"{scans[0]}..{scans[-1]} only"
-        )
-
-
 def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
     """Run fn() in a thread and show progress from the rows that appear in the tables (works for
     every task runner, Dask workers on other machines included)."""
@@ -343,7 +314,7 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
 
     from rich.progress import BarColumn, Progress, TimeElapsedColumn
 
-    from neucov import tables
+    from neucov.generation import job as gen
 
     result: dict = {}
 
@@ -354,16 +325,7 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
             result["error"] = exc
 
     def count() -> int:
-        import pyarrow.dataset as pads
-
-        n = 0
-        for name in ("covariances", "failures"):
-            # A read that fails (a commit in progress) is counted on the next tick.
-            with contextlib.suppress(NeucovError):
-                n += tables.read(
-                    roots[name], name, ["frame"], pads.field("sequence").isin(sequences)
-                ).num_rows
-        return n
+        return gen.rows_written(roots, sequences)
 
     start = count()
     # The flow's thread sees this thread's Prefect settings (the command's API URL).
@@ -406,7 +368,6 @@ def generate(
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
     from neucov.config import parse_overrides
-    from neucov.errors import ConfigError
     from neucov.generation import job as gen
 
     catalog = _catalog()
@@ -414,17 +375,8 @@ def generate(
     sequences = catalog.require_sequences(dataset, sequence)
     ranges = _frame_ranges(sequence, frames)
     readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
-    for seq in sequences:
-        _check_frame_range(readers[seq], (ranges or {}).get(seq))
     shards, _ = gen.plan(readers, cfg, sequences, ranges)
     total = sum(len(s.frames) for s in shards)
-    if total == 0:
-        raise ConfigError(
-            f"nothing to do: no reference frame with a scan in {dataset}:{','.join(sequences)}"
-            + (f" frames {frames}" if frames else "")
-            + f" (local map of {cfg.local_map.n_prev} previous and {cfg.local_map.n_next} next "
-            f"scans, edge policy {cfg.local_map.edge_policy})"
-        )
     roots = {name: catalog.table_uri(name) for name in gen.TABLES}
     if dry_run:
         _print_markdown(gen.dry_run(shards, cfg, roots, retry_failed).markdown())
@@ -738,14 +690,14 @@ def sql_command(
 
     from neucov import tables
     from neucov.errors import ConfigError, DataError
-    from neucov.sql import catalog_tables, check_read_only, connection_errors, open_read_only
+    from neucov.sql import check_read_only, connection_errors, open_read_only
 
     if fmt not in ("table", "csv", "json", "parquet"):
         raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
     if fmt == "parquet" and output is None:
         raise ConfigError("--format parquet needs --output FILE")
     statement = check_read_only(query)
-    roots = catalog_tables(_catalog())
+    roots = _catalog().tables()
     versions = _parse_versions(table_version or [], roots)
     con = open_read_only(roots, versions)
     for name, why in connection_errors(con).items():

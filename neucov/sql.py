@@ -32,7 +32,7 @@ import pyarrow as pa
 
 from neucov import tables as tbl
 from neucov.errors import ConfigError, DataError
-from neucov.tables import ARRAY_COLUMNS, SCHEMAS
+from neucov.tables import ARRAY_COLUMNS
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -88,15 +88,6 @@ _ERRORS: dict[int, dict[str, str]] = {}
 def connection_errors(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
     """Tables that could not be opened when `con` was made, with why."""
     return dict(_ERRORS.get(id(con), {}))
-
-
-def catalog_tables(catalog) -> dict[str, str]:
-    """Table locations of the catalog's tables that neucov knows the schema of."""
-    return {
-        name: catalog.table_uri(name)
-        for name, entry in catalog.entries.items()
-        if entry.type in ("delta_table", "parquet_table") and name in SCHEMAS
-    }
 
 
 def check_read_only(sql: str) -> str:
@@ -158,3 +149,23 @@ def open_read_only(
 def query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
     """Run one read-only statement (see `check_read_only`) and return its rows."""
     return con.sql(check_read_only(sql)).to_arrow_table()
+
+
+def table_summary(con, name: str, root: str | Path):
+    """Rows per sequence of table ``name`` (at ``root``) (and its number of config hashes), as an Arrow table.
+
+    Raises DataError naming the damaged data file when a file cannot be read."""
+    from neucov.errors import DataError
+
+    extra = (
+        ", count(DISTINCT config_hash) AS config_hashes"
+        if "config_hash" in tbl.SCHEMAS[name].names and name != "configs"
+        else ""
+    )
+    group = "sequence" if name not in tbl.UNPARTITIONED else "'-' AS sequence"
+    try:
+        return con.sql(
+            f"SELECT {group}, count(*) AS rows{extra} FROM {name} GROUP BY ALL ORDER BY 1"
+        ).to_arrow_table()
+    except Exception as exc:  # a damaged data file: name it
+        raise DataError(tbl.describe_read_error(root, exc)) from exc

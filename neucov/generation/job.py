@@ -12,6 +12,7 @@ already written.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import logging
 import time
@@ -25,7 +26,7 @@ import numpy as np
 from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.datasets.base import SequenceReader
-from neucov.errors import ConfigError, DataError
+from neucov.errors import ConfigError, DataError, NeucovError
 from neucov.icp.base import IcpEngine, IcpProblem
 from neucov.icp.factory import engine_name
 
@@ -109,6 +110,14 @@ def plan(
                 raise ConfigError(
                     f"frame range {lo}:{hi} of sequence {seq} is empty (FIRST > LAST)"
                 )
+            scans = [f for f in readers[seq].frames if readers[seq].has_scan(f)]
+            if not scans:
+                raise ConfigError(f"sequence {seq}: no scans at all")
+            if hi < scans[0] or lo > scans[-1]:
+                raise ConfigError(
+                    f"frame range {lo}:{hi}: sequence {seq} has scans of frames "
+                    f"{scans[0]}..{scans[-1]} only"
+                )
             requested[seq] = [f for f in every[seq] if lo <= f <= hi]
             if not requested[seq]:
                 raise ConfigError(
@@ -117,7 +126,28 @@ def plan(
                 )
         else:
             requested[seq] = None  # the plan's frames
-    return plan_generation(every, cfg, requested)
+    shards, counts = plan_generation(every, cfg, requested)
+    if not any(s.frames for s in shards):
+        raise ConfigError(
+            f"nothing to do: no reference frame with a scan in {','.join(chosen)} (local map of "
+            f"{lm.n_prev} previous and {lm.n_next} next scans, edge policy {lm.edge_policy})"
+        )
+    return shards, counts
+
+
+def rows_written(table_roots: Mapping[str, str | Path], sequences: Sequence[str]) -> int:
+    """Covariance and failure rows of ``sequences`` in the tables now: a run's progress, read
+    from what its workers committed (wherever they run). A read that meets a commit in progress
+    counts 0 for that table."""
+    import pyarrow.dataset as pads
+
+    n = 0
+    for name in ("covariances", "failures"):
+        with contextlib.suppress(NeucovError):
+            n += tables.read(
+                table_roots[name], name, ["frame"], pads.field("sequence").isin(list(sequences))
+            ).num_rows
+    return n
 
 
 def _span(frames: Sequence[int]) -> str:
