@@ -20,6 +20,7 @@ import numpy as np
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.generation import job as generate
+from neucov.icp.factory import make_engine
 
 
 def main() -> None:
@@ -40,7 +41,7 @@ def main() -> None:
     reader = KittiOdometryReader(args.kitti_root, "00")
     cache = generate._ScanCache(reader)
     available = [f for f in reader.frames if reader.has_scan(f)]
-    engine = generate.make_engine(cfg)
+    engine = make_engine(cfg.icp, cfg.generation.icp_threads)
     generate.process_frame(args.frames[0], cache, available, cfg, engine)  # reads, compiles
     out = []
     for i, frame in enumerate(args.frames):

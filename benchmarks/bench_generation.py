@@ -24,6 +24,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from neucov.config import build_config
+from neucov.icp.factory import make_engine
 
 PAPER = {
     "local_map": {"n_prev": 20, "n_next": 10, "map_voxel_m": 1.0, "scan_voxel_m": 0.1},
@@ -51,7 +52,7 @@ def _worker(args) -> list[dict]:
     reader = KittiOdometryReader(Path(root), "00")
     cache = generate._ScanCache(reader)
     available = [f for f in reader.frames if reader.has_scan(f)]
-    eng = generate.make_engine(cfg)
+    eng = make_engine(cfg.icp, cfg.generation.icp_threads)
     out = []
     for frame in frames:
         t0 = time.perf_counter()

@@ -1,7 +1,7 @@
 """`generate_covariances`: sequences from the catalog -> shards -> Monte Carlo ICP -> Delta tables.
 
 Reads like the method: plan (select reference frames over the whole dataset, cut the requested
-ones into shards) -> map `run_shard` over the shards on the configured task runner -> summarise.
+ones into shards) -> map `run_shard` over the shards on the configured task runner -> generation_summary.
 Each shard task reopens its sequence through the catalog, so it runs the same on a thread, a
 process or a Dask/Ray worker. A table that cannot be written stops the run at once.
 """
@@ -155,7 +155,7 @@ def generate_covariances(
     reports, errors = generate_shards.with_options(task_runner=runner)(
         shards, cfg, dataset, str(catalog.file), data_root, retry_failed
     )
-    summary = summarise(reports, errors, cfg, counts)
+    summary = generation_summary(reports, errors, cfg, counts)
     picture = dataset_picture(
         catalog.table_uri("covariances"),
         catalog.path("reports") / "dataset" / cfg.result_hash(),
@@ -175,7 +175,7 @@ def generate_covariances(
     return summary
 
 
-def summarise(reports, errors, cfg: NeucovConfig, counts: dict[str, int]) -> dict[str, Any]:
+def generation_summary(reports, errors, cfg: NeucovConfig, counts: dict[str, int]) -> dict[str, Any]:
     done = sum(r.done for r in reports)
     failed = sum(r.failed for r in reports)
     skipped = sum(r.skipped for r in reports)

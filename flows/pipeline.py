@@ -189,7 +189,7 @@ def neucov_pipeline(
         model_uri=trained["model_uri"],
         **common,
     )
-    summary = summarise(
+    summary = pipeline_summary(
         catalog, generated, trained, models, kf_rows, stages, cfg, held, kalman_sequences, regime
     )
     create_markdown_artifact(markdown=summary, key="neucov-pipeline", description="Summary")
@@ -205,7 +205,7 @@ def neucov_pipeline(
     }
 
 
-def summarise(
+def pipeline_summary(
     catalog: Catalog,
     generated,
     trained,

@@ -387,7 +387,7 @@ def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
     of the covariance experiment trained on this configuration's data."""
     import mlflow
 
-    from neucov.learning.scoring import PAPER_KL
+    from neucov.learning.scoring import VARIANTS
 
     use_catalog(catalog)
     exp = mlflow.get_experiment_by_name(EXPERIMENT)
@@ -404,7 +404,7 @@ def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
         kl = r.data.metrics.get(BEST_METRIC)
         if variant and uri and kl is not None and kl < best.get(variant, (np.inf, ""))[0]:
             best[variant] = (kl, uri)
-    return {v: best[v][1] for v in PAPER_KL if v in best}
+    return {v: best[v][1] for v in VARIANTS if v in best}
 
 
 # -- the Kalman filter evaluation ---------------------------------------------------------------

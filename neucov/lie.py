@@ -11,8 +11,7 @@ Robotics". Every 6-vector, 6x6 covariance, Jacobian and adjoint in neucov uses t
 
 Here ``x^`` is ``so3_hat(x)``. Every function is batched over arbitrary leading dimensions and
 computes in float64. The scalar coefficients of the closed forms cancel catastrophically at small
-angles; below ``SMALL_ANGLE_RAD`` they come from the Taylor series in ``SERIES`` instead (shared
-with ``neucov.lie_torch``).
+angles; below ``SMALL_ANGLE_RAD`` they come from the Taylor series in ``SERIES`` instead.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ import pytest
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.generation import job as generate
+from neucov.icp.factory import make_engine
 from neucov.sim import simulate_sequence
 
 pytestmark = pytest.mark.slow
@@ -46,7 +47,7 @@ def test_tunnel_and_field_are_uncertain_along_their_free_axes(long_drive):
     )
     reader = KittiOdometryReader(root, "00")
     cache = generate._ScanCache(reader)
-    engine = generate.make_engine(cfg)
+    engine = make_engine(cfg.icp, cfg.generation.icp_threads)
     std = {}
     for name in ("street", "tunnel", "field"):
         row, _ = generate.process_frame(

@@ -7,11 +7,9 @@ import math
 import mpmath as mp
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
 from neucov import lie
-from neucov import lie_torch as lt
 
 S = lie.SMALL_ANGLE_RAD
 # Rotation angles that exercise every branch: exact zero, the series, both sides of the series
@@ -210,7 +208,7 @@ def test_adjoint_is_a_group_homomorphism(rng):
     assert_close(Ad(lie.se3_inv(T1)), np.linalg.inv(Ad(T1)), atol=1e-12)
 
 
-# ------------------------------------------------------------------ batching, numpy vs torch
+# ------------------------------------------------------------------------------- batching
 
 
 def _inputs(rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -247,15 +245,7 @@ def test_batched_equals_looped(name, rng):
     np.testing.assert_array_equal(batched, looped)
 
 
-@pytest.mark.parametrize("name", FUNCTIONS)
-def test_numpy_and_torch_agree(name, rng):
-    x = _inputs(rng)[name]
-    out = getattr(lt, name)(torch.from_numpy(x))
-    assert out.dtype == torch.float64
-    assert_close(out.numpy(), getattr(lie, name)(x), atol=1e-12)
-
-
-def test_as_T_broadcasts_and_agrees_with_torch(rng):
+def test_as_T_broadcasts(rng):
     R = Rotation.from_rotvec(rng.normal(size=(5, 3))).as_matrix()
     t = rng.normal(size=(2, 1, 3))
     T = lie.as_T(R, t)
@@ -263,49 +253,6 @@ def test_as_T_broadcasts_and_agrees_with_torch(rng):
     np.testing.assert_array_equal(T[1, 3, :3, :3], R[3])
     np.testing.assert_array_equal(T[1, 3, :3, 3], t[1, 0])
     np.testing.assert_array_equal(T[..., 3, :], np.broadcast_to([0.0, 0.0, 0.0, 1.0], (2, 5, 4)))
-    np.testing.assert_array_equal(lt.as_T(torch.from_numpy(R), torch.from_numpy(t)).numpy(), T)
-
-
-# ---------------------------------------------------------------------------------- autograd
-
-
-def test_torch_gradient_of_log_exp_is_the_identity_including_at_zero(rng):
-    for xi in twists(rng, per_angle=1):
-        x = torch.tensor(xi, requires_grad=True)
-        jac = torch.autograd.functional.jacobian(lambda v: lt.se3_log(lt.se3_exp(v)), x)
-        assert torch.isfinite(jac).all(), f"|omega| = {np.linalg.norm(xi[3:])}"
-        assert_close(jac.numpy(), np.eye(6), atol=1e-9)
-    zero = torch.zeros(6, dtype=torch.float64, requires_grad=True)
-    jac = torch.autograd.functional.jacobian(lambda v: lt.se3_log(lt.se3_exp(v)), zero)
-    np.testing.assert_array_equal(jac.numpy(), np.eye(6))
-
-
-@pytest.mark.parametrize(
-    "name", ["se3_exp", "se3_left_jacobian", "se3_left_jacobian_inv", "so3_log", "se3_adjoint"]
-)
-def test_torch_gradients_match_finite_differences(name, rng):
-    xi = torch.tensor(twists(rng, angles=(0.0, 1e-3, 1.0, 2.5, 3.0), per_angle=1))
-    # so3_log is also defined off the manifold, so plain finite differences on R apply.
-    x = {"se3_adjoint": lt.se3_exp(xi), "so3_log": lt.so3_exp(xi[:, 3:])}.get(name, xi)
-    # fast_mode compares random projections of the Jacobians, one backward pass instead of 180.
-    assert torch.autograd.gradcheck(
-        getattr(lt, name), (x.requires_grad_(),), eps=1e-6, atol=1e-6, fast_mode=True
-    )
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_torch_runs_on_cuda(rng):
-    xi = torch.tensor(twists(rng), device="cuda", requires_grad=True)
-    T = lt.se3_exp(xi)
-    out = lt.se3_log(T)
-    assert out.device.type == "cuda"
-    assert_close(out.detach().cpu().numpy(), xi.detach().cpu().numpy(), atol=1e-11)
-    out.sum().backward()
-    assert torch.isfinite(xi.grad).all()
-    J = lt.se3_left_jacobian(xi.detach()) @ lt.se3_left_jacobian_inv(xi.detach())
-    assert_close(J.cpu().numpy(), np.eye(6), atol=1e-12)
-    Ad = lt.se3_adjoint(lt.se3_inv(T.detach()))
-    assert Ad.device.type == "cuda"
 
 
 # ------------------------------------------------------------------------------------ errors
@@ -317,8 +264,6 @@ def test_torch_runs_on_cuda(rng):
         (lie.so3_exp, np.zeros((2, 4)), r"so3_exp: w must have shape \(\.\.\., 3\), got \(2, 4\)"),
         (lie.se3_log, np.eye(3), r"se3_log: T must have shape \(\.\.\., 4, 4\), got \(3, 3\)"),
         (lie.se3_exp, np.zeros(()), r"\(\.\.\., 6\), got \(\)"),
-        (lt.so3_log, torch.zeros(4, 4), r"so3_log: R must have shape \(\.\.\., 3, 3\)"),
-        (lt.se3_adjoint, torch.zeros(2, 6), r"\(\.\.\., 4, 4\), got \(2, 6\)"),
     ],
 )
 def test_shape_errors_name_the_expected_shape(f, x, expected):

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from neucov.config import build_config
-from neucov.generation.covariance import estimate_covariance
 from neucov.evaluation.prediction_error import prediction_errors
 from neucov.generation import RegimeMismatchError, check_regime
+from neucov.generation.covariance import estimate_covariance
+from neucov.icp.factory import make_engine
 
 
 def test_each_regime_has_its_own_config_hash():
@@ -95,7 +96,7 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
     })  # fmt: skip
     reader = KittiOdometryReader(sim_root, "00")
     frames = [f for f in reader.frames if reader.has_scan(f)]
-    engine = generate.make_engine(cfg)
+    engine = make_engine(cfg.icp, cfg.generation.icp_threads)
     cache = generate._ScanCache(reader)
     values = []
     for frame in frames[4:24]:

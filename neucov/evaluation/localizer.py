@@ -55,7 +55,7 @@ class MapLocalizer:
     Parameters
     ----------
     reader : the sequence (scans and ground-truth poses).
-    engine : the ICP engine (neucov.generation.job.make_engine builds the configured one).
+    engine : the ICP engine (neucov.icp.factory.make_engine builds the configured one).
     n_prev, n_next, map_voxel_m, scan_voxel_m, normal_radius_m, normal_max_nn, edge_policy :
         the local-map settings of generation (neucov.config.LocalMapConfig).
     map_pose_noise_m, map_pose_noise_rad, seed : noise of the mapping poses (module docstring).

@@ -28,7 +28,7 @@ from neucov.config import NeucovConfig
 from neucov.datasets.base import SequenceReader
 from neucov.errors import ConfigError, DataError, NeucovError
 from neucov.icp.base import IcpEngine, IcpProblem
-from neucov.icp.factory import engine_name
+from neucov.icp.factory import engine_name, make_engine
 
 log = logging.getLogger(__name__)
 
@@ -209,13 +209,6 @@ def check_size(cfg: NeucovConfig, n_scans: int) -> None:
         f"{cfg.icp.engine} engine, and each scan's {n} trial rows about {gib:.1f} GiB "
         "before they are written (the paper uses 1000)"
     )
-
-
-def make_engine(cfg: NeucovConfig) -> IcpEngine:
-    """The configured ICP engine on the configured number of threads."""
-    from neucov.icp.factory import make_engine as build
-
-    return build(cfg.icp, cfg.generation.icp_threads)
 
 
 def _now() -> dt.datetime:
@@ -652,7 +645,7 @@ def process_shard(
     that succeeds marks its earlier failure resolved.
     """
     t0 = time.perf_counter()
-    engine = engine or make_engine(cfg)
+    engine = engine or make_engine(cfg.icp, cfg.generation.icp_threads)
     cfg_hash = cfg.result_hash()
     available = [f for f in reader.frames if reader.has_scan(f)]
     status = frame_status(table_roots, shard.sequence, cfg_hash, engine.name)

@@ -27,6 +27,7 @@ from neucov.learning.loss import CovarianceMetrics
 from neucov.learning.model import CovarianceNet, build_model
 from neucov.learning.prediction_plots import plot_scan_ellipses, plot_variances
 from neucov.learning.warmstart import WarmStart, load_backbone
+from neucov.models.backbones import backbone
 from neucov.store import CovarianceStore
 
 log = logging.getLogger(__name__)
@@ -55,7 +56,7 @@ class TrainedModel:
 
 def preparer_for(cfg: NeucovConfig) -> ScanPreparer:
     """The scan reduction the configured model expects (fixed size for PointNet++)."""
-    n_points = cfg.model.n_points if cfg.model.backbone == "pointnet2" else None
+    n_points = cfg.model.n_points if backbone(cfg.model.backbone).fixed_points else None
     return ScanPreparer(cfg.model.scan_voxel_m, n_points)
 
 

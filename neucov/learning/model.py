@@ -1,14 +1,6 @@
-"""The covariance network chosen by configuration: a backbone (Cylinder3D or PointNet++) with the
-Cholesky head, behind one interface that takes a list of scans.
-
-Sizes, one setting apart (``model.size``):
-
-    cylinder3d  paper  the official cylinder_asym (w = 32, grid 480 x 360 x 32)
-                small  `Cylinder3DConfig.small()` (w = 8, grid 120 x 90 x 16)
-                tiny   w = 4, grid 60 x 45 x 8 (tests)
-    pointnet2   paper  SSG levels of 1024 / 256 / 64 centres, global MLP to 1024
-                small  256 / 64 / 16 centres, global MLP to 256
-                tiny   64 / 16 centres, global MLP to 64
+"""The covariance network chosen by configuration: a registered backbone
+(`neucov.models.backbones`) with the Cholesky head, behind one interface that takes a list of
+scans.
 
 `build_model` is the only code that reads `ModelConfig`; the network's own dataclass config is
 stored beside its weights so a logged model rebuilds without the configuration tree.
@@ -20,59 +12,12 @@ import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
-import torch
 from torch import Tensor, nn
 
 from neucov.config import ModelConfig
-from neucov.models import (
-    Cylinder3D,
-    Cylinder3DConfig,
-    CylinderGrid,
-    PointNet2,
-    PointNet2Config,
-    collate_scans,
-)
+from neucov.models.backbones import backbone
 
 HEAD_PREFIX = "covariance_head."
-
-
-def cylinder_config(size: str, covariance_from: str) -> Cylinder3DConfig:
-    """Cylinder3D widths of a named size."""
-    if size == "paper":
-        return Cylinder3DConfig(covariance_from=covariance_from)
-    if size == "small":
-        return Cylinder3DConfig.small(covariance_from=covariance_from)
-    return Cylinder3DConfig.small(
-        grid=CylinderGrid(grid_size=(60, 45, 8)),
-        point_hidden=(16, 32, 64),
-        point_pooled=64,
-        init_size=4,
-        head_hidden=(32, 32),
-        covariance_from=covariance_from,
-    )
-
-
-def pointnet2_config(size: str) -> PointNet2Config:
-    """PointNet++ SSG levels of a named size."""
-    if size == "paper":
-        return PointNet2Config()
-    if size == "small":
-        return PointNet2Config(
-            n_centres=(256, 64, 16),
-            radii=(1.0, 3.0, 8.0),
-            n_samples=(16, 16, 16),
-            widths=((16, 16, 32), (32, 32, 64), (64, 64, 128)),
-            global_widths=(128, 256),
-            head_hidden=(64, 64),
-        )
-    return PointNet2Config(
-        n_centres=(64, 16),
-        radii=(2.0, 8.0),
-        n_samples=(8, 8),
-        widths=((8, 16), (16, 32)),
-        global_widths=(32, 64),
-        head_hidden=(32,),
-    )
 
 
 class CovarianceNet(nn.Module):
@@ -83,28 +28,19 @@ class CovarianceNet(nn.Module):
     predicted covariance is Y_hat = L L^T in [m^2, rad^2], twist order [u; omega].
     """
 
-    def __init__(self, backbone: str, net_config: Cylinder3DConfig | PointNet2Config):
+    def __init__(self, backbone_name: str, net_config: Any):
         super().__init__()
-        self.backbone = backbone
+        self.registered = backbone(backbone_name)
+        self.backbone = self.registered.name
         self.net_config = net_config
-        if backbone == "cylinder3d":
-            self.net: nn.Module = Cylinder3D(net_config)  # type: ignore[arg-type]
-        elif backbone == "pointnet2":
-            self.net = PointNet2(net_config)  # type: ignore[arg-type]
-        else:
-            raise ValueError(f"unknown backbone {backbone!r}; expected cylinder3d or pointnet2")
+        self.net: nn.Module = self.registered.network(net_config)
 
     @property
     def head(self) -> nn.Module:
         return self.net.covariance_head
 
     def forward(self, scans: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
-        if self.backbone == "cylinder3d":
-            points, refl, batch = collate_scans(scans)
-            return self.net(points, refl, batch, len(scans), segmentation=False).chol
-        points = torch.stack([p for p, _ in scans])
-        refl = torch.stack([r.reshape(-1, 1) for _, r in scans])
-        return self.net(points, refl).chol
+        return self.registered.chol(self.net, scans)
 
     def spec(self) -> dict[str, Any]:
         """What rebuilds this network: backbone name and its dataclass config (JSON-able)."""
@@ -113,23 +49,13 @@ class CovarianceNet(nn.Module):
 
 def build_model(cfg: ModelConfig) -> CovarianceNet:
     """The network the configuration names (untrained; the head's scale is ones)."""
-    if cfg.backbone == "cylinder3d":
-        return CovarianceNet("cylinder3d", cylinder_config(cfg.size, cfg.covariance_from))
-    return CovarianceNet("pointnet2", pointnet2_config(cfg.size))
+    return CovarianceNet(cfg.backbone, backbone(cfg.backbone).config(cfg.size, cfg.covariance_from))
 
 
 def model_from_spec(spec: dict[str, Any]) -> CovarianceNet:
     """Inverse of `CovarianceNet.spec`."""
-    values = dict(spec["net_config"])
-    if spec["backbone"] == "cylinder3d":
-        grid = CylinderGrid(**{k: tuple(v) for k, v in values.pop("grid").items()})
-        values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-        return CovarianceNet("cylinder3d", Cylinder3DConfig(grid=grid, **values))
-    values = {
-        k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
-        for k, v in values.items()
-    }
-    return CovarianceNet("pointnet2", PointNet2Config(**values))
+    b = backbone(spec["backbone"])
+    return CovarianceNet(b.name, b.config_from_json(dict(spec["net_config"])))
 
 
 def backbone_state(state_dict: dict[str, Tensor]) -> dict[str, Tensor]:

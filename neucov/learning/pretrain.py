@@ -26,6 +26,7 @@ from neucov.learning.data import voxel_indices
 from neucov.learning.inference import choose_device
 from neucov.learning.model import CovarianceNet, build_model
 from neucov.learning.progress import StepProgress, eta_s
+from neucov.models.backbones import BACKBONES, backbone
 from neucov.store import CovarianceStore
 
 log = logging.getLogger(__name__)
@@ -128,8 +129,12 @@ def pretrain_segmentation(
     """Train the configured Cylinder3D on segmentation over the labelled scans of
     ``sequences``, leaving out the validation and test frames of the covariance store and their
     local-map windows; ``on_epoch(epoch, record)`` sees every epoch's numbers."""
-    if cfg.model.backbone != "cylinder3d":
-        raise DataError(f"segmentation pre-training needs cylinder3d, not {cfg.model.backbone}")
+    if not backbone(cfg.model.backbone).segmentation:
+        with_head = [b for b, v in BACKBONES.items() if v.segmentation]
+        raise DataError(
+            f"segmentation pre-training needs a backbone with a segmentation head ({with_head}), "
+            f"not {cfg.model.backbone}"
+        )
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     t = cfg.train

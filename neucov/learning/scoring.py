@@ -25,14 +25,25 @@ from neucov.icp.factory import engine_name
 from neucov.learning.loss import gaussian_kl, mae_axis, mae_upper
 from neucov.learning.predictor import ScanCovarianceModel
 from neucov.learning.trainset import ScanStore, Target, load_targets
+from neucov.models.backbones import BACKBONES
 from neucov.store import CovarianceStore
 
 SINGULAR_RATIO = 1e-12
-PAPER_KL = {"pointnet2": 7.435, "cylinder3d": 6.612, "cylinder3d-pretrained": 6.173}
+#: Table 2's variants in the paper's order: every backbone, then the pre-trained ones.
+VARIANTS = [b.name for b in BACKBONES.values()] + [
+    f"{b.name}-pretrained" for b in BACKBONES.values() if b.segmentation
+]
 LABELS = {
-    "pointnet2": "PointNet++",
-    "cylinder3d": "Cylinder3D",
-    "cylinder3d-pretrained": "Cylinder3D pretrained",
+    **{b.name: b.label for b in BACKBONES.values()},
+    **{f"{b.name}-pretrained": f"{b.label} pretrained" for b in BACKBONES.values()},
+}
+PAPER_KL = {
+    **{b.name: b.paper_kl for b in BACKBONES.values() if b.paper_kl is not None},
+    **{
+        f"{b.name}-pretrained": b.paper_kl_pretrained
+        for b in BACKBONES.values()
+        if b.paper_kl_pretrained is not None
+    },
 }
 
 
