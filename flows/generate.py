@@ -175,7 +175,9 @@ def generate_covariances(
     return summary
 
 
-def generation_summary(reports, errors, cfg: NeucovConfig, counts: dict[str, int]) -> dict[str, Any]:
+def generation_summary(
+    reports, errors, cfg: NeucovConfig, counts: dict[str, int]
+) -> dict[str, Any]:
     done = sum(r.done for r in reports)
     failed = sum(r.failed for r in reports)
     skipped = sum(r.skipped for r in reports)

@@ -464,10 +464,7 @@ class TrainingRun:
     registered_name: str
     version: str | None
     champion: bool
-    trained: Any  # neucov.learning.TrainedModel
-
-    def __getattr__(self, name: str):  # best_val_kl, test, history, ... of the trained model
-        return getattr(self.__dict__["trained"], name)
+    trained: Any  # neucov.learning.TrainedModel: the model, its history and test metrics
 
 
 def _log_dataset(catalog, cfg: NeucovConfig, data, dataset: str) -> None:

@@ -83,16 +83,16 @@ def train_covariance_model(
     run = tracking.track_training(catalog, cfg, dataset, run_name=run_name, resume=resume)
     _link_mlflow_run(run.run_id)
     print(
-        f"{run.variant}: best val KL {run.best_val_kl:.4g} (epoch {run.best_epoch}), test KL "
-        f"{run.test.kl:.4g}; {run.model_uri} version {run.version} champion {run.champion}"
+        f"{run.trained.variant}: best val KL {run.trained.best_val_kl:.4g} (epoch {run.trained.best_epoch}), test KL "
+        f"{run.trained.test.kl:.4g}; {run.model_uri} version {run.version} champion {run.champion}"
     )
     return {
         "run_id": run.run_id,
         "model_uri": run.model_uri,
         "version": run.version,
         "champion": run.champion,
-        "best_val_kl": run.best_val_kl,
-        "test_kl": run.test.kl,
+        "best_val_kl": run.trained.best_val_kl,
+        "test_kl": run.trained.test.kl,
     }
 
 

@@ -143,7 +143,7 @@ def test_flows_sql_training_and_evaluation_on_s3(
 
     cfg = catalog.config("test", {**overrides, "train": {"epochs": 1, "num_threads": 1}})
     run = train_covariance_model(catalog, cfg, register=False)
-    assert np.isfinite(run.best_val_kl)
+    assert np.isfinite(run.trained.best_val_kl)
 
     from test_evaluation import TablePredictor
 

@@ -82,10 +82,16 @@ def test_small_cylinder3d_beats_the_mean_covariance(world, small_run):
     Y_reg = Y_test + eps[:, None, None] * np.eye(6)
     mean = np.broadcast_to(Y_train.mean(0), Y_test.shape)
     mean_kl = float(np.mean(kl_gaussian(mean + 1e-30 * np.eye(6), Y_reg)))
-    print(f"test KL: small Cylinder3D {small_run.test.kl:.4g}, mean covariance {mean_kl:.4g}")
-    assert small_run.test.kl < mean_kl
+    print(
+        f"test KL: small Cylinder3D {small_run.trained.test.kl:.4g}, mean covariance {mean_kl:.4g}"
+    )
+    assert small_run.trained.test.kl < mean_kl
     assert small_run.champion and small_run.version == "1"
-    assert len(small_run.history) == 4 and small_run.skipped == {"train": 0, "val": 0, "test": 0}
+    assert len(small_run.trained.history) == 4 and small_run.trained.skipped == {
+        "train": 0,
+        "val": 0,
+        "test": 0,
+    }
 
 
 def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
@@ -146,8 +152,8 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
         "test", {**DATA, "train": {**tiny["train"], "init_from": pre.model_uri}}
     )
     warm = track_training(catalog, warm_cfg)
-    assert warm.variant == "cylinder3d-pretrained" and warm.version == "2"
-    assert warm.warm_start.loaded and warm.warm_start.missing == ()
+    assert warm.trained.variant == "cylinder3d-pretrained" and warm.version == "2"
+    assert warm.trained.warm_start.loaded and warm.trained.warm_start.missing == ()
     # The alias points at the version with the lowest validation KL of the two.
     client = MlflowClient()
     kls = {
@@ -168,7 +174,7 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     noise = by_name["noise reference (MC half vs half)"]
     assert noise.kind == "reference" and np.isfinite(noise.kl_median) and noise.n_scans == 10
     assert "| method | KL median | KL mean | bare KL median |" in ev.markdown
-    assert by_name["Cylinder3D"].kl == pytest.approx(small_run.test.kl, rel=1e-6)
+    assert by_name["Cylinder3D"].kl == pytest.approx(small_run.trained.test.kl, rel=1e-6)
     assert by_name["Cylinder3D"].paper_kl == 6.612
     assert "| Cylinder3D pretrained |" in ev.markdown
     print(ev.markdown)
