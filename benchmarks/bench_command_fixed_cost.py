@@ -67,9 +67,11 @@ def main() -> None:
     a = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        from neucov.sim import simulate_sequence
+        from neucov.sim import SimConfig, simulate_sequence
 
-        simulate_sequence(work / "sim", "00", n_scans=12, seed=0, n_beams=32, n_azimuth=512)
+        simulate_sequence(
+            work / "sim", "00", SimConfig(n_scans=12, seed=0, n_beams=32, n_azimuth=512)
+        )
         text = (REPO / "data_catalog.yaml").read_text()
         (work / "data_catalog.yaml").write_text(
             text.replace("path: ${data_root}/sim", f"path: {work / 'sim'}")

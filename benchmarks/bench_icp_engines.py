@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from neucov.generation.covariance import kl_gaussian
-from neucov.icp.base import IcpParams, IcpProblem
+from neucov.icp.base import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.lie import se3_exp, se3_log
 
@@ -36,14 +36,19 @@ SIGMA = np.r_[1.0, 1.0, 1.0, np.deg2rad([5.0, 5.0, 5.0])]
 def kitti_problem(root: Path, k: int) -> IcpProblem:
     """Scan k at 0.1 m against its paper-size local map, built by the library's own code."""
     from neucov.datasets import KittiOdometryReader
-    from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
+    from neucov.generation.localmap import (
+        LocalMapConfig,
+        build_local_map,
+        local_map_frames,
+        voxel_down_sample,
+    )
 
     reader = KittiOdometryReader(root, "00")
     available = [f for f in reader.frames if reader.has_scan(f)]
     frames = local_map_frames(k, available, 20, 10, "skip")
     scans = {j: reader.scan(j).points_velo for j in frames}
     poses = {j: reader.pose(j) for j in [k, *frames]}
-    local = build_local_map(k, scans, poses, frames, 1.0, 3.0, 30)
+    local = build_local_map(k, scans, poses, frames, LocalMapConfig())
     scan = voxel_down_sample(reader.scan(k).points_velo, 0.1)
     return IcpProblem(scan, local.points, local.normals)
 
@@ -89,7 +94,7 @@ def agreement(Ta, Tb):
     return float(np.mean((np.linalg.norm(D[:, :3, 3], axis=1) < 0.01) & (ang < 0.05)))
 
 
-def bench_frame(root: Path, k: int, n: int, n_proc: int, params: IcpParams) -> dict:
+def bench_frame(root: Path, k: int, n: int, n_proc: int, params: IcpConfig) -> dict:
     t = time.perf_counter()
     problem = kitti_problem(root, k)
     t_problem = time.perf_counter() - t
@@ -149,7 +154,7 @@ def main() -> None:
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--output", type=Path)
     args = ap.parse_args()
-    params = IcpParams()
+    params = IcpConfig()
     rows = []
     for k in args.frames:
         row = bench_frame(args.kitti_root, k, args.n_trials, args.cores, params)

@@ -38,10 +38,10 @@ def load_scans(n: int) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
     else:
         import tempfile
 
-        from neucov.sim import simulate_sequence
+        from neucov.sim import SimConfig, simulate_sequence
 
         root = Path(tempfile.mkdtemp())
-        simulate_sequence(root, "00", n_scans=n, seed=0)
+        simulate_sequence(root, "00", SimConfig(n_scans=n, seed=0))
         reader = KittiOdometryReader(root, "00")
         source = "simulator (HDL-64E)"
     frames = [f for f in reader.frames if reader.has_scan(f)][:n]

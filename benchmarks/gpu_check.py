@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neucov.icp.base import IcpParams, IcpProblem
+from neucov.icp.base import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.lie import se3_exp, se3_log
 
@@ -33,15 +33,20 @@ def simulated_problem(seed: int = 0) -> tuple[IcpProblem, str]:
     import tempfile
 
     from neucov.datasets import KittiOdometryReader
-    from neucov.sim import simulate_sequence
+    from neucov.sim import SimConfig, simulate_sequence
 
     root = Path(tempfile.mkdtemp(prefix="neucov-gpu-check-"))
-    simulate_sequence(root, "00", n_scans=36, seed=seed)
+    simulate_sequence(root, "00", SimConfig(n_scans=36, seed=seed))
     return _problem(KittiOdometryReader(root, "00"), 25), f"simulated drive (seed {seed}), frame 25"
 
 
 def _problem(reader, k: int) -> IcpProblem:
-    from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
+    from neucov.generation.localmap import (
+        LocalMapConfig,
+        build_local_map,
+        local_map_frames,
+        voxel_down_sample,
+    )
 
     available = [f for f in reader.frames if reader.has_scan(f)]
     frames = local_map_frames(k, available, 20, 10, "skip")
@@ -49,7 +54,7 @@ def _problem(reader, k: int) -> IcpProblem:
         raise SystemExit(f"frame {k} has no full 20 + 10 local map in {reader.root}")
     scans = {j: reader.scan(j).points_velo for j in frames}
     poses = {j: reader.pose(j) for j in [k, *frames]}
-    local = build_local_map(k, scans, poses, frames, 1.0, 3.0, 30)
+    local = build_local_map(k, scans, poses, frames, LocalMapConfig())
     scan = voxel_down_sample(reader.scan(k).points_velo, 0.1)
     return IcpProblem(scan, local.points, local.normals)
 
@@ -93,7 +98,7 @@ def main() -> None:
         source = f"KITTI 00 frame {args.frame}"
     else:
         problem, source = simulated_problem()
-    params = IcpParams(max_correspondence_m=1.0, max_iterations=30)
+    params = IcpConfig(max_correspondence_m=1.0, max_iterations=30)
     T0 = se3_exp(np.random.default_rng(0).normal(size=(args.n_trials, 6)) * SIGMA)
 
     gpu = FastEngine(params, device=args.device)

@@ -201,7 +201,7 @@ def simulate(
         def tick(done: int, total: int) -> None:
             progress.update(task, completed=done, total=total)
 
-        result = simulate_sequence(root, sequence, progress=tick, **cfg.sim_kwargs())
+        result = simulate_sequence(root, sequence, cfg.sim, progress=tick)
     segs = ", ".join(f"{k}: {len(v)}" for k, v in result.segments.items())
     out.print(
         f"wrote {result.n_scans} scans to {root}/sequences/{sequence} "

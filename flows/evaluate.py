@@ -46,7 +46,6 @@ def evaluate_sequence_task(
     sequence: str,
     dataset: str,
     cfg: NeucovConfig,
-    options: evaluation.KalmanOptions,
     frame_range: tuple[int, int] | None,
     catalog_file: str,
     data_root: str | None,
@@ -59,19 +58,15 @@ def evaluate_sequence_task(
     result = evaluation.evaluate(
         reader,
         evaluation.make_localizer(reader, cfg),
+        cfg.kalman,
         frame_range=frame_range,
-        strategies=options.strategies,
         covariances_root=catalog.table_uri("covariances"),
         config_hash=cfg.result_hash(),
         engine_name=cfg.icp.engine,
         predictor=predictor,
-        settings=options.settings,
         oxts_root=catalog.entry(dataset).get("oxts_root"),
-        use_reader_imu=options.use_reader_imu,
-        sim_imu=options.sim_imu,
         seed=seed,
         regime=cfg.perturbation.regime,
-        floor_factors=cfg.kalman.floor_sensitivity,
     )
     get_run_logger().info(
         "sequence %s: %s", sequence, {r.strategy: round(r.ade_m, 5) for r in result.results}
@@ -79,9 +74,7 @@ def evaluate_sequence_task(
     return result
 
 
-def evaluation_params(
-    cfg: NeucovConfig, options: evaluation.KalmanOptions, dataset: str, model_uri: str | None
-) -> dict[str, Any]:
+def evaluation_params(cfg: NeucovConfig, dataset: str, model_uri: str | None) -> dict[str, Any]:
     """The parameters that make an evaluation's numbers, flat (hashed, logged, stored)."""
     return {
         "dataset": dataset,
@@ -91,7 +84,7 @@ def evaluation_params(
         "local_map": cfg.local_map.model_dump(mode="json"),
         "icp": cfg.icp.model_dump(mode="json"),
         "model_uri": model_uri,
-        **{f"kalman.{k}": v for k, v in options.values.items()},
+        **{f"kalman.{k}": v for k, v in cfg.kalman.model_dump().items()},
     }
 
 
@@ -118,16 +111,15 @@ def evaluate_kalman(
     if strategies is not None:
         overrides = deep_update(overrides or {}, {"kalman": {"strategies": list(strategies)}})
     cfg = catalog.config(profile, overrides)
-    options = evaluation.kalman_options(cfg.kalman)
-    if predictor is None and "predicted" in options.strategies:
+    if predictor is None and "predicted" in cfg.kalman.strategies:
         predictor = _predictor(model_uri, catalog, dataset, cfg.result_hash())
-    params = evaluation_params(cfg, options, dataset, model_uri)
+    params = evaluation_params(cfg, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
     sequences = sequences or catalog.sequences(dataset)
     seeds = list(cfg.kalman.seeds) or [cfg.seed]
     results = [
         evaluate_sequence_task(
-            seq, dataset, cfg, options, (frame_ranges or {}).get(seq), str(catalog.file),
+            seq, dataset, cfg, (frame_ranges or {}).get(seq), str(catalog.file),
             data_root, predictor, seed,
         )
         for seq in sequences

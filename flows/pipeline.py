@@ -17,17 +17,18 @@ from neucov.flows.catalog import Catalog
 from neucov.flows.evaluate import evaluate_kalman
 from neucov.flows.generate import generate_covariances
 from neucov.flows.train import evaluate_covariance_model, train_covariance_model
+from neucov.sim.settings import SimConfig
 
 
 @task(name="simulate_sequence", task_run_name="simulate {sequence}")
 def simulate_task(
-    dataset: str, sequence: str, sim: dict[str, Any], catalog_file: str, data_root: str | None
+    dataset: str, sequence: str, sim: SimConfig, catalog_file: str, data_root: str | None
 ) -> dict[str, Any]:
     from neucov.sim import simulate_sequence
 
     root = Catalog.load(catalog_file, data_root).path(dataset)
     info = root / "sequences" / sequence / "sim_info.json"
-    if info.is_file() and json.loads(info.read_text()).get("parameters") == sim:
+    if info.is_file() and json.loads(info.read_text()).get("parameters") == sim.parameters():
         get_run_logger().info("sequence %s already simulated with these parameters", sequence)
         return {"simulated": False, "root": str(root)}
     last = [0.0]
@@ -37,7 +38,7 @@ def simulate_task(
             last[0] = time.monotonic()
             get_run_logger().info("simulated %d/%d scans", done, total)
 
-    result = simulate_sequence(root, sequence, progress=progress, **sim)
+    result = simulate_sequence(root, sequence, sim, progress=progress)
     return {
         "simulated": True,
         "root": str(root),
@@ -57,17 +58,14 @@ def measure_regime_task(
 
     catalog = Catalog.load(catalog_file, data_root)
     reader = catalog.open_sequence(dataset, sequence)
-    options = evaluation.kalman_options(cfg.kalman)
     frames = evaluation.evaluation_frames(reader)
     motion = evaluation.motion_input(
-        reader, frames, oxts_root=catalog.entry(dataset).get("oxts_root"),
-        use_reader_imu=options.use_reader_imu, seed=cfg.seed,
-        gravity_mps2=options.settings.noise.gravity_mps2, **options.sim_imu,
+        reader, frames, cfg.kalman, oxts_root=catalog.entry(dataset).get("oxts_root"),
+        seed=cfg.seed,
     )  # fmt: skip
     error = chain_prediction_errors(
-        reader, evaluation.make_localizer(reader, cfg), motion, frames,
-        options.settings.noise.gravity_mps2,
-    )  # fmt: skip
+        reader, evaluation.make_localizer(reader, cfg), motion, frames, cfg.kalman.gravity_mps2
+    )
     folder = catalog.path("reports") / "regime" / cfg.result_hash()
     plot = plot_prediction_error(error, folder / f"prediction_error_{sequence}.png")
     out = {
@@ -152,7 +150,7 @@ def neucov_pipeline(
 
         def simulate_all():
             return [
-                simulate_task(dataset, seq, cfg.sim_kwargs(), str(catalog.file), data_root)
+                simulate_task(dataset, seq, cfg.sim, str(catalog.file), data_root)
                 for seq in sequences
             ]
 

@@ -16,11 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.config import build_config
+from neucov.config import build_config, deep_update
 from neucov.datasets import KittiOdometryReader
 from neucov.evaluation import (
     evaluate,
-    kalman_options,
     kf_rows,
     load_table_covariances,
     make_localizer,
@@ -48,17 +47,19 @@ def main(kitti: Path, out: Path) -> None:
     frames = [f for f in reader.frames if reader.has_scan(f)]
     print("frames", frames[0], frames[-1], len(frames))
     cfg0 = build_config(BASE)
-    opts0 = kalman_options(cfg0.kalman)
     t0 = time.perf_counter()
-    motion = motion_input(reader, frames, use_reader_imu=False, seed=0, **opts0.sim_imu)
-    err = chain_prediction_errors(reader, make_localizer(reader, cfg0), motion, frames)
+    motion = motion_input(reader, frames, cfg0.kalman, seed=0)
+    err = chain_prediction_errors(
+        reader, make_localizer(reader, cfg0), motion, frames, cfg0.kalman.gravity_mps2
+    )
     print("one-step prediction error", err.sigma_m, "m", err.sigma_deg, "deg",
           f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
     sigma_m = [round(max(s, 0.005), 4) for s in err.sigma_m]
     sigma_deg = [round(max(s, 0.05), 3) for s in err.sigma_deg]
     perturbation = {"regime": "deployment", "n_trials": 30, "sigma_m": sigma_m,
                     "sigma_deg": sigma_deg}  # fmt: skip
-    cfg = build_config({**BASE, "perturbation": perturbation})
+    kalman = {"strategies": ["fixed", "oracle", "hessian"], "floor_sensitivity": [0.25, 4.0]}
+    cfg = build_config(deep_update(BASE, {"perturbation": perturbation, "kalman": kalman}))
     roots = {name: out / name for name in generate.TABLES}
     shard = generate.Shard("00", tuple(frames), ("test",) * len(frames))
     report = generate.process_shard(reader, shard, cfg, roots)
@@ -69,14 +70,11 @@ def main(kitti: Path, out: Path) -> None:
     kl, bare = kl_per_scan(even, odd), kl_per_scan(even, odd, floored=False)
     print(f"noise reference KL: floored median {np.nanmedian(kl):.3g} mean {np.nanmean(kl):.3g}")
     print(f"noise reference KL: bare median {np.nanmedian(bare):.3g} mean {np.nanmean(bare):.3g}")
-    opts = kalman_options(cfg.kalman)
     rows = []
     for seed in range(5):
         ev = evaluate(
-            reader, make_localizer(reader, cfg), strategies=["fixed", "oracle", "hessian"],
-            covariances_root=roots["covariances"], config_hash=h, settings=opts.settings,
-            seed=seed, use_reader_imu=False, sim_imu=opts.sim_imu, regime="deployment",
-            floor_factors=(0.25, 4.0),
+            reader, make_localizer(reader, cfg), cfg.kalman,
+            covariances_root=roots["covariances"], config_hash=h, seed=seed, regime="deployment",
         )  # fmt: skip
         rows += [{**r, "sequence": "00"} for r in kf_rows(ev, h)]
     print(summary_markdown(run_summary(rows)))

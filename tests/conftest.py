@@ -26,10 +26,10 @@ def sim_root(tmp_path_factory) -> Path:
 
     Tests must not modify it; copy it first (see `sim_copy`).
     """
-    from neucov.sim import simulate_sequence
+    from neucov.sim import SimConfig, simulate_sequence
 
     root = tmp_path_factory.mktemp("sim")
-    simulate_sequence(root, "00", n_scans=30, seed=0, n_beams=32, n_azimuth=512)
+    simulate_sequence(root, "00", SimConfig(n_scans=30, seed=0, n_beams=32, n_azimuth=512))
     return root
 
 

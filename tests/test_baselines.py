@@ -15,7 +15,7 @@ from neucov.generation.closed_forms import (
     mixed_derivatives,
 )
 from neucov.generation.covariance import is_psd, kl_gaussian
-from neucov.icp.base import IcpParams, IcpProblem
+from neucov.icp.base import IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp, se3_log
 
@@ -127,7 +127,7 @@ def test_censi_agrees_with_monte_carlo_icp():
     map_points, map_normals = room(0.25)
     clean, _ = room(None, n_points=3000, seed=0, margin_m=0.5)
     rng = np.random.default_rng(1)
-    engine = Open3dEngine(IcpParams(max_correspondence_m=0.5), count_iterations=False)
+    engine = Open3dEngine(IcpConfig(max_correspondence_m=0.5), count_iterations=False)
     T_hat = []
     for _ in range(250):
         problem = IcpProblem(

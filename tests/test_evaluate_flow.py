@@ -17,12 +17,11 @@ FRAMES = (44, 54)
 
 @pytest.fixture
 def catalog(catalog_for, tmp_path):
-    from neucov.sim import simulate_sequence
+    from neucov.sim import SimConfig, simulate_sequence
 
     sim = tmp_path / "sim"
-    simulate_sequence(
-        sim, "00", n_scans=60, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
-    )
+    settings = SimConfig(n_scans=60, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512)
+    simulate_sequence(sim, "00", settings)
     catalog = catalog_for(sim, tmp_path / "data")
     cfg = catalog.config("test")
     reader = catalog.open_sequence("sim", "00")

@@ -15,18 +15,17 @@ import numpy as np
 import pytest
 
 from neucov import tables
-from neucov.config import build_config
+from neucov.config import KalmanConfig, build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import DataError, NeucovError
 from neucov.evaluation import (
-    FilterSettings,
+    STRATEGIES,
     SequenceEvaluation,
     StrategyCovariances,
     StrategyResult,
     evaluate,
     evaluate_sequence,
     imu_extrinsic,
-    kalman_options,
     kf_rows,
     load_table_covariances,
     make_localizer,
@@ -52,12 +51,11 @@ RANGE = (25, 59)  # turn, field and street: degenerate and well-constrained fram
 
 @pytest.fixture(scope="module")
 def sim60(tmp_path_factory) -> Path:
-    from neucov.sim import simulate_sequence
+    from neucov.sim import SimConfig, simulate_sequence
 
     root = tmp_path_factory.mktemp("sim60")
-    simulate_sequence(
-        root, "00", n_scans=60, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
-    )
+    settings = SimConfig(n_scans=60, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512)
+    simulate_sequence(root, "00", settings)
     return root
 
 
@@ -133,14 +131,14 @@ def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_m
     reader, localizer
 ):
     frames = list(range(40, 56))
-    motion = motion_input(reader, frames)
+    motion = motion_input(reader, frames, KalmanConfig())
     assert motion.imu_source == "reader simulated"
     assert motion.extrinsic_source.endswith("calib_imu_to_velo.txt")
     np.testing.assert_array_equal(motion.T_velo_imu, np.eye(4))
     F = len(frames)
     tight = StrategyCovariances("oracle", np.tile(np.diag([1e-8] * 3 + [1e-10] * 3), (F, 1, 1)))
     vague = StrategyCovariances("fixed", np.tile(1e8 * np.eye(6), (F, 1, 1)))
-    settings = FilterSettings()
+    settings = KalmanConfig()
     ev = evaluate_sequence(reader, frames, localizer, motion, [tight, vague], settings)
     icp = ev.result("icp_only")
     for name in ("oracle", "fixed"):
@@ -151,7 +149,7 @@ def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_m
     # A useless one: the filter is the IMU's dead reckoning, computed here without measurements.
     T_gt = np.stack([reader.pose(f) for f in frames])
     v0 = velocities_from_poses(T_gt, motion.imu.times_s)[0]
-    dead = run_filter(T_gt[0], v0, settings.P_init(), motion.imu, T_gt, [None] * F, settings.noise)
+    dead = run_filter(T_gt[0], v0, settings.P_init(), motion.imu, T_gt, [None] * F, settings)
     np.testing.assert_allclose(ev.result("fixed").poses, dead.poses, atol=1e-5)
     assert ev.result("fixed").ade_m > 10 * icp.ade_m  # 2 Hz IMU alone drifts; ICP does not
     assert icp.ade_m < 0.05
@@ -159,13 +157,13 @@ def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_m
 
 def test_closed_loop_gives_each_strategy_its_own_measurements(reader, localizer):
     frames = list(range(44, 54))
-    motion = motion_input(reader, frames)
+    motion = motion_input(reader, frames, KalmanConfig())
     F = len(frames)
     a = StrategyCovariances("oracle", np.tile(np.diag([1e-4] * 3 + [1e-6] * 3), (F, 1, 1)))
     b = StrategyCovariances("fixed", np.tile(np.diag([1e2] * 3 + [1e0] * 3), (F, 1, 1)))
-    settings = replace(FilterSettings(), measurement_mode="closed_loop")
+    settings = KalmanConfig(measurement_mode="closed_loop")
     ev = evaluate_sequence(reader, frames, localizer, motion, [a, b], settings)
-    shared = evaluate_sequence(reader, frames, localizer, motion, [a], FilterSettings())
+    shared = evaluate_sequence(reader, frames, localizer, motion, [a], KalmanConfig())
     ma, mb = ev.result("oracle").measurements, ev.result("fixed").measurements
     # ICP started from different predictions, so the results differ, but only within ICP's
     # convergence tolerance here (measured 0.9 mm at most): both starts lie in the basin.
@@ -187,15 +185,15 @@ def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
     write_cov_rows(tmp_path / "cov", "00", covs)
     table = load_table_covariances(tmp_path / "cov", "00", config_hash="h")
     np.testing.assert_array_equal(table.frames, frames)
-    floor = FilterSettings().floor_variances()
+    floor = KalmanConfig().floor_variances()
     ev = evaluate(
         reader,
         localizer,
+        KalmanConfig(floor_sensitivity=(4.0,)),
         frame_range=(frames[0], frames[-1]),
         covariances_root=tmp_path / "cov",
         config_hash="h",
         strategies=["fixed", "oracle", "hessian", "censi", "predicted"],
-        floor_factors=(4.0,),
     )
     np.testing.assert_allclose(  # the floor's sensitivity row: the oracle with 4 x the floor
         ev.result("oracle_floor_x4").measurement_covariances[1],
@@ -236,7 +234,7 @@ def test_a_covariance_that_is_not_positive_definite_names_strategy_sequence_and_
     ok = evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov2",
                   strategies=["oracle"])  # fmt: skip
     assert np.isfinite(ok.result("oracle").ade_m)
-    strict = replace(FilterSettings(), cov_floor_m=0.0, cov_floor_rad=0.0)
+    strict = KalmanConfig(cov_floor_m=0.0, cov_floor_rad=0.0)
     with pytest.raises(DataError, match="frame 47: strategy 'oracle'"):
         evaluate(reader, localizer, frame_range=(45, 49), covariances_root=tmp_path / "cov2",
                  strategies=["oracle"], settings=strict)  # fmt: skip
@@ -304,7 +302,8 @@ def test_a_filter_fed_with_covariances_of_another_regime_is_refused(reader, loca
 
 def test_without_reader_imu_the_motion_model_is_simulated_from_ground_truth(reader):
     frames = list(range(10, 20))
-    motion = motion_input(NoImuReader(reader), frames, seed=5, sim_accel_noise_mps2=0.1)
+    settings = KalmanConfig(sim_imu_accel_noise_mps2=0.1)
+    motion = motion_input(NoImuReader(reader), frames, settings, seed=5)
     assert motion.imu_source == "ground truth"
     T = np.stack([reader.pose(f) for f in frames])
     expected = simulate_imu(T, reader.times_s[frames], 0.1, 0.002, seed=5, gravity=9.80665)
@@ -314,7 +313,7 @@ def test_without_reader_imu_the_motion_model_is_simulated_from_ground_truth(read
 
 def test_no_imu_and_no_ground_truth_is_a_clear_error(reader, localizer):
     with pytest.raises(DataError, match="has no IMU records for frames 10..19 and no ground truth"):
-        motion_input(NoImuReader(reader, has_pose=False), list(range(10, 20)))
+        motion_input(NoImuReader(reader, has_pose=False), list(range(10, 20)), KalmanConfig())
 
 
 def test_extrinsic_file_is_read_from_the_sequence_or_the_raw_drive(kitti_root, tmp_path):
@@ -349,14 +348,14 @@ def test_measurement_covariance_moves_to_the_imu_frame_as_the_samples_do():
     np.testing.assert_allclose(np.cov(m.T), C, rtol=0.05, atol=0.05 * np.abs(C).max())
 
 
-def test_kalman_options_reject_unknown_settings():
-    assert kalman_options().settings == FilterSettings()
+def test_kalman_settings_reject_unknown_settings():
+    assert build_config({"kalman": {}}).kalman == KalmanConfig()
     with pytest.raises(NeucovError, match=r"kalman\.gyro_noise: Extra inputs"):
-        kalman_options({"gyro_noise": 1.0})
+        build_config({"kalman": {"gyro_noise": 1.0}})
     with pytest.raises(NeucovError, match=r"kalman\.measurement_mode"):
-        kalman_options({"measurement_mode": "open_loop"})
+        build_config({"kalman": {"measurement_mode": "open_loop"}})
     with pytest.raises(NeucovError, match=r"kalman\.strategies"):
-        kalman_options({"strategies": ["fixed", "guess"]})
+        build_config({"kalman": {"strategies": ["fixed", "guess"]}})
 
 
 # -- end to end on generated rows ----------------------------------------------------------
@@ -373,6 +372,7 @@ def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer,
         reader,
         localizer,
         frame_range=RANGE,
+        strategies=STRATEGIES,
         covariances_root=roots["covariances"],
         config_hash=CFG.result_hash(),
         predictor=TablePredictor(roots["covariances"]),
@@ -448,7 +448,8 @@ def test_icp_localisation_on_real_kitti_matches_the_papers_scale(kitti_root):
          "icp": {"max_iterations": 20}}
     )  # fmt: skip
     frames = list(range(10, 31))
-    motion = motion_input(kitti, frames)  # the sample has no OXTS: simulated from ground truth
+    # The sample has no OXTS: simulated from ground truth.
+    motion = motion_input(kitti, frames, KalmanConfig())
     assert motion.imu_source == "ground truth" and motion.extrinsic_source == "assumed identity"
     C = np.tile(np.diag([0.02**2] * 3 + [0.002**2] * 3), (len(frames), 1, 1))
     ev = evaluate_sequence(

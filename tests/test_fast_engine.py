@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpParams, IcpProblem
+from neucov.icp.base import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine, ldlt_solve_batched, open3d_vec6_to_matrix
 from neucov.icp.nn_grid import build_grid
 
@@ -41,7 +41,7 @@ def initial_poses(n: int, seed: int, sigma_m: float, sigma_deg: float) -> np.nda
     return np.stack([se3_exp(rng.normal(size=6) * sigma) for _ in range(n)])
 
 
-def open3d_icp(problem: IcpProblem, T0: np.ndarray, params: IcpParams):
+def open3d_icp(problem: IcpProblem, T0: np.ndarray, params: IcpConfig):
     """Open3D's legacy point-to-plane registration_icp from each initial pose, one thread."""
     reg = o3d.pipelines.registration
     o3d.utility.set_max_threads(1)
@@ -183,7 +183,7 @@ def test_update_matrix_is_open3d_euler_composition_not_exp():
 
 @pytest.mark.parametrize("device", ["native", "cpu"])
 def test_street_trials_match_open3d(street, device):
-    params = IcpParams(max_correspondence_m=1.5)
+    params = IcpConfig(max_correspondence_m=1.5)
     T0 = initial_poses(24, seed=4, sigma_m=0.4, sigma_deg=3.0)
     T_ref, fit_ref = open3d_icp(street, T0, params)
     res = FastEngine(params, device=device).register(street, T0)
@@ -199,7 +199,7 @@ def test_corridor_axis_stays_where_it_started_as_in_open3d():
     scan, _ = corridor_scene(spacing=0.2, seed=6)
     scan = scan[np.abs(scan[:, 0]) < 12]
     problem = IcpProblem(scan, map_pts, map_nrm)
-    params = IcpParams(max_correspondence_m=1.0)
+    params = IcpConfig(max_correspondence_m=1.0)
     T0 = initial_poses(12, seed=7, sigma_m=0.3, sigma_deg=0.0)  # pure translations
     T_ref, _ = open3d_icp(problem, T0, params)
     for device in ("native", "cpu"):
@@ -212,7 +212,7 @@ def test_corridor_axis_stays_where_it_started_as_in_open3d():
 
 
 def test_reuse_rule_changes_nothing(street):
-    params = IcpParams(max_correspondence_m=1.5)
+    params = IcpConfig(max_correspondence_m=1.5)
     T0 = initial_poses(8, seed=8, sigma_m=0.5, sigma_deg=4.0)
     with_reuse = FastEngine(params, device="native", reuse=True)
     a = with_reuse.register(street, T0)
@@ -226,7 +226,7 @@ def test_grid_cache_follows_the_problem_not_its_id():
     # A shard reuses one engine for many scans and frees each problem before making the next, so
     # a new problem can get the freed one's id(). A cache keyed on id() would then pair the new
     # scan with the old map. Provoke the reuse (bounded), then compare with a fresh engine.
-    params = IcpParams(max_correspondence_m=1.5)
+    params = IcpConfig(max_correspondence_m=1.5)
     T0 = initial_poses(4, seed=3, sigma_m=0.5, sigma_deg=3.0)
     scan, _ = street_scene(spacing=0.3, jitter=0.01, seed=21)
     scan = scan[np.linalg.norm(scan[:, :2], axis=1) < 15]
@@ -250,7 +250,7 @@ def test_no_correspondence_keeps_the_initial_pose(street):
     T0 = np.eye(4)[None].repeat(2, axis=0)
     T0[:, 2, 3] = [100.0, -80.0]  # far above and below the map
     for device in ("native", "cpu"):
-        res = FastEngine(IcpParams(), device=device).register(street, T0)
+        res = FastEngine(IcpConfig(), device=device).register(street, T0)
         np.testing.assert_array_equal(res.T_map_scan, T0)
         np.testing.assert_array_equal(res.fitness, 0.0)
         np.testing.assert_array_equal(res.inlier_rmse, 0.0)
@@ -259,7 +259,7 @@ def test_no_correspondence_keeps_the_initial_pose(street):
 
 def test_bad_pose_shape_is_refused(street):
     with pytest.raises(NeucovError, match=r"\(n, 4, 4\)"):
-        FastEngine(IcpParams(), device="native").register(street, np.eye(4))
+        FastEngine(IcpConfig(), device="native").register(street, np.eye(4))
 
 
 # -- real KITTI ----------------------------------------------------------------------------------
@@ -294,7 +294,7 @@ def _kitti_problem(root, k: int) -> IcpProblem:
 @pytest.mark.kitti
 def test_kitti_trials_match_open3d(kitti_root):
     problem = _kitti_problem(kitti_root, 25)
-    params = IcpParams()
+    params = IcpConfig()
     T0 = initial_poses(12, seed=25, sigma_m=1.0, sigma_deg=5.0)  # the paper's perturbations
     T_ref, fit_ref = open3d_icp(problem, T0, params)
     res = FastEngine(params, device="native").register(problem, T0)

@@ -7,7 +7,7 @@ import pytest
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.generation import job as generate
-from neucov.sim import simulate_sequence
+from neucov.sim import SimConfig, simulate_sequence
 
 pytestmark = pytest.mark.slow
 
@@ -17,9 +17,10 @@ def long_drive(tmp_path_factory):
     # 2 Hz at 10 m/s: 120 scans cover 600 m, so the tunnel and the field are long enough that the
     # sensor (120 m range) does not see past their ends.
     root = tmp_path_factory.mktemp("long")
-    result = simulate_sequence(
-        root, "00", n_scans=120, seed=0, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
+    settings = SimConfig(
+        n_scans=120, seed=0, scan_rate_hz=2.0, speed_mps=10.0, n_beams=32, n_azimuth=512
     )
+    result = simulate_sequence(root, "00", settings)
     return root, result.segments
 
 
@@ -70,20 +71,20 @@ def test_fast_engine_matches_open3d_on_the_degenerate_stretches(long_drive):
     """The fidelity bar on the simulator's tunnel and field: from identical initial poses, at
     least 99% of trials end within 1 cm and 0.05 deg of Open3D's result."""
     from neucov.generation import localmap, perturb
-    from neucov.icp.base import IcpParams, IcpProblem
+    from neucov.icp.base import IcpConfig, IcpProblem
     from neucov.icp.fast_engine import FastEngine
     from neucov.icp.open3d_engine import Open3dEngine
     from neucov.lie import se3_exp, se3_inv, se3_log
 
     root, segments = long_drive
     reader = KittiOdometryReader(root, "00")
-    params = IcpParams()
+    params = IcpConfig()
     for name in ("tunnel", "field"):
         k = _middle(segments[name])
         frames = localmap.local_map_frames(k, list(reader.frames), 10, 5, "partial")
         scans = {f: reader.scan(f).points_velo for f in frames}
         poses = {f: reader.pose(f) for f in [k, *frames]}
-        lmap = localmap.build_local_map(k, scans, poses, frames, 1.0, 3.0, 30)
+        lmap = localmap.build_local_map(k, scans, poses, frames, localmap.LocalMapConfig())
         problem = IcpProblem(
             localmap.voxel_down_sample(reader.scan(k).points_velo, 0.4), lmap.points, lmap.normals
         )

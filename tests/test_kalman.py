@@ -44,6 +44,11 @@ def car_trajectory(F: int, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     return t, T
 
 
+# simulate_imu's gravity (9.81): the filter must assume the same one.
+G_SIM = 9.81
+SMALL_NOISE = ImuNoise(gyro_noise_radps=1e-3, accel_noise_mps2=1e-2, gravity_mps2=G_SIM)
+
+
 def no_measurements(F: int) -> tuple[np.ndarray, list[None]]:
     return np.tile(np.eye(4), (F, 1, 1)), [None] * F
 
@@ -64,7 +69,7 @@ def test_noise_free_propagation_reproduces_a_smooth_trajectory():
     t, T = car_trajectory(600)  # 60 s, ~600 m
     imu = simulate_imu(T, t)
     v = velocities_from_poses(T, t)
-    traj = run_filter(T[0], v[0], 1e-6 * np.eye(9), imu, *no_measurements(len(t)))
+    traj = run_filter(T[0], v[0], 1e-6 * np.eye(9), imu, *no_measurements(len(t)), SMALL_NOISE)
     err = pose_error(traj.poses, T)
     drift = np.linalg.norm(traj.positions - T[:, :3, 3], axis=1)
     assert np.abs(err[:, 3:]).max() < 1e-12
@@ -95,7 +100,7 @@ def test_noise_free_propagation_on_real_kitti_poses_stays_within_the_telescoping
     t = np.arange(F) * dt
     imu = simulate_imu(T, t)
     traj = run_filter(T[0], velocities_from_poses(T, t)[0], 1e-6 * np.eye(9), imu,
-                      *no_measurements(F))  # fmt: skip
+                      *no_measurements(F), SMALL_NOISE)  # fmt: skip
 
     p = T[:, :3, 3]
     drift = np.linalg.norm(traj.positions - p, axis=1)
@@ -115,7 +120,8 @@ def test_propagated_covariance_matches_monte_carlo_errors(estimate_biases):
     rng = np.random.default_rng(11)
     t, T = car_trajectory(21)
     noise = ImuNoise(gyro_noise_radps=5e-3, accel_noise_mps2=0.3, gyro_bias_walk=1e-3,
-                     accel_bias_walk=1e-2, estimate_biases=estimate_biases)  # fmt: skip
+                     accel_bias_walk=1e-2, estimate_biases=estimate_biases,
+                     gravity_mps2=G_SIM)  # fmt: skip
     dim = noise.dim
     sig0 = (
         [0.05] * 3 + [0.01] * 3 + [0.1] * 3 + ([2e-3] * 3 + [0.05] * 3 if estimate_biases else [])
@@ -226,7 +232,7 @@ def simulate_run(t, T, Sig, noise, P0, seed):
 def test_true_covariances_beat_their_mean_and_are_consistent():
     t, T, Sig = scenario()
     F = len(t)
-    noise = ImuNoise(gyro_noise_radps=1e-3, accel_noise_mps2=0.05)
+    noise = ImuNoise(gyro_noise_radps=1e-3, accel_noise_mps2=0.05, gravity_mps2=G_SIM)
     P0 = np.diag(np.square([0.05] * 3 + [0.002] * 3 + [0.1] * 3))
     Sig_fixed = np.broadcast_to(Sig.mean(axis=0), (F, 6, 6))
     gt = T[:, :3, 3]
@@ -272,7 +278,9 @@ def test_true_covariances_beat_their_mean_and_are_consistent():
 def test_biases_are_estimated_when_the_state_carries_them():
     t, T, Sig = scenario()
     b_g, b_a = np.array([2e-3, -1e-3, 3e-3]), np.array([0.08, -0.05, 0.06])
-    noise = ImuNoise(gyro_noise_radps=1e-3, accel_noise_mps2=0.05, estimate_biases=True)
+    noise = ImuNoise(
+        gyro_noise_radps=1e-3, accel_noise_mps2=0.05, estimate_biases=True, gravity_mps2=G_SIM
+    )
     imu = simulate_imu(T, t, 0.05, 1e-3, accel_bias=b_a, gyro_bias=b_g, seed=4)
     rng = np.random.default_rng(4)
     meas = T @ se3_exp(
@@ -281,7 +289,8 @@ def test_biases_are_estimated_when_the_state_carries_them():
     v0 = velocities_from_poses(T, t)[0]
     P0 = np.diag(np.square([0.05] * 3 + [0.002] * 3 + [0.1] * 3 + [5e-3] * 3 + [0.2] * 3))
     with_b = run_filter(T[0], v0, P0, imu, meas, Sig, noise)
-    without = run_filter(T[0], v0, P0[:9, :9], imu, meas, Sig, ImuNoise(1e-3, 0.05))
+    no_biases = noise.model_copy(update={"estimate_biases": False})
+    without = run_filter(T[0], v0, P0[:9, :9], imu, meas, Sig, no_biases)
     est_err = with_b.biases[-1] - np.r_[b_g, b_a]
     sd = np.sqrt(np.diag(with_b.covariances[-1])[9:15])
     assert np.all(np.abs(est_err) < 4 * sd), (est_err, sd)

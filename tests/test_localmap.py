@@ -10,7 +10,12 @@ from scipy.spatial import cKDTree
 
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import ConfigError, DataError
-from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
+from neucov.generation.localmap import (
+    LocalMapConfig,
+    build_local_map,
+    local_map_frames,
+    voxel_down_sample,
+)
 from neucov.lie import se3_exp, se3_inv
 
 
@@ -102,10 +107,7 @@ def test_map_is_in_scan_k_frame_and_never_contains_scan_k():
         scans,
         T_world_velo,
         frames,
-        map_voxel_m=0.001,
-        normal_radius_m=1.0,
-        normal_max_nn=30,
-        n_requested=4,
+        LocalMapConfig(n_prev=2, n_next=2, map_voxel_m=0.001, normal_radius_m=1.0),
     )
     assert local.frames_used == (0, 1, 3, 4) and local.n_scans_used == 4 and not local.partial
     assert local.reference_frame == k
@@ -133,20 +135,38 @@ def test_map_is_in_scan_k_frame_and_never_contains_scan_k():
 def test_partial_map_and_input_errors():
     _, T_world_velo, scans = _world_and_scans()
     frames = local_map_frames(0, range(5), 2, 2, "partial")
-    local = build_local_map(
-        0, scans, T_world_velo, frames, 1.0, 2.0, 20, edge_policy="partial", n_requested=4
-    )
+    settings = LocalMapConfig(n_prev=2, n_next=2, normal_radius_m=2.0, normal_max_nn=20,
+                              edge_policy="partial")  # fmt: skip
+    local = build_local_map(0, scans, T_world_velo, frames, settings)
     assert local.frames_used == (1, 2) and local.partial and local.edge_policy == "partial"
     with pytest.raises(ValueError, match="must not be in its own map"):
-        build_local_map(0, scans, T_world_velo, [0, 1], 1.0, 2.0, 20)
+        build_local_map(
+            0,
+            scans,
+            T_world_velo,
+            [0, 1],
+            LocalMapConfig(map_voxel_m=1.0, normal_radius_m=2.0, normal_max_nn=20),
+        )
     missing = {j: s for j, s in scans.items() if j != 1}
     with pytest.raises(DataError, match="frame 1"):
-        build_local_map(0, missing, T_world_velo, [1, 2], 1.0, 2.0, 20)
+        build_local_map(
+            0,
+            missing,
+            T_world_velo,
+            [1, 2],
+            LocalMapConfig(map_voxel_m=1.0, normal_radius_m=2.0, normal_max_nn=20),
+        )
 
 
 def test_map_voxels_are_the_centroids_of_the_merged_cloud():
     _, T_world_velo, scans = _world_and_scans()
-    local = build_local_map(2, scans, T_world_velo, [0, 1, 3, 4], 1.0, 2.0, 20)
+    local = build_local_map(
+        2,
+        scans,
+        T_world_velo,
+        [0, 1, 3, 4],
+        LocalMapConfig(map_voxel_m=1.0, normal_radius_m=2.0, normal_max_nn=20),
+    )
     T_k = se3_inv(T_world_velo[2])
     merged = np.concatenate(
         [
@@ -170,9 +190,7 @@ def test_real_kitti_map_overlays_the_reference_scan(kitti_root: Path):
         {j: reader.scan(j).points_velo for j in frames},
         {j: reader.pose(j) for j in range(31)},
         frames,
-        0.3,
-        1.0,
-        30,
+        LocalMapConfig(map_voxel_m=0.3, normal_radius_m=1.0, normal_max_nn=30),
     )
     scan = voxel_down_sample(reader.scan(k).points_velo, 0.1)
     # Off the ground (the sensor is 1.73 m up): the road hides motion along itself.
@@ -198,13 +216,25 @@ def test_real_kitti_map_overlays_the_reference_scan(kitti_root: Path):
 
 def test_isolated_map_points_are_counted_as_default_normals():
     _, T_world_velo, scans = _world_and_scans()
-    before = build_local_map(2, scans, T_world_velo, [0, 1, 3, 4], 0.5, 1.0, 20)
+    before = build_local_map(
+        2,
+        scans,
+        T_world_velo,
+        [0, 1, 3, 4],
+        LocalMapConfig(map_voxel_m=0.5, normal_radius_m=1.0, normal_max_nn=20),
+    )
     scans = dict(scans)
     # Two lone points far from every surface (and 3 m from each other): no plane fits there.
     T_velo_world = se3_inv(T_world_velo[1])
     lone = np.array([[510.0, -210.0, 30.0], [510.0, -207.0, 30.0]])
     scans[1] = np.vstack([scans[1], lone @ T_velo_world[:3, :3].T + T_velo_world[:3, 3]])
-    local = build_local_map(2, scans, T_world_velo, [0, 1, 3, 4], 0.5, 1.0, 20)
+    local = build_local_map(
+        2,
+        scans,
+        T_world_velo,
+        [0, 1, 3, 4],
+        LocalMapConfig(map_voxel_m=0.5, normal_radius_m=1.0, normal_max_nn=20),
+    )
     assert local.n_default_normals == before.n_default_normals + 2
     T_k_world = se3_inv(T_world_velo[2])
     idx = cKDTree(local.points).query(lone @ T_k_world[:3, :3].T + T_k_world[:3, 3])[1]

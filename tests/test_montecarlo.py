@@ -17,7 +17,7 @@ from neucov.generation.covariance import (
 )
 from neucov.generation.montecarlo import run_trials
 from neucov.generation.perturb import initial_poses, sample_perturbations
-from neucov.icp.base import IcpBatchResult, IcpParams, IcpProblem
+from neucov.icp.base import IcpBatchResult, IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp
 
@@ -152,7 +152,7 @@ def test_run_trials_wires_starts_errors_and_statistics():
 def test_open3d_trials_converge_and_a_trial_alone_equals_its_batch_row():
     # The map frame is the scan frame here (T_gt = I), as for a local map.
     problem = room_problem(np.eye(4))
-    engine = Open3dEngine(IcpParams(max_correspondence_m=2.0, max_iterations=50))
+    engine = Open3dEngine(IcpConfig(max_correspondence_m=2.0, max_iterations=50))
     xi_init = sample_perturbations(3, "00", 10, 8, SIGMA_M, SIGMA_DEG)
     mc = run_trials(problem, engine, xi_init)
     assert np.all(np.abs(mc.xi_err[:, :3]) < 1e-3) and np.all(np.abs(mc.xi_err[:, 3:]) < 1e-4)
@@ -177,7 +177,7 @@ def test_open3d_trials_converge_and_a_trial_alone_equals_its_batch_row():
 
 def test_open3d_trials_from_a_non_identity_ground_truth():
     problem = room_problem(T_TRUE)
-    engine = Open3dEngine(IcpParams(max_correspondence_m=2.0, max_iterations=50))
+    engine = Open3dEngine(IcpConfig(max_correspondence_m=2.0, max_iterations=50))
     xi_init = sample_perturbations(4, "02", 0, 4, SIGMA_M, SIGMA_DEG)
     mc = run_trials(problem, engine, xi_init, T_TRUE)
     assert np.all(np.linalg.norm(mc.xi_err, axis=1) < 1e-3)

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 SNIPPET = r"""
 import numpy as np
 from neucov.icp._native import build
-from neucov.icp.base import IcpParams, IcpProblem
+from neucov.icp.base import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp
@@ -34,7 +34,7 @@ nrm = np.concatenate([np.tile([0, 0, 1.0], (len(g), 1)), np.tile([1.0, 0, 0], (l
                       np.tile([0, 1.0, 0], (len(g), 1))])
 problem = IcpProblem(pts + rng.normal(0, 0.01, pts.shape), pts, nrm)
 T0 = se3_exp(rng.normal(size=(6, 6)) * 0.05)
-params = IcpParams(max_correspondence_m=1.0, max_iterations=30)
+params = IcpConfig(max_correspondence_m=1.0, max_iterations=30)
 fast = FastEngine(params, device="native")
 a = fast.register(problem, T0).T_map_scan
 b = Open3dEngine(params, count_iterations=False).register(problem, T0).T_map_scan

@@ -10,8 +10,13 @@ import open3d as o3d
 import pytest
 
 from neucov.datasets import KittiOdometryReader
-from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
-from neucov.icp.base import IcpParams, IcpProblem
+from neucov.generation.localmap import (
+    LocalMapConfig,
+    build_local_map,
+    local_map_frames,
+    voxel_down_sample,
+)
+from neucov.icp.base import IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine, set_open3d_threads, set_single_thread
 from neucov.lie import se3_exp, se3_inv, se3_log
 
@@ -69,7 +74,7 @@ T_TRUE = se3_exp(np.array([0.3, -0.2, 0.1, np.deg2rad(2.0), np.deg2rad(-1.0), np
 
 def test_recovers_a_known_transform():
     problem = room_problem(T_TRUE)
-    engine = Open3dEngine(IcpParams(max_correspondence_m=2.0, max_iterations=50))
+    engine = Open3dEngine(IcpConfig(max_correspondence_m=2.0, max_iterations=50))
     result = engine.register(problem, np.eye(4)[None])
     dt_mm, dr_deg = errors_mm_deg(T_TRUE, result.T_map_scan[0])
     assert dt_mm < 1.0 and dr_deg < 0.01, (dt_mm, dr_deg)
@@ -80,7 +85,7 @@ def test_recovers_a_known_transform():
 
 def test_equals_manual_registration_icp_calls():
     problem = room_problem(T_TRUE)
-    params = IcpParams(max_correspondence_m=1.0, max_iterations=30)
+    params = IcpConfig(max_correspondence_m=1.0, max_iterations=30)
     rng = np.random.default_rng(5)
     T_init = se3_exp(rng.normal(0.0, [0.2, 0.2, 0.2, 0.03, 0.03, 0.03], size=(4, 6))) @ T_TRUE
     result = Open3dEngine(params).register(problem, T_init)
@@ -108,13 +113,13 @@ def test_iteration_count_agrees_with_lower_iteration_limits():
     # and max_iteration = k - 1 a different one.
     problem = room_problem(T_TRUE)
     T_init = se3_exp(np.array([0.5, 0.4, -0.2, 0.05, -0.04, 0.06]))[None] @ T_TRUE
-    full = Open3dEngine(IcpParams(max_iterations=60, relative_fitness=1e-9, relative_rmse=1e-9))
+    full = Open3dEngine(IcpConfig(max_iterations=60, relative_fitness=1e-9, relative_rmse=1e-9))
     r = full.register(problem, T_init)
     k = int(r.iterations[0])
     assert 2 <= k < 60
-    at_k = Open3dEngine(IcpParams(max_iterations=k, relative_fitness=1e-9, relative_rmse=1e-9))
+    at_k = Open3dEngine(IcpConfig(max_iterations=k, relative_fitness=1e-9, relative_rmse=1e-9))
     before = Open3dEngine(
-        IcpParams(max_iterations=k - 1, relative_fitness=1e-9, relative_rmse=1e-9)
+        IcpConfig(max_iterations=k - 1, relative_fitness=1e-9, relative_rmse=1e-9)
     )
     r_k = at_k.register(problem, T_init)
     r_before = before.register(problem, T_init)
@@ -123,7 +128,7 @@ def test_iteration_count_agrees_with_lower_iteration_limits():
     assert np.max(np.abs(r_before.T_map_scan - r.T_map_scan)) > 1e-12
     # Without counting the result is the same and the count is reported as -1.
     quiet = Open3dEngine(
-        IcpParams(max_iterations=60, relative_fitness=1e-9, relative_rmse=1e-9),
+        IcpConfig(max_iterations=60, relative_fitness=1e-9, relative_rmse=1e-9),
         count_iterations=False,
     ).register(problem, T_init)
     np.testing.assert_allclose(quiet.T_map_scan, r.T_map_scan, atol=1e-12)
@@ -144,7 +149,7 @@ def test_thread_limit_applies_to_open3d():
 
 def test_bad_pose_shape_raises():
     with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
-        Open3dEngine(IcpParams()).register(room_problem(np.eye(4)), np.eye(4))
+        Open3dEngine(IcpConfig()).register(room_problem(np.eye(4)), np.eye(4))
 
 
 @pytest.mark.kitti
@@ -157,9 +162,7 @@ def test_real_kitti_scan_converges_near_ground_truth(kitti_root: Path):
         {j: reader.scan(j).points_velo for j in frames},
         {j: reader.pose(j) for j in frames + [k]},
         frames,
-        map_voxel_m=1.0,
-        normal_radius_m=2.0,
-        normal_max_nn=30,
+        LocalMapConfig(normal_radius_m=2.0),
     )
     scan = voxel_down_sample(reader.scan(k).points_velo, 0.1)
     problem = IcpProblem(scan, local.points, local.normals)
@@ -169,7 +172,7 @@ def test_real_kitti_scan_converges_near_ground_truth(kitti_root: Path):
             [-0.2, 0.2, -0.1, np.deg2rad(0.5), 0.0, np.deg2rad(-1.0)],
         ]
     )
-    result = Open3dEngine(IcpParams(max_correspondence_m=2.0)).register(problem, se3_exp(xi))
+    result = Open3dEngine(IcpConfig(max_correspondence_m=2.0)).register(problem, se3_exp(xi))
     for T in result.T_map_scan:
         dt_mm, dr_deg = errors_mm_deg(np.eye(4), T)
         # KITTI's ground truth is itself good to a few centimetres.

@@ -108,10 +108,8 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
         lm = cfg.local_map
         nb = localmap.local_map_frames(frame, frames, lm.n_prev, lm.n_next, lm.edge_policy)
         lmap = localmap.build_local_map(
-            frame, {f: cache.get(f) for f in nb}, {f: reader.pose(f) for f in [frame, *nb]}, nb,
-            lm.map_voxel_m, lm.normal_radius_m, lm.normal_max_nn, edge_policy=lm.edge_policy,
-            n_requested=lm.n_prev + lm.n_next,
-        )  # fmt: skip
+            frame, {f: cache.get(f) for f in nb}, {f: reader.pose(f) for f in [frame, *nb]}, nb, lm
+        )
         problem = IcpProblem(localmap.voxel_down_sample(cache.get(frame), lm.scan_voxel_m),
                              lmap.points, lmap.normals)  # fmt: skip
         e = run_trials(problem, engine, np.vstack([xi0, xi0])).xi_err[0]

@@ -13,13 +13,15 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+from pydantic import ValidationError
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
 from neucov.datasets.kitti_writer import KITTI_TR_SEQ00
 from neucov.errors import ConfigError
-from neucov.sim import simulate_sequence
+from neucov.sim import SimConfig, simulate_sequence
 from neucov.sim.route import build_route
 from neucov.sim.world import build_world
 
@@ -35,14 +37,16 @@ QUIET_IMU = dict(
 @pytest.fixture(scope="module")
 def short_drive(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_short")
-    result = simulate_sequence(root, "00", n_scans=30, n_beams=32, n_azimuth=500, **QUIET_IMU)
+    result = simulate_sequence(
+        root, "00", SimConfig(n_scans=30, n_beams=32, n_azimuth=500, **QUIET_IMU)
+    )
     return result, KittiOdometryReader(root, "00")
 
 
 @pytest.fixture(scope="module")
 def long_drive(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_long")
-    result = simulate_sequence(root, "07", n_scans=24, scan_rate_hz=0.25, seed=3)
+    result = simulate_sequence(root, "07", SimConfig(n_scans=24, scan_rate_hz=0.25, seed=3))
     info = json.loads((root / "sequences" / "07" / "sim_info.json").read_text())
     return result, KittiOdometryReader(root, "07"), info
 
@@ -152,10 +156,10 @@ def test_same_seed_same_files_and_another_seed_another_world(tmp_path):
     small = dict(n_scans=3, n_beams=8, n_azimuth=120)
     calls = []
     a = simulate_sequence(
-        tmp_path / "a", "00", seed=5, progress=lambda d, t: calls.append((d, t)), **small
+        tmp_path / "a", "00", SimConfig(seed=5, **small), lambda d, t: calls.append((d, t))
     )
-    simulate_sequence(tmp_path / "b", "00", seed=5, **small)
-    simulate_sequence(tmp_path / "c", "00", seed=6, **small)
+    simulate_sequence(tmp_path / "b", "00", SimConfig(seed=5, **small))
+    simulate_sequence(tmp_path / "c", "00", SimConfig(seed=6, **small))
     assert calls == [(1, 3), (2, 3), (3, 3)]
     files = sorted(p.relative_to(a.root) for p in a.root.rglob("*") if p.is_file())
     assert len(files) > 15
@@ -207,8 +211,8 @@ def test_imu_noise_and_bias_are_as_configured(tmp_path):
         imu_accel_bias_mps2=0.02,
         imu_gyro_bias_radps=0.0005,
     )
-    simulate_sequence(tmp_path / "clean", "00", **small, **QUIET_IMU)
-    simulate_sequence(tmp_path / "noisy", "00", **small, **noisy)
+    simulate_sequence(tmp_path / "clean", "00", SimConfig(**small, **QUIET_IMU))
+    simulate_sequence(tmp_path / "noisy", "00", SimConfig(**small, **noisy))
     clean = KittiOdometryReader(tmp_path / "clean", "00").oxts()
     dirty = KittiOdometryReader(tmp_path / "noisy", "00").oxts()
     info = json.loads((tmp_path / "noisy/sequences/00/sim_info.json").read_text())
@@ -244,8 +248,7 @@ def test_route_heading_follows_its_curvature_and_turns_ninety_degrees():
 
 
 def test_bad_parameters_are_refused_with_their_name(tmp_path):
-    with pytest.raises(ConfigError, match="dropout.*got 1.0"):
-        simulate_sequence(tmp_path, "00", n_scans=3, dropout=1.0)
-    with pytest.raises(ConfigError, match="n_scans"):
-        simulate_sequence(tmp_path, "00", n_scans=1)
-    assert not (tmp_path / "sequences").exists()
+    with pytest.raises(ConfigError, match="sim.dropout.*got 1.0"):
+        build_config({"sim": {"n_scans": 3, "dropout": 1.0}})
+    with pytest.raises(ValidationError, match="n_scans"):
+        SimConfig(n_scans=1)

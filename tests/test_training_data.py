@@ -65,10 +65,15 @@ def write_covariances(root, rows_spec, drop_split: bool = False):
 def test_augmentation_matches_monte_carlo_on_the_moved_problem(sim_root):
     """Moving scan and map by T and the initial perturbations by the adjoint (xi' = Ad_T xi)
     gives the Monte Carlo covariance Ad_T Y Ad_T^T, which is what `augment` returns."""
-    from neucov.generation.localmap import build_local_map, local_map_frames, voxel_down_sample
+    from neucov.generation.localmap import (
+        LocalMapConfig,
+        build_local_map,
+        local_map_frames,
+        voxel_down_sample,
+    )
     from neucov.generation.montecarlo import run_trials
     from neucov.generation.perturb import sample_perturbations
-    from neucov.icp.base import IcpParams, IcpProblem
+    from neucov.icp.base import IcpConfig, IcpProblem
     from neucov.icp.open3d_engine import Open3dEngine
 
     reader = KittiOdometryReader(sim_root, "00")
@@ -76,10 +81,11 @@ def test_augmentation_matches_monte_carlo_on_the_moved_problem(sim_root):
     frames = local_map_frames(k, list(reader.frames), 4, 2, "partial")
     scans = {f: reader.scan(f).points_velo for f in frames}
     poses = {f: reader.pose(f) for f in [k, *frames]}
-    lmap = build_local_map(k, scans, poses, frames, 1.0, 3.0, 30, edge_policy="partial")
+    settings = LocalMapConfig(n_prev=4, n_next=2, edge_policy="partial")
+    lmap = build_local_map(k, scans, poses, frames, settings)
     scan = voxel_down_sample(reader.scan(k).points_velo, 0.5)
     xi = sample_perturbations(0, "00", k, 16, (1.0, 1.0, 1.0), (5.0, 5.0, 5.0))
-    engine = Open3dEngine(IcpParams(max_correspondence_m=1.0, max_iterations=30))
+    engine = Open3dEngine(IcpConfig(max_correspondence_m=1.0, max_iterations=30))
     base = run_trials(IcpProblem(scan, lmap.points, lmap.normals), engine, xi)
 
     T = random_planar_transform(np.random.default_rng(3), 5.0, math.pi)

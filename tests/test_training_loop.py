@@ -4,28 +4,28 @@ only the backbone, and the pyfunc wrapper predicts for any batch size."""
 
 from __future__ import annotations
 
-from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-from neucov.config import ModelConfig
+from neucov.config import ModelConfig, TrainConfig
 from neucov.datasets import KittiOdometryReader
 from neucov.errors import DataError
 from neucov.flows.mlflow_model import CovariancePyfunc, save_weights, scans_frame
 from neucov.learning import checkpoint as ckpt
-from neucov.learning.data import AugmentSpec, ScanPreparer, SplitData
+from neucov.learning.data import ScanPreparer, SplitData
 from neucov.learning.inference import predict_covariances
-from neucov.learning.loop import LoopSettings, evaluate_split, fit
+from neucov.learning.loop import evaluate_split, fit
 from neucov.learning.model import build_model
 from neucov.learning.trainset import ScanStore, Target
 from neucov.learning.warmstart import load_backbone
 
-SETTINGS = LoopSettings(
+SETTINGS = TrainConfig(
     epochs=3, batch_size=4, samples_per_epoch=8, lr=3e-3, weight_decay=0.0, alpha=0.1,
-    beta=0.9, huber_delta=1.0, patience=5, seed=0, augment=AugmentSpec(2.0, 180.0),
+    beta=0.9, huber_delta=1.0, patience=5, seed=0, augment=True, max_translation_m=2.0,
+    max_yaw_deg=180.0,
 )  # fmt: skip
 TINY = ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8)
 
@@ -59,7 +59,7 @@ def test_resumed_run_ends_identical_to_uninterrupted(splits, tmp_path):
     train, val = splits
     prep = ScanPreparer(0.8)
     full = fit(_model(), train, val, prep, SETTINGS, tmp_path / "full")
-    fit(_model(), train, val, prep, replace(SETTINGS, epochs=2), tmp_path / "cut")
+    fit(_model(), train, val, prep, SETTINGS.model_copy(update=dict(epochs=2)), tmp_path / "cut")
     state = ckpt.load_checkpoint(tmp_path / "cut")
     assert state["epoch"] == 1 and {"optimiser", "rng", "best_val_kl", "history"} <= set(state)
     resumed = fit(_model(seed=99), train, val, prep, SETTINGS, tmp_path / "cut", resume=True)
@@ -75,7 +75,7 @@ def test_resumed_run_ends_identical_to_uninterrupted(splits, tmp_path):
 def test_early_stopping_returns_the_best_epoch_and_the_fitted_scale(splits, tmp_path, caplog):
     train, val = splits
     prep = ScanPreparer(0.8)
-    s = replace(SETTINGS, epochs=6, patience=1, lr=0.05)
+    s = SETTINGS.model_copy(update=dict(epochs=6, patience=1, lr=0.05))
     with caplog.at_level("INFO", logger="neucov.learning.loop"):
         result = fit(_model(), train, val, prep, s, tmp_path)
     kls = [h.val.kl for h in result.history]

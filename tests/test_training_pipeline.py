@@ -21,7 +21,7 @@ from neucov.learning import (
     train_covariance_model,
 )
 from neucov.learning.trainset import load_targets
-from neucov.sim import simulate_sequence
+from neucov.sim import SimConfig, simulate_sequence
 
 pytestmark = pytest.mark.slow
 
@@ -47,8 +47,8 @@ def world(tmp_path_factory):
     REPO = Path(__file__).resolve().parents[1]
 
     base = tmp_path_factory.mktemp("training")
-    simulate_sequence(base / "sim", "00", n_scans=100, seed=0, scan_rate_hz=2.0, speed_mps=10.0,
-                      n_beams=32, n_azimuth=512)  # fmt: skip
+    simulate_sequence(base / "sim", "00", SimConfig(n_scans=100, seed=0, scan_rate_hz=2.0,
+                      speed_mps=10.0, n_beams=32, n_azimuth=512))  # fmt: skip
     text = (REPO / "data_catalog.yaml").read_text()
     (base / "catalog.yaml").write_text(text.replace("path: ${data_root}/sim", f"path: {base}/sim"))
     with pytest.MonkeyPatch.context() as mp:

@@ -20,18 +20,11 @@ from neucov.evaluation.report import (
 )
 from neucov.evaluation.sequence import (
     MEASUREMENT_MODES,
-    FilterSettings,
     SequenceEvaluation,
     StrategyResult,
     evaluate_sequence,
 )
-from neucov.evaluation.stage import (
-    KalmanOptions,
-    evaluate,
-    evaluation_frames,
-    kalman_options,
-    make_localizer,
-)
+from neucov.evaluation.stage import evaluate, evaluation_frames, make_localizer
 from neucov.evaluation.strategies import (
     STRATEGIES,
     CovariancePredictor,
@@ -43,12 +36,9 @@ from neucov.evaluation.strategies import (
 )
 
 __all__ = [
-    "KalmanOptions",
-    "kalman_options",
     "MEASUREMENT_MODES",
     "STRATEGIES",
     "CovariancePredictor",
-    "FilterSettings",
     "IcpMeasurement",
     "MapLocalizer",
     "MotionInput",

@@ -1,8 +1,8 @@
 """Map-based localisation of one scan: point-to-plane ICP of the reduced scan against a prior map.
 
-The map of scan k is built as in dataset generation (neucov.generation.localmap): the n_prev previous and
-n_next next scans moved with ground truth into scan k's LiDAR frame, voxel-reduced, with normals.
-It is therefore a prior map made from ground truth, and ICP runs in the map frame of k:
+The map of scan k is built as in dataset generation (neucov.generation.localmap): the n_prev
+previous and n_next next scans moved with ground truth into scan k's LiDAR frame, voxel-reduced,
+with normals. It is therefore a prior map made from ground truth, and ICP runs in the map frame of k:
 
     T_init_local = T_gt_k^-1 @ T_pred_k         (the predicted pose, expressed in the map frame)
     T_hat_local  = ICP(scan_k, map_k, T_init_local)
@@ -12,7 +12,7 @@ which is the same problem as ICP against the map in world coordinates, with smal
 The measurement's error log(T_gt^-1 T_meas) is the covariances table's error convention.
 
 A prior map made from ground truth is a toy: real maps come from a mapping trajectory with its
-own errors. With ``map_pose_noise_m`` / ``map_pose_noise_rad`` every scan f gets one noisy
+own errors. With the local map's ``pose_noise_m`` / ``pose_noise_deg`` every scan f gets one noisy
 mapping pose T_map_f = T_gt_f Exp(n_f), n_f ~ N(0, diag(sigma^2)) seeded by (seed, sequence, f),
 used by every map that holds scan f; the map of k is anchored at k's true pose, so its scans are
 misplaced by their mapping errors relative to it.
@@ -27,6 +27,7 @@ import numpy as np
 
 from neucov.datasets.base import SequenceReader
 from neucov.errors import DataError
+from neucov.generation.localmap import LocalMapConfig
 from neucov.icp.base import IcpEngine, IcpProblem
 from neucov.lie import se3_inv
 
@@ -55,35 +56,18 @@ class MapLocalizer:
     Parameters
     ----------
     reader : the sequence (scans and ground-truth poses).
-    engine : the ICP engine (neucov.generation.job.make_engine builds the configured one).
-    n_prev, n_next, map_voxel_m, scan_voxel_m, normal_radius_m, normal_max_nn, edge_policy :
-        the local-map settings of generation (neucov.config.LocalMapConfig).
-    map_pose_noise_m, map_pose_noise_rad, seed : noise of the mapping poses (module docstring).
+    engine : the ICP engine (neucov.generation.job.make_engine builds the one cfg.icp names).
+    settings : the local-map settings of generation (the same maps, the same reduced scan),
+        including the noise of the mapping poses (module docstring).
+    seed : seeds the mapping-pose noise.
     """
 
     def __init__(
-        self,
-        reader: SequenceReader,
-        engine: IcpEngine,
-        *,
-        n_prev: int,
-        n_next: int,
-        map_voxel_m: float,
-        scan_voxel_m: float,
-        normal_radius_m: float,
-        normal_max_nn: int,
-        edge_policy: str = "partial",
-        map_pose_noise_m: float = 0.0,
-        map_pose_noise_rad: float = 0.0,
-        seed: int = 0,
+        self, reader: SequenceReader, engine: IcpEngine, settings: LocalMapConfig, seed: int
     ):
         self.reader = reader
         self.engine = engine
-        self.n_prev, self.n_next = n_prev, n_next
-        self.map_voxel_m, self.scan_voxel_m = map_voxel_m, scan_voxel_m
-        self.normal_radius_m, self.normal_max_nn = normal_radius_m, normal_max_nn
-        self.edge_policy = edge_policy
-        self.map_pose_noise_m, self.map_pose_noise_rad = map_pose_noise_m, map_pose_noise_rad
+        self.settings = settings
         self.seed = seed
         self._available = [f for f in reader.frames if reader.has_scan(f)]
         self._scans: dict[int, np.ndarray] = {}
@@ -96,12 +80,14 @@ class MapLocalizer:
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
-        seeded noise (neucov.generation.localmap.mapping_pose: the same in every map, generation's too)."""
+        seeded noise (neucov.generation.localmap.mapping_pose: the same in every map, generation's
+        too)."""
         from neucov.generation.localmap import mapping_pose
 
+        lm = self.settings
         return mapping_pose(
             self.reader.pose(frame), self.seed, self.reader.sequence, frame,
-            self.map_pose_noise_m, self.map_pose_noise_rad,
+            lm.pose_noise_m, float(np.deg2rad(lm.pose_noise_deg)),
         )  # fmt: skip
 
     def problem(self, frame: int) -> IcpProblem | None:
@@ -110,26 +96,17 @@ class MapLocalizer:
 
         if frame in self._problems:
             return self._problems[frame]
+        lm = self.settings
         neighbours = localmap.local_map_frames(
-            frame, self._available, self.n_prev, self.n_next, self.edge_policy
+            frame, self._available, lm.n_prev, lm.n_next, lm.edge_policy
         )
         problem = None
         if neighbours is not None and self.reader.has_scan(frame):
             scans = {f: self._scan(f) for f in neighbours}
             poses = {f: self.map_pose(f) for f in neighbours}
             poses[frame] = self.reader.pose(frame)
-            lmap = localmap.build_local_map(
-                frame,
-                scans,
-                poses,
-                neighbours,
-                self.map_voxel_m,
-                self.normal_radius_m,
-                self.normal_max_nn,
-                edge_policy=self.edge_policy,
-                n_requested=self.n_prev + self.n_next,
-            )
-            scan = localmap.voxel_down_sample(self._scan(frame), self.scan_voxel_m)
+            lmap = localmap.build_local_map(frame, scans, poses, neighbours, lm)
+            scan = localmap.voxel_down_sample(self._scan(frame), lm.scan_voxel_m)
             problem = IcpProblem(scan, lmap.points, lmap.normals)
         self._problems[frame] = problem
         return problem

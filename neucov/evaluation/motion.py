@@ -26,6 +26,7 @@ import numpy as np
 from neucov.datasets.base import ImuRecords, SequenceReader
 from neucov.errors import DataError, NeucovError
 from neucov.kalman import simulate_imu
+from neucov.kalman.settings import KalmanConfig
 
 EXTRINSIC_FILE = "calib_imu_to_velo.txt"
 
@@ -117,15 +118,10 @@ def _imu_of_frames(imu: ImuRecords, frames: Sequence[int]) -> ImuRecords | None:
 def motion_input(
     reader: SequenceReader,
     frames: Sequence[int],
+    settings: KalmanConfig,
     *,
     oxts_root: str | Path | None = None,
-    use_reader_imu: bool = True,
-    sim_accel_noise_mps2: float = 0.05,
-    sim_gyro_noise_radps: float = 0.002,
-    sim_accel_bias_mps2: Sequence[float] = (0.0, 0.0, 0.0),
-    sim_gyro_bias_radps: Sequence[float] = (0.0, 0.0, 0.0),
     seed: int = 0,
-    gravity_mps2: float = 9.80665,
 ) -> MotionInput:
     """IMU records for ``frames`` (ascending, consecutive scans) from the best available source.
 
@@ -133,11 +129,11 @@ def motion_input(
     ----------
     reader : the sequence.
     frames : the evaluated frames, ascending.
+    settings : the kalman section: use_reader_imu (False forces the simulated IMU even when the
+        reader has records), sim_imu_* (white noise per record and constant biases of the
+        simulated IMU, body frame) and gravity_mps2 (the gravity it measures).
     oxts_root : KITTI raw root, only to find the raw drive's extrinsic file.
-    use_reader_imu : False forces the simulated IMU even when the reader has records.
-    sim_* : white noise (per record) and constant biases of the simulated IMU, body frame.
     seed : seed of the simulated IMU's noise.
-    gravity_mps2 : gravity the simulated IMU measures (standard gravity, as the simulator's).
 
     Raises
     ------
@@ -145,7 +141,7 @@ def motion_input(
     """
     frames = [int(f) for f in frames]
     T_velo_imu, extrinsic_source = imu_extrinsic(reader, oxts_root)
-    records = reader.imu() if use_reader_imu else None
+    records = reader.imu() if settings.use_reader_imu else None
     imu = None if records is None else _imu_of_frames(records, frames)
     if imu is not None:
         return MotionInput(imu, T_velo_imu, f"reader {imu.source}", extrinsic_source)
@@ -167,12 +163,12 @@ def motion_input(
     imu = simulate_imu(
         T_world_velo @ T_velo_imu,
         times,
-        accel_noise=sim_accel_noise_mps2,
-        gyro_noise=sim_gyro_noise_radps,
-        accel_bias=np.asarray(sim_accel_bias_mps2, dtype=float),
-        gyro_bias=np.asarray(sim_gyro_bias_radps, dtype=float),
+        accel_noise=settings.sim_imu_accel_noise_mps2,
+        gyro_noise=settings.sim_imu_gyro_noise_radps,
+        accel_bias=np.asarray(settings.sim_imu_accel_bias_mps2, dtype=float),
+        gyro_bias=np.asarray(settings.sim_imu_gyro_bias_radps, dtype=float),
         seed=seed,
-        gravity=gravity_mps2,
+        gravity=settings.gravity_mps2,
         frames=np.asarray(frames),
     )
     return MotionInput(imu, T_velo_imu, "ground truth", extrinsic_source)

@@ -35,7 +35,6 @@ from neucov.evaluation.localizer import MapLocalizer
 from neucov.evaluation.motion import MotionInput
 from neucov.evaluation.strategies import StrategyCovariances
 from neucov.kalman import (
-    ImuNoise,
     NeesSummary,
     ade,
     fde,
@@ -44,49 +43,9 @@ from neucov.kalman import (
     pose_error,
     velocities_from_poses,
 )
+from neucov.kalman.settings import KalmanConfig
 
 MEASUREMENT_MODES = ("shared", "closed_loop")
-
-
-@dataclass(frozen=True)
-class FilterSettings:
-    """How the filters run (plain numbers; the config factory fills them in).
-
-    noise : the IMU noise model the filter assumes (also whether it estimates biases).
-    init_sigma_m, init_sigma_rad, init_sigma_mps : standard deviations of the initial position,
-        rotation and velocity errors; the filter starts at the ground-truth pose and velocity.
-    init_sigma_gyro_bias_radps, init_sigma_accel_bias_mps2 : initial bias standard deviations
-        (used when noise.estimate_biases).
-    cov_floor_m, cov_floor_rad : standard deviations of the floor added to every strategy's
-        measurement covariance (neucov.evaluation.strategies explains why); 0 disables it.
-    measurement_mode : "shared" or "closed_loop" (module docstring).
-    alpha : significance level of the NEES and NIS chi-square bounds.
-    """
-
-    # Effective per-record noise of the simulator's 2 Hz OXTS under the zero-order hold: one-step
-    # dead reckoning from the true state is off by 1.9 cm (mean) / 9 cm (max) and 0.55 deg, far
-    # more than the sensor's own 0.05 m/s^2 and 0.002 rad/s (the motion is not constant over 0.5 s).
-    noise: ImuNoise = ImuNoise(gyro_noise_radps=0.01, accel_noise_mps2=0.3, gravity_mps2=9.80665)
-    init_sigma_m: float = 0.05
-    init_sigma_rad: float = 0.005
-    init_sigma_mps: float = 0.1
-    init_sigma_gyro_bias_radps: float = 1e-3
-    init_sigma_accel_bias_mps2: float = 0.05
-    cov_floor_m: float = 0.01
-    cov_floor_rad: float = 0.001
-    measurement_mode: str = "shared"
-    alpha: float = 0.05
-
-    def floor_variances(self) -> np.ndarray:
-        """(6,) the floor's variances, [u; omega]."""
-        return np.square([self.cov_floor_m] * 3 + [self.cov_floor_rad] * 3)
-
-    def P_init(self) -> np.ndarray:
-        """(dim, dim) initial error covariance, order dp, dtheta, dv[, dbg, dba]."""
-        sig = [self.init_sigma_m] * 3 + [self.init_sigma_rad] * 3 + [self.init_sigma_mps] * 3
-        if self.noise.estimate_biases:
-            sig += [self.init_sigma_gyro_bias_radps] * 3 + [self.init_sigma_accel_bias_mps2] * 3
-        return np.diag(np.square(sig))
 
 
 @dataclass(frozen=True)
@@ -178,7 +137,7 @@ def _filter(
     motion: MotionInput,
     T_gt: np.ndarray,
     v_init: np.ndarray,
-    settings: FilterSettings,
+    settings: KalmanConfig,
 ) -> StrategyResult:
     has = np.isfinite(sig_velo).all(axis=(1, 2))
     poses, covs, nis = fuse(
@@ -202,7 +161,7 @@ def evaluate_sequence(
     localizer: MapLocalizer,
     motion: MotionInput,
     strategies: Sequence[StrategyCovariances],
-    settings: FilterSettings = FilterSettings(),
+    settings: KalmanConfig = KalmanConfig(),
 ) -> SequenceEvaluation:
     """ICP only and one filter per strategy over consecutive frames of one sequence.
 
@@ -214,7 +173,8 @@ def evaluate_sequence(
     motion : IMU records of exactly these frames (neucov.evaluation.motion.motion_input).
     strategies : covariances per strategy, each (M, 6, 6) for the M frames with a map, in order
         (neucov.evaluation.strategies.build_strategies with localizer.frames_with_map(frames)).
-    settings : filter settings and measurement mode.
+    settings : the kalman section: filter settings (the IMU noise model, the initial
+        covariance, the significance level) and the measurement mode.
 
     Raises
     ------

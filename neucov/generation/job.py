@@ -182,14 +182,7 @@ def check_size(cfg: NeucovConfig, n_scans: int) -> None:
 
 def make_engine(cfg: NeucovConfig) -> IcpEngine:
     """The ICP engine the configuration names (the only place that reads cfg.icp)."""
-    from neucov.icp.base import IcpParams
-
-    params = IcpParams(
-        max_correspondence_m=cfg.icp.max_correspondence_m,
-        max_iterations=cfg.icp.max_iterations,
-        relative_fitness=cfg.icp.relative_fitness,
-        relative_rmse=cfg.icp.relative_rmse,
-    )
+    params = cfg.icp
     if cfg.icp.engine == "open3d":
         from neucov.icp.open3d_engine import Open3dEngine, set_open3d_threads
 
@@ -337,17 +330,7 @@ def process_frame(
             for f in scans
         }  # fmt: skip
         poses[frame] = cache.reader.pose(frame)
-        lmap = localmap.build_local_map(
-            frame,
-            scans,
-            poses,
-            list(scans),
-            lm_cfg.map_voxel_m,
-            lm_cfg.normal_radius_m,
-            lm_cfg.normal_max_nn,
-            edge_policy=lm_cfg.edge_policy,
-            n_requested=lm_cfg.n_prev + lm_cfg.n_next,
-        )
+        lmap = localmap.build_local_map(frame, scans, poses, list(scans), lm_cfg)
         scan_reduced = localmap.voxel_down_sample(scan, lm_cfg.scan_voxel_m)
         if len(scan_reduced) < MIN_SCAN_POINTS:
             raise DataError(

@@ -14,14 +14,48 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
-from scipy.spatial import cKDTree
+from pydantic import Field
 
 from neucov.errors import ConfigError, DataError
 from neucov.lie import se3_inv
+from neucov.settings import _Section
 
-EDGE_POLICIES = ("skip", "partial")
+EdgePolicy = Literal["skip", "partial"]
+EDGE_POLICIES: tuple[str, ...] = get_args(EdgePolicy)
+
+
+class LocalMapConfig(_Section):
+    """Local map of a reference scan (paper: 20 previous, 10 next, 1 m map, 0.1 m scan).
+
+    ``n_prev``, ``n_next``: the scans before and after the reference that form its map
+    (:func:`local_map_frames`); ``map_voxel_m``: voxel size of the merged map; ``scan_voxel_m``:
+    voxel size of the reference scan ICP registers; ``normal_radius_m``, ``normal_max_nn``:
+    Open3D's KDTreeSearchParamHybrid for the map's normals; ``edge_policy``: "skip" or
+    "partial", what a frame near a sequence's ends gets (:func:`local_map_frames`).
+
+    ``pose_noise_m`` / ``pose_noise_deg``: the map is a prior map built from a noisy mapping
+    trajectory (:func:`mapping_pose`), not from ground truth; generation and the Kalman filter's
+    localizer build the same map, so the covariance describes ICP against the map the filter
+    uses. 0 (the paper) builds maps from ground truth.
+    """
+
+    n_prev: int = Field(20, ge=0)
+    n_next: int = Field(10, ge=0)
+    map_voxel_m: float = Field(1.0, gt=0)
+    scan_voxel_m: float = Field(0.1, gt=0)
+    normal_radius_m: float = Field(3.0, gt=0)
+    normal_max_nn: int = Field(30, ge=3)
+    edge_policy: EdgePolicy = "skip"
+    pose_noise_m: float = Field(0.0, ge=0)
+    pose_noise_deg: float = Field(0.0, ge=0)
+
+    @property
+    def n_requested(self) -> int:
+        """Frames a full map merges (n_prev + n_next); a map of fewer is `partial`."""
+        return self.n_prev + self.n_next
 
 
 @dataclass(frozen=True)
@@ -149,12 +183,7 @@ def build_local_map(
     scans_velo: Mapping[int, np.ndarray],
     T_world_velo: Mapping[int, np.ndarray],
     frames: Sequence[int],
-    map_voxel_m: float,
-    normal_radius_m: float,
-    normal_max_nn: int,
-    *,
-    edge_policy: str = "skip",
-    n_requested: int | None = None,
+    settings: LocalMapConfig,
 ) -> LocalMap:
     """Merge the scans of `frames` in scan k's frame, voxel-down-sample, estimate normals.
 
@@ -164,16 +193,16 @@ def build_local_map(
     scans_velo : frame -> (N_j, 3) float64 points in that scan's LiDAR frame, metres.
     T_world_velo : frame -> (4, 4) LiDAR pose in the world frame.
     frames : frames to merge (from :func:`local_map_frames`); must not contain k.
-    map_voxel_m : voxel size of the map (the paper: 1 m), applied to the merged cloud.
-    normal_radius_m, normal_max_nn : Open3D KDTreeSearchParamHybrid for the normals.
-    edge_policy : recorded in the result.
-    n_requested : frames asked for (n_prev + n_next); the map is `partial` when fewer were used.
+    settings : map_voxel_m (applied to the merged cloud), normal_radius_m and normal_max_nn (the
+        normals), edge_policy (recorded in the result); the map is `partial` when it merges
+        fewer than n_prev + n_next frames. The scan voxel and the pose noise are not read here.
 
     Returns
     -------
     LocalMap in scan k's frame.
     """
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     frames = sorted(int(f) for f in frames)
     if k in frames:
@@ -198,19 +227,21 @@ def build_local_map(
         raise DataError(f"build_local_map: the scans of frames {frames} are empty", frame=k)
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
-    cloud = cloud.voxel_down_sample(map_voxel_m)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(normal_radius_m, normal_max_nn))
+    cloud = cloud.voxel_down_sample(settings.map_voxel_m)
+    cloud.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(settings.normal_radius_m, settings.normal_max_nn)
+    )
     cloud.orient_normals_towards_camera_location(np.zeros(3))
     points = np.asarray(cloud.points, dtype=np.float64)
     normals = np.asarray(cloud.normals, dtype=np.float64)
-    n_near = cKDTree(points).query_ball_point(points, normal_radius_m, return_length=True)
+    n_near = cKDTree(points).query_ball_point(points, settings.normal_radius_m, return_length=True)
     return LocalMap(
         reference_frame=int(k),
         points=points,
         normals=normals,
         frames_used=tuple(frames),
         n_scans_used=len(frames),
-        edge_policy=edge_policy,
-        partial=n_requested is not None and len(frames) < n_requested,
+        edge_policy=settings.edge_policy,
+        partial=len(frames) < settings.n_requested,
         n_default_normals=int(np.sum(n_near < 3)),
     )

@@ -7,11 +7,47 @@ trials [first_trial, first_trial + n) is the same whichever way the trials are s
 
 from __future__ import annotations
 
+import math
 import zlib
+from typing import Literal
 
 import numpy as np
+from pydantic import Field, field_validator
 
 from neucov.lie import se3_exp
+from neucov.settings import _Section
+
+
+class PerturbationConfig(_Section):
+    """Initial-pose perturbation xi ~ N(0, diag(sigma^2)); order x, y, z, roll, pitch, yaw.
+
+    ``regime`` names what the start distribution stands for (DESIGN.md, "Start-distribution
+    regimes"): "paper" is the paper's recovery from a far start (1 m / 5 deg, wrong minima
+    included), "deployment" is the filter's own one-step prediction error (a few centimetres,
+    `neucov.generation.regime.measure_prediction_error` measures it). The name is hashed with
+    the sigmas, so each regime has its own config hash, and stages refuse to mix regimes.
+
+    A trial counts as a wrong minimum when its final error exceeds ``wrong_minimum_m`` in
+    translation or ``wrong_minimum_deg`` in rotation (norms of the twist's halves); the
+    covariances table stores the covariance of the other (converged) trials beside the paper's Y
+    and the fraction of wrong minima as ``p_wrong_minimum``.
+    """
+
+    regime: Literal["paper", "deployment"] = "paper"
+    n_trials: int = Field(1000, ge=2)
+    sigma_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    sigma_deg: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    wrong_minimum_m: float = Field(0.5, gt=0)
+    wrong_minimum_deg: float = Field(2.0, gt=0)
+
+    @field_validator("sigma_m", "sigma_deg")
+    @classmethod
+    def _non_negative(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(s) for s in v):
+            raise ValueError(f"standard deviations must be finite, got {v}")
+        if any(s < 0 for s in v):
+            raise ValueError(f"standard deviations must be >= 0, got {v}")
+        return v
 
 
 def sequence_key(sequence: str) -> int:

@@ -84,7 +84,8 @@ def prediction_errors(
     gyro_radps: np.ndarray,
     accel_mps2: np.ndarray,
     T_velo_imu: np.ndarray | None = None,
-    gravity_mps2: float = 9.80665,
+    *,
+    gravity_mps2: float,
 ) -> PredictionError:
     """The filter's one-step prediction error over a sequence, from the true state.
 
@@ -99,7 +100,7 @@ def prediction_errors(
     times_s : (F,) seconds, increasing.
     gyro_radps, accel_mps2 : (F, 3) IMU records, body (IMU) frame, record k at t_k.
     T_velo_imu : (4, 4) IMU pose in the LiDAR frame (identity by default).
-    gravity_mps2 : gravity the accelerometer measures.
+    gravity_mps2 : gravity the accelerometer measures (the kalman section's gravity_mps2).
     """
     from neucov.kalman import ImuNoise, NavState, propagate, velocities_from_poses
     from neucov.lie import se3_inv, se3_log
@@ -160,7 +161,7 @@ def plot_prediction_error(error: PredictionError, path: str | Path, title: str =
     return path
 
 
-def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: float = 9.80665):
+def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: float):
     """The filter's own one-step prediction error: ICP of scan k starts from the previous ICP
     pose propagated with the IMU (neucov.evaluation.fusion.icp_chain, the measurements every
     strategy shares); the error of that start against ground truth is what the deployment
@@ -171,7 +172,8 @@ def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: flo
     ----------
     reader : the sequence (ground truth); localizer : ICP against its prior maps;
     motion : IMU records of exactly `frames` (neucov.evaluation.motion_input);
-    frames : (F,) consecutive frames, F >= 4.
+    frames : (F,) consecutive frames, F >= 4; gravity_mps2 : the gravity the IMU measures (the
+    kalman section's gravity_mps2).
     """
     from neucov.evaluation.fusion import icp_chain
     from neucov.kalman import velocities_from_poses

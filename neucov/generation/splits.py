@@ -13,13 +13,38 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from neucov.errors import NeucovError
+from neucov.settings import _Section
 
 SPLITS = ("train", "val", "test")
+
+
+class SplitConfig(_Section):
+    """Disjoint train/validation/test selection of reference scans (`neucov.generation.splits`).
+
+    ``mode``: "random" is the paper's random frame split (leaks: neighbours share geometry);
+    "sequence" holds out whole sequences (``val_sequences``, ``test_sequences``, or a seeded
+    choice in proportion to the counts); "block" cuts every sequence into contiguous blocks of
+    ``block_frames`` frames, assigned to splits at random in proportion to the counts, with a
+    buffer of at least the local-map window (``buffer_frames``, default n_prev + n_next) left
+    out between blocks of different splits; "leak_free" is "sequence" when the dataset has
+    several sequences and "block" otherwise. The counts are caps (scaled down to what exists).
+    """
+
+    mode: Literal["random", "sequence", "block", "leak_free"] = "random"
+    seed: int = 0
+    n_train: int = Field(10_000, ge=0)
+    n_val: int = Field(2_500, ge=0)
+    n_test: int = Field(5_000, ge=0)
+    val_sequences: tuple[str, ...] = ()
+    test_sequences: tuple[str, ...] = ()
+    block_frames: int = Field(20, ge=1)
+    buffer_frames: int | None = Field(None, ge=0)
 
 
 @dataclass(frozen=True)

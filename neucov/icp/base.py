@@ -8,24 +8,36 @@ into the map frame: p_map = R p_scan + t.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
+from pydantic import Field
+
+from neucov.settings import _Section
 
 
-@dataclass(frozen=True)
-class IcpParams:
-    """Point-to-plane ICP settings, identical in meaning to Open3D's registration_icp.
+class IcpConfig(_Section):
+    """Point-to-plane ICP (the reference is Open3D's registration_icp), the settings every
+    engine takes.
 
-    max_correspondence_m : a scan point pairs with its nearest map point only within this distance.
-    max_iterations : iteration limit (Open3D ICPConvergenceCriteria.max_iteration).
-    relative_fitness, relative_rmse : stop when both change by less than these between iterations.
+    ``engine``: which engine neucov.generation.job.make_engine builds (the engines ignore it).
+    ``max_correspondence_m``: a scan point pairs with its nearest map point only within this
+    distance. ``max_iterations``: iteration limit (Open3D ICPConvergenceCriteria.max_iteration).
+    ``relative_fitness``, ``relative_rmse``: stop when both change by less than these between
+    iterations.
+
+    The paper does not give the maximum correspondence distance. 1 m (the map voxel size) is
+    used: at 2 m, scan points on surfaces the map lacks pair with wrong map points and bias the
+    minimum itself (measured on the simulator's sparse street, 0.6 m off from the truth even when
+    ICP starts at the truth), while at 1 m the minimum stays within centimetres and trials that
+    start too far off show up in `frac_off` instead.
     """
 
-    max_correspondence_m: float = 1.0
-    max_iterations: int = 30
-    relative_fitness: float = 1e-6
-    relative_rmse: float = 1e-6
+    engine: Literal["open3d", "fast"] = "open3d"
+    max_correspondence_m: float = Field(1.0, gt=0)
+    max_iterations: int = Field(30, ge=1)
+    relative_fitness: float = Field(1e-6, ge=0)
+    relative_rmse: float = Field(1e-6, ge=0)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpBatchResult, IcpParams, IcpProblem
+from neucov.icp.base import IcpBatchResult, IcpConfig, IcpProblem
 from neucov.icp.nn_grid import DEFAULT_CELL_M, DEFAULT_EXTRA_M, NnGrid, TorchGrid, build_grid
 
 log = logging.getLogger(__name__)
@@ -50,7 +50,7 @@ class FastEngine:
 
     def __init__(
         self,
-        params: IcpParams,
+        params: IcpConfig,
         device: str = "auto",
         n_threads: int | None = None,
         name: str = "fast",
@@ -216,7 +216,7 @@ def _pass(tg: TorchGrid, S: torch.Tensor, T: torch.Tensor):
     return fitness, rmse, count, JTJ, JTr
 
 
-def _icp_torch(tg: TorchGrid, S: torch.Tensor, T0: torch.Tensor, params: IcpParams):
+def _icp_torch(tg: TorchGrid, S: torch.Tensor, T0: torch.Tensor, params: IcpConfig):
     """Open3D's ICP loop for a batch of B initial poses (B, 4, 4); returns T, fitness, rmse, it."""
     T = T0.clone()
     B = T.shape[0]

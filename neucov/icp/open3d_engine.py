@@ -27,7 +27,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpBatchResult, IcpParams, IcpProblem
+from neucov.icp.base import IcpBatchResult, IcpConfig, IcpProblem
 
 _ITERATION_LINE = re.compile(r"ICP Iteration #(\d+):")
 
@@ -99,7 +99,7 @@ class Open3dEngine:
         docstring); when False, iterations are reported as -1.
     """
 
-    def __init__(self, params: IcpParams, name: str = "open3d", count_iterations: bool = True):
+    def __init__(self, params: IcpConfig, name: str = "open3d", count_iterations: bool = True):
         self.params = params
         self.name = name
         self.backend_name = "open3d"

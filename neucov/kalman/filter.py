@@ -41,32 +41,37 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import Field
 
 from neucov.kalman.imu import gravity_world
 from neucov.kalman.linear import GaussianState, kf_update
 from neucov.lie import se3_inv, se3_log, so3_exp, so3_left_jacobian
+from neucov.settings import _Section
 
 P_, TH, V, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 
 
-@dataclass(frozen=True)
-class ImuNoise:
-    """Noise model of the IMU as the filter sees it.
+class ImuNoise(_Section):
+    """Noise model of the IMU as the filter sees it (the kalman section holds these fields:
+    neucov.kalman.settings.KalmanConfig is an ImuNoise).
 
     gyro_noise_radps : standard deviation of one gyro record's white noise, rad/s.
     accel_noise_mps2 : standard deviation of one accelerometer record's white noise, m/s^2.
+    estimate_biases : whether the state carries the two biases (dim 15) or not (dim 9).
     gyro_bias_walk : gyro bias random walk, rad/s/sqrt(s) (used when estimate_biases).
     accel_bias_walk : accelerometer bias random walk, m/s^2/sqrt(s) (used when estimate_biases).
-    estimate_biases : whether the state carries the two biases (dim 15) or not (dim 9).
     gravity_mps2 : magnitude of gravity; the world frame has z up.
     """
 
-    gyro_noise_radps: float = 1e-3
-    accel_noise_mps2: float = 1e-2
-    gyro_bias_walk: float = 1e-5
-    accel_bias_walk: float = 1e-4
+    # Effective per-record noise of the simulator's 2 Hz OXTS under the zero-order hold: one-step
+    # dead reckoning from the true state is off by 1.9 cm (mean) / 9 cm (max) and 0.55 deg, far
+    # more than the sensor's own 0.05 m/s^2 and 0.002 rad/s (the motion is not constant over 0.5 s).
+    gyro_noise_radps: float = Field(0.01, ge=0)
+    accel_noise_mps2: float = Field(0.3, ge=0)
     estimate_biases: bool = False
-    gravity_mps2: float = 9.81
+    gyro_bias_walk: float = Field(1e-5, ge=0)
+    accel_bias_walk: float = Field(1e-4, ge=0)
+    gravity_mps2: float = Field(9.80665, gt=0)
 
     @property
     def dim(self) -> int:

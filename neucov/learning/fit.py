@@ -19,7 +19,7 @@ from neucov.config import NeucovConfig, stable_hash
 from neucov.flows import tracking
 from neucov.learning.data import ScanPreparer, TrainingData, load_training_data
 from neucov.learning.inference import choose_device, metrics_dict
-from neucov.learning.loop import EpochRecord, LoopSettings, evaluate_split, fit
+from neucov.learning.loop import EpochRecord, evaluate_split, fit
 from neucov.learning.loss import CovarianceMetrics
 from neucov.learning.model import build_model
 from neucov.learning.prediction_plots import plot_scan_ellipses, plot_variances
@@ -229,13 +229,13 @@ def train_covariance_model(
             data["train"],
             data["val"],
             preparer,
-            LoopSettings.from_config(cfg.train),
+            cfg.train,
             checkpoint_dir,
             resume=resume,
             on_epoch=on_epoch,
             checkpoint_extra={"config": cfg.model_dump(mode="json"), "mlflow_run_id": run_id},
         )
-        settings = LoopSettings.from_config(cfg.train)
+        settings = cfg.train
         _, test_metrics, Y_test = evaluate_split(result.model, data["test"], preparer, settings)
         tracking.log_metrics(
             {
@@ -302,7 +302,7 @@ def sampling_ess(cfg: NeucovConfig, Y_train: np.ndarray) -> float:
     """Kish's effective sample size of the configured sampling law over the training targets."""
     from neucov.learning.trainset import effective_sample_size
 
-    return effective_sample_size(LoopSettings.from_config(cfg.train).sampling.weights(Y_train))
+    return effective_sample_size(cfg.train.sampling_spec.weights(Y_train))
 
 
 def mean_covariance(Y_train: np.ndarray) -> np.ndarray:

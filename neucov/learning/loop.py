@@ -1,5 +1,6 @@
 """The training loop: Adam on alpha KL + beta Huber, validation KL every epoch, checkpoints,
-resume and early stopping. Takes plain numbers (`LoopSettings`), no configuration tree.
+resume and early stopping. Takes the ``train`` section (`TrainConfig`), whose properties give
+the augmentation and the sampling law.
 """
 
 from __future__ import annotations
@@ -14,55 +15,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from neucov.config import TrainConfig
 from neucov.learning import checkpoint as ckpt
-from neucov.learning.data import AugmentSpec, SamplingSpec, ScanPreparer, SplitData
+from neucov.learning.data import ScanPreparer, SplitData
 from neucov.learning.inference import metrics_of, model_device, predict_cholesky
 from neucov.learning.loss import CovarianceMetrics, covariance_loss
 from neucov.learning.progress import StepProgress, eta_s
+from neucov.learning.settings import TrainConfig
 from neucov.models import covariance_from_cholesky, fit_axis_scale
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    """Optimiser, loss, sampling and stopping (units: lr per step, degrees for the yaw)."""
-
-    epochs: int
-    batch_size: int
-    samples_per_epoch: int
-    lr: float
-    weight_decay: float
-    alpha: float
-    beta: float
-    huber_delta: float
-    patience: int
-    seed: int
-    augment: AugmentSpec | None
-    sampling: SamplingSpec = SamplingSpec()
-
-    @classmethod
-    def from_config(cls, t: TrainConfig) -> LoopSettings:
-        aug = AugmentSpec(t.max_translation_m, t.max_yaw_deg) if t.augment else None
-        return cls(
-            t.epochs,
-            t.batch_size,
-            t.samples_per_epoch,
-            t.lr,
-            t.weight_decay,
-            t.alpha,
-            t.beta,
-            t.huber_delta,
-            t.patience,
-            t.seed,
-            aug,
-            SamplingSpec(
-                t.sampling,
-                1.0 if t.sampling == "paper" else t.sampling_gamma,
-                t.sampling_uniform_mix if t.sampling == "tempered" else 0.0,
-            ),
-        )
 
 
 @dataclass(frozen=True)
@@ -92,13 +53,13 @@ class FitResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _loss(model, batch, s: LoopSettings):
+def _loss(model, batch, s: TrainConfig):
     L = model(batch.scans)
     return L, covariance_loss(L, batch.Y, s.alpha, s.beta, s.huber_delta)
 
 
 def evaluate_split(
-    model: torch.nn.Module, data: SplitData, preparer: ScanPreparer, s: LoopSettings
+    model: torch.nn.Module, data: SplitData, preparer: ScanPreparer, s: TrainConfig
 ) -> tuple[float, CovarianceMetrics, np.ndarray]:
     """Loss, metrics and (B, 6, 6) predictions of a whole split, unaugmented."""
     scans = [preparer.finish(*data.scan(i)) for i in range(len(data))]
@@ -114,7 +75,7 @@ def fit(
     train: SplitData,
     val: SplitData,
     preparer: ScanPreparer,
-    s: LoopSettings,
+    s: TrainConfig,
     checkpoint_dir: Path,
     resume: bool = False,
     on_epoch: Callable[[EpochRecord], None] | None = None,
@@ -159,7 +120,7 @@ def fit(
         progress = StepProgress(log, "train", epoch + 1, -(-n_samples // s.batch_size))
         for step, batch in enumerate(
             train.epoch_batches(
-                epoch, s.seed, s.batch_size, n_samples, preparer, s.augment, s.sampling
+                epoch, s.seed, s.batch_size, n_samples, preparer, s.augment_spec, s.sampling_spec
             ),
             1,
         ):

@@ -4,6 +4,7 @@
 neucov runs on it as on real KITTI.
 """
 
+from neucov.sim.settings import SimConfig
 from neucov.sim.simulate import SimulationResult, simulate_sequence
 
-__all__ = ["SimulationResult", "simulate_sequence"]
+__all__ = ["SimConfig", "SimulationResult", "simulate_sequence"]

@@ -13,22 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from neucov.sim.settings import SimConfig
 from neucov.sim.trajectory import Drive, rotation_zyx
 
 GRAVITY_MPS2 = 9.80665
 EARTH_RADIUS_M = 6_378_137.0
 #: Where the simulated map frame's origin is (Karlsruhe, where KITTI was recorded): deg, deg, m.
 ORIGIN_LAT_LON_ALT = (49.0110, 8.4160, 115.0)
-
-
-@dataclass(frozen=True)
-class ImuNoise:
-    """White noise (standard deviation per sample) and constant bias magnitude per axis."""
-
-    accel_noise_mps2: float = 0.05
-    gyro_noise_radps: float = 0.002
-    accel_bias_mps2: float = 0.02
-    gyro_bias_radps: float = 0.0005
 
 
 @dataclass(frozen=True)
@@ -39,27 +30,30 @@ class ImuBias:
     gyro_radps: np.ndarray
 
 
-def draw_bias(noise: ImuNoise, rng: np.random.Generator) -> ImuBias:
-    """A bias of the configured magnitude on every axis, with random signs."""
+def draw_bias(settings: SimConfig, rng: np.random.Generator) -> ImuBias:
+    """A bias of the configured magnitude (settings.imu_*_bias_*) on every axis, random signs."""
     signs = rng.choice([-1.0, 1.0], size=6)
-    return ImuBias(signs[:3] * noise.accel_bias_mps2, signs[3:] * noise.gyro_bias_radps)
+    accel, gyro = settings.imu_accel_bias_mps2, settings.imu_gyro_bias_radps
+    return ImuBias(signs[:3] * accel, signs[3:] * gyro)
 
 
 def oxts_records(
     drive: Drive,
-    noise: ImuNoise,
+    settings: SimConfig,
     bias: ImuBias,
     rng: np.random.Generator,
     origin: tuple[float, float, float] = ORIGIN_LAT_LON_ALT,
 ) -> np.ndarray:
-    """(F, 30) OXTS fields at the scan times, in the order of neucov.datasets.OXTS_FIELDS."""
+    """(F, 30) OXTS fields at the scan times, in the order of neucov.datasets.OXTS_FIELDS, with
+    the white noise of settings.imu_accel_noise_mps2 / imu_gyro_noise_radps."""
     n = len(drive.times_s)
     R_map_velo = drive.T_map_velo[:, :3, :3]
     roll, pitch, yaw = drive.rpy_rad.T
     specific_force_map = drive.accel_map + [0.0, 0.0, GRAVITY_MPS2]
     accel = np.einsum("nji,nj->ni", R_map_velo, specific_force_map)
-    accel = accel + bias.accel_mps2 + rng.normal(0.0, noise.accel_noise_mps2, (n, 3))
-    gyro = drive.omega_velo + bias.gyro_radps + rng.normal(0.0, noise.gyro_noise_radps, (n, 3))
+    accel = accel + bias.accel_mps2 + rng.normal(0.0, settings.imu_accel_noise_mps2, (n, 3))
+    gyro_noise = rng.normal(0.0, settings.imu_gyro_noise_radps, (n, 3))
+    gyro = drive.omega_velo + bias.gyro_radps + gyro_noise
     # Level frame = yaw only: rotate body vectors by Ry(pitch) @ Rx(roll).
     R_level_velo = rotation_zyx(roll, pitch, np.zeros(n))
     accel_level = np.einsum("nij,nj->ni", R_level_velo, accel)

@@ -30,9 +30,10 @@ for _cls, _r in _REFLECTIVITY.items():
     _REFLECTIVITY_LUT[_cls] = _r
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Hdl64e:
-    """Sensor parameters.
+    """Sensor parameters; the four the simulator's settings choose (neucov.sim.settings.SimConfig
+    holds their defaults) have none here.
 
     n_beams : lasers, evenly spread from ``elevation_max_deg`` down to ``elevation_min_deg``.
     n_azimuth : firings per revolution.
@@ -41,14 +42,14 @@ class Hdl64e:
     dropout : probability that a return is lost.
     """
 
-    n_beams: int = 64
-    n_azimuth: int = 2000
+    n_beams: int
+    n_azimuth: int
     elevation_max_deg: float = 2.0
     elevation_min_deg: float = -24.8
     min_range_m: float = 2.5
     max_range_m: float = 120.0
-    range_noise_m: float = 0.02
-    dropout: float = 0.05
+    range_noise_m: float
+    dropout: float
 
     def directions_velo(self, azimuth_offset_rad: float = 0.0) -> np.ndarray:
         """(n_beams * n_azimuth, 3) unit ray directions in the LiDAR frame.

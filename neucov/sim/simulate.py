@@ -34,9 +34,9 @@ from neucov.datasets.kitti_writer import (
     write_scan,
     write_times,
 )
-from neucov.errors import ConfigError
-from neucov.sim.imu import ImuNoise, draw_bias, oxts_records
+from neucov.sim.imu import draw_bias, oxts_records
 from neucov.sim.lidar import Hdl64e, simulate_scan
+from neucov.sim.settings import SimConfig
 from neucov.sim.trajectory import plan_drive
 from neucov.sim.world import build_world
 
@@ -64,20 +64,8 @@ def _rng(seed: int, sequence: str, *purpose: int) -> np.random.Generator:
 
 def simulate_sequence(
     root: Path,
-    sequence: str = "00",
-    *,
-    n_scans: int = 100,
-    seed: int = 0,
-    scan_rate_hz: float = 10.0,
-    speed_mps: float = 8.0,
-    n_beams: int = 64,
-    n_azimuth: int = 2000,
-    range_noise_m: float = 0.02,
-    dropout: float = 0.05,
-    imu_accel_noise_mps2: float = 0.05,
-    imu_gyro_noise_radps: float = 0.002,
-    imu_accel_bias_mps2: float = 0.02,
-    imu_gyro_bias_radps: float = 0.0005,
+    sequence: str,
+    settings: SimConfig,
     progress: Callable[[int, int], None] | None = None,
 ) -> SimulationResult:
     """Simulate a drive through the procedural world and write it as KITTI sequence ``sequence``.
@@ -86,12 +74,7 @@ def simulate_sequence(
     ----------
     root : dataset root (the folder that holds ``sequences/`` and ``poses/``).
     sequence : sequence name, e.g. "00"; it enters the seed, so sequences differ.
-    n_scans : scans to simulate, at ``scan_rate_hz``; the route is laid out for the distance
-        they cover (about n_scans * speed_mps / scan_rate_hz metres).
-    speed_mps : mean speed; the speed varies smoothly by about +-30 % around it.
-    n_beams, n_azimuth, range_noise_m, dropout : the HDL-64E model (see :class:`Hdl64e`).
-    imu_* : white noise (per sample) and constant bias magnitude of the OXTS accelerometer
-        (m/s^2) and gyroscope (rad/s).
+    settings : the simulator's settings (:class:`SimConfig`; its ``sequences`` are not read).
     progress : called as progress(done, total) after every scan.
 
     Notes
@@ -104,18 +87,12 @@ def simulate_sequence(
     """
     started = time.perf_counter()
     root = Path(root)
-    _check_parameters(n_scans, scan_rate_hz, speed_mps, n_beams, n_azimuth, dropout)
-    parameters = {
-        "n_scans": n_scans, "seed": seed, "scan_rate_hz": scan_rate_hz, "speed_mps": speed_mps,
-        "n_beams": n_beams, "n_azimuth": n_azimuth, "range_noise_m": range_noise_m,
-        "dropout": dropout, "imu_accel_noise_mps2": imu_accel_noise_mps2,
-        "imu_gyro_noise_radps": imu_gyro_noise_radps, "imu_accel_bias_mps2": imu_accel_bias_mps2,
-        "imu_gyro_bias_radps": imu_gyro_bias_radps,
-    }  # fmt: skip
-    drive = plan_drive(n_scans, scan_rate_hz, speed_mps, _rng(seed, sequence, _DRIVE))
+    s = settings
+    seed, n_scans = s.seed, s.n_scans
+    drive = plan_drive(n_scans, s.scan_rate_hz, s.speed_mps, _rng(seed, sequence, _DRIVE))
     world = build_world(drive.route, _rng(seed, sequence, _WORLD))
     sensor = Hdl64e(
-        n_beams=n_beams, n_azimuth=n_azimuth, range_noise_m=range_noise_m, dropout=dropout
+        n_beams=s.n_beams, n_azimuth=s.n_azimuth, range_noise_m=s.range_noise_m, dropout=s.dropout
     )
     n_points = []
     for frame in range(n_scans):
@@ -132,12 +109,9 @@ def simulate_sequence(
     write_calib(root, sequence, KITTI_TR_SEQ00)
     write_times(root, sequence, drive.times_s)
     write_poses_velo(root, sequence, drive.T_world_velo, KITTI_TR_SEQ00)
-    noise = ImuNoise(
-        imu_accel_noise_mps2, imu_gyro_noise_radps, imu_accel_bias_mps2, imu_gyro_bias_radps
-    )
     imu_rng = _rng(seed, sequence, _IMU)
-    bias = draw_bias(noise, imu_rng)
-    write_oxts(sequence_dir, drive.times_s, oxts_records(drive, noise, bias, imu_rng))
+    bias = draw_bias(s, imu_rng)
+    write_oxts(sequence_dir, drive.times_s, oxts_records(drive, s, bias, imu_rng))
     atomic_write(
         sequence_dir / "calib_imu_to_velo.txt",
         "R: 1.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 1.0\nT: 0.0 0.0 0.0\n",
@@ -150,7 +124,7 @@ def simulate_sequence(
         "generator": f"neucov.sim {neucov.__version__}",
         "seed": seed,
         "sequence": sequence,
-        "parameters": parameters,
+        "parameters": s.parameters(),
         "sensor": {"mount_height_m": float(drive.T_map_velo[0, 2, 3]), **vars(sensor)},
         "imu_bias": {
             "accel_mps2": bias.accel_mps2.tolist(),
@@ -176,17 +150,3 @@ def simulate_sequence(
         segments=segments,
         seconds=time.perf_counter() - started,
     )
-
-
-def _check_parameters(n_scans, scan_rate_hz, speed_mps, n_beams, n_azimuth, dropout) -> None:
-    checks = (
-        ("n_scans", n_scans, n_scans >= 2, "at least 2"),
-        ("scan_rate_hz", scan_rate_hz, scan_rate_hz > 0, "positive"),
-        ("speed_mps", speed_mps, speed_mps > 0, "positive"),
-        ("n_beams", n_beams, n_beams >= 1, "at least 1"),
-        ("n_azimuth", n_azimuth, n_azimuth >= 8, "at least 8"),
-        ("dropout", dropout, 0 <= dropout < 1, "in [0, 1)"),
-    )
-    for name, value, ok, expected in checks:
-        if not ok:
-            raise ConfigError(f"simulator parameter {name} must be {expected}, got {value!r}")

@@ -1,0 +1,81 @@
+"""The Kalman filter evaluation's settings (the ``kalman`` section of the configuration).
+
+The section is flat in the YAML profiles; its IMU noise model is the filter's own
+(neucov.kalman.filter.ImuNoise, inherited, so every field is declared once), and the derived
+objects (the measurement floor, the initial covariance) are methods.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from neucov.kalman.filter import ImuNoise
+from neucov.settings import _Section
+
+
+class _Measurements(_Section):
+    """The kalman section's first keys: which measurements, which strategies, how many seeds."""
+
+    measurement_mode: Literal["shared", "closed_loop"] = "shared"
+    strategies: tuple[
+        Literal["fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"], ...
+    ] = ("fixed", "predicted", "oracle", "hessian", "censi")  # fmt: skip
+    seeds: tuple[int, ...] = ()
+
+
+# The bases come in this order so the section's keys keep their order in a dump (the configs
+# table stores the configuration's JSON): _Measurements' fields, ImuNoise's, then the rest.
+class KalmanConfig(ImuNoise, _Measurements):
+    """Kalman filter evaluation: measurement mode, strategies, IMU noise model, initial
+    uncertainty, and the floor added to every measurement covariance (neucov.evaluation).
+
+    ``measurement_mode``: "shared" or "closed_loop" (neucov.evaluation.sequence).
+    ``seeds``: repetitions of every evaluated sequence (the seed of an IMU simulated from ground
+    truth, `use_reader_imu: false`); empty means the config seed alone. Table 3 reports each
+    strategy's mean over sequences x seeds with a 95% t-interval.
+    The IMU noise model the filter assumes (gyro_noise_radps ... gravity_mps2): ImuNoise.
+    ``init_sigma_*``: standard deviations of the initial position, rotation, velocity and bias
+    errors; the filter starts at the ground-truth pose and velocity (biases: estimate_biases).
+    ``cov_floor_m``, ``cov_floor_rad``: standard deviations of the floor added to every
+    strategy's measurement covariance (neucov.evaluation.strategies explains why); 0 disables it.
+    ``floor_sensitivity``: factors of the floor for extra rows of the oracle strategy (e.g.
+    (0.1, 10.0)), so a reader sees how much the floor decides. ``alpha``: significance level of
+    the NEES and NIS chi-square bounds. ``use_reader_imu``: False forces an IMU simulated from
+    ground truth even when the reader has records; ``sim_imu_*``: that IMU's white noise (per
+    record) and constant biases, body frame (neucov.evaluation.motion). The prior map's pose
+    noise is local_map.pose_noise_m / pose_noise_deg.
+    """
+
+    init_sigma_m: float = Field(0.05, gt=0)
+    init_sigma_rad: float = Field(0.005, gt=0)
+    init_sigma_mps: float = Field(0.1, gt=0)
+    init_sigma_gyro_bias_radps: float = Field(1e-3, gt=0)
+    init_sigma_accel_bias_mps2: float = Field(0.05, gt=0)
+    cov_floor_m: float = Field(0.01, ge=0)
+    cov_floor_rad: float = Field(0.001, ge=0)
+    floor_sensitivity: tuple[float, ...] = ()
+    alpha: float = Field(0.05, gt=0, lt=1)
+    use_reader_imu: bool = True
+    sim_imu_accel_noise_mps2: float = Field(0.05, ge=0)
+    sim_imu_gyro_noise_radps: float = Field(0.002, ge=0)
+    sim_imu_accel_bias_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sim_imu_gyro_bias_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def floor_variances(self) -> np.ndarray:
+        """(6,) the floor's variances, [u; omega]."""
+        return np.square([self.cov_floor_m] * 3 + [self.cov_floor_rad] * 3)
+
+    def P_init(self) -> np.ndarray:
+        """(dim, dim) initial error covariance, order dp, dtheta, dv[, dbg, dba]."""
+        sig = [self.init_sigma_m] * 3 + [self.init_sigma_rad] * 3 + [self.init_sigma_mps] * 3
+        if self.estimate_biases:
+            sig += [self.init_sigma_gyro_bias_radps] * 3 + [self.init_sigma_accel_bias_mps2] * 3
+        return np.diag(np.square(sig))
+
+    @property
+    def noise(self) -> ImuNoise:
+        """The filter's IMU noise model alone (the section is one; this drops the other keys)."""
+        return ImuNoise.model_validate(self.model_dump(include=set(ImuNoise.model_fields)))

@@ -1,0 +1,91 @@
+"""The learning room's settings: the covariance network (``model``) and its training (``train``).
+
+Import-cheap (pydantic only): neucov.config composes these sections; the derived objects the
+training loop uses (augmentation, sampling law) are properties of TrainConfig.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Literal
+
+from pydantic import Field
+
+from neucov.settings import _Section
+
+if TYPE_CHECKING:
+    from neucov.learning.data import AugmentSpec, SamplingSpec
+
+
+class ModelConfig(_Section):
+    """Covariance network: backbone, size and the scan reduction it is fed.
+
+    ``size`` picks the widths (`neucov.learning.model` holds the tables): "paper" is the
+    official Cylinder3D (w = 32, 480 x 360 x 32 grid) or PointNet++ SSG with 3 levels, "small"
+    trains in minutes on a CPU, "tiny" is for tests. ``covariance_from`` is Cylinder3D's level
+    the head pools ("bottleneck" skips the decoder, about 2.5x faster). ``n_points`` is the
+    fixed point count of a PointNet++ input (scans are sub-sampled or padded to it).
+    """
+
+    backbone: Literal["cylinder3d", "pointnet2"] = "cylinder3d"
+    size: Literal["tiny", "small", "paper"] = "paper"
+    covariance_from: Literal["decoder", "bottleneck"] = "decoder"
+    scan_voxel_m: float = Field(0.1, ge=0)
+    n_points: int = Field(16384, ge=16)
+
+
+class TrainConfig(_Section):
+    """Training of the covariance model and of the segmentation pre-training.
+
+    Loss: alpha * KL + beta * Huber_delta (paper: alpha 0.1, beta 0.9). ``samples_per_epoch``
+    draws with replacement; 0 means the size of the training split. ``sampling``: "paper" draws
+    with probability proportional to max |Y_ij|, "tempered" proportional to max |Y_ij|^gamma
+    (``sampling_gamma``) mixed with the uniform law (``sampling_uniform_mix``), "uniform" gives
+    every scan the same weight; the effective sample size of the weights is logged.
+    ``patience`` epochs without a better validation KL stop the run.
+    ``init_from`` is an MLflow model URI or a checkpoint path whose backbone weights start the
+    run. ``num_threads`` 0 leaves torch's default. ``table_version`` reads the covariances table
+    as it was at that Delta version (None: the newest; the version read is logged either way).
+    """
+
+    seed: int = 0
+    epochs: int = Field(30, ge=1)
+    batch_size: int = Field(8, ge=1)
+    samples_per_epoch: int = Field(0, ge=0)
+    sampling: Literal["paper", "tempered", "uniform"] = "paper"
+    sampling_gamma: float = Field(0.5, ge=0)
+    sampling_uniform_mix: float = Field(0.0, ge=0, le=1)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    alpha: float = Field(0.1, ge=0)
+    beta: float = Field(0.9, ge=0)
+    huber_delta: float = Field(1.0, gt=0)
+    patience: int = Field(5, ge=1)
+    augment: bool = True
+    max_translation_m: float = Field(2.0, ge=0)
+    max_yaw_deg: float = Field(180.0, ge=0, le=180)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    num_threads: int = Field(0, ge=0)
+    init_from: str | None = None
+    table_version: int | None = Field(None, ge=0)
+    n_plot_scans: int = Field(3, ge=0)
+    pretrain_epochs: int = Field(10, ge=1)
+    pretrain_lr: float = Field(1e-3, gt=0)
+    pretrain_val_frac: float = Field(0.2, ge=0, lt=1)
+
+    @property
+    def augment_spec(self) -> AugmentSpec | None:
+        """The training split's augmentation (None when ``augment`` is off)."""
+        from neucov.learning.data import AugmentSpec
+
+        return AugmentSpec(self.max_translation_m, self.max_yaw_deg) if self.augment else None
+
+    @property
+    def sampling_spec(self) -> SamplingSpec:
+        """The sampling law: "paper" is gamma 1 without uniform mix, only "tempered" mixes."""
+        from neucov.learning.data import SamplingSpec
+
+        return SamplingSpec(
+            self.sampling,
+            1.0 if self.sampling == "paper" else self.sampling_gamma,
+            self.sampling_uniform_mix if self.sampling == "tempered" else 0.0,
+        )
