@@ -5,19 +5,47 @@ Modules: linear (generic linear Kalman filter), imu (IMU simulated from ground t
 metrics (ADE, FDE, pose error, NEES and its chi-square summary).
 """
 
-from neucov.kalman.filter import (
-    FilterStep,
-    ImuNoise,
-    NavState,
-    pose_covariance,
-    pose_jacobian,
-    propagate,
-    update_pose,
-)
-from neucov.kalman.imu import gravity_world, simulate_imu, velocities_from_poses
-from neucov.kalman.linear import GaussianState, KalmanFilter, KalmanUpdate, kf_predict, kf_update
-from neucov.kalman.metrics import NeesSummary, ade, fde, nees, nees_summary, pose_error
-from neucov.kalman.run import FilterTrajectory, PoseTrajectory, icp_only, run_filter
+from importlib import import_module
+from typing import Any
+
+_EXPORTS = {
+    "FilterStep": "neucov.kalman.filter",
+    "ImuNoise": "neucov.kalman.filter",
+    "NavState": "neucov.kalman.filter",
+    "pose_covariance": "neucov.kalman.filter",
+    "pose_jacobian": "neucov.kalman.filter",
+    "propagate": "neucov.kalman.filter",
+    "update_pose": "neucov.kalman.filter",
+    "gravity_world": "neucov.kalman.imu",
+    "simulate_imu": "neucov.kalman.imu",
+    "velocities_from_poses": "neucov.kalman.imu",
+    "GaussianState": "neucov.kalman.linear",
+    "KalmanFilter": "neucov.kalman.linear",
+    "KalmanUpdate": "neucov.kalman.linear",
+    "kf_predict": "neucov.kalman.linear",
+    "kf_update": "neucov.kalman.linear",
+    "NeesSummary": "neucov.kalman.metrics",
+    "ade": "neucov.kalman.metrics",
+    "fde": "neucov.kalman.metrics",
+    "nees": "neucov.kalman.metrics",
+    "nees_summary": "neucov.kalman.metrics",
+    "pose_error": "neucov.kalman.metrics",
+    "FilterTrajectory": "neucov.kalman.run",
+    "PoseTrajectory": "neucov.kalman.run",
+    "icp_only": "neucov.kalman.run",
+    "run_filter": "neucov.kalman.run",
+}
+
+
+def __getattr__(name: str) -> Any:
+    # Loaded on first use: neucov.config imports neucov.kalman.settings, and the metrics pull
+    # scipy.stats, which a command that only reads its configuration does not need.
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'neucov.kalman' has no attribute {name!r}")
+    value = getattr(import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "FilterStep",
