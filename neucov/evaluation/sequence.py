@@ -25,6 +25,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import get_args
 
 import numpy as np
 
@@ -43,9 +44,9 @@ from neucov.kalman import (
     pose_error,
     velocities_from_poses,
 )
-from neucov.kalman.settings import KalmanConfig
+from neucov.kalman.settings import KalmanConfig, MeasurementMode
 
-MEASUREMENT_MODES = ("shared", "closed_loop")
+MEASUREMENT_MODES: tuple[str, ...] = get_args(MeasurementMode)
 
 
 @dataclass(frozen=True)

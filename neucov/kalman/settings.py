@@ -15,11 +15,14 @@ from pydantic import Field
 from neucov.kalman.filter import ImuNoise
 from neucov.settings import _Section
 
+#: How the filters get their ICP measurements (neucov.evaluation.sequence explains both).
+MeasurementMode = Literal["shared", "closed_loop"]
+
 
 class _Measurements(_Section):
     """The kalman section's first keys: which measurements, which strategies, how many seeds."""
 
-    measurement_mode: Literal["shared", "closed_loop"] = "shared"
+    measurement_mode: MeasurementMode = "shared"
     strategies: tuple[
         Literal["fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"], ...
     ] = ("fixed", "predicted", "oracle", "hessian", "censi")  # fmt: skip
