@@ -12,6 +12,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from neucov.errors import NeucovError
+from neucov.kalman.settings import KalmanConfig
 from neucov.lie import se3_inv, se3_log
 
 
@@ -146,7 +147,9 @@ class NeesSummary:
         return self.mean_nees > self.upper
 
 
-def nees_summary(nees_values: np.ndarray, dof: int, alpha: float = 0.05) -> NeesSummary:
+def nees_summary(
+    nees_values: np.ndarray, dof: int, alpha: float = KalmanConfig().alpha
+) -> NeesSummary:
     """Summarise NEES values against chi-square bounds.
 
     Parameters

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from neucov.errors import DataError
+from neucov.learning.settings import TrainConfig
 
 DIM = 6
 JITTER_REL = 1e-12
@@ -42,8 +43,10 @@ JITTER_ABS = 1e-18
 RESOLUTION_STD_M = 1e-3
 RESOLUTION_STD_RAD = 1e-4
 RESOLUTION_VAR = (RESOLUTION_STD_M**2,) * 3 + (RESOLUTION_STD_RAD**2,) * 3
-ALPHA = 0.1
-BETA = 0.9
+# The paper's weights and Huber delta, the train section's defaults (declared there once).
+_TRAIN = TrainConfig()
+ALPHA = _TRAIN.alpha
+BETA = _TRAIN.beta
 AXES = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
 
 
@@ -124,7 +127,7 @@ def covariance_loss(
     Y_gt: Tensor,
     alpha: float = ALPHA,
     beta: float = BETA,
-    delta: float = 1.0,
+    delta: float = _TRAIN.huber_delta,
 ) -> CovarianceLoss:
     """The paper's loss for (B, 6, 6) predicted factors L_hat (Y_hat = L_hat L_hat^T) and Y_gt.
 
