@@ -12,7 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from neucov.errors import NeucovError
+from neucov.generation.perturb import PerturbationConfig
 from neucov.lie import se3_inv, se3_log
+
+# The wrong-minimum thresholds default to the perturbation section's (declared there once).
+_PERTURBATION = PerturbationConfig()
 
 #: is_psd tolerance: an eigenvalue counts as negative below -PSD_RTOL * max|eigenvalue|.
 PSD_RTOL = 1e-10
@@ -74,8 +78,8 @@ def estimate_covariance(
     xi_err: np.ndarray,
     fitness: np.ndarray,
     iterations: np.ndarray,
-    off_m: float = 0.5,
-    off_deg: float = 2.0,
+    off_m: float = _PERTURBATION.wrong_minimum_m,
+    off_deg: float = _PERTURBATION.wrong_minimum_deg,
 ) -> CovarianceEstimate:
     """The paper's covariance and the statistics stored with it.
 
@@ -121,7 +125,11 @@ def estimate_covariance(
     )
 
 
-def wrong_minimum(xi_err: np.ndarray, off_m: float = 0.5, off_deg: float = 2.0) -> np.ndarray:
+def wrong_minimum(
+    xi_err: np.ndarray,
+    off_m: float = _PERTURBATION.wrong_minimum_m,
+    off_deg: float = _PERTURBATION.wrong_minimum_deg,
+) -> np.ndarray:
     """(n,) bool: the trial ended in a wrong minimum, |u| > off_m or |omega| > off_deg.
 
     The documented criterion of ``p_wrong_minimum``: norms of the translation (metres) and

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from neucov.generation.covariance import CovarianceEstimate, estimate_covariance, trial_errors
-from neucov.generation.perturb import initial_poses
+from neucov.generation.perturb import PerturbationConfig, initial_poses
 from neucov.icp.base import IcpEngine, IcpProblem
 
 
@@ -41,8 +41,8 @@ def run_trials(
     engine: IcpEngine,
     xi_init: np.ndarray,
     T_gt: np.ndarray | None = None,
-    off_m: float = 0.5,
-    off_deg: float = 2.0,
+    off_m: float = PerturbationConfig().wrong_minimum_m,
+    off_deg: float = PerturbationConfig().wrong_minimum_deg,
 ) -> MonteCarloResult:
     """Run ICP from every perturbed start and estimate the error covariance.
 
@@ -50,7 +50,8 @@ def run_trials(
     ----------
     problem : scan and map (for a local map, the map frame is the scan's frame).
     engine : any IcpEngine.
-    xi_init : (n, 6) perturbations from :func:`neucov.generation.perturb.sample_perturbations`, n >= 2.
+    xi_init : (n, 6) perturbations from :func:`neucov.generation.perturb.sample_perturbations`,
+        n >= 2.
     T_gt : (4, 4) ground-truth T_map_scan; the identity (the default) for a local map.
     off_m, off_deg : thresholds of a trial that ended in a wrong minimum (estimate.frac_off).
     """

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -139,7 +139,7 @@ _PRIORITY = {"test": 2, "val": 1, "train": 0}
 
 
 def plan_splits(
-    candidates: Mapping[str, Sequence[int]], split: Any, n_prev: int, n_next: int
+    candidates: Mapping[str, Sequence[int]], split: SplitConfig, n_prev: int, n_next: int
 ) -> SplitPlan:
     """The split plan of a dataset: a pure function of its candidate frames, the split section
     and the local-map window, so it is the same whatever frames or sequences a run processes.
@@ -147,8 +147,8 @@ def plan_splits(
     Parameters
     ----------
     candidates : sequence -> every candidate reference frame of the dataset (all sequences).
-    split : the `split` config section (neucov.config.SplitConfig): mode, seed, counts,
-        val_sequences, test_sequences, block_frames, buffer_frames.
+    split : the `split` section (:class:`SplitConfig`): mode, seed, counts, val_sequences,
+        test_sequences, block_frames, buffer_frames.
     n_prev, n_next : the local-map window (scans before and after a reference scan).
 
     Modes (SplitConfig explains them): "random" is :func:`assign_splits` over all keys;
@@ -205,7 +205,7 @@ def _shares(requested: tuple[int, int, int], n_units: int) -> tuple[int, int, in
 
 
 def _sequence_assignment(
-    cands: dict[str, list[int]], split: Any, requested: tuple[int, int, int]
+    cands: dict[str, list[int]], split: SplitConfig, requested: tuple[int, int, int]
 ) -> dict[str, list[tuple[str, int]]]:
     seqs = sorted(s for s in cands if cands[s])
     val, test = [str(s) for s in split.val_sequences], [str(s) for s in split.test_sequences]
@@ -229,7 +229,7 @@ def _sequence_assignment(
 
 
 def _block_assignment(
-    cands: dict[str, list[int]], split: Any, requested: tuple[int, int, int], buffer: int
+    cands: dict[str, list[int]], split: SplitConfig, requested: tuple[int, int, int], buffer: int
 ) -> dict[str, list[tuple[str, int]]]:
     size = int(split.block_frames)
     blocks: list[tuple[str, int]] = []  # (sequence, block index)
@@ -294,7 +294,8 @@ def window_leaks(
 ) -> list[tuple[tuple[str, int], tuple[str, int]]]:
     """(frame of `split`, training frame inside its local-map window) pairs: the leaks of a plan.
 
-    The window of frame k is k - n_prev .. k + n_next of the same sequence (neucov.generation.localmap).
+    The window of frame k is k - n_prev .. k + n_next of the same sequence
+    (neucov.generation.localmap).
     """
     train = {k for k, v in assignment.items() if v == "train"}
     return [
