@@ -2,7 +2,8 @@
 
 The map of scan k is built as in dataset generation (neucov.generation.localmap): the n_prev
 previous and n_next next scans moved with ground truth into scan k's LiDAR frame, voxel-reduced,
-with normals. It is therefore a prior map made from ground truth, and ICP runs in the map frame of k:
+with normals. It is therefore a prior map made from ground truth, and ICP runs in the map frame
+of k:
 
     T_init_local = T_gt_k^-1 @ T_pred_k         (the predicted pose, expressed in the map frame)
     T_hat_local  = ICP(scan_k, map_k, T_init_local)
