@@ -29,18 +29,11 @@ from neucov.evaluation.report import (
 )
 from neucov.evaluation.sequence import (
     MEASUREMENT_MODES,
-    FilterSettings,
     SequenceEvaluation,
     StrategyResult,
     evaluate_sequence,
 )
-from neucov.evaluation.stage import (
-    KalmanOptions,
-    evaluate,
-    evaluation_frames,
-    kalman_options,
-    make_localizer,
-)
+from neucov.evaluation.stage import evaluate, evaluation_frames, make_localizer
 from neucov.evaluation.strategies import (
     STRATEGIES,
     CovariancePredictor,
@@ -57,12 +50,9 @@ __all__ = [
     "plot_prediction_error",
     "pooled",
     "prediction_errors",
-    "KalmanOptions",
-    "kalman_options",
     "MEASUREMENT_MODES",
     "STRATEGIES",
     "CovariancePredictor",
-    "FilterSettings",
     "IcpMeasurement",
     "MapLocalizer",
     "MotionInput",

@@ -348,17 +348,7 @@ def process_frame(
             for f in scans
         }  # fmt: skip
         poses[frame] = cache.reader.pose(frame)
-        lmap = localmap.build_local_map(
-            frame,
-            scans,
-            poses,
-            list(scans),
-            lm_cfg.map_voxel_m,
-            lm_cfg.normal_radius_m,
-            lm_cfg.normal_max_nn,
-            edge_policy=lm_cfg.edge_policy,
-            n_requested=lm_cfg.n_prev + lm_cfg.n_next,
-        )
+        lmap = localmap.build_local_map(frame, scans, poses, list(scans), lm_cfg)
         scan_reduced = localmap.voxel_down_sample(scan, lm_cfg.scan_voxel_m)
         if len(scan_reduced) < MIN_SCAN_POINTS:
             raise DataError(

@@ -10,8 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from neucov.config import IcpConfig
-    from neucov.icp.base import IcpEngine
+    from neucov.icp.base import IcpConfig, IcpEngine
 
 #: The engines `make_engine` builds (the values `icp.engine` accepts).
 ENGINES = ("open3d", "fast")
@@ -24,22 +23,14 @@ def engine_name(settings: IcpConfig) -> str:
 
 def make_engine(settings: IcpConfig, threads: int = 1) -> IcpEngine:
     """The ICP engine ``settings.engine`` names, on ``threads`` threads."""
-    from neucov.icp.base import IcpParams
-
-    params = IcpParams(
-        max_correspondence_m=settings.max_correspondence_m,
-        max_iterations=settings.max_iterations,
-        relative_fitness=settings.relative_fitness,
-        relative_rmse=settings.relative_rmse,
-    )
     name = engine_name(settings)
     if name == "open3d":
         from neucov.icp.open3d_engine import Open3dEngine, set_open3d_threads
 
         set_open3d_threads(threads)
-        return Open3dEngine(params, name=name)
+        return Open3dEngine(settings, name=name)
     if name == "fast":
         from neucov.icp.fast_engine import FastEngine
 
-        return FastEngine(params, n_threads=threads, name=name)
+        return FastEngine(settings, n_threads=threads, name=name)
     raise ValueError(f"unknown ICP engine {name!r}; expected one of {ENGINES}")

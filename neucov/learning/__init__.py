@@ -4,43 +4,46 @@ Entry functions take resolved inputs (a covariance store, scan readers, the run 
 return frozen results; nothing here tracks, registers or prints (the edge, `neucov.flows`, does):
 `train_model` (with `load_data`), `pretrain_segmentation`, `evaluate_model` (Table 2), and
 `SequencePredictor` for the Kalman stage.
+
+The entry points load on first use (PEP 562): neucov.config imports neucov.learning.settings,
+which must not pull torch and the training modules (they import neucov.config themselves).
 """
 
-from neucov.learning.fit import (
-    TrainedModel,
-    load_data,
-    preparer_for,
-    previous_run_id,
-    sampling_ess,
-    start_sigmas,
-    train_model,
-    training_key,
-    training_plots,
-    variant_name,
-)
-from neucov.learning.inference import choose_device, metrics_dict
-from neucov.learning.predictor import ScanCovarianceModel, SequencePredictor
-from neucov.learning.pretrain import Pretrained, pretrain_segmentation
-from neucov.learning.scoring import Table2, Table2Row, evaluate_model
+from importlib import import_module
+from typing import Any
 
-__all__ = [
-    "Pretrained",
-    "ScanCovarianceModel",
-    "SequencePredictor",
-    "Table2",
-    "Table2Row",
-    "TrainedModel",
-    "choose_device",
-    "evaluate_model",
-    "load_data",
-    "metrics_dict",
-    "preparer_for",
-    "pretrain_segmentation",
-    "previous_run_id",
-    "sampling_ess",
-    "start_sigmas",
-    "train_model",
-    "training_key",
-    "training_plots",
-    "variant_name",
-]
+_EXPORTS = {
+    **dict.fromkeys(
+        [
+            "TrainedModel",
+            "load_data",
+            "preparer_for",
+            "previous_run_id",
+            "sampling_ess",
+            "start_sigmas",
+            "train_model",
+            "training_key",
+            "training_plots",
+            "variant_name",
+        ],
+        "neucov.learning.fit",
+    ),
+    "choose_device": "neucov.learning.inference",
+    "metrics_dict": "neucov.learning.inference",
+    "ScanCovarianceModel": "neucov.learning.predictor",
+    "SequencePredictor": "neucov.learning.predictor",
+    "Pretrained": "neucov.learning.pretrain",
+    "pretrain_segmentation": "neucov.learning.pretrain",
+    "Table2": "neucov.learning.scoring",
+    "Table2Row": "neucov.learning.scoring",
+    "evaluate_model": "neucov.learning.scoring",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'neucov.learning' has no attribute {name!r}")
+    value = getattr(import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

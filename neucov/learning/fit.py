@@ -22,7 +22,7 @@ from neucov.icp.factory import engine_name
 from neucov.learning import checkpoint as ckpt
 from neucov.learning.data import ScanPreparer, TrainingData, load_training_data
 from neucov.learning.inference import choose_device, predict_covariances
-from neucov.learning.loop import EpochRecord, LoopSettings, evaluate_split, fit
+from neucov.learning.loop import EpochRecord, evaluate_split, fit
 from neucov.learning.loss import CovarianceMetrics
 from neucov.learning.model import CovarianceNet, build_model
 from neucov.learning.prediction_plots import plot_scan_ellipses, plot_variances
@@ -149,7 +149,7 @@ def train_model(
         ess,
         len(data["train"]),
     )
-    settings = LoopSettings.from_config(cfg.train)
+    settings = cfg.train
     result = fit(
         model,
         data["train"],
@@ -216,7 +216,7 @@ def sampling_ess(cfg: NeucovConfig, Y_train: np.ndarray) -> float:
     """Kish's effective sample size of the configured sampling law over the training targets."""
     from neucov.learning.trainset import effective_sample_size
 
-    return effective_sample_size(LoopSettings.from_config(cfg.train).sampling.weights(Y_train))
+    return effective_sample_size(cfg.train.sampling_spec.weights(Y_train))
 
 
 def mean_covariance(Y_train: np.ndarray) -> np.ndarray:
