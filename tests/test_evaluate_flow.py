@@ -50,7 +50,9 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
         catalog_file=str(catalog.file),
         data_root=str(tmp_path / "data"),
     )
-    rows = evaluate_kalman(**kw, predictor=TablePredictor(catalog.path("covariances")))
+    cfg = catalog.config("test")
+    predictor = TablePredictor(catalog.path("covariances"), cfg.result_hash(), cfg.icp.engine)
+    rows = evaluate_kalman(**kw, predictor=predictor)
     assert [r["strategy"] for r in rows] == [
         "icp_only", "fixed", "predicted", "oracle", "hessian", "censi"
     ]  # fmt: skip
