@@ -19,6 +19,7 @@ import numpy as np
 
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import ProblemBuilder
 from neucov.generation import job as generate
 from neucov.icp.factory import make_engine
 
@@ -39,10 +40,9 @@ def main() -> None:
         }
     )
     reader = KittiOdometryReader(args.kitti_root, "00")
-    cache = generate._ScanCache(reader)
-    available = [f for f in reader.frames if reader.has_scan(f)]
+    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
     engine = make_engine(cfg.icp, cfg.generation.icp_threads)
-    generate.process_frame(args.frames[0], cache, available, cfg, engine)  # reads, compiles
+    generate.process_frame(args.frames[0], builder, cfg, engine)  # reads, compiles
     out = []
     for i, frame in enumerate(args.frames):
         res = {}
@@ -51,7 +51,7 @@ def main() -> None:
             ctx = generate.one_blas_thread() if how == "one" else contextlib.nullcontext()
             with ctx:
                 t = time.perf_counter()
-                row, _ = generate.process_frame(frame, cache, available, cfg, engine)
+                row, _ = generate.process_frame(frame, builder, cfg, engine)
                 res[how] = (time.perf_counter() - t - row["seconds"], row)
         same = all(
             np.array_equal(res["default"][1][c], res["one"][1][c])

@@ -24,6 +24,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from neucov.config import build_config
+from neucov.generation import ProblemBuilder
 from neucov.icp.factory import make_engine
 
 PAPER = {
@@ -50,13 +51,12 @@ def _worker(args) -> list[dict]:
 
     cfg = _cfg(engine, n_trials, threads)
     reader = KittiOdometryReader(Path(root), "00")
-    cache = generate._ScanCache(reader)
-    available = [f for f in reader.frames if reader.has_scan(f)]
+    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
     eng = make_engine(cfg.icp, cfg.generation.icp_threads)
     out = []
     for frame in frames:
         t0 = time.perf_counter()
-        row, _ = generate.process_frame(frame, cache, available, cfg, eng)
+        row, _ = generate.process_frame(frame, builder, cfg, eng)
         out.append(
             {
                 "frame": frame,

@@ -6,6 +6,7 @@ import pytest
 
 from neucov.config import build_config
 from neucov.datasets import KittiOdometryReader
+from neucov.generation import ProblemBuilder
 from neucov.generation import job as generate
 from neucov.icp.factory import make_engine
 from neucov.sim import SimConfig, simulate_sequence
@@ -47,13 +48,11 @@ def test_tunnel_and_field_are_uncertain_along_their_free_axes(long_drive):
         }
     )
     reader = KittiOdometryReader(root, "00")
-    cache = generate._ScanCache(reader)
+    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
     engine = make_engine(cfg.icp, cfg.generation.icp_threads)
     std = {}
     for name in ("street", "tunnel", "field"):
-        row, _ = generate.process_frame(
-            _middle(segments[name]), cache, list(reader.frames), cfg, engine
-        )
+        row, _ = generate.process_frame(_middle(segments[name]), builder, cfg, engine)
         std[name] = np.sqrt(np.diag(np.array(row["cov"]).reshape(6, 6)))
     var = {k: v**2 for k, v in std.items()}
     x, y, z, yaw = 0, 1, 2, 5

@@ -65,11 +65,14 @@ def test_no_edge_import_anywhere_in_the_library():
 
 
 def test_stages_use_each_other_only_through_their_entry():
-    """A stage may use another stage's package (its __init__ exports), never its modules."""
+    """A stage may use another stage's package (its __init__ exports), never its modules.
+    (neucov.config, the composition root of the settings, may name every section's module.)"""
     bad = []
     for module, path in library_modules().items():
         parts = module.split(".")
         own = parts[1] if len(parts) > 1 else None
+        if own not in STAGES:
+            continue
         for line, name in imported_names(path, module):
             p = name.split(".")
             if len(p) >= 3 and p[0] == "neucov" and p[1] in STAGES and p[1] != own:

@@ -8,7 +8,7 @@ import pytest
 
 from neucov.config import build_config
 from neucov.evaluation.prediction_error import prediction_errors
-from neucov.generation import RegimeMismatchError, check_regime
+from neucov.generation import ProblemBuilder, RegimeMismatchError, check_regime
 from neucov.generation.covariance import estimate_covariance
 from neucov.icp.factory import make_engine
 
@@ -97,10 +97,10 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
     reader = KittiOdometryReader(sim_root, "00")
     frames = [f for f in reader.frames if reader.has_scan(f)]
     engine = make_engine(cfg.icp, cfg.generation.icp_threads)
-    cache = generate._ScanCache(reader)
+    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
     values = []
     for frame in frames[4:24]:
-        row, _ = generate.process_frame(frame, cache, frames, cfg, engine)
+        row, _ = generate.process_frame(frame, builder, cfg, engine)
         Y = np.asarray(row["cov"]).reshape(6, 6) + np.diag(RESOLUTION_VAR)
         # The deployment start: the same law as the deployment trials, an independent draw.
         xi0 = sample_perturbations(99, "00", frame, 1, DEPLOY_M, DEPLOY_DEG)
@@ -110,9 +110,13 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
         lm = cfg.local_map
         nb = localmap.local_map_frames(frame, frames, lm.n_prev, lm.n_next, lm.edge_policy)
         lmap = localmap.build_local_map(
-            frame, {f: cache.get(f) for f in nb}, {f: reader.pose(f) for f in [frame, *nb]}, nb, lm
+            frame,
+            {f: builder.scan(f) for f in nb},
+            {f: reader.pose(f) for f in [frame, *nb]},
+            nb,
+            lm,
         )
-        problem = IcpProblem(localmap.voxel_down_sample(cache.get(frame), lm.scan_voxel_m),
+        problem = IcpProblem(localmap.voxel_down_sample(builder.scan(frame), lm.scan_voxel_m),
                              lmap.points, lmap.normals)  # fmt: skip
         e = run_trials(problem, engine, np.vstack([xi0, xi0])).xi_err[0]
         Y_raw = np.asarray(row["cov"]).reshape(6, 6)

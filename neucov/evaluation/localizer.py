@@ -21,6 +21,7 @@ misplaced by their mapping errors relative to it.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,9 +29,11 @@ import numpy as np
 
 from neucov.datasets.base import SequenceReader
 from neucov.errors import DataError
-from neucov.generation.localmap import LocalMapConfig
+from neucov.generation import LocalMapConfig, ProblemBuilder
 from neucov.icp.base import IcpEngine, IcpProblem
 from neucov.lie import se3_inv
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -70,47 +73,28 @@ class MapLocalizer:
         self.engine = engine
         self.settings = settings
         self.seed = seed
-        self._available = [f for f in reader.frames if reader.has_scan(f)]
-        self._scans: dict[int, np.ndarray] = {}
+        self.builder = ProblemBuilder(reader, settings, seed)
         self._problems: dict[int, IcpProblem | None] = {}
-
-    def _scan(self, frame: int) -> np.ndarray:
-        if frame not in self._scans:
-            self._scans[frame] = self.reader.scan(frame).points_velo
-        return self._scans[frame]
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
-        seeded noise (neucov.generation.localmap.mapping_pose: the same in every map, generation's
-        too)."""
-        from neucov.generation.localmap import mapping_pose
-
-        lm = self.settings
-        return mapping_pose(
-            self.reader.pose(frame), self.seed, self.reader.sequence, frame,
-            lm.pose_noise_m, float(np.deg2rad(lm.pose_noise_deg)),
-        )  # fmt: skip
+        seeded noise (the same in every map, generation's too)."""
+        return self.builder.map_pose(frame)
 
     def problem(self, frame: int) -> IcpProblem | None:
-        """The reduced scan and its local map (map frame = scan k's frame); None without a map."""
-        from neucov.generation import localmap
-
-        if frame in self._problems:
-            return self._problems[frame]
-        lm = self.settings
-        neighbours = localmap.local_map_frames(
-            frame, self._available, lm.n_prev, lm.n_next, lm.edge_policy
-        )
-        problem = None
-        if neighbours is not None and self.reader.has_scan(frame):
-            scans = {f: self._scan(f) for f in neighbours}
-            poses = {f: self.map_pose(f) for f in neighbours}
-            poses[frame] = self.reader.pose(frame)
-            lmap = localmap.build_local_map(frame, scans, poses, neighbours, lm)
-            scan = localmap.voxel_down_sample(self._scan(frame), lm.scan_voxel_m)
-            problem = IcpProblem(scan, lmap.points, lmap.normals)
-        self._problems[frame] = problem
-        return problem
+        """The reduced scan and its local map (map frame = scan k's frame), built as dataset
+        generation builds it; None when the frame has no map, or when its problem cannot be
+        built (a scan that does not read, too few points: logged, the frame gets no
+        measurement)."""
+        if frame not in self._problems:
+            problem = None
+            if self.builder.neighbours(frame) is not None and self.reader.has_scan(frame):
+                try:
+                    problem = self.builder.build(frame).problem
+                except DataError as exc:
+                    log.warning("sequence %s: no measurement: %s", self.reader.sequence, exc)
+            self._problems[frame] = problem
+        return self._problems[frame]
 
     def has_map(self, frame: int) -> bool:
         """Whether frame k has a scan and a local map (so it gets a measurement)."""

@@ -33,14 +33,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, get_args, runtime_checkable
 
 import numpy as np
 
 from neucov.errors import DataError, NeucovError
+from neucov.kalman.settings import Strategy
 from neucov.store import CovarianceStore
 
-STRATEGIES = ("fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi")
+STRATEGIES: tuple[str, ...] = get_args(Strategy)
 _TABLE_COLUMNS = {"oracle": "cov", "hessian": "cov_hessian", "censi": "cov_censi"}
 
 

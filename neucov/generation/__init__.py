@@ -6,6 +6,15 @@ it; the flows in `neucov.flows.generate` run shards). What other stages may use 
 here: the start-distribution regime check, and the one builder of a scan's ICP problem.
 """
 
+from neucov.generation.localmap import LocalMapConfig, ProblemBuilder, ScanProblem, mapping_pose
 from neucov.generation.regime import REGIMES, RegimeMismatchError, check_regime
 
-__all__ = ["REGIMES", "RegimeMismatchError", "check_regime"]
+__all__ = [
+    "REGIMES",
+    "LocalMapConfig",
+    "ProblemBuilder",
+    "RegimeMismatchError",
+    "ScanProblem",
+    "check_regime",
+    "mapping_pose",
+]

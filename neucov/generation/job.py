@@ -27,7 +27,8 @@ from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.datasets.base import SequenceReader
 from neucov.errors import ConfigError, DataError, NeucovError
-from neucov.icp.base import IcpEngine, IcpProblem
+from neucov.generation.localmap import ProblemBuilder
+from neucov.icp.base import IcpEngine
 from neucov.icp.factory import engine_name, make_engine
 
 log = logging.getLogger(__name__)
@@ -273,10 +274,6 @@ def scan_fingerprint(reader: SequenceReader, frame: int) -> str:
 _FINGERPRINTS: dict[tuple[str, int, int], str] = {}
 
 
-# Fewer points than this cannot constrain the 6 degrees of freedom of point-to-plane ICP.
-MIN_SCAN_POINTS = 6
-
-
 def one_blas_thread():
     """BLAS on one thread while a frame is processed: its matrix products are (N, 3) x (3, 3)
     transforms, which a threaded OpenBLAS runs up to 8x slower when the ICP kernel's OpenMP
@@ -289,80 +286,30 @@ def one_blas_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-class _ScanCache:
-    """Loads each scan of a shard once; a scan that cannot be read is remembered as such."""
-
-    def __init__(self, reader: SequenceReader):
-        self.reader = reader
-        self.points: dict[int, np.ndarray] = {}
-        self.paths: dict[int, object] = {}  # where each scan came from, for error messages
-        self.errors: dict[int, Exception] = {}
-
-    def get(self, frame: int) -> np.ndarray | None:
-        if frame not in self.points and frame not in self.errors:
-            try:
-                scan = self.reader.scan(frame)
-                self.points[frame], self.paths[frame] = scan.points_velo, scan.path
-            except DataError as exc:
-                log.warning("%s", exc)
-                self.errors[frame] = exc
-        return self.points.get(frame)
-
-
 def process_frame(
     frame: int,
-    cache: _ScanCache,
-    available: Sequence[int],
+    builder: ProblemBuilder,
     cfg: NeucovConfig,
     engine: IcpEngine,
 ) -> tuple[dict, list[dict]]:
     """One reference scan: local map, trials, covariance, baselines. Returns the covariance row
     (without split) and the trial rows. Raises on failure; `stage` is set on the exception."""
     from neucov.generation import closed_forms as baselines
-    from neucov.generation import localmap, montecarlo, perturb
+    from neucov.generation import montecarlo, perturb
 
     lm_cfg, pt_cfg = cfg.local_map, cfg.perturbation
     t_frame = time.perf_counter()
     stage = "load"
     try:
-        scan = cache.get(frame)
-        if scan is None:
-            raise cache.errors[frame]
+        if builder.scan(frame) is None:
+            raise builder.errors[frame]
         stage = "local_map"
-        neighbours = localmap.local_map_frames(
-            frame, available, lm_cfg.n_prev, lm_cfg.n_next, lm_cfg.edge_policy
-        )
-        # Only scans that bring points count: an empty or all-NaN neighbour makes a partial map.
-        scans = {f: p for f in neighbours if (p := cache.get(f)) is not None and len(p)}
-        if not scans:
-            raise DataError("no readable neighbour scan for the local map", frame=frame)
-        if not len(scan):
-            raise DataError("the reference scan has no finite point", frame=frame)
-        # The prior map: neighbours at their mapping poses (ground truth unless the map is
-        # built from a noisy trajectory), anchored at scan k's true pose.
-        poses = {
-            f: localmap.mapping_pose(
-                cache.reader.pose(f), cfg.seed, cache.reader.sequence, f,
-                lm_cfg.pose_noise_m, np.deg2rad(lm_cfg.pose_noise_deg),
-            )
-            for f in scans
-        }  # fmt: skip
-        poses[frame] = cache.reader.pose(frame)
-        lmap = localmap.build_local_map(frame, scans, poses, list(scans), lm_cfg)
-        scan_reduced = localmap.voxel_down_sample(scan, lm_cfg.scan_voxel_m)
-        if len(scan_reduced) < MIN_SCAN_POINTS:
-            raise DataError(
-                f"reference scan has {len(scan_reduced)} points after the "
-                f"{lm_cfg.scan_voxel_m} m voxel reduction ({len(scan)} before); ICP needs at "
-                f"least {MIN_SCAN_POINTS}",
-                cache.paths.get(frame),
-                frame,
-            )
-        problem = IcpProblem(scan_reduced, lmap.points, lmap.normals)
+        built = builder.build(frame)
+        problem, lmap, scan_reduced = built.problem, built.local_map, built.problem.scan_points
         stage = "icp"
         xi_init = perturb.sample_perturbations(
             cfg.seed,
-            cache.reader.sequence,
+            builder.reader.sequence,
             frame,
             pt_cfg.n_trials,
             pt_cfg.sigma_m,
@@ -409,7 +356,7 @@ def process_frame(
         "mean_iterations": est.mean_iterations,
         "engine": engine.name,
         "config_hash": cfg_hash,
-        "inputs_hash": inputs_hash(cache.reader, frame, available, cfg),
+        "inputs_hash": inputs_hash(builder.reader, frame, builder.available, cfg),
         "engine_backend": getattr(engine, "backend_name", engine.name),
         "seconds": seconds,
         "frame_seconds": time.perf_counter() - t_frame,
@@ -660,7 +607,7 @@ def process_shard(
     }
     if todo:
         record_config(table_roots, cfg, **meta)
-    cache = _ScanCache(reader)
+    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed, available)
     buf = _Buffers()
     counts = {"done": 0, "failed": 0}
     failures: list[str] = []
@@ -672,7 +619,7 @@ def process_shard(
     for frame, split in todo:
         try:
             with one_blas_thread():
-                row, trials = process_frame(frame, cache, available, cfg, engine)
+                row, trials = process_frame(frame, builder, cfg, engine)
             row["split"] = split
             buf.rows["covariances"].append(row)
             buf.rows["trials"].extend(trials)

@@ -20,6 +20,7 @@ import numpy as np
 from pydantic import Field
 
 from neucov.errors import ConfigError, DataError
+from neucov.icp.base import IcpProblem
 from neucov.lie import se3_inv
 from neucov.settings import _Section
 
@@ -245,3 +246,107 @@ def build_local_map(
         partial=len(frames) < settings.n_requested,
         n_default_normals=int(np.sum(n_near < 3)),
     )
+
+
+# Fewer points than this cannot constrain the 6 degrees of freedom of point-to-plane ICP.
+MIN_SCAN_POINTS = 6
+
+
+@dataclass(frozen=True)
+class ScanProblem:
+    """A reference scan's ICP problem and what it was built from."""
+
+    problem: IcpProblem
+    local_map: LocalMap
+    n_points_before_reduction: int
+
+
+class ProblemBuilder:
+    """Scan k + its local map -> the ICP problem, for one sequence: the one builder used by
+    dataset generation and by the Kalman stage's localizer, so both register the same reduced
+    scan against the same prior map.
+
+    Each scan is read once; a scan that cannot be read is remembered as such (and logged), and
+    neighbours without a point are left out of the map (which is then partial). The map's scans
+    sit at their mapping poses (`mapping_pose`, seeded by ``seed``), anchored at scan k's true
+    pose.
+
+    Parameters
+    ----------
+    reader : the sequence; settings : the local-map section; seed : the mapping-pose seed.
+    available : the frames with a scan (default: every frame of the reader that has one).
+    """
+
+    def __init__(
+        self,
+        reader,
+        settings: LocalMapConfig,
+        seed: int,
+        available: Sequence[int] | None = None,
+    ):
+        self.reader, self.settings, self.seed = reader, settings, seed
+        self.available = (
+            list(available)
+            if available is not None
+            else [f for f in reader.frames if reader.has_scan(f)]
+        )
+        self.points: dict[int, np.ndarray] = {}
+        self.paths: dict[int, object] = {}  # where each scan came from, for error messages
+        self.errors: dict[int, Exception] = {}
+
+    def scan(self, frame: int) -> np.ndarray | None:
+        """(N, 3) the scan's points, LiDAR frame; None when it does not read."""
+        if frame not in self.points and frame not in self.errors:
+            try:
+                scan = self.reader.scan(frame)
+                self.points[frame], self.paths[frame] = scan.points_velo, scan.path
+            except DataError as exc:
+                import logging
+
+                logging.getLogger(__name__).warning("%s", exc)
+                self.errors[frame] = exc
+        return self.points.get(frame)
+
+    def map_pose(self, frame: int) -> np.ndarray:
+        """(4, 4) T_world_velo of a scan in the prior map (its mapping pose)."""
+        lm = self.settings
+        return mapping_pose(
+            self.reader.pose(frame), self.seed, self.reader.sequence, frame,
+            lm.pose_noise_m, np.deg2rad(lm.pose_noise_deg),
+        )  # fmt: skip
+
+    def neighbours(self, frame: int) -> list[int] | None:
+        """The frames the map of ``frame`` merges (None: the edge policy gives it no map)."""
+        lm = self.settings
+        return local_map_frames(frame, self.available, lm.n_prev, lm.n_next, lm.edge_policy)
+
+    def build(self, frame: int) -> ScanProblem:
+        """The reduced scan and its local map (map frame = scan k's LiDAR frame).
+
+        Raises the reader's error when the reference scan does not read, and DataError naming
+        the frame when it has no map or too few points."""
+        lm = self.settings
+        scan = self.scan(frame)
+        if scan is None:
+            raise self.errors[frame]
+        neighbours = self.neighbours(frame)
+        if neighbours is None:
+            raise DataError(f"no local map under edge policy {lm.edge_policy!r}", frame=frame)
+        # Only scans that bring points count: an empty or all-NaN neighbour makes a partial map.
+        scans = {f: p for f in neighbours if (p := self.scan(f)) is not None and len(p)}
+        if not scans:
+            raise DataError("no readable neighbour scan for the local map", frame=frame)
+        if not len(scan):
+            raise DataError("the reference scan has no finite point", frame=frame)
+        poses = {f: self.map_pose(f) for f in scans}
+        poses[frame] = self.reader.pose(frame)
+        lmap = build_local_map(frame, scans, poses, list(scans), lm)
+        reduced = voxel_down_sample(scan, lm.scan_voxel_m)
+        if len(reduced) < MIN_SCAN_POINTS:
+            raise DataError(
+                f"reference scan has {len(reduced)} points after the {lm.scan_voxel_m} m voxel "
+                f"reduction ({len(scan)} before); ICP needs at least {MIN_SCAN_POINTS}",
+                self.paths.get(frame),
+                frame,
+            )
+        return ScanProblem(IcpProblem(reduced, lmap.points, lmap.normals), lmap, len(scan))

@@ -17,15 +17,15 @@ from neucov.settings import _Section
 
 #: How the filters get their ICP measurements (neucov.evaluation.sequence explains both).
 MeasurementMode = Literal["shared", "closed_loop"]
+#: The measurement covariances a filter can be fed (neucov.evaluation.strategies builds them).
+Strategy = Literal["fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"]
 
 
 class _Measurements(_Section):
     """The kalman section's first keys: which measurements, which strategies, how many seeds."""
 
     measurement_mode: MeasurementMode = "shared"
-    strategies: tuple[
-        Literal["fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"], ...
-    ] = ("fixed", "predicted", "oracle", "hessian", "censi")  # fmt: skip
+    strategies: tuple[Strategy, ...] = ("fixed", "predicted", "oracle", "hessian", "censi")
     seeds: tuple[int, ...] = ()
 
 

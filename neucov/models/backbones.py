@@ -142,4 +142,6 @@ def backbone(name: str) -> Backbone:
     try:
         return BACKBONES[name]
     except KeyError:
-        raise ValueError(f"unknown backbone {name!r}; expected one of {sorted(BACKBONES)}") from None
+        raise ValueError(
+            f"unknown backbone {name!r}; expected one of {sorted(BACKBONES)}"
+        ) from None
