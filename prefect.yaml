@@ -20,7 +20,7 @@ deployments:
   - name: generate-covariances
     entrypoint: neucov.flows.generate:generate_covariances
     description: Monte Carlo ICP covariance dataset of the catalog's sequences.
-    parameters: {dataset: sim, profile: demo}
+    parameters: {spec: {dataset: sim, profile: demo}}
     tags: [neucov, generation]
     concurrency_limit: {limit: 1, collision_strategy: CANCEL_NEW}
     schedules:
@@ -32,7 +32,7 @@ deployments:
   - name: train-covariance-model
     entrypoint: neucov.flows.train:train_covariance_model
     description: Train, log and register the covariance model when a generation run completes.
-    parameters: {dataset: sim, profile: demo}
+    parameters: {spec: {dataset: sim, profile: demo}}
     tags: [neucov, training]
     concurrency_limit: {limit: 1, collision_strategy: CANCEL_NEW}
     triggers:
@@ -47,7 +47,7 @@ deployments:
   - name: evaluate-kalman
     entrypoint: neucov.flows.evaluate:evaluate_kalman
     description: Kalman filter evaluation (Table 3) when a training run completes.
-    parameters: {dataset: sim, profile: demo}
+    parameters: {spec: {dataset: sim, profile: demo}}
     tags: [neucov, evaluation]
     concurrency_limit: {limit: 1, collision_strategy: CANCEL_NEW}
     triggers:

@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 
 from neucov.errors import NeucovError
+from neucov.flows.spec import RunSpec
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -367,7 +368,6 @@ def generate(
     ] = False,
 ) -> None:
     """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
-    from neucov.config import parse_overrides
     from neucov.generation import job as gen
 
     catalog = _catalog()
@@ -384,16 +384,10 @@ def generate(
     with _prefect():
         from neucov.flows.generate import generate_covariances
 
+        spec = _spec(profile, overrides, dataset, check_tracking=False, config=cfg)
         summary = _run_with_table_progress(
             lambda: generate_covariances(
-                dataset=dataset,
-                sequences=sequences,
-                frame_ranges=ranges,
-                profile=profile,
-                overrides=parse_overrides(overrides or []),
-                catalog_file=str(catalog.file),
-                data_root=str(state.data_root) if state.data_root else None,
-                retry_failed=retry_failed,
+                spec=spec, sequences=sequences, frame_ranges=ranges, retry_failed=retry_failed
             ),
             roots,
             sequences,
@@ -440,14 +434,16 @@ def schedule_generate(
             "PREFECT_API_URL=http://127.0.0.1:4200/api"
         )
     catalog = _catalog()
-    common = {
-        "profile": profile,
-        "overrides": parse_overrides(overrides or []),
-        "catalog_file": str(catalog.file),
-        "data_root": str(state.data_root) if state.data_root else None,
-    }
+    # Not resolved: every scheduled run reads the catalog's profile as it is when it starts.
+    spec = RunSpec(
+        catalog_file=str(catalog.file),
+        data_root=str(state.data_root) if state.data_root else None,
+        dataset=dataset,
+        profile=profile,
+        overrides=parse_overrides(overrides or []),
+    )
+    common = {"spec": spec.model_dump(mode="json", exclude={"config"})}
     generation = {
-        "dataset": dataset,
         "sequences": sequence,
         "frame_ranges": _frame_ranges(sequence, frames),
         **common,
@@ -463,20 +459,31 @@ def schedule_generate(
 # -- learning and evaluation ------------------------------------------------------------------
 
 
-def _flow_kwargs(profile: str, overrides: list[str] | None) -> dict:
-    """The flows' common arguments; the tracking server is checked first (the commands that
-    take these all log to MLflow), so a dead one is a clear error in seconds."""
+def _spec(
+    profile: str,
+    overrides: list[str] | None,
+    dataset: str = "sim",
+    check_tracking: bool = True,
+    config=None,
+) -> RunSpec:
+    """The run spec of a command, resolved here once (every flow it starts uses it as it is).
+    The tracking server is checked first for the commands that log to MLflow, so a dead one is
+    a clear error in seconds."""
     from neucov.config import parse_overrides
     from neucov.flows.runtime import check_tracking_server
 
-    check_tracking_server(_catalog().tracking_uri)
-
-    return {
-        "profile": profile,
-        "overrides": parse_overrides(overrides or []),
-        "catalog_file": str(_catalog().file),
-        "data_root": str(state.data_root) if state.data_root else None,
-    }
+    catalog = _catalog()
+    if check_tracking:
+        check_tracking_server(catalog.tracking_uri)
+    spec = RunSpec(
+        catalog_file=str(catalog.file),
+        data_root=str(state.data_root) if state.data_root else None,
+        dataset=dataset,
+        profile=profile,
+        overrides=parse_overrides(overrides or []),
+        config=config,
+    )
+    return spec.resolved()
 
 
 DatasetOpt = Annotated[str, typer.Option(help="Catalog sequence dataset.")]
@@ -489,11 +496,11 @@ def pretrain(
 ) -> None:
     """Segmentation pre-training of the Cylinder3D backbone on SemanticKITTI labels."""
 
-    kwargs = _flow_kwargs(profile, overrides)
+    spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import pretrain_segmentation_flow
 
-        result = pretrain_segmentation_flow(dataset=dataset, **kwargs)
+        result = pretrain_segmentation_flow(spec=spec)
     out.print(f"backbone weights: {result['weights']}\nmodel URI: {result['model_uri']}")
 
 
@@ -525,11 +532,11 @@ def train(
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
     if table_version is not None:
         overrides = [*(overrides or []), f"train.table_version={table_version}"]
-    kwargs = _flow_kwargs(profile, overrides)
+    spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import train_covariance_model
 
-        result = train_covariance_model(dataset=dataset, run_name=run_name, resume=resume, **kwargs)
+        result = train_covariance_model(spec=spec, run_name=run_name, resume=resume)
     out.print(
         f"model {result['model_uri']} (version {result['version']}, champion: "
         f"{result['champion']}), best val KL {result['best_val_kl']:.4g}, "
@@ -557,11 +564,11 @@ def evaluate_model_command(
             uris = dict(m.split("=", 1) for m in model)
         except ValueError:
             raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
-    kwargs = _flow_kwargs(profile, overrides)
+    spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import evaluate_covariance_model
 
-        result = evaluate_covariance_model(dataset=dataset, model_uris=uris, **kwargs)
+        result = evaluate_covariance_model(spec=spec, model_uris=uris)
     _print_markdown(result["markdown"])
 
 
@@ -586,17 +593,16 @@ def evaluate_kalman_command(
 
     sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
     ranges = _frame_ranges(sequence, frames)
-    kwargs = _flow_kwargs(profile, overrides)
+    spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.evaluate import evaluate_kalman
 
         rows = evaluate_kalman(
-            dataset=dataset,
+            spec=spec,
             sequences=sequence,
             frame_ranges=ranges,
             model_uri=model_uri,
             strategies=strategies.split(",") if strategies else None,
-            **kwargs,
         )
     _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
@@ -620,11 +626,11 @@ def demo(
     Table 2 -> Kalman filter (Table 3) -> summary."""
 
     t0 = time.perf_counter()
-    kwargs = _flow_kwargs(profile, overrides)
+    spec = _spec(profile, overrides)
     with _prefect():
         from neucov.flows.pipeline import neucov_pipeline
 
-        result = neucov_pipeline(sequence=sequence, **kwargs)
+        result = neucov_pipeline(spec=spec, sequence=sequence)
     _print_markdown(result["markdown"])
     out.print(f"\ndone in {time.perf_counter() - t0:.0f} s")
 

@@ -36,7 +36,7 @@ def deployments(
     downstream: dict[str, Any] | None,
     dataset: str,
 ) -> list:
-    tags = ["neucov", f"profile:{generation['profile']}", f"dataset:{dataset}"]
+    tags = ["neucov", f"profile:{generation['spec']['profile']}", f"dataset:{dataset}"]
     out = [
         generate_covariances.to_deployment(
             name=name,
@@ -51,7 +51,7 @@ def deployments(
         out.append(
             train_covariance_model.to_deployment(
                 name="train-covariance-model",
-                parameters={"dataset": dataset, **downstream},
+                parameters=downstream,
                 concurrency_limit=ONE_AT_A_TIME,
                 triggers=[after("generate_covariances")],
                 tags=[*tags, "training"],
@@ -60,7 +60,7 @@ def deployments(
         out.append(
             evaluate_kalman.to_deployment(
                 name="evaluate-kalman",
-                parameters={"dataset": dataset, **downstream},
+                parameters=downstream,
                 concurrency_limit=ONE_AT_A_TIME,
                 triggers=[after("train_covariance_model")],
                 tags=[*tags, "evaluation"],

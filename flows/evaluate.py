@@ -12,10 +12,11 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 
 from neucov import evaluation
-from neucov.config import NeucovConfig, deep_update
+from neucov.config import NeucovConfig
 from neucov.evaluation import trajectory_plots as plots
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
+from neucov.flows.spec import RunSpec, spec_label
 from neucov.icp.factory import engine_name
 
 
@@ -48,15 +49,12 @@ def _predictor(
 @task(name="evaluate_sequence", task_run_name="kalman {sequence} seed {seed}")
 def evaluate_sequence_task(
     sequence: str,
-    dataset: str,
-    cfg: NeucovConfig,
+    spec: RunSpec,
     frame_range: tuple[int, int] | None,
-    catalog_file: str,
-    data_root: str | None,
     predictor: Any | None = None,
     seed: int | None = None,
 ) -> evaluation.SequenceEvaluation:
-    catalog = Catalog.load(catalog_file, data_root)
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     reader = catalog.open_sequence(dataset, sequence)
     seed = cfg.seed if seed is None else seed
     result = evaluation.evaluate(
@@ -92,29 +90,31 @@ def evaluation_params(cfg: NeucovConfig, dataset: str, model_uri: str | None) ->
     }
 
 
-@flow(name="evaluate_kalman", log_prints=True, flow_run_name="kalman {dataset} {profile}")
+def _run_name() -> str:
+    from prefect.runtime import flow_run
+
+    return f"kalman {spec_label(flow_run.parameters)}"
+
+
+@flow(name="evaluate_kalman", log_prints=True, flow_run_name=_run_name)
 def evaluate_kalman(
-    dataset: str = "sim",
+    spec: RunSpec = RunSpec(),
     sequences: list[str] | None = None,
     frame_ranges: dict[str, tuple[int, int]] | None = None,
-    profile: str = "demo",
-    overrides: dict[str, Any] | None = None,
     model_uri: str | None = None,
     strategies: list[str] | None = None,
-    catalog_file: str | None = None,
-    data_root: str | None = None,
     predictor: Any | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate the covariance strategies in the Kalman filter; returns the kf_results rows.
 
-    The settings are the profile's `kalman` section (with `overrides`); `strategies` replaces
-    its list; `predictor` is any object with predict(sequence, frames) and wins over `model_uri`.
+    The settings are the spec's `kalman` section; `strategies` replaces its list; `predictor`
+    is any object with predict(sequence, frames) and wins over `model_uri`.
     """
     logger = get_run_logger()
-    catalog = Catalog.load(catalog_file, data_root)
+    spec = spec.resolved()
     if strategies is not None:
-        overrides = deep_update(overrides or {}, {"kalman": {"strategies": list(strategies)}})
-    cfg = catalog.config(profile, overrides)
+        spec = spec.with_config(kalman={"strategies": list(strategies)})
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     if predictor is None and "predicted" in cfg.kalman.strategies:
         predictor = _predictor(model_uri, catalog, dataset, cfg.result_hash())
     params = evaluation_params(cfg, dataset, model_uri)
@@ -122,10 +122,7 @@ def evaluate_kalman(
     sequences = sequences or catalog.sequences(dataset)
     seeds = list(cfg.kalman.seeds) or [cfg.seed]
     results = [
-        evaluate_sequence_task(
-            seq, dataset, cfg, (frame_ranges or {}).get(seq), str(catalog.file),
-            data_root, predictor, seed,
-        )
+        evaluate_sequence_task(seq, spec, (frame_ranges or {}).get(seq), predictor, seed)
         for seq in sequences
         for seed in seeds
     ]  # fmt: skip

@@ -20,6 +20,7 @@ from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.flows.catalog import Catalog
 from neucov.flows.runners import make_task_runner
+from neucov.flows.spec import RunSpec, spec_label
 from neucov.generation import job as generate
 from neucov.generation.dataset_picture import dataset_picture
 
@@ -41,17 +42,12 @@ def _retry_unless_fatal(task, task_run, state) -> bool:
 
 @task(name="run_shard", task_run_name="shard {shard.sequence}:{shard.shard_id}")
 def run_shard(
-    shard: generate.Shard,
-    cfg: NeucovConfig,
-    dataset: str,
-    catalog_file: str,
-    data_root: str | None,
-    retry_failed: bool = False,
+    shard: generate.Shard, spec: RunSpec, retry_failed: bool = False
 ) -> generate.ShardReport:
-    catalog = Catalog.load(catalog_file, data_root)
-    reader = catalog.open_sequence(dataset, shard.sequence)
+    catalog = spec.catalog()
+    reader = catalog.open_sequence(spec.dataset, shard.sequence)
     report = generate.process_shard(
-        reader, shard, cfg, table_roots(catalog), retry_failed=retry_failed
+        reader, shard, spec.cfg, table_roots(catalog), retry_failed=retry_failed
     )
     get_run_logger().info(
         "shard %s:%s done=%d failed=%d skipped=%d %.1f s",
@@ -67,15 +63,11 @@ def run_shard(
 
 @flow(name="generate_shards")
 def generate_shards(
-    shards: list[generate.Shard],
-    cfg: NeucovConfig,
-    dataset: str,
-    catalog_file: str,
-    data_root: str | None,
-    retry_failed: bool = False,
+    shards: list[generate.Shard], spec: RunSpec, retry_failed: bool = False
 ) -> tuple[list[generate.ShardReport], list[str]]:
     """Map the shards over the task runner; a shard that still fails after its retries is reported,
     the others go on. A write error is fatal: it is raised at once."""
+    cfg = spec.cfg
     # Prefect enforces a task timeout only where the task runs in a process's main thread (the
     # process pool, Ray); in a worker thread (threads, Dask) it would only warn at every shard.
     enforceable = cfg.generation.task_runner in ("processes", "ray")
@@ -87,9 +79,7 @@ def generate_shards(
         else 0,
         retry_condition_fn=_retry_unless_fatal,
     )
-    futures = [
-        shard_task.submit(s, cfg, dataset, catalog_file, data_root, retry_failed) for s in shards
-    ]
+    futures = [shard_task.submit(s, spec, retry_failed) for s in shards]
     # The run's progress in the UI (deployed runs have no console): percent of shards finished.
     progress = create_progress_artifact(
         0.0, key="generation-progress", description=f"{len(shards)} shards"
@@ -117,28 +107,26 @@ def _run_name() -> str:
     from prefect.runtime import flow_run
 
     p = flow_run.parameters
+    dataset, profile = spec_label(p).split(" ", 1)
     seqs = ",".join(p.get("sequences") or ["all"])
-    return f"generate {p.get('dataset')}:{seqs} {p.get('profile')}"
+    return f"generate {dataset}:{seqs} {profile}"
 
 
 @flow(name="generate_covariances", log_prints=True, flow_run_name=_run_name)
 def generate_covariances(
-    dataset: str = "sim",
+    spec: RunSpec = RunSpec(),
     sequences: list[str] | None = None,
     frame_ranges: dict[str, tuple[int, int]] | None = None,
-    profile: str = "demo",
-    overrides: dict[str, Any] | None = None,
-    catalog_file: str | None = None,
-    data_root: str | None = None,
     retry_failed: bool = False,
 ) -> dict[str, Any]:
-    """Generate the covariance dataset of the named sequences (all of the dataset by default).
+    """Generate the covariance dataset of the named sequences (all of the spec's dataset by
+    default).
 
     `retry_failed` re-runs the frames of the failures table (their rows are marked resolved
     when they succeed)."""
     logger = get_run_logger()
-    catalog = Catalog.load(catalog_file, data_root)
-    cfg = catalog.config(profile, overrides)
+    spec = spec.resolved()
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
     shards, counts = generate.plan(readers, cfg, sequences, frame_ranges)
     roots = table_roots(catalog)
@@ -152,9 +140,7 @@ def generate_covariances(
     # named, before any work (and the plan's ETA goes to the log).
     logger.info("plan:\n%s", generate.dry_run(shards, cfg, roots, retry_failed).markdown())
     runner = make_task_runner(cfg.generation)
-    reports, errors = generate_shards.with_options(task_runner=runner)(
-        shards, cfg, dataset, str(catalog.file), data_root, retry_failed
-    )
+    reports, errors = generate_shards.with_options(task_runner=runner)(shards, spec, retry_failed)
     summary = generation_summary(reports, errors, cfg, counts)
     picture = dataset_picture(
         catalog.table_uri("covariances"),

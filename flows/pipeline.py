@@ -16,17 +16,16 @@ from prefect.artifacts import create_markdown_artifact
 from neucov.flows.catalog import Catalog
 from neucov.flows.evaluate import evaluate_kalman
 from neucov.flows.generate import generate_covariances
+from neucov.flows.spec import RunSpec, spec_label
 from neucov.flows.train import evaluate_covariance_model, train_covariance_model
-from neucov.sim.settings import SimConfig
 
 
 @task(name="simulate_sequence", task_run_name="simulate {sequence}")
-def simulate_task(
-    dataset: str, sequence: str, sim: SimConfig, catalog_file: str, data_root: str | None
-) -> dict[str, Any]:
+def simulate_task(spec: RunSpec, sequence: str) -> dict[str, Any]:
     from neucov.sim import simulate_sequence
 
-    root = Catalog.load(catalog_file, data_root).path(dataset)
+    sim = spec.cfg.sim
+    root = spec.catalog().path(spec.dataset)
     info = root / "sequences" / sequence / "sim_info.json"
     if info.is_file() and json.loads(info.read_text()).get("parameters") == sim.parameters():
         get_run_logger().info("sequence %s already simulated with these parameters", sequence)
@@ -48,15 +47,13 @@ def simulate_task(
 
 
 @task(name="measure_regime", task_run_name="regime {sequence}")
-def measure_regime_task(
-    dataset: str, sequence: str, cfg, catalog_file: str, data_root: str | None
-) -> dict[str, Any]:
+def measure_regime_task(spec: RunSpec, sequence: str) -> dict[str, Any]:
     """The filter's one-step prediction error on a training sequence (the deployment regime's
     start distribution), against the configured one; a JSON file and a plot in the reports."""
     from neucov import evaluation
     from neucov.evaluation import chain_prediction_errors, plot_prediction_error
 
-    catalog = Catalog.load(catalog_file, data_root)
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     reader = catalog.open_sequence(dataset, sequence)
     frames = evaluation.evaluation_frames(reader)
     motion = evaluation.motion_input(
@@ -109,33 +106,27 @@ def split_sequences(catalog: Catalog, dataset: str, sequences: list[str], cfg) -
     return out
 
 
-@flow(
-    name="neucov_pipeline", log_prints=True, flow_run_name="pipeline {dataset}:{sequence} {profile}"
-)
+def _run_name() -> str:
+    from prefect.runtime import flow_run
+
+    dataset, profile = spec_label(flow_run.parameters).split(" ", 1)
+    return f"pipeline {dataset}:{flow_run.parameters.get('sequence')} {profile}"
+
+
+@flow(name="neucov_pipeline", log_prints=True, flow_run_name=_run_name)
 def neucov_pipeline(
-    profile: str = "demo",
-    dataset: str = "sim",
-    sequence: str | None = None,
-    overrides: dict[str, Any] | None = None,
-    simulate: bool = True,
-    catalog_file: str | None = None,
-    data_root: str | None = None,
+    spec: RunSpec = RunSpec(), sequence: str | None = None, simulate: bool = True
 ) -> dict[str, Any]:
     """Run every stage and return the summary (Tables 2 and 3, where to look).
 
     The sequences are ``sequence`` alone when given, else the profile's ``sim.sequences``. The
     Kalman stage runs on the held-out test sequences of the split plan (the sequences whose
-    every frame is a test frame), or on the processed sequences when none is held out.
+    every frame is a test frame), or on the processed sequences when none is held out. The
+    spec is resolved once here; every stage gets the resolved spec.
     """
-    catalog = Catalog.load(catalog_file, data_root)
-    cfg = catalog.config(profile, overrides)
+    spec = spec.resolved()
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     sequences = [sequence] if sequence else list(cfg.sim.sequences)
-    common = {
-        "profile": profile,
-        "overrides": overrides,
-        "catalog_file": str(catalog.file),
-        "data_root": data_root,
-    }
     stages: dict[str, float] = {}
     n_stages = 5 + (cfg.perturbation.regime == "deployment")
 
@@ -149,10 +140,7 @@ def neucov_pipeline(
     if simulate:
 
         def simulate_all():
-            return [
-                simulate_task(dataset, seq, cfg.sim, str(catalog.file), data_root)
-                for seq in sequences
-            ]
+            return [simulate_task(spec, seq) for seq in sequences]
 
         stage(f"simulate {len(sequences)} sequence(s)", simulate_all)
     else:
@@ -163,29 +151,19 @@ def neucov_pipeline(
         regime = stage(
             "measure the deployment regime (one-step prediction error)",
             measure_regime_task,
-            dataset,
+            spec,
             held["train"][0],
-            cfg,
-            str(catalog.file),
-            data_root,
         )
-    generated = stage(
-        "generate covariances",
-        generate_covariances,
-        dataset=dataset,
-        sequences=sequences,
-        **common,
-    )
-    trained = stage("train covariance model", train_covariance_model, dataset=dataset, **common)
-    models = stage("evaluate model (Table 2)", evaluate_covariance_model, dataset=dataset, **common)
+    generated = stage("generate covariances", generate_covariances, spec=spec, sequences=sequences)
+    trained = stage("train covariance model", train_covariance_model, spec=spec)
+    models = stage("evaluate model (Table 2)", evaluate_covariance_model, spec=spec)
     kalman_sequences = held["held_out_test"] or sequences
     kf_rows = stage(
         "Kalman filter (Table 3)",
         evaluate_kalman,
-        dataset=dataset,
+        spec=spec,
         sequences=kalman_sequences,
         model_uri=trained["model_uri"],
-        **common,
     )
     summary = pipeline_summary(
         catalog, generated, trained, models, kf_rows, stages, cfg, held, kalman_sequences, regime

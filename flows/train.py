@@ -14,6 +14,7 @@ from prefect.artifacts import create_markdown_artifact
 
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
+from neucov.flows.spec import RunSpec, spec_label
 from neucov.learning import evaluate_model
 from neucov.learning.scoring import Table2
 
@@ -42,22 +43,22 @@ def _link_mlflow_run(run_id: str) -> None:
     create_link_artifact(link=link, link_text=f"MLflow run {run_id}", key="mlflow-run")
 
 
-def _setup(profile: str, overrides: dict[str, Any] | None, catalog_file, data_root):
-    catalog = Catalog.load(catalog_file, data_root)
-    return catalog, catalog.config(profile, overrides)
+def _name(what: str):
+    """A flow run name `<what> <dataset> <profile>` from the run's spec."""
+
+    def name() -> str:
+        from prefect.runtime import flow_run
+
+        return f"{what} {spec_label(flow_run.parameters)}"
+
+    return name
 
 
-@flow(name="pretrain_segmentation", log_prints=True, flow_run_name="pretrain {dataset} {profile}")
-def pretrain_segmentation_flow(
-    dataset: str = "sim",
-    profile: str = "demo",
-    overrides: dict[str, Any] | None = None,
-    catalog_file: str | None = None,
-    data_root: str | None = None,
-) -> dict[str, Any]:
+@flow(name="pretrain_segmentation", log_prints=True, flow_run_name=_name("pretrain"))
+def pretrain_segmentation_flow(spec: RunSpec = RunSpec()) -> dict[str, Any]:
     """Segmentation pre-training of Cylinder3D; returns the backbone's model URI."""
-    catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
-    run = tracking.track_pretraining(catalog, cfg, dataset)
+    spec = spec.resolved()
+    run = tracking.track_pretraining(spec.catalog(), spec.cfg, spec.dataset)
     _link_mlflow_run(run.run_id)
     print(f"pre-trained backbone: {run.model_uri} ({run.weights_path})")
     return {
@@ -68,47 +69,41 @@ def pretrain_segmentation_flow(
     }
 
 
-@flow(name="train_covariance_model", log_prints=True, flow_run_name="train {dataset} {profile}")
+@flow(name="train_covariance_model", log_prints=True, flow_run_name=_name("train"))
 def train_covariance_model(
-    dataset: str = "sim",
-    profile: str = "demo",
-    overrides: dict[str, Any] | None = None,
-    catalog_file: str | None = None,
-    data_root: str | None = None,
-    run_name: str | None = None,
-    resume: bool = True,
+    spec: RunSpec = RunSpec(), run_name: str | None = None, resume: bool = True
 ) -> dict[str, Any]:
     """Train, log and register the configured covariance model."""
-    catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
-    run = tracking.track_training(catalog, cfg, dataset, run_name=run_name, resume=resume)
+    spec = spec.resolved()
+    run = tracking.track_training(
+        spec.catalog(), spec.cfg, spec.dataset, run_name=run_name, resume=resume
+    )
     _link_mlflow_run(run.run_id)
+    trained = run.trained
     print(
-        f"{run.trained.variant}: best val KL {run.trained.best_val_kl:.4g} (epoch {run.trained.best_epoch}), test KL "
-        f"{run.trained.test.kl:.4g}; {run.model_uri} version {run.version} champion {run.champion}"
+        f"{trained.variant}: best val KL {trained.best_val_kl:.4g} (epoch {trained.best_epoch}), "
+        f"test KL {trained.test.kl:.4g}; {run.model_uri} version {run.version} "
+        f"champion {run.champion}"
     )
     return {
         "run_id": run.run_id,
         "model_uri": run.model_uri,
         "version": run.version,
         "champion": run.champion,
-        "best_val_kl": run.trained.best_val_kl,
-        "test_kl": run.trained.test.kl,
+        "best_val_kl": trained.best_val_kl,
+        "test_kl": trained.test.kl,
     }
 
 
-@flow(name="evaluate_covariance_model", log_prints=True, flow_run_name="table2 {dataset} {profile}")
+@flow(name="evaluate_covariance_model", log_prints=True, flow_run_name=_name("table2"))
 def evaluate_covariance_model(
-    dataset: str = "sim",
-    profile: str = "demo",
-    overrides: dict[str, Any] | None = None,
-    model_uris: dict[str, str] | None = None,
-    catalog_file: str | None = None,
-    data_root: str | None = None,
+    spec: RunSpec = RunSpec(), model_uris: dict[str, str] | None = None
 ) -> dict[str, Any]:
     """Table 2 on the test split; predictions go to the predictions table."""
-    catalog, cfg = _setup(profile, overrides, catalog_file, data_root)
-    result = table2(catalog, cfg, model_uris, dataset)
-    table2_run = tracking.log_table2(catalog, cfg, result.rows, dataset)
+    spec = spec.resolved()
+    catalog = spec.catalog()
+    result = table2(catalog, spec.cfg, model_uris, spec.dataset)
+    table2_run = tracking.log_table2(catalog, spec.cfg, result.rows, spec.dataset)
     _link_mlflow_run(table2_run)
     create_markdown_artifact(
         markdown="# Covariance models (test split)\n\n" + result.markdown,

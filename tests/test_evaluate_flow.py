@@ -7,6 +7,7 @@ import pytest
 from test_evaluation import BrokenPredictor, TablePredictor
 
 from neucov import tables
+from neucov.flows.spec import RunSpec
 from neucov.generation import job as generate
 from neucov.sql import connect
 
@@ -42,14 +43,8 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
 
     from neucov.flows.evaluate import evaluate_kalman
 
-    kw = dict(
-        dataset="sim",
-        sequences=["00"],
-        frame_ranges={"00": FRAMES},
-        profile="test",
-        catalog_file=str(catalog.file),
-        data_root=str(tmp_path / "data"),
-    )
+    spec = RunSpec(catalog_file=str(catalog.file), data_root=str(tmp_path / "data"), profile="test")
+    kw = dict(spec=spec, sequences=["00"], frame_ranges={"00": FRAMES})
     cfg = catalog.config("test")
     predictor = TablePredictor(catalog.path("covariances"), cfg.result_hash(), cfg.icp.engine)
     rows = evaluate_kalman(**kw, predictor=predictor)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from neucov import tables
+from neucov.flows.spec import RunSpec
 from neucov.generation import job as generate
 from neucov.sql import connect
 
@@ -49,14 +50,8 @@ def _flow_run(catalog, runner, **extra):
         **OVERRIDES,
         "generation": {**OVERRIDES["generation"], "task_runner": runner, "max_workers": 2, **extra},
     }
-    return generate_covariances(
-        dataset="sim",
-        sequences=["00"],
-        frame_ranges={"00": (5, 14)},
-        profile="test",
-        overrides=overrides,
-        catalog_file=str(catalog.file),
-    )
+    spec = RunSpec(catalog_file=str(catalog.file), profile="test", overrides=overrides)
+    return generate_covariances(spec=spec, sequences=["00"], frame_ranges={"00": (5, 14)})
 
 
 def test_flow_with_threads_writes_the_selected_frames(prefect_harness, sim_root, catalog_for):

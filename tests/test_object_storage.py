@@ -101,10 +101,11 @@ def test_flows_sql_training_and_evaluation_on_s3(
     from distributed import LocalCluster
     from typer.testing import CliRunner
 
-    from flows.evaluate import evaluate_kalman
-    from flows.generate import generate_covariances
     from neucov import tables
     from neucov.flows.cli import app
+    from neucov.flows.evaluate import evaluate_kalman
+    from neucov.flows.generate import generate_covariances
+    from neucov.flows.spec import RunSpec
     from neucov.flows.tracking import track_training as train_covariance_model
 
     tables_root = f"{s3}/pipeline"
@@ -122,10 +123,11 @@ def test_flows_sql_training_and_evaluation_on_s3(
     ) as cluster:
         gen = {**overrides["generation"], "dask_address": cluster.scheduler_address}
         summary = generate_covariances(
-            dataset="sim",
-            profile="test",
-            overrides={**overrides, "generation": gen},
-            catalog_file=str(catalog.file),
+            spec=RunSpec(
+                catalog_file=str(catalog.file),
+                profile="test",
+                overrides={**overrides, "generation": gen},
+            )
         )
     assert summary["done"] == 15 and summary["shards_failed"] == 0
     assert tables.version(f"{tables_root}/covariances") is not None
@@ -148,14 +150,13 @@ def test_flows_sql_training_and_evaluation_on_s3(
     from test_evaluation import TablePredictor
 
     rows = evaluate_kalman(
-        dataset="sim",
+        spec=RunSpec(catalog_file=str(catalog.file), profile="test", overrides=overrides),
         sequences=["00"],
         frame_ranges={"00": (6, 20)},
-        profile="test",
-        overrides=overrides,
         strategies=["fixed", "oracle"],
-        catalog_file=str(catalog.file),
-        predictor=TablePredictor(catalog.table_uri("covariances")),
+        predictor=TablePredictor(
+            catalog.table_uri("covariances"), cfg.result_hash(), cfg.icp.engine
+        ),
     )
     assert {r["strategy"] for r in rows} >= {"icp_only", "oracle"}
     stored = tables.read(f"{tables_root}/kf_results", "kf_results")

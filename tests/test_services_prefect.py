@@ -19,6 +19,7 @@ import pytest
 from service_utils import free_port, start_group, stop_tree, tail, wait_json
 
 from neucov.config import parse_overrides
+from neucov.flows.spec import RunSpec
 from neucov.generation import job as generate
 from neucov.sql import connect
 
@@ -159,15 +160,10 @@ def test_a_served_flow_still_validates_after_pickling_by_value(sim_root, catalog
     catalog = catalog_for(sim_root)
     cfg = catalog.config("test", parse_overrides(SETS))
     shards, _ = generate.plan_generation({"00": [10, 11, 12]}, cfg)
-    params = {
-        "shards": shards,
-        "cfg": cfg,
-        "dataset": "sim",
-        "catalog_file": str(catalog.file),
-        "data_root": None,
-    }
+    spec = RunSpec(catalog_file=str(catalog.file), config=cfg)
+    params = {"shards": shards, "spec": spec}
     validated = shipped.fn.__globals__["generate_shards"].validate_parameters(params)
-    assert validated["cfg"] == cfg and validated["shards"] == shards
+    assert validated["spec"].cfg == cfg and validated["shards"] == shards
 
 
 @pytest.mark.services
@@ -205,9 +201,9 @@ def test_scheduled_deployment_on_a_real_server_runs_and_writes_rows(
             assert [(s.active, s.schedule.cron) for s in dep.schedules] == [(True, cron)]
             assert dep.schedules[0].schedule.timezone in (None, "UTC")
             assert not dep.paused
-            assert dep.parameters["profile"] == "test"
-            assert dep.parameters["catalog_file"] == str(catalog.file)
-            assert dep.parameters["overrides"] == parse_overrides(SETS)
+            assert dep.parameters["spec"]["profile"] == "test"
+            assert dep.parameters["spec"]["catalog_file"] == str(catalog.file)
+            assert dep.parameters["spec"]["overrides"] == parse_overrides(SETS)
 
             # The server's scheduler plans the next runs from the cron (closed form above).
             planned = _wait_for(

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from neucov.flows.spec import RunSpec
 from neucov.flows.tracking import scans_frame, track_pretraining, track_training
 from neucov.flows.train import table2
 from neucov.generation import job as generate
@@ -204,13 +205,13 @@ def test_train_flow_body_calls_the_library(world):
     from neucov.flows.train import train_covariance_model as train_flow
 
     catalog, _ = world
-    out = train_flow.fn(
-        profile="test",
-        overrides={**DATA, "train": {"epochs": 1, "num_threads": 1}},
+    spec = RunSpec(
         catalog_file=str(catalog.file),
         data_root=str(catalog.path("checkpoints").parent),
-        run_name="flow-run",
+        profile="test",
+        overrides={**DATA, "train": {"epochs": 1, "num_threads": 1}},
     )
+    out = train_flow.fn(spec=spec, run_name="flow-run")
     assert out["model_uri"].startswith("models:/") and np.isfinite(out["test_kl"])
     assert (catalog.path("checkpoints") / "flow-run" / "last.pt").is_file()
 
