@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neucov.icp.base import IcpConfig, IcpProblem
+from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.lie import se3_exp, se3_log
 

@@ -20,11 +20,11 @@ from neucov.errors import ConfigError
 from neucov.generation.localmap import LocalMapConfig
 from neucov.generation.perturb import PerturbationConfig
 from neucov.generation.splits import SplitConfig
-from neucov.icp.base import IcpConfig
-from neucov.kalman.settings import KalmanConfig
-from neucov.learning.settings import ModelConfig, TrainConfig
-from neucov.settings import _Section
-from neucov.sim.settings import SimConfig
+from neucov.icp.engine import IcpConfig
+from neucov.kalman.kalman_config import KalmanConfig
+from neucov.learning.train_config import ModelConfig, TrainConfig
+from neucov.sections import _Section
+from neucov.sim.sim_config import SimConfig
 
 __all__ = [
     "ConfigError",

@@ -15,7 +15,7 @@ from neucov.generation.closed_forms import (
     mixed_derivatives,
 )
 from neucov.generation.covariance import is_psd, kl_gaussian
-from neucov.icp.base import IcpConfig, IcpProblem
+from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp, se3_log
 

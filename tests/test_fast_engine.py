@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpConfig, IcpProblem
+from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine, ldlt_solve_batched, open3d_vec6_to_matrix
 from neucov.icp.nn_grid import build_grid
 

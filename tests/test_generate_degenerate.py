@@ -71,7 +71,7 @@ def test_fast_engine_matches_open3d_on_the_degenerate_stretches(long_drive):
     """The fidelity bar on the simulator's tunnel and field: from identical initial poses, at
     least 99% of trials end within 1 cm and 0.05 deg of Open3D's result."""
     from neucov.generation import localmap, perturb
-    from neucov.icp.base import IcpConfig, IcpProblem
+    from neucov.icp.engine import IcpConfig, IcpProblem
     from neucov.icp.fast_engine import FastEngine
     from neucov.icp.open3d_engine import Open3dEngine
     from neucov.lie import se3_exp, se3_inv, se3_log

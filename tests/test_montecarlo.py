@@ -17,7 +17,7 @@ from neucov.generation.covariance import (
 )
 from neucov.generation.montecarlo import run_trials
 from neucov.generation.perturb import initial_poses, sample_perturbations
-from neucov.icp.base import IcpBatchResult, IcpConfig, IcpProblem
+from neucov.icp.engine import IcpBatchResult, IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp
 

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 SNIPPET = r"""
 import numpy as np
 from neucov.icp._native import build
-from neucov.icp.base import IcpConfig, IcpProblem
+from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp

@@ -16,7 +16,7 @@ from neucov.generation.localmap import (
     local_map_frames,
     voxel_down_sample,
 )
-from neucov.icp.base import IcpConfig, IcpProblem
+from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine, set_open3d_threads, set_single_thread
 from neucov.lie import se3_exp, se3_inv, se3_log
 

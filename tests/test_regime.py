@@ -105,7 +105,7 @@ def _measurement_nees(sim_root, regime: str, sigma_m, sigma_deg, n_trials: int) 
         # The deployment start: the same law as the deployment trials, an independent draw.
         xi0 = sample_perturbations(99, "00", frame, 1, DEPLOY_M, DEPLOY_DEG)
         from neucov.generation import localmap
-        from neucov.icp.base import IcpProblem
+        from neucov.icp.engine import IcpProblem
 
         lm = cfg.local_map
         nb = localmap.local_map_frames(frame, frames, lm.n_prev, lm.n_next, lm.edge_policy)

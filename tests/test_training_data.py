@@ -74,7 +74,7 @@ def test_augmentation_matches_monte_carlo_on_the_moved_problem(sim_root):
     )
     from neucov.generation.montecarlo import run_trials
     from neucov.generation.perturb import sample_perturbations
-    from neucov.icp.base import IcpConfig, IcpProblem
+    from neucov.icp.engine import IcpConfig, IcpProblem
     from neucov.icp.open3d_engine import Open3dEngine
 
     reader = KittiOdometryReader(sim_root, "00")

@@ -1,6 +1,5 @@
 """Sequence readers (KITTI odometry, SemanticKITTI labels, KITTI raw OXTS) and the KITTI writer."""
 
-from neucov.datasets.base import Calib, ImuRecords, Labels, Scan, SequenceReader
 from neucov.datasets.kitti import KittiOdometryReader, read_calib, read_poses, read_times
 from neucov.datasets.oxts import (
     ODOMETRY_TO_RAW,
@@ -12,6 +11,7 @@ from neucov.datasets.oxts import (
     read_oxts,
     read_sequence_oxts,
 )
+from neucov.datasets.reader import Calib, ImuRecords, Labels, Scan, SequenceReader
 from neucov.datasets.registry import available_readers, open_sequence, register_reader
 
 __all__ = [

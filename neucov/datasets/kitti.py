@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.datasets.base import Calib, ImuRecords, Labels, Scan
 from neucov.datasets.oxts import OxtsRecords, read_oxts, read_sequence_oxts
+from neucov.datasets.reader import Calib, ImuRecords, Labels, Scan
 from neucov.errors import DataError, MissingScanError
 
 logger = logging.getLogger(__name__)

@@ -6,8 +6,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from neucov.datasets.base import SequenceReader
 from neucov.datasets.kitti import KittiOdometryReader
+from neucov.datasets.reader import SequenceReader
 from neucov.errors import ConfigError
 
 ReaderFactory = Callable[..., SequenceReader]

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from neucov.datasets.base import SequenceReader
+from neucov.datasets.reader import SequenceReader
 from neucov.errors import DataError
 from neucov.generation import LocalMapConfig, ProblemBuilder
-from neucov.icp.base import IcpEngine, IcpProblem
+from neucov.icp.engine import IcpEngine, IcpProblem
 from neucov.lie import se3_inv
 
 log = logging.getLogger(__name__)

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.datasets.base import ImuRecords, SequenceReader
+from neucov.datasets.reader import ImuRecords, SequenceReader
 from neucov.errors import DataError, NeucovError
 from neucov.kalman import simulate_imu
-from neucov.kalman.settings import KalmanConfig
+from neucov.kalman.kalman_config import KalmanConfig
 
 EXTRINSIC_FILE = "calib_imu_to_velo.txt"
 

@@ -29,7 +29,7 @@ from typing import get_args
 
 import numpy as np
 
-from neucov.datasets.base import SequenceReader
+from neucov.datasets.reader import SequenceReader
 from neucov.errors import DataError, NeucovError
 from neucov.evaluation.fusion import closed_loop_measurements, fuse, icp_chain
 from neucov.evaluation.localizer import MapLocalizer
@@ -44,7 +44,7 @@ from neucov.kalman import (
     pose_error,
     velocities_from_poses,
 )
-from neucov.kalman.settings import KalmanConfig, MeasurementMode
+from neucov.kalman.kalman_config import KalmanConfig, MeasurementMode
 
 MEASUREMENT_MODES: tuple[str, ...] = get_args(MeasurementMode)
 

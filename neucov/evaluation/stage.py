@@ -10,7 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from neucov.config import NeucovConfig
-from neucov.datasets.base import SequenceReader
+from neucov.datasets.reader import SequenceReader
 from neucov.errors import DataError
 from neucov.evaluation.localizer import MapLocalizer
 from neucov.evaluation.motion import motion_input
@@ -21,8 +21,8 @@ from neucov.evaluation.strategies import (
     load_table_covariances,
     table_strategy,
 )
-from neucov.icp.base import IcpEngine
-from neucov.kalman.settings import KalmanConfig
+from neucov.icp.engine import IcpEngine
+from neucov.kalman.kalman_config import KalmanConfig
 from neucov.store import CovarianceStore
 
 

@@ -38,7 +38,7 @@ from typing import Protocol, get_args, runtime_checkable
 import numpy as np
 
 from neucov.errors import DataError, NeucovError
-from neucov.kalman.settings import Strategy
+from neucov.kalman.kalman_config import Strategy
 from neucov.store import CovarianceStore
 
 STRATEGIES: tuple[str, ...] = get_args(Strategy)

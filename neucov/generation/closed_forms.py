@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpProblem
+from neucov.icp.engine import IcpProblem
 from neucov.lie import so3_hat
 
 #: Eigenvalues of H below this fraction of the largest are raised to it (see module docstring).

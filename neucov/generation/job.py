@@ -25,10 +25,10 @@ import numpy as np
 
 from neucov import tables
 from neucov.config import NeucovConfig
-from neucov.datasets.base import SequenceReader
+from neucov.datasets.reader import SequenceReader
 from neucov.errors import ConfigError, DataError, NeucovError
 from neucov.generation.localmap import ProblemBuilder
-from neucov.icp.base import IcpEngine
+from neucov.icp.engine import IcpEngine
 from neucov.icp.factory import engine_name, make_engine
 
 log = logging.getLogger(__name__)

@@ -20,9 +20,9 @@ import numpy as np
 from pydantic import Field
 
 from neucov.errors import ConfigError, DataError
-from neucov.icp.base import IcpProblem
+from neucov.icp.engine import IcpProblem
 from neucov.lie import se3_inv
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 EdgePolicy = Literal["skip", "partial"]
 EDGE_POLICIES: tuple[str, ...] = get_args(EdgePolicy)

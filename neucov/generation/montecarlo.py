@@ -9,7 +9,7 @@ import numpy as np
 
 from neucov.generation.covariance import CovarianceEstimate, estimate_covariance, trial_errors
 from neucov.generation.perturb import PerturbationConfig, initial_poses
-from neucov.icp.base import IcpEngine, IcpProblem
+from neucov.icp.engine import IcpEngine, IcpProblem
 
 
 @dataclass(frozen=True)

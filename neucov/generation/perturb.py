@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from neucov.lie import se3_exp
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 
 class PerturbationConfig(_Section):

@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import Field
 
 from neucov.errors import NeucovError
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 SPLITS = ("train", "val", "test")
 

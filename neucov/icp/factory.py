@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from neucov.icp.base import IcpConfig, IcpEngine
+    from neucov.icp.engine import IcpConfig, IcpEngine
 
 #: The engines `make_engine` builds (the values `icp.engine` accepts).
 ENGINES = ("open3d", "fast")

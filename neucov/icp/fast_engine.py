@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpBatchResult, IcpConfig, IcpProblem
+from neucov.icp.engine import IcpBatchResult, IcpConfig, IcpProblem
 from neucov.icp.nn_grid import DEFAULT_CELL_M, DEFAULT_EXTRA_M, NnGrid, TorchGrid, build_grid
 
 log = logging.getLogger(__name__)

@@ -27,7 +27,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from neucov.errors import NeucovError
-from neucov.icp.base import IcpBatchResult, IcpConfig, IcpProblem
+from neucov.icp.engine import IcpBatchResult, IcpConfig, IcpProblem
 
 _ITERATION_LINE = re.compile(r"ICP Iteration #(\d+):")
 

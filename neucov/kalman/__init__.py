@@ -38,7 +38,7 @@ _EXPORTS = {
 
 
 def __getattr__(name: str) -> Any:
-    # Loaded on first use: neucov.config imports neucov.kalman.settings, and the metrics pull
+    # Loaded on first use: neucov.config imports neucov.kalman.kalman_config, and the metrics pull
     # scipy.stats, which a command that only reads its configuration does not need.
     if name not in _EXPORTS:
         raise AttributeError(f"module 'neucov.kalman' has no attribute {name!r}")

@@ -46,14 +46,14 @@ from pydantic import Field
 from neucov.kalman.imu import gravity_world
 from neucov.kalman.linear import GaussianState, kf_update
 from neucov.lie import se3_inv, se3_log, so3_exp, so3_left_jacobian
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 P_, TH, V, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 
 
 class ImuNoise(_Section):
     """Noise model of the IMU as the filter sees it (the kalman section holds these fields:
-    neucov.kalman.settings.KalmanConfig is an ImuNoise).
+    neucov.kalman.kalman_config.KalmanConfig is an ImuNoise).
 
     gyro_noise_radps : standard deviation of one gyro record's white noise, rad/s.
     accel_noise_mps2 : standard deviation of one accelerometer record's white noise, m/s^2.

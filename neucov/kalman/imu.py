@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from neucov.datasets.base import ImuRecords
+from neucov.datasets.reader import ImuRecords
 from neucov.errors import DataError
 from neucov.lie import so3_log
 

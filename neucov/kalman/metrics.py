@@ -12,7 +12,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from neucov.errors import NeucovError
-from neucov.kalman.settings import KalmanConfig
+from neucov.kalman.kalman_config import KalmanConfig
 from neucov.lie import se3_inv, se3_log
 
 

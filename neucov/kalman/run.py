@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from neucov.datasets.base import ImuRecords
+from neucov.datasets.reader import ImuRecords
 from neucov.errors import DataError
 from neucov.kalman.filter import (
     FilterStep,

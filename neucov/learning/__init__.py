@@ -5,7 +5,7 @@ return frozen results; nothing here tracks, registers or prints (the edge, `neuc
 `train_model` (with `load_data`), `pretrain_segmentation`, `evaluate_model` (Table 2), and
 `SequencePredictor` for the Kalman stage.
 
-The entry points load on first use (PEP 562): neucov.config imports neucov.learning.settings,
+The entry points load on first use (PEP 562): neucov.config imports neucov.learning.train_config,
 which must not pull torch and the training modules (they import neucov.config themselves).
 """
 

@@ -20,7 +20,7 @@ from neucov.learning.data import ScanPreparer, SplitData
 from neucov.learning.inference import metrics_of, model_device, predict_cholesky
 from neucov.learning.loss import CovarianceMetrics, covariance_loss
 from neucov.learning.progress import StepProgress, eta_s
-from neucov.learning.settings import TrainConfig
+from neucov.learning.train_config import TrainConfig
 from neucov.models import covariance_from_cholesky, fit_axis_scale
 
 log = logging.getLogger(__name__)

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from neucov.errors import DataError
-from neucov.learning.settings import TrainConfig
+from neucov.learning.train_config import TrainConfig
 
 DIM = 6
 JITTER_REL = 1e-12

@@ -32,7 +32,7 @@ for _cls, _r in _REFLECTIVITY.items():
 
 @dataclass(frozen=True, kw_only=True)
 class Hdl64e:
-    """Sensor parameters; the four the simulator's settings choose (neucov.sim.settings.SimConfig
+    """Sensor parameters; the four the simulator's settings choose (neucov.sim.sim_config.SimConfig
     holds their defaults) have none here.
 
     n_beams : lasers, evenly spread from ``elevation_max_deg`` down to ``elevation_min_deg``.

@@ -34,9 +34,9 @@ from neucov.datasets.kitti_writer import (
     write_scan,
     write_times,
 )
-from neucov.sim.imu import draw_bias, oxts_records
+from neucov.sim.imu_simulator import draw_bias, oxts_records
 from neucov.sim.lidar import Hdl64e, simulate_scan
-from neucov.sim.settings import SimConfig
+from neucov.sim.sim_config import SimConfig
 from neucov.sim.trajectory import plan_drive
 from neucov.sim.world import build_world
 

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import Field
 
 from neucov.kalman.filter import ImuNoise
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 #: How the filters get their ICP measurements (neucov.evaluation.sequence explains both).
 MeasurementMode = Literal["shared", "closed_loop"]

@@ -13,7 +13,7 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import Field
 
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 
 class IcpConfig(_Section):

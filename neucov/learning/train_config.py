@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field
 
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 if TYPE_CHECKING:
     from neucov.learning.data import AugmentSpec, SamplingSpec

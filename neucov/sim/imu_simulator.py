@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from neucov.sim.settings import SimConfig
+from neucov.sim.sim_config import SimConfig
 from neucov.sim.trajectory import Drive, rotation_zyx
 
 GRAVITY_MPS2 = 9.80665

@@ -1,7 +1,7 @@
 """The base of every configuration section (import-cheap: pydantic only).
 
-Each section is declared once, in the room that uses it (neucov.sim.settings.SimConfig,
-neucov.generation.localmap.LocalMapConfig, neucov.icp.base.IcpConfig, ...); the library takes
+Each section is declared once, in the room that uses it (neucov.sim.sim_config.SimConfig,
+neucov.generation.localmap.LocalMapConfig, neucov.icp.engine.IcpConfig, ...); the library takes
 the section object itself, and neucov.config composes the sections into the configuration tree.
 """
 

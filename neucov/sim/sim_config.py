@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from neucov.settings import _Section
+from neucov.sections import _Section
 
 
 class SimConfig(_Section):
