@@ -1,5 +1,6 @@
 """The per-scan path outside the ICP trials (local map, normals, closed forms), side by side with
-BLAS threads at their default and at one (neucov.generation.job.one_blas_thread), on real KITTI frames.
+BLAS threads at their default and at one (neucov.generation.job.one_blas_thread), on real
+KITTI frames.
 
 Each frame runs both ways back to back, alternating which goes first; covariances and closed
 forms must be bit-identical. Prints the non-ICP seconds per frame and their medians.

@@ -1,7 +1,8 @@
 """`generate_covariances`: sequences from the catalog -> shards -> Monte Carlo ICP -> Delta tables.
 
 Reads like the method: plan (select reference frames over the whole dataset, cut the requested
-ones into shards) -> map `run_shard` over the shards on the configured task runner -> generation_summary.
+ones into shards) -> map `run_shard` over the shards on the configured task runner -> summary
+(`generation_summary`).
 Each shard task reopens its sequence through the catalog, so it runs the same on a thread, a
 process or a Dask/Ray worker. A table that cannot be written stops the run at once.
 """

@@ -152,7 +152,8 @@ def query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
 
 
 def table_summary(con, name: str, root: str | Path):
-    """Rows per sequence of table ``name`` (at ``root``) (and its number of config hashes), as an Arrow table.
+    """Rows per sequence of table ``name`` at ``root`` (and its number of config hashes), as an
+    Arrow table.
 
     Raises DataError naming the damaged data file when a file cannot be read."""
     from neucov.errors import DataError

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference_kl import kl_reference
 from test_open3d_engine import room
 
 from neucov.errors import NeucovError
@@ -14,7 +15,7 @@ from neucov.generation.closed_forms import (
     hessian_covariance,
     mixed_derivatives,
 )
-from neucov.generation.covariance import is_psd, kl_gaussian
+from neucov.generation.covariance import is_psd
 from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.open3d_engine import Open3dEngine
 from neucov.lie import se3_exp, se3_log
@@ -145,8 +146,8 @@ def test_censi_agrees_with_monte_carlo_icp():
     np.testing.assert_allclose(np.diag(mc) / np.diag(censi.cov), 1.0, atol=0.3)
     np.testing.assert_allclose(np.diag(mc) / np.diag(hess.cov), 1.0, atol=0.3)
     # Expected KL of a 250-sample covariance against the truth is about d(d+1)/(4n) = 0.04.
-    assert float(kl_gaussian(mc, censi.cov)) < 0.15
-    assert float(kl_gaussian(mc, hess.cov)) < 0.15
+    assert float(kl_reference(mc, censi.cov)) < 0.15
+    assert float(kl_reference(mc, hess.cov)) < 0.15
 
 
 def _corridor(n: int, seed: int, end_wall: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -429,14 +429,11 @@ def _evaluation_with(C: np.ndarray, T_gt: np.ndarray) -> SequenceEvaluation:
 
 
 def test_ellipses_are_the_world_frame_two_sigma_bounds(tmp_path):
-    from neucov.evaluation.trajectory_plots import (
-        ellipse_points,
-        plot_evaluation,
-        world_xy_covariances,
-    )
+    from neucov.evaluation.trajectory_plots import plot_evaluation, world_xy_covariances
+    from neucov.kalman import covariance_ellipse
 
     C = np.diag([4.0, 1.0, 1.0, 1e-4, 1e-4, 1e-4])
-    pts = ellipse_points(C[:2, :2], n_sigma=2.0, n=400)
+    pts = covariance_ellipse(C[:2, :2], n_sigma=2.0, n=400)
     np.testing.assert_allclose(np.abs(pts).max(axis=0), [4.0, 2.0], rtol=1e-3)
     T = np.tile(np.eye(4), (5, 1, 1))
     T[:, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # yaw 90 deg: scan x is world y

@@ -75,11 +75,11 @@ def test_stages_use_each_other_only_through_their_entry():
             continue
         for line, name in imported_names(path, module):
             p = name.split(".")
-            if len(p) >= 3 and p[0] == "neucov" and p[1] in STAGES and p[1] != own:
-                # `from neucov.learning import X` shows up as neucov.learning.X: allowed when X
-                # is exported by the stage package, not a submodule
-                if (LIBRARY / p[1] / f"{p[2]}.py").is_file():
-                    bad.append(f"{path.relative_to(LIBRARY.parent)}:{line} imports {name}")
+            # `from neucov.learning import X` shows up as neucov.learning.X: allowed when X is
+            # exported by the stage package, not a submodule
+            other_stage = len(p) >= 3 and p[0] == "neucov" and p[1] in STAGES and p[1] != own
+            if other_stage and (LIBRARY / p[1] / f"{p[2]}.py").is_file():
+                bad.append(f"{path.relative_to(LIBRARY.parent)}:{line} imports {name}")
     assert not bad, "\n".join(bad)
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 from test_open3d_engine import T_TRUE, room_problem
 
 from neucov.errors import NeucovError
@@ -12,7 +11,6 @@ from neucov.generation.covariance import (
     estimate_covariance,
     is_pd,
     is_psd,
-    kl_gaussian,
     trial_errors,
 )
 from neucov.generation.montecarlo import run_trials
@@ -81,35 +79,11 @@ def test_trial_errors_invert_a_right_perturbation():
     assert np.allclose(trial_errors(T_gt, np.repeat(T_gt[None], 3, axis=0)), 0.0, atol=1e-12)
 
 
-def test_kl_matches_torch_and_is_zero_on_equal_inputs():
-    rng = np.random.default_rng(2)
-    # Anisotropic like ICP covariances: scales from 1e-5 to 1e-1.
-    scales = np.logspace(-1, -5, 6)[:, None]
-    P = _random_spd(rng, (3, 4), scales)
-    Q = _random_spd(rng, (3, 4), scales)
-    ours = kl_gaussian(P, Q)
-    mvn = torch.distributions.MultivariateNormal
-    zero = torch.zeros(6, dtype=torch.float64)
-    ref = torch.distributions.kl_divergence(
-        mvn(zero, torch.from_numpy(P)), mvn(zero, torch.from_numpy(Q))
-    ).numpy()
-    assert ours.shape == (3, 4)
-    np.testing.assert_allclose(ours, ref, rtol=1e-8)
-    np.testing.assert_allclose(kl_gaussian(P, P), 0.0, atol=1e-9)
-    assert np.all(ours > 0)
-    # One matrix against a batch broadcasts.
-    np.testing.assert_allclose(
-        kl_gaussian(P[0, 0], Q), kl_gaussian(np.broadcast_to(P[0, 0], Q.shape), Q), rtol=1e-12
-    )
-
-
-def test_kl_rejects_non_positive_definite_and_psd_checks():
+def test_psd_and_pd_checks():
     rng = np.random.default_rng(3)
     P = _random_spd(rng, (2,), 1.0)
     singular = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
     indefinite = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, -1e-3])
-    with pytest.raises(NeucovError, match="Y_q is not positive definite at flat index 1"):
-        kl_gaussian(P, np.stack([P[0], indefinite]))
     assert list(is_psd(np.stack([P[0], singular, indefinite]))) == [True, True, False]
     assert list(is_pd(np.stack([P[0], singular, indefinite]))) == [True, False, False]
     asym = P[0].copy()

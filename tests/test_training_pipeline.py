@@ -10,12 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from reference_kl import kl_reference
 
 from neucov.flows.spec import RunSpec
 from neucov.flows.tracking import scans_frame, track_pretraining, track_training
 from neucov.flows.train import table2
 from neucov.generation import job as generate
-from neucov.generation.covariance import kl_gaussian
 from neucov.learning.trainset import load_targets
 from neucov.sim import SimConfig, simulate_sequence
 
@@ -75,14 +75,14 @@ def test_small_cylinder3d_beats_the_mean_covariance(world, small_run):
     catalog, cfg = world
     data = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg)
     Y_train, Y_test = data["train"].Y, data["test"].Y
-    # The baseline with the numpy KL of neucov.generation.covariance (a second implementation), after
+    # The baseline with torch.distributions' KL (a second implementation), after
     # the regularisation neucov.learning.loss documents: most 12-trial targets here are singular
     # (trials that end in the same minimum agree to 1e-11 m), so the KL is huge for every
     # method and the jitter 1e-12 * mean variance sets its scale.
     eps = 1e-12 * np.diagonal(Y_test, axis1=1, axis2=2).mean(1) + 1e-18
     Y_reg = Y_test + eps[:, None, None] * np.eye(6)
     mean = np.broadcast_to(Y_train.mean(0), Y_test.shape)
-    mean_kl = float(np.mean(kl_gaussian(mean + 1e-30 * np.eye(6), Y_reg)))
+    mean_kl = float(np.mean(kl_reference(mean + 1e-30 * np.eye(6), Y_reg)))
     print(
         f"test KL: small Cylinder3D {small_run.trained.test.kl:.4g}, mean covariance {mean_kl:.4g}"
     )

@@ -13,6 +13,7 @@ import numpy as np
 
 from neucov.evaluation.report import LABELS, label
 from neucov.evaluation.sequence import SequenceEvaluation
+from neucov.kalman.metrics import covariance_ellipse
 
 _COLOURS = {
     "icp_only": "tab:red",
@@ -103,14 +104,6 @@ def world_xy_covariances(evaluation: SequenceEvaluation, strategy: str) -> np.nd
     return (R @ C[:, :3, :3] @ np.swapaxes(R, 1, 2))[:, :2, :2]
 
 
-def ellipse_points(C_xy: np.ndarray, n_sigma: float = 2.0, n: int = 60) -> np.ndarray:
-    """(n, 2) boundary of the n-sigma ellipse of a (2, 2) covariance, centred at the origin."""
-    w, V = np.linalg.eigh(0.5 * (C_xy + C_xy.T))
-    a = np.linspace(0.0, 2 * np.pi, n)
-    circle = np.c_[np.cos(a), np.sin(a)]
-    return n_sigma * (circle * np.sqrt(np.clip(w, 0.0, None))) @ V.T
-
-
 def plot_covariance_ellipses(
     evaluation: SequenceEvaluation,
     path: str | Path,
@@ -142,7 +135,7 @@ def plot_covariance_ellipses(
     ax = fig.add_subplot()
     ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1, alpha=0.5, label="ground truth")
     for k in ok:
-        e = gt[k, :2] + scale * ellipse_points(C_xy[k], n_sigma)
+        e = gt[k, :2] + scale * covariance_ellipse(C_xy[k], n_sigma)
         ax.plot(e[:, 0], e[:, 1], "-", lw=0.8, color=_COLOURS.get(strategy, "tab:blue"))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")

@@ -1,8 +1,8 @@
 """Closed-form ICP covariances at a given pose, the baselines the learned covariance competes with.
 
 Both use the project's error convention: T_hat = T exp(xi), xi = [u; omega] in the scan frame
-(the convention of :func:`neucov.generation.covariance.trial_errors`, so they compare with Monte Carlo
-covariances directly).
+(the convention of :func:`neucov.generation.covariance.trial_errors`, so they compare with
+Monte Carlo covariances directly).
 
 Point-to-plane cost with fixed correspondences (scan point p_i, map point m_i, map normal n_i):
 

@@ -1,4 +1,4 @@
-"""From Monte Carlo ICP trials to the paper's covariance Y, and how to compare two covariances.
+"""From Monte Carlo ICP trials to the paper's covariance Y, and checks of covariance matrices.
 
 Error convention: the trial error is the right-perturbation twist xi_err = log(T_gt^-1 T_hat), so
 T_hat = T_gt exp(xi_err) and the error lives in the scan frame. Twist order [u; omega]: metres,
@@ -141,64 +141,12 @@ def wrong_minimum(
     )
 
 
-def _cholesky(Y: np.ndarray, name: str) -> np.ndarray:
-    try:
-        return np.linalg.cholesky(Y)
-    except np.linalg.LinAlgError:
-        flat = Y.reshape(-1, Y.shape[-2], Y.shape[-1])
-        bad = [i for i, y in enumerate(flat) if not _is_pd_single(y)]
-        first = bad[0] if bad else 0
-        eig = np.linalg.eigvalsh(0.5 * (flat[first] + flat[first].T))
-        raise NeucovError(
-            f"kl_gaussian: {name} is not positive definite at flat index {first} "
-            f"({len(bad)} of {len(flat)} bad); eigenvalues {eig}"
-        ) from None
-
-
 def _is_pd_single(y: np.ndarray) -> bool:
     try:
         np.linalg.cholesky(y)
     except np.linalg.LinAlgError:
         return False
     return True
-
-
-def kl_gaussian(Y_p: np.ndarray, Y_q: np.ndarray) -> np.ndarray:
-    """KL(N(0, Y_p) || N(0, Y_q)), batched over leading dimensions.
-
-    KL = 1/2 (tr(Y_q^-1 Y_p) - d + ln det Y_q - ln det Y_p), computed from Cholesky factors
-    L_p, L_q: tr(Y_q^-1 Y_p) = ||L_q^-1 L_p||_F^2 and ln det Y = 2 sum ln diag L, which stays
-    accurate for the very anisotropic covariances of ICP (eigenvalues from 1e-12 to 1e-1).
-
-    Parameters
-    ----------
-    Y_p, Y_q : (..., d, d) symmetric positive definite; leading dimensions broadcast.
-
-    Returns
-    -------
-    (...) KL divergence in nats (a float array; 0-d for single matrices).
-
-    Raises
-    ------
-    NeucovError : when a matrix is not positive definite (Cholesky fails).
-    """
-    Y_p = np.asarray(Y_p, dtype=np.float64)
-    Y_q = np.asarray(Y_q, dtype=np.float64)
-    if Y_p.ndim < 2 or Y_p.shape[-1] != Y_p.shape[-2] or Y_q.shape[-2:] != Y_p.shape[-2:]:
-        raise ValueError(
-            f"kl_gaussian: expected (..., d, d) matrices of one size, got {Y_p.shape} and "
-            f"{Y_q.shape}"
-        )
-    d = Y_p.shape[-1]
-    L_p = _cholesky(Y_p, "Y_p")
-    L_q = _cholesky(Y_q, "Y_q")
-    L_p, L_q = np.broadcast_arrays(L_p, L_q)
-    # L_q is triangular; a general solve on d x d blocks is as accurate and batches in numpy.
-    M = np.linalg.solve(L_q, L_p)
-    trace = np.sum(M * M, axis=(-2, -1))
-    logdet_p = 2.0 * np.sum(np.log(np.diagonal(L_p, axis1=-2, axis2=-1)), axis=-1)
-    logdet_q = 2.0 * np.sum(np.log(np.diagonal(L_q, axis1=-2, axis2=-1)), axis=-1)
-    return 0.5 * (trace - d + logdet_q - logdet_p)
 
 
 def is_psd(Y: np.ndarray, rtol: float = PSD_RTOL, sym_rtol: float = 1e-9) -> np.ndarray:

@@ -25,6 +25,7 @@ _EXPORTS = {
     "kf_predict": "neucov.kalman.linear",
     "kf_update": "neucov.kalman.linear",
     "NeesSummary": "neucov.kalman.metrics",
+    "covariance_ellipse": "neucov.kalman.metrics",
     "ade": "neucov.kalman.metrics",
     "fde": "neucov.kalman.metrics",
     "nees": "neucov.kalman.metrics",

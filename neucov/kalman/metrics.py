@@ -178,3 +178,13 @@ def nees_summary(
         n_steps=F,
         alpha=float(alpha),
     )
+
+
+def covariance_ellipse(C_xy: np.ndarray, n_sigma: float = 2.0, n: int = 60) -> np.ndarray:
+    """(n, 2) boundary of the n-sigma ellipse of a (2, 2) covariance, centred at the origin
+    (the figures of Table 2's predictions and of the filter's trajectories both draw it)."""
+    C_xy = np.asarray(C_xy, dtype=np.float64)
+    w, V = np.linalg.eigh(0.5 * (C_xy + C_xy.T))
+    a = np.linspace(0.0, 2 * np.pi, n)
+    circle = np.c_[np.cos(a), np.sin(a)]
+    return n_sigma * (circle * np.sqrt(np.clip(w, 0.0, None))) @ V.T

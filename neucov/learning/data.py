@@ -67,7 +67,8 @@ def fixed_size(
 
 @dataclass(frozen=True)
 class SamplingSpec:
-    """The training sampling law (neucov.learning.trainset.sampling_weights): mode, gamma, uniform mix."""
+    """The training sampling law (neucov.learning.trainset.sampling_weights): mode, gamma,
+    uniform mix."""
 
     mode: str = "paper"
     gamma: float = 1.0

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.kalman.metrics import covariance_ellipse
+
 AXIS_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 AXIS_UNITS = ("m^2", "m^2", "m^2", "rad^2", "rad^2", "rad^2")
 
@@ -40,14 +42,6 @@ def plot_variances(Y_hat: np.ndarray, Y_gt: np.ndarray, path: Path, title: str =
     return path
 
 
-def ellipse_xy(Y: np.ndarray, n_sigma: float = 2.0, n: int = 100) -> np.ndarray:
-    """(n, 2) points of the n-sigma ellipse of the x-y block of a 6x6 covariance [m]."""
-    w, V = np.linalg.eigh(Y[:2, :2])
-    t = np.linspace(0, 2 * np.pi, n)
-    radii = n_sigma * np.sqrt(np.clip(w, 0, None))
-    return (V @ (radii[:, None] * np.stack([np.cos(t), np.sin(t)]))).T
-
-
 def plot_scan_ellipses(
     scans: Sequence[np.ndarray],
     Y_hat: np.ndarray,
@@ -61,7 +55,7 @@ def plot_scan_ellipses(
     fig, axes = plt.subplots(1, len(scans), figsize=(5 * len(scans), 5), squeeze=False)
     for ax, pts, yh, yg, label in zip(axes[0], scans, Y_hat, Y_gt, labels, strict=True):
         ax.plot(pts[:, 0], pts[:, 1], ",", color="0.5")
-        eg, eh = ellipse_xy(yg), ellipse_xy(yh)
+        eg, eh = covariance_ellipse(yg[:2, :2], n=100), covariance_ellipse(yh[:2, :2], n=100)
         extent = max(np.abs(eg).max(), np.abs(eh).max(), 1e-9)
         gain = 10.0 / extent
         ax.plot(gain * eg[:, 0], gain * eg[:, 1], "g-", label="ground truth (2 sigma)")

@@ -3,8 +3,8 @@ and the per-segment breakdown.
 
 KL divergences between ICP covariances are heavy-tailed (DESIGN.md: two estimates of the same scan
 differ by KL 2 to 36), so a mean is set by a few scans; Table 2 reports the median beside the
-mean, each with the resolution floor of neucov.learning.loss (the regularisation the loss uses) and bare
-(only the jitter that keeps a matrix factorisable).
+mean, each with the resolution floor of neucov.learning.loss (the regularisation the loss uses)
+and bare (only the jitter that keeps a matrix factorisable).
 
 Noise reference: the trials of every test scan are split into two halves (even and odd trial
 numbers), each half gives its own Y, and KL(Y_even || Y_odd) is computed like any method's. It
