@@ -424,7 +424,6 @@ def schedule_generate(
     hours) is cancelled instead of stacking on the same shards."""
     import os
 
-    from neucov.config import parse_overrides
     from neucov.errors import ConfigError
     from neucov.flows.deployments import serve_deployments
 
@@ -433,15 +432,8 @@ def schedule_generate(
             "scheduling needs a running Prefect server: start `prefect server start` and set "
             "PREFECT_API_URL=http://127.0.0.1:4200/api"
         )
-    catalog = _catalog()
     # Not resolved: every scheduled run reads the catalog's profile as it is when it starts.
-    spec = RunSpec(
-        catalog_file=str(catalog.file),
-        data_root=str(state.data_root) if state.data_root else None,
-        dataset=dataset,
-        profile=profile,
-        overrides=parse_overrides(overrides or []),
-    )
+    spec = _spec(profile, overrides, dataset, check_tracking=False, resolve=False)
     common = {"spec": spec.model_dump(mode="json", exclude={"config"})}
     generation = {
         "sequences": sequence,
@@ -465,10 +457,11 @@ def _spec(
     dataset: str = "sim",
     check_tracking: bool = True,
     config=None,
+    resolve: bool = True,
 ) -> RunSpec:
-    """The run spec of a command, resolved here once (every flow it starts uses it as it is).
-    The tracking server is checked first for the commands that log to MLflow, so a dead one is
-    a clear error in seconds."""
+    """The run spec of a command, resolved here once (every flow it starts uses it as it is;
+    ``config`` when the command resolved it already). The tracking server is checked first for
+    the commands that log to MLflow, so a dead one is a clear error in seconds."""
     from neucov.config import parse_overrides
     from neucov.flows.runtime import check_tracking_server
 
@@ -483,7 +476,7 @@ def _spec(
         overrides=parse_overrides(overrides or []),
         config=config,
     )
-    return spec.resolved()
+    return spec.resolved() if resolve else spec
 
 
 DatasetOpt = Annotated[str, typer.Option(help="Catalog sequence dataset.")]

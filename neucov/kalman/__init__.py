@@ -5,8 +5,7 @@ Modules: linear (generic linear Kalman filter), imu (IMU simulated from ground t
 metrics (ADE, FDE, pose error, NEES and its chi-square summary).
 """
 
-from importlib import import_module
-from typing import Any
+from neucov.lazy import lazy_exports
 
 _EXPORTS = {
     "FilterStep": "neucov.kalman.filter",
@@ -38,14 +37,7 @@ _EXPORTS = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    # Loaded on first use: neucov.config imports neucov.kalman.kalman_config, and the metrics pull
-    # scipy.stats, which a command that only reads its configuration does not need.
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'neucov.kalman' has no attribute {name!r}")
-    value = getattr(import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports("neucov.kalman", _EXPORTS, globals())
 
 
 __all__ = [

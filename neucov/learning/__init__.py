@@ -9,8 +9,7 @@ The entry points load on first use (PEP 562): neucov.config imports neucov.learn
 which must not pull torch and the training modules (they import neucov.config themselves).
 """
 
-from importlib import import_module
-from typing import Any
+from neucov.lazy import lazy_exports
 
 _EXPORTS = {
     **dict.fromkeys(
@@ -41,9 +40,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'neucov.learning' has no attribute {name!r}")
-    value = getattr(import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports("neucov.learning", _EXPORTS, globals())

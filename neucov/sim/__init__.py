@@ -4,19 +4,15 @@
 neucov runs on it as on real KITTI.
 """
 
-from importlib import import_module
-from typing import Any
-
+from neucov.lazy import lazy_exports
 from neucov.sim.sim_config import SimConfig
 
 __all__ = ["SimConfig", "SimulationResult", "simulate_sequence"]
 
 
-def __getattr__(name: str) -> Any:
-    # The simulator (Open3D's ray casting) loads on first use: neucov.config imports
-    # neucov.sim.sim_config and must stay cheap.
-    if name not in ("SimulationResult", "simulate_sequence"):
-        raise AttributeError(f"module 'neucov.sim' has no attribute {name!r}")
-    value = getattr(import_module("neucov.sim.simulate"), name)
-    globals()[name] = value
-    return value
+# The simulator (Open3D's ray casting) loads on first use: neucov.config imports
+# neucov.sim.sim_config and must stay cheap.
+__getattr__ = lazy_exports(
+    "neucov.sim", dict.fromkeys(("SimulationResult", "simulate_sequence"), "neucov.sim.simulate"),
+    globals(),
+)  # fmt: skip
