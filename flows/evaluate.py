@@ -139,6 +139,7 @@ def evaluate_kalman(
             rows,
             artifacts,
             run_name=f"kalman-{dataset}-{config_hash}",
+            model_uri=getattr(predictor, "model_uri", None),
         )
     except Exception as exc:  # tracking is a report, not a result: the rows are written
         logger.warning("MLflow logging failed: %s: %s", type(exc).__name__, exc)

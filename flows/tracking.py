@@ -1,5 +1,6 @@
-"""MLflow for the covariance model: experiment, parameters, metrics, the logged pyfunc model,
-its registration and the `champion` alias (the version with the best validation KL).
+"""The one MLflow module: the covariance model's runs (parameters, metrics, the logged model,
+its registration and the per-data `champion` alias), pre-training, Table 2 and the Kalman
+evaluation, and loading a logged model back for the library (`load_scan_model`).
 
 The tracking URI and the artifact location come from the catalog (``tracking``); the registered
 name and alias from ``covariance_model``.
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import mlflow
 import numpy as np
 import pandas as pd
 
@@ -50,15 +52,11 @@ def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, str]:
 
 def use_catalog(catalog) -> None:
     """Point MLflow at the catalog's tracking URI."""
-    import mlflow
-
     mlflow.set_tracking_uri(catalog.tracking_uri)
 
 
 def experiment_id(name: str, artifact_location: str | None) -> str:
     """The experiment's id, created (with the catalog's artifact location) when missing."""
-    import mlflow
-
     found = mlflow.get_experiment_by_name(name)
     if found is not None:
         return found.experiment_id
@@ -78,8 +76,6 @@ def run(
     system_metrics: bool = True,
 ) -> Iterator[Any]:
     """An active MLflow run, by default with system metrics (CPU, memory, GPU when present)."""
-    import mlflow
-
     use_catalog(catalog)
     exp = experiment_id(experiment, catalog.artifact_location)
     if system_metrics:
@@ -95,8 +91,6 @@ def run(
 
 def log_config(cfg: NeucovConfig, tags: dict[str, str]) -> None:
     """The full configuration as flattened params, its hash, and config.json as an artifact."""
-    import mlflow
-
     params = flatten(cfg.model_dump(mode="json"))
     items = sorted(params.items())
     for start in range(0, len(items), 90):  # log_batch takes at most 100 params
@@ -107,8 +101,6 @@ def log_config(cfg: NeucovConfig, tags: dict[str, str]) -> None:
 
 def log_metrics(values: dict[str, float], step: int | None = None) -> None:
     import math
-
-    import mlflow
 
     finite = {k: float(v) for k, v in values.items() if math.isfinite(v)}
     mlflow.log_metrics(finite, step=step)
@@ -152,8 +144,6 @@ def log_covariance_model(
     """Log the model from code (`flows/mlflow_model_code.py` + the neucov package +
     weights.pt), with its real requirements, signature and an input example; registered when a
     name is given. Returns its URI (models:/m-...) and version."""
-    import mlflow
-
     import neucov
     from neucov.learning.checkpoint import WEIGHTS, save_weights
 
@@ -246,7 +236,6 @@ def log_table_input(
 ) -> None:
     """The covariances table, at the version read, as the run's MLflow dataset input: the run
     names the exact state of the data (``neucov train --table-version V`` reads it again)."""
-    import mlflow
     from mlflow.data.delta_dataset_source import DeltaDatasetSource
     from mlflow.data.meta_dataset import MetaDataset
 
@@ -275,8 +264,6 @@ def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str) -> str:
     """Table 2 in its own run: every row's metrics, and each model's row also against the model
     it evaluates (MLflow's model-linked metrics: they show on the model's page). Returns the run
     id."""
-    import mlflow
-
     with run(catalog, TABLE2_EXPERIMENT, f"table2-{cfg.result_hash()}") as active:
         mlflow.set_tags({"neucov.data_hash": cfg.result_hash(), "neucov.dataset": dataset})
         for r in rows:
@@ -330,8 +317,6 @@ def signature():
 def model_regime(model_uri: str) -> str | None:
     """The start-distribution regime a logged model was trained under (its run's
     ``neucov.regime`` tag), or None for a model logged before regimes were recorded."""
-    import mlflow
-
     info = mlflow.models.get_model_info(model_uri)
     if not info.run_id:
         return None
@@ -340,8 +325,6 @@ def model_regime(model_uri: str) -> str | None:
 
 def load_scan_model(model_uri: str) -> ScanCovarianceModel:
     """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out)."""
-    import mlflow
-
     model = mlflow.pyfunc.load_model(model_uri)
     return ScanCovarianceModel(
         model_uri,
@@ -370,8 +353,6 @@ def init_state(source: str):
 
     if not is_model_uri(source):
         return checkpoint_state_dict(source)
-    import mlflow
-
     try:
         wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
     except Exception as exc:  # MLflow raises several types for an unknown URI
@@ -385,8 +366,6 @@ def init_state(source: str):
 def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
     """variant -> model URI of the run with the best validation KL per variant, among the runs
     of the covariance experiment trained on this configuration's data."""
-    import mlflow
-
     from neucov.learning.scoring import VARIANTS
 
     use_catalog(catalog)
@@ -410,6 +389,8 @@ def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
 # -- the Kalman filter evaluation ---------------------------------------------------------------
 
 KALMAN_EXPERIMENT = "neucov-kalman"
+#: The strategies whose covariances come from a learned model.
+MODEL_STRATEGIES = ("predicted", "fixed_predicted")
 
 
 def metric_items(rows) -> dict[str, float]:
@@ -435,18 +416,28 @@ def metric_items(rows) -> dict[str, float]:
 
 
 def log_evaluation_run(
-    catalog, params: dict[str, Any], rows, artifacts=(), run_name: str | None = None
+    catalog,
+    params: dict[str, Any],
+    rows,
+    artifacts=(),
+    run_name: str | None = None,
+    model_uri: str | None = None,
 ) -> str:
     """One Kalman evaluation as a run of the "neucov-kalman" experiment: the flat parameters,
     the metrics of :func:`metric_items` and the files given (plots, the markdown table).
-    Returns the run id."""
-    import mlflow
-
+    With ``model_uri`` (the model the "predicted" strategies used) their metrics are also logged
+    against that model (MLflow's model-linked metrics: they show on the model's page, beside
+    its Table 2 row). Returns the run id."""
     with run(catalog, KALMAN_EXPERIMENT, run_name, system_metrics=False) as active:
         items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
         for start in range(0, len(items), 90):  # log_batch takes at most 100 params
             mlflow.log_params(dict(items[start : start + 90]))
         log_metrics(metric_items(rows))
+        predicted = [r for r in rows if r.get("strategy") in MODEL_STRATEGIES]
+        if model_uri and predicted:
+            model_id = mlflow.models.get_model_info(model_uri).model_id
+            on_model = {f"kalman.{k}": v for k, v in metric_items(predicted).items()}
+            mlflow.log_metrics(on_model, model_id=model_id)
         for path in artifacts:
             mlflow.log_artifact(str(path))
         return active.info.run_id
@@ -471,8 +462,6 @@ def _log_dataset(catalog, cfg: NeucovConfig, data, dataset: str) -> None:
     """The run's input: the covariances table at the version read (an MLflow dataset whose
     source names the table and version), and the dataset's picture (per-sequence sigma along the
     drive, wrong-minimum fraction) as artifacts and metrics."""
-    import mlflow
-
     from neucov.generation.dataset_picture import dataset_picture
 
     root = catalog.table_uri("covariances")
@@ -516,8 +505,6 @@ def track_training(
     ``resume`` a checkpoint folder's ``last.pt`` and its MLflow run are continued.
     """
     import json
-
-    import mlflow
 
     from neucov import learning
     from neucov.icp.factory import engine_name

@@ -97,3 +97,39 @@ def test_table2_metrics_are_logged_against_the_model_they_evaluate(registry, tmp
     assert (
         metrics["Cylinder3D.table2_kl"] == 6.5 and metrics["mean_covariance_train.table2_kl"] == 9
     )
+
+
+def test_kalman_metrics_of_the_predicted_strategy_are_logged_against_the_model(registry, tmp_path):
+    import mlflow
+    import torch
+
+    from neucov.config import ModelConfig
+    from neucov.flows import tracking
+    from neucov.flows.catalog import Catalog
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.model import build_model
+
+    client, exp = registry
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8))
+    with mlflow.start_run(experiment_id=exp):
+        logged = tracking.log_covariance_model(model, ScanPreparer(0.8), None)
+    catalog = Catalog.load(None, tmp_path / "data")
+    rows = [
+        {"sequence": "05", "strategy": "icp_only", "ade_m": 0.02, "fde_m": 0.03},
+        {"sequence": "05", "strategy": "predicted", "ade_m": 0.015, "fde_m": 0.01,
+         "nees_mean": 5.8, "nis_mean": float("nan")},
+    ]  # fmt: skip
+    run_id = tracking.log_evaluation_run(
+        catalog, {"profile": "test"}, rows, run_name="k", model_uri=logged.model_uri
+    )
+    on_model = mlflow.get_logged_model(logged.model_uri.removeprefix("models:/")).metrics
+    values = {m.key: m.value for m in on_model}
+    assert values == {
+        "kalman.05.predicted.ade_m": 0.015,
+        "kalman.05.predicted.fde_m": 0.01,
+        "kalman.05.predicted.nees_mean": 5.8,
+    }
+    assert {m.run_id for m in on_model} == {run_id}
+    run_metrics = client.get_run(run_id).data.metrics
+    assert run_metrics["05.icp_only.ade_m"] == 0.02 and run_metrics["05.predicted.ade_m"] == 0.015

@@ -9,8 +9,8 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
     fixed_predicted  the mean of the predictor's covariances over the measured frames: the
                fixed covariance as the paper's last sentence reads it (needs no Monte Carlo
                covariance of the test sequence)
-    predicted  a CovariancePredictor (the lead's MLflow-backed model, or any object with
-               ``predict(sequence, frames)``)
+    predicted  a CovariancePredictor (`neucov.learning.SequencePredictor` over a logged model,
+               or any object with ``predict(sequence, frames)``)
     oracle     each frame's own Monte Carlo covariance from the table
     hessian    the table's closed-form ``cov_hessian`` of each frame
     censi      the table's closed-form ``cov_censi`` of each frame

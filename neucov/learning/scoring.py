@@ -1,7 +1,7 @@
 """`evaluate_model`: learned models against the baselines on the test split, as the paper's
 Table 2, and their predictions written to the predictions table.
 
-Rows: every model given (or found in MLflow: the best run by validation KL per variant,
+Rows: every model given (the edge finds the best run by validation KL per variant in MLflow:
 PointNet++, Cylinder3D, Cylinder3D pretrained), with the paper's KL beside it for reference,
 and the baselines a learned model must beat: the training set's mean covariance and the
 closed-form Hessian and Censi estimates stored in the covariances table. A closed-form estimate
