@@ -19,6 +19,7 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import resource
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -66,6 +67,8 @@ def _worker(args) -> list[dict]:
                 "n_map_points": row["n_map_points"],
                 "mean_iterations": row["mean_iterations"],
                 "frac_off": row["frac_off"],
+                # The worker process's peak resident memory so far (Linux: KiB).
+                "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             }
         )
     return out
@@ -76,19 +79,14 @@ def run_setting(
 ) -> dict:
     chunks = [frames[i::processes] for i in range(processes) if frames[i::processes]]
     t0 = time.perf_counter()
-    if processes == 1:
-        scans = _worker((root, frames, engine, n_trials, threads))
-    else:
-        # spawn, not fork: a child forked after the fast engine's OpenMP pool started in this
-        # process deadlocks in libgomp.
-        with ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn")) as pool:
-            scans = [
-                s
-                for part in pool.map(
-                    _worker, [(root, c, engine, n_trials, threads) for c in chunks]
-                )
-                for s in part
-            ]
+    # Every setting in fresh worker processes, so each peak RSS is that setting's own. spawn, not
+    # fork: a child forked after the fast engine's OpenMP pool started deadlocks in libgomp.
+    with ProcessPoolExecutor(len(chunks), mp_context=mp.get_context("spawn")) as pool:
+        scans = [
+            s
+            for part in pool.map(_worker, [(root, c, engine, n_trials, threads) for c in chunks])
+            for s in part
+        ]
     wall = time.perf_counter() - t0
     return {
         "engine": engine,
@@ -98,6 +96,7 @@ def run_setting(
         "scans": len(frames),
         "wall_s": wall,
         "scans_per_hour": 3600 * len(frames) / wall,
+        "peak_rss_mib": max(s["peak_rss_mib"] for s in scans),
         "per_scan": scans,
     }
 
@@ -127,7 +126,8 @@ def main() -> None:
         results.append(res)
         print(
             f"{engine:7s} {p} proc x {t} thr: {res['scans']} scans in {res['wall_s']:.1f} s "
-            f"-> {res['scans_per_hour']:.1f} scans/h at n={args.n_trials}",
+            f"-> {res['scans_per_hour']:.1f} scans/h at n={args.n_trials}, peak RSS "
+            f"{res['peak_rss_mib']:.0f} MiB per process",
             flush=True,
         )
     report = {
