@@ -115,15 +115,8 @@ def assign_splits(
         dup = next(k for k, c in Counter(key_list).items() if c > 1)
         raise NeucovError(f"assign_splits: duplicate key {dup}")
     counts = scaled_counts(requested, len(unique))
-    order = np.random.default_rng(seed).permutation(len(unique))
-    assignment: dict[tuple[str, int], str] = {}
-    start = 0
-    for split, count in zip(SPLITS, counts, strict=True):
-        for i in order[start : start + count]:
-            assignment[unique[i]] = split
-        start += count
     return SplitPlan(
-        assignment=assignment,
+        assignment=_deal(unique, counts, seed),
         n_train=counts[0],
         n_val=counts[1],
         n_test=counts[2],
@@ -228,6 +221,19 @@ def _sequence_assignment(
     }
 
 
+def _deal(items: list, counts, seed: int) -> dict:
+    """item -> split: a seeded permutation of ``items``, its first counts[0] train, the next
+    counts[1] val, the next counts[2] test (the rest unassigned)."""
+    order = np.random.default_rng(seed).permutation(len(items))
+    out = {}
+    start = 0
+    for name, count in zip(SPLITS, counts, strict=True):
+        for i in order[start : start + count]:
+            out[items[i]] = name
+        start += count
+    return out
+
+
 def _block_assignment(
     cands: dict[str, list[int]], split: SplitConfig, requested: tuple[int, int, int], buffer: int
 ) -> dict[str, list[tuple[str, int]]]:
@@ -238,13 +244,7 @@ def _block_assignment(
             first = cands[s][0]
             blocks += sorted({(s, (f - first) // size) for f in cands[s]})
     counts = _shares(requested, len(blocks))
-    order = np.random.default_rng(split.seed).permutation(len(blocks))
-    block_split: dict[tuple[str, int], str] = {}
-    start = 0
-    for name, count in zip(SPLITS, counts, strict=True):
-        for i in order[start : start + count]:
-            block_split[blocks[i]] = name
-        start += count
+    block_split = _deal(blocks, counts, split.seed)
     out: dict[str, list[tuple[str, int]]] = {name: [] for name in SPLITS}
     for s in sorted(cands):
         if not cands[s]:
