@@ -65,7 +65,9 @@ def test_champion_is_chosen_among_models_of_the_same_data(registry):
     assert client.get_model_version("m", v4).tags["neucov.data_hash"] == "kitti"
 
 
-def test_table2_metrics_are_logged_against_the_model_they_evaluate(registry, tmp_path):
+@pytest.fixture
+def logged_model(registry, tmp_path):
+    """(client, a tiny covariance model logged to the registry's experiment, a catalog)."""
     import mlflow
     import torch
 
@@ -74,14 +76,22 @@ def test_table2_metrics_are_logged_against_the_model_they_evaluate(registry, tmp
     from neucov.flows.catalog import Catalog
     from neucov.learning.data import ScanPreparer
     from neucov.learning.model import build_model
-    from neucov.learning.scoring import Table2Row
 
     client, exp = registry
     torch.manual_seed(0)
     model = build_model(ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8))
     with mlflow.start_run(experiment_id=exp):
         logged = tracking.log_covariance_model(model, ScanPreparer(0.8), None)
-    catalog = Catalog.load(None, tmp_path / "data")
+    return client, logged, Catalog.load(None, tmp_path / "data")
+
+
+def test_table2_metrics_are_logged_against_the_model_they_evaluate(logged_model):
+    import mlflow
+
+    from neucov.flows import tracking
+    from neucov.learning.scoring import Table2Row
+
+    client, logged, catalog = logged_model
     cfg = catalog.config("test")
     rows = [
         Table2Row(
@@ -99,22 +109,12 @@ def test_table2_metrics_are_logged_against_the_model_they_evaluate(registry, tmp
     )
 
 
-def test_kalman_metrics_of_the_predicted_strategy_are_logged_against_the_model(registry, tmp_path):
+def test_kalman_metrics_of_the_predicted_strategy_are_logged_against_the_model(logged_model):
     import mlflow
-    import torch
 
-    from neucov.config import ModelConfig
     from neucov.flows import tracking
-    from neucov.flows.catalog import Catalog
-    from neucov.learning.data import ScanPreparer
-    from neucov.learning.model import build_model
 
-    client, exp = registry
-    torch.manual_seed(0)
-    model = build_model(ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8))
-    with mlflow.start_run(experiment_id=exp):
-        logged = tracking.log_covariance_model(model, ScanPreparer(0.8), None)
-    catalog = Catalog.load(None, tmp_path / "data")
+    client, logged, catalog = logged_model
     rows = [
         {"sequence": "05", "strategy": "icp_only", "ade_m": 0.02, "fde_m": 0.03},
         {"sequence": "05", "strategy": "predicted", "ade_m": 0.015, "fde_m": 0.01,
