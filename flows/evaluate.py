@@ -16,7 +16,7 @@ from neucov.config import NeucovConfig
 from neucov.evaluation import trajectory_plots as plots
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
-from neucov.flows.spec import RunSpec, spec_label
+from neucov.flows.spec import RunSpec, run_namer
 from neucov.icp.factory import engine_name
 
 
@@ -90,13 +90,7 @@ def evaluation_params(cfg: NeucovConfig, dataset: str, model_uri: str | None) ->
     }
 
 
-def _run_name() -> str:
-    from prefect.runtime import flow_run
-
-    return f"kalman {spec_label(flow_run.parameters)}"
-
-
-@flow(name="evaluate_kalman", log_prints=True, flow_run_name=_run_name)
+@flow(name="evaluate_kalman", log_prints=True, flow_run_name=run_namer("kalman"))
 def evaluate_kalman(
     spec: RunSpec = RunSpec(),
     sequences: list[str] | None = None,

@@ -21,7 +21,7 @@ from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.flows.catalog import Catalog
 from neucov.flows.runners import make_task_runner
-from neucov.flows.spec import RunSpec, spec_label
+from neucov.flows.spec import RunSpec, run_namer
 from neucov.generation import job as generate
 from neucov.generation.dataset_picture import dataset_picture
 
@@ -103,17 +103,11 @@ def generate_shards(
     return reports, errors
 
 
-def _run_name() -> str:
-    """`generate sim:00,01 demo` rather than a random adjective-animal pair."""
-    from prefect.runtime import flow_run
-
-    p = flow_run.parameters
-    dataset, profile = spec_label(p).split(" ", 1)
-    seqs = ",".join(p.get("sequences") or ["all"])
-    return f"generate {dataset}:{seqs} {profile}"
-
-
-@flow(name="generate_covariances", log_prints=True, flow_run_name=_run_name)
+@flow(
+    name="generate_covariances",
+    log_prints=True,
+    flow_run_name=run_namer("generate", lambda p: ",".join(p.get("sequences") or ["all"])),
+)
 def generate_covariances(
     spec: RunSpec = RunSpec(),
     sequences: list[str] | None = None,

@@ -16,7 +16,7 @@ from prefect.artifacts import create_markdown_artifact
 from neucov.flows.catalog import Catalog
 from neucov.flows.evaluate import evaluate_kalman
 from neucov.flows.generate import generate_covariances
-from neucov.flows.spec import RunSpec, spec_label
+from neucov.flows.spec import RunSpec, run_namer
 from neucov.flows.train import evaluate_covariance_model, train_covariance_model
 
 
@@ -106,14 +106,11 @@ def split_sequences(catalog: Catalog, dataset: str, sequences: list[str], cfg) -
     return out
 
 
-def _run_name() -> str:
-    from prefect.runtime import flow_run
-
-    dataset, profile = spec_label(flow_run.parameters).split(" ", 1)
-    return f"pipeline {dataset}:{flow_run.parameters.get('sequence')} {profile}"
-
-
-@flow(name="neucov_pipeline", log_prints=True, flow_run_name=_run_name)
+@flow(
+    name="neucov_pipeline",
+    log_prints=True,
+    flow_run_name=run_namer("pipeline", lambda p: str(p.get("sequence"))),
+)
 def neucov_pipeline(
     spec: RunSpec = RunSpec(), sequence: str | None = None, simulate: bool = True
 ) -> dict[str, Any]:

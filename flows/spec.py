@@ -10,6 +10,7 @@ process or machine rebuilds it from JSON.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
@@ -66,15 +67,19 @@ class RunSpec(BaseModel):
             values[name] = {**values[name], **update}
         return spec.model_copy(update={"config": NeucovConfig.model_validate(values)})
 
-    def label(self) -> str:
-        """`sim demo`: dataset and profile, for run names."""
-        return f"{self.dataset} {self.profile}"
 
+def run_namer(what: str, scope: Callable[[dict[str, Any]], str] | None = None) -> Callable[[], str]:
+    """A flow's ``flow_run_name``: `<what> <dataset>[:<scope>] <profile>` from the run's spec
+    parameter (a RunSpec, or its JSON when deployed), rather than a random adjective-animal pair;
+    ``scope(parameters)`` adds e.g. the sequences."""
 
-def spec_label(parameters: dict[str, Any]) -> str:
-    """The spec's label from a flow run's parameters (a RunSpec, or its JSON when deployed)."""
-    spec = parameters.get("spec")
-    if isinstance(spec, RunSpec):
-        return spec.label()
-    spec = spec or {}
-    return f"{spec.get('dataset', 'sim')} {spec.get('profile', 'demo')}"
+    def name() -> str:
+        from prefect.runtime import flow_run
+
+        parameters = flow_run.parameters
+        spec = parameters.get("spec")
+        spec = spec if isinstance(spec, RunSpec) else RunSpec.model_validate(spec or {})
+        where = spec.dataset if scope is None else f"{spec.dataset}:{scope(parameters)}"
+        return f"{what} {where} {spec.profile}"
+
+    return name

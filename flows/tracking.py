@@ -528,14 +528,12 @@ def track_training(
                     "neucov.regime": cfg.perturbation.regime,
                     "neucov.engine": engine_name(cfg.icp),
                     "neucov.training_key": key,
-                    "neucov.device": str(learning.choose_device(cfg.train.device)),
                 },
             )
             _log_dataset(catalog, cfg, data, dataset)
             skipped = {f"skipped_{s}": float(r.total) for s, r in data.skipped.items()}
             sizes = {f"n_{s}": float(len(d)) for s, d in data.splits.items()}
-            ess = learning.sampling_ess(cfg, data["train"].Y)
-            log_metrics({**skipped, **sizes, "sampling_ess": ess})
+            log_metrics({**skipped, **sizes})
         trained = learning.train_model(
             data,
             cfg,
@@ -546,11 +544,14 @@ def track_training(
             checkpoint_extra={"mlflow_run_id": run_id},
         )
         warm = trained.warm_start
-        if warm and previous_run is None:
-            mlflow.log_text(json.dumps(warm.__dict__, indent=1), "init_from.json")
-            log_metrics(
-                {"init_loaded_keys": len(warm.loaded), "init_missing_keys": len(warm.missing)}
-            )
+        if previous_run is None:  # what the run started with (the library found it out)
+            mlflow.set_tag("neucov.device", trained.device)
+            log_metrics({"sampling_ess": trained.sampling_ess})
+            if warm:
+                mlflow.log_text(json.dumps(warm.__dict__, indent=1), "init_from.json")
+                log_metrics(
+                    {"init_loaded_keys": len(warm.loaded), "init_missing_keys": len(warm.missing)}
+                )
         log_metrics(
             {
                 BEST_METRIC: trained.best_val_kl,

@@ -14,7 +14,7 @@ from prefect.artifacts import create_markdown_artifact
 
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
-from neucov.flows.spec import RunSpec, spec_label
+from neucov.flows.spec import RunSpec, run_namer
 from neucov.learning import evaluate_model
 from neucov.learning.scoring import Table2
 
@@ -43,18 +43,7 @@ def _link_mlflow_run(run_id: str) -> None:
     create_link_artifact(link=link, link_text=f"MLflow run {run_id}", key="mlflow-run")
 
 
-def _name(what: str):
-    """A flow run name `<what> <dataset> <profile>` from the run's spec."""
-
-    def name() -> str:
-        from prefect.runtime import flow_run
-
-        return f"{what} {spec_label(flow_run.parameters)}"
-
-    return name
-
-
-@flow(name="pretrain_segmentation", log_prints=True, flow_run_name=_name("pretrain"))
+@flow(name="pretrain_segmentation", log_prints=True, flow_run_name=run_namer("pretrain"))
 def pretrain_segmentation_flow(spec: RunSpec = RunSpec()) -> dict[str, Any]:
     """Segmentation pre-training of Cylinder3D; returns the backbone's model URI."""
     spec = spec.resolved()
@@ -69,7 +58,7 @@ def pretrain_segmentation_flow(spec: RunSpec = RunSpec()) -> dict[str, Any]:
     }
 
 
-@flow(name="train_covariance_model", log_prints=True, flow_run_name=_name("train"))
+@flow(name="train_covariance_model", log_prints=True, flow_run_name=run_namer("train"))
 def train_covariance_model(
     spec: RunSpec = RunSpec(), run_name: str | None = None, resume: bool = True
 ) -> dict[str, Any]:
@@ -95,7 +84,7 @@ def train_covariance_model(
     }
 
 
-@flow(name="evaluate_covariance_model", log_prints=True, flow_run_name=_name("table2"))
+@flow(name="evaluate_covariance_model", log_prints=True, flow_run_name=run_namer("table2"))
 def evaluate_covariance_model(
     spec: RunSpec = RunSpec(), model_uris: dict[str, str] | None = None
 ) -> dict[str, Any]:

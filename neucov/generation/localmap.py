@@ -12,6 +12,7 @@ float precision far from the world origin).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal, get_args
@@ -23,6 +24,8 @@ from neucov.errors import ConfigError, DataError
 from neucov.icp.engine import IcpProblem
 from neucov.lie import se3_inv
 from neucov.sections import _Section
+
+log = logging.getLogger(__name__)
 
 EdgePolicy = Literal["skip", "partial"]
 EDGE_POLICIES: tuple[str, ...] = get_args(EdgePolicy)
@@ -301,9 +304,7 @@ class ProblemBuilder:
                 scan = self.reader.scan(frame)
                 self.points[frame], self.paths[frame] = scan.points_velo, scan.path
             except DataError as exc:
-                import logging
-
-                logging.getLogger(__name__).warning("%s", exc)
+                log.warning("%s", exc)
                 self.errors[frame] = exc
         return self.points.get(frame)
 

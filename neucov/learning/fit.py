@@ -2,8 +2,8 @@
 
 Reads like its stages: build the model (optionally from pre-trained backbone weights) -> fit
 with checkpoints -> test metrics. Nothing here tracks or registers: the edge
-(`neucov.flows.tracking.track_training`) opens the MLflow run, passes an ``on_epoch`` observer and logs the
-result.
+(`neucov.flows.tracking.track_training`) opens the MLflow run, passes an ``on_epoch`` observer
+and logs the result.
 """
 
 from __future__ import annotations
