@@ -47,6 +47,18 @@ def _run(args, cwd: Path, env: dict[str, str], timeout: float = 900) -> subproce
 
 @pytest.mark.slow
 def test_a_wheel_installed_elsewhere_simulates_generates_and_queries(tmp_path):
+    # Built from the tracked files alone, as a clean clone would: a stale build/ in the checkout
+    # (setuptools reuses it) once hid a package-data path that no longer existed.
+    source = tmp_path / "source"
+    tracked = _run(["git", "ls-files", "-z"], REPO, dict(os.environ)).stdout.split("\0")
+    for name in filter(None, tracked):
+        src, dst = REPO / name, source / name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_symlink():
+            dst.symlink_to(os.readlink(src))
+        elif src.is_file():
+            dst.write_bytes(src.read_bytes())
+            dst.chmod(src.stat().st_mode)
     wheels = tmp_path / "wheels"
     _run(
         [
@@ -57,16 +69,17 @@ def test_a_wheel_installed_elsewhere_simulates_generates_and_queries(tmp_path):
             "-q",
             "--no-deps",
             "--no-build-isolation",
-            str(REPO),
+            str(source),
             "-w",
             str(wheels),
         ],
-        REPO,
+        source,
         dict(os.environ),
     )
     (wheel,) = wheels.glob("neucov-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert "neucov/data_catalog.yaml" in names and "neucov/flows/generate.py" in names
+    assert "neucov/flows/data_catalog.yaml" in names and "neucov/flows/generate.py" in names
+    assert not [n for n in names if n.startswith("build/")]
     assert not [n for n in names if n.startswith("flows/")], "a top-level `flows` package"
 
     venv = tmp_path / "elsewhere" / "venv"
