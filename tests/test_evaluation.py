@@ -8,6 +8,7 @@ from neucov.generation.job.process_shard or are written here when the point is t
 from __future__ import annotations
 
 import datetime as dt
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import pytest
 
 from neucov import tables
 from neucov.config import KalmanConfig, build_config
-from neucov.datasets import KittiOdometryReader
+from neucov.datasets import ImuRecords, KittiOdometryReader
 from neucov.errors import DataError, NeucovError
 from neucov.evaluation import (
     STRATEGIES,
@@ -26,6 +27,7 @@ from neucov.evaluation import (
     evaluate,
     evaluate_sequence,
     imu_extrinsic,
+    imu_timeline,
     kf_rows,
     load_table_covariances,
     make_localizer,
@@ -158,9 +160,24 @@ def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_m
     np.testing.assert_allclose(ev.result("oracle").poses[:, :3, 3], icp.poses[:, :3, 3], atol=1e-3)
     # A useless one: the filter is the IMU's dead reckoning, computed here without measurements.
     T_gt = np.stack([reader.pose(f) for f in frames])
-    v0 = velocities_from_poses(T_gt, motion.imu.times_s)[0]
-    dead = run_filter(T_gt[0], v0, settings.P_init(), motion.imu, T_gt, [None] * F, settings)
-    np.testing.assert_allclose(ev.result("fixed").poses, dead.poses, atol=1e-5)
+    # The filter runs in the level frame of the OXTS attitude at frame 0 (gravity along its z).
+    L = motion.T_level_world
+    assert motion.level_source.startswith("OXTS roll")
+    # The simulator knows the truth: its map frame is level, R_map_world = Rz(yaw0) R_level_world.
+    info = json.loads((reader.sequence_dir / "sim_info.json").read_text())
+    R_map_world = np.asarray(info["T_map_world"])[:3, :3]
+    yaw0 = np.arctan2(R_map_world[1, 0], R_map_world[0, 0])
+    Rz = np.array([[np.cos(yaw0), -np.sin(yaw0), 0], [np.sin(yaw0), np.cos(yaw0), 0], [0, 0, 1]])
+    np.testing.assert_allclose(L[:3, :3], Rz.T @ R_map_world, atol=1e-9)
+    assert 1e-4 < np.linalg.norm(se3_log(L)) < np.deg2rad(2)  # the simulator tilts a few tenths
+    v0 = velocities_from_poses(T_gt, motion.frame_times_s)[0]
+    n_records = len(motion.imu.times_s)
+    dead = run_filter(
+        L @ T_gt[0], L[:3, :3] @ v0, settings.P_init(), motion.imu,
+        np.tile(np.eye(4), (n_records, 1, 1)), [None] * n_records, settings,
+    )  # fmt: skip
+    dead_world = se3_inv(L) @ dead.poses[motion.rows]
+    np.testing.assert_allclose(ev.result("fixed").poses, dead_world, atol=1e-5)
     assert ev.result("fixed").ade_m > 10 * icp.ade_m  # 2 Hz IMU alone drifts; ICP does not
     assert icp.ade_m < 0.05
 
@@ -320,6 +337,33 @@ def test_without_reader_imu_the_motion_model_is_simulated_from_ground_truth(read
     expected = simulate_imu(T, reader.times_s[frames], 0.1, 0.002, seed=5, gravity=9.80665)
     np.testing.assert_array_equal(motion.imu.accel_mps2, expected.accel_mps2)
     np.testing.assert_array_equal(motion.imu.frames, frames)
+
+
+def test_imu_records_off_the_scan_times_are_held_until_the_next_one():
+    # 100 Hz records 3 ms after the scans: each scan time gets a copy of the record before it.
+    t = 0.003 + np.arange(60) / 100.0
+    values = np.arange(60, dtype=float)[:, None] * [1.0, 2.0, 3.0]
+    records = ImuRecords(t, values, -values, np.zeros(60, dtype=int), "oxts")
+    frames, frame_times = [3, 4, 5, 6], np.array([0.1, 0.2, 0.3, 0.4])
+    imu, rows = imu_timeline(records, frames, frame_times)
+    np.testing.assert_allclose(imu.times_s[rows], frame_times)
+    assert np.all(np.diff(imu.times_s) > 0)
+    assert imu.times_s[0] == pytest.approx(0.1) and imu.times_s[-1] == pytest.approx(0.4)
+    # Scan 0.1 s holds the record of 0.093 s (index 9); 0.103 s is the next row.
+    np.testing.assert_array_equal(imu.accel_mps2[rows], values[[9, 19, 29, 39]])
+    np.testing.assert_array_equal(imu.accel_mps2[rows[0] + 1], values[10])
+    np.testing.assert_array_equal(imu.gyro_radps[rows], -values[[9, 19, 29, 39]])
+    assert len(imu.times_s) == 4 + 30  # the scans and the records between the first and last
+    np.testing.assert_array_equal(imu.frames[rows], frames)
+    np.testing.assert_array_equal(imu.frames[rows[1] - 1], 3)  # 0.193 s belongs to frame 3
+    # Records that start after the first scan, or stop before the last, do not cover the span.
+    assert imu_timeline(records, frames, frame_times - 0.1) is None
+    assert imu_timeline(records, frames, frame_times + 0.3) is None
+    # Records on the scan times, one per scan: the timeline is the records themselves.
+    same = ImuRecords(frame_times, values[:4], values[:4], np.asarray(frames), "oxts")
+    imu, rows = imu_timeline(same, frames, frame_times)
+    np.testing.assert_array_equal(rows, np.arange(4))
+    np.testing.assert_array_equal(imu.times_s, frame_times)
 
 
 def test_no_imu_and_no_ground_truth_is_a_clear_error(reader, localizer):

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from neucov.config import build_config
-from neucov.datasets import KittiOdometryReader
+from neucov.datasets import KittiOdometryReader, OxtsRecords
 from neucov.datasets.kitti_writer import KITTI_TR_SEQ00
 from neucov.errors import ConfigError
 from neucov.sim import SimConfig, simulate_sequence
@@ -69,8 +69,11 @@ def test_reader_loads_the_simulated_sequence(short_drive):
         assert len(scan) == len(labels.semantic) == info["frames"][frame]["points"] > 10_000
         assert np.all((scan.reflectance >= 0) & (scan.reflectance <= 1))
     imu = reader.imu()
-    assert imu is not None and len(imu.times_s) == 30
-    np.testing.assert_allclose(imu.times_s, reader.times_s, atol=1e-6)
+    # 100 Hz OXTS from the first scan to the last: every tenth record falls on a scan.
+    assert imu is not None and len(imu.times_s) == 291
+    np.testing.assert_allclose(imu.times_s, np.arange(291) / 100.0, atol=1e-6)
+    np.testing.assert_allclose(imu.times_s[::10], reader.times_s, atol=1e-6)
+    np.testing.assert_array_equal(imu.frames, np.minimum(np.arange(291) // 10, 29))
     assert {name: frames for name, frames in info["segments"].items()} == result.segments
     calib = dict(
         line.split(":", 1)
@@ -176,7 +179,11 @@ def test_same_seed_same_files_and_another_seed_another_world(tmp_path):
 
 def test_noise_free_imu_matches_the_ground_truth_motion(short_drive):
     _, reader = short_drive
-    oxts = reader.oxts()
+    all_records = reader.oxts()
+    np.testing.assert_allclose(np.diff(all_records.times_s), 0.01, atol=1e-6)  # 100 Hz
+    # The records at the scan times (every tenth) against the scans' ground-truth poses.
+    oxts = OxtsRecords(all_records.times_s[::10], all_records.fields[::10])
+    np.testing.assert_allclose(oxts.times_s, reader.times_s, atol=1e-6)
     poses = reader.poses_world_velo
     dt = np.diff(reader.times_s)
     # Gyro: Simpson's rule over two scan intervals gives the relative rotation of the poses
@@ -245,6 +252,63 @@ def test_route_heading_follows_its_curvature_and_turns_ninety_degrees():
         2.0 * np.column_stack([-np.sin(route.heading(s)), np.cos(route.heading(s))]),
         atol=1e-9,
     )
+
+
+def test_varied_routes_differ_between_sequences_and_repeat_for_the_same_one():
+    def layout(route):
+        return [(p.name, round(p.length_m, 6), round(p.turn_rad, 9)) for p in route.pieces]
+
+    default = layout(build_route(500.0))
+    drawn = [layout(build_route(500.0, rng=np.random.default_rng(s))) for s in range(8)]
+    assert [name for name, _, _ in default] == [
+        "street", "tunnel", "street", "turn", "street", "field", "street"
+    ]  # fmt: skip
+    assert drawn[0] == layout(build_route(500.0, rng=np.random.default_rng(0)))
+    assert len({tuple(d) for d in drawn}) == 8
+    orders = {tuple(name for name, _, _ in d if name != "street") for d in drawn}
+    assert len(orders) > 1
+    turns = [next(t for name, _, t in d if name == "turn") for d in drawn]
+    assert min(turns) < 0 < max(turns)  # both sides
+    assert all(np.deg2rad(60) - 1e-9 <= abs(t) <= np.deg2rad(120) + 1e-9 for t in turns)
+    for d in drawn:  # every stretch is there, and the pieces cover the same drive
+        assert {name for name, _, _ in d} == {"street", "tunnel", "turn", "field"}
+        assert sum(length for _, length, _ in d) == pytest.approx(500.0 + 120.0)
+
+
+def test_the_imu_rate_resolves_the_motion_between_scans(tmp_path):
+    """The 100 Hz records, each held over its 10 ms (the filter's zero-order hold), carry one
+    scan's true pose to the next far better than one record per scan does (what a 10 Hz IMU
+    gives): the reason the OXTS runs at 100 Hz."""
+    from neucov.kalman import ImuNoise, NavState, propagate_records
+
+    small = dict(n_scans=40, n_beams=2, n_azimuth=16, speed_mps=12.0, **QUIET_IMU)
+    errors = {}
+    for rate in (100.0, 10.0):
+        root = tmp_path / f"imu{rate:g}"
+        simulate_sequence(root, "03", SimConfig(imu_rate_hz=rate, varied_routes=True, **small))
+        reader = KittiOdometryReader(root, "03")
+        imu = reader.imu()
+        assert len(imu.times_s) == (391 if rate == 100.0 else 40)
+        rows = np.searchsorted(imu.times_s, reader.times_s - 1e-7)
+        # In the map frame (z up, where gravity is exact) with the OXTS's true velocity: poses
+        # alone would give velocities whose own error is of the size measured here.
+        oxts = reader.oxts()
+        rpy = np.column_stack([oxts.yaw, oxts.pitch, oxts.roll])[rows]
+        R_map = Rotation.from_euler("ZYX", rpy).as_matrix()
+        T = reader.poses_world_velo.copy()
+        T[:, :3, :3] = R_map
+        T[:, :3, 3] = np.einsum("ij,nj->ni", R_map[0], reader.poses_world_velo[:, :3, 3])
+        heading = Rotation.from_euler("Z", oxts.yaw[rows][:, None]).as_matrix()
+        v = np.einsum("nij,nj->ni", heading, np.column_stack([oxts.vf, oxts.vl, oxts.vu])[rows])
+        noise = ImuNoise(gravity_mps2=GRAVITY)
+        worst = 0.0
+        for k in range(2, len(T) - 2):
+            start = NavState(T[k, :3, :3], T[k, :3, 3], v[k], np.zeros(3), np.zeros(3))
+            end, _ = propagate_records(start, np.eye(9), imu, rows[k], rows[k + 1], noise)
+            worst = max(worst, float(np.linalg.norm(end.p_world - T[k + 1, :3, 3])))
+        errors[rate] = worst
+    assert errors[100.0] < 2e-3  # metres, over 0.1 s at 12 m/s through a turn
+    assert errors[10.0] > 5 * errors[100.0], errors
 
 
 def test_bad_parameters_are_refused_with_their_name(tmp_path):

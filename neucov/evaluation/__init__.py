@@ -9,7 +9,13 @@ distribution), trajectory_plots (the figures).
 """
 
 from neucov.evaluation.localizer import IcpMeasurement, MapLocalizer
-from neucov.evaluation.motion import MotionInput, imu_extrinsic, motion_input, read_imu_to_velo
+from neucov.evaluation.motion import (
+    MotionInput,
+    imu_extrinsic,
+    imu_timeline,
+    motion_input,
+    read_imu_to_velo,
+)
 from neucov.evaluation.prediction_error import (
     PredictionError,
     chain_prediction_errors,
@@ -73,6 +79,7 @@ __all__ = [
     "summary_markdown",
     "load_table_covariances",
     "make_localizer",
+    "imu_timeline",
     "motion_input",
     "read_imu_to_velo",
     "results_table",

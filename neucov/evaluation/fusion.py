@@ -1,6 +1,7 @@
 """The measurements and the filter runs behind the evaluation (see neucov.evaluation.sequence).
 
-Frames: the filter's body is the IMU, T_world_imu = T_world_velo @ T_velo_imu. A LiDAR
+Frames: the filter's body is the IMU, T_world_imu = T_world_velo @ T_velo_imu, and its world is
+the level frame of MotionInput.T_level_world (gravity along its z). A LiDAR
 measurement T_meas = T_true Exp(n) becomes T_meas @ T_velo_imu = T_true_imu Exp(Ad(T_imu_velo) n),
 so its covariance moves with Ad(T_imu_velo); the filter's pose covariances move back with
 Ad(T_velo_imu). All twists are [u; omega].
@@ -15,8 +16,7 @@ import numpy as np
 
 from neucov.evaluation.localizer import IcpMeasurement, MapLocalizer
 from neucov.evaluation.motion import MotionInput
-from neucov.kalman import ImuNoise, NavState, propagate, run_filter, update_pose
-from neucov.kalman.imu import gravity_world
+from neucov.kalman import ImuNoise, NavState, propagate_records, run_filter, update_pose
 from neucov.lie import se3_adjoint, se3_inv
 
 
@@ -56,41 +56,44 @@ def icp_chain(
 
     Parameters
     ----------
-    localizer, motion : ICP against the prior maps; IMU records of exactly `frames`.
+    localizer, motion : ICP against the prior maps; IMU records over `frames` (motion.rows).
     frames : (F,) evaluated frames.
     T_init_world_velo : (4, 4) the pose ICP of the first frame starts from.
     v_init_world : (3,) velocity of the IMU at the first frame, m/s, world frame.
     gravity_mps2 : gravity the IMU measures.
     """
-    imu = motion.imu
+    imu, rows = motion.imu, motion.rows
     T_vi, T_iv = motion.T_velo_imu, se3_inv(motion.T_velo_imu)
-    g = gravity_world(gravity_mps2)
+    L, L_inv = motion.T_level_world, se3_inv(motion.T_level_world)
     t = np.asarray(imu.times_s, dtype=float)
     noise = ImuNoise(gravity_mps2=gravity_mps2)
     out: list[IcpMeasurement | None] = []
-    poses_imu: list[np.ndarray] = []
+    poses_imu: list[np.ndarray] = []  # T_level_imu: the IMU arithmetic runs in the level frame
     for k, frame in enumerate(frames):
         if k == 0:
-            T_pred_imu = T_init_world_velo @ T_vi
+            T_pred_imu = L @ T_init_world_velo @ T_vi
         else:
             T_prev = poses_imu[-1]
             if k == 1:
-                v = np.asarray(v_init_world, dtype=float)
+                v = L[:3, :3] @ np.asarray(v_init_world, dtype=float)
             else:
-                # Mean velocity over [t_{k-2}, t_{k-1}] plus the IMU's acceleration over half of
-                # it: the velocity at t_{k-1} under the filter's zero-order hold.
-                dt0 = t[k - 1] - t[k - 2]
-                a_world = poses_imu[-2][:3, :3] @ imu.accel_mps2[k - 2] + g
-                v = (T_prev[:3, 3] - poses_imu[-2][:3, 3]) / dt0 + 0.5 * dt0 * a_world
-            state, _ = propagate(
-                _nav(T_prev, v), np.eye(9), imu.gyro_radps[k - 1], imu.accel_mps2[k - 1],
-                t[k] - t[k - 1], noise,
-            )  # fmt: skip
+                # The velocity at t_{k-1} that carries pose k-2 to pose k-1 under the IMU's
+                # records (zero-order hold): from pose k-2 at rest the records reach p_a with
+                # velocity v_a, so p_{k-1} = p_a + v_{k-2} dt and v_{k-1} = v_{k-2} + v_a.
+                dt0 = t[rows[k - 1]] - t[rows[k - 2]]
+                rest, _ = propagate_records(
+                    _nav(poses_imu[-2], np.zeros(3)), np.eye(9), imu, rows[k - 2], rows[k - 1],
+                    noise,
+                )  # fmt: skip
+                v = (T_prev[:3, 3] - rest.p_world) / dt0 + rest.v_world
+            state, _ = propagate_records(
+                _nav(T_prev, v), np.eye(9), imu, rows[k - 1], rows[k], noise
+            )
             T_pred_imu = state.T_world_body
-        m = localizer.measure(frame, T_pred_imu @ T_iv)
+        m = localizer.measure(frame, L_inv @ T_pred_imu @ T_iv)
         out.append(m)
-        poses_imu.append(T_pred_imu if m is None else m.T_world_velo @ T_vi)
-    return IcpChain(tuple(out), np.stack(poses_imu) @ T_iv)
+        poses_imu.append(T_pred_imu if m is None else L @ m.T_world_velo @ T_vi)
+    return IcpChain(tuple(out), L_inv @ np.stack(poses_imu) @ T_iv)
 
 
 def to_imu_covariance(C_velo: np.ndarray, T_velo_imu: np.ndarray) -> np.ndarray:
@@ -113,7 +116,7 @@ def fuse(
     ----------
     meas_velo : (F, 4, 4) measured T_world_velo (ignored where sig_velo is NaN).
     sig_velo : (F, 6, 6) their covariances, LiDAR frame; NaN marks a frame without measurement.
-    motion : IMU records of the F frames and the extrinsic.
+    motion : IMU records over the F frames (motion.rows) and the extrinsic.
     T_init_world_velo, v_init_world : initial LiDAR pose and IMU velocity (world, m/s).
     P_init : (dim, dim) initial error covariance; noise : the filter's IMU noise model.
 
@@ -122,17 +125,23 @@ def fuse(
     (F, 4, 4) T_world_velo, (F, 6, 6) their covariances in the LiDAR frame, (F,) NIS (NaN
     without measurement).
     """
-    T_vi = motion.T_velo_imu
+    T_vi, rows, L = motion.T_velo_imu, motion.rows, motion.T_level_world
     has = np.isfinite(sig_velo).all(axis=(1, 2))
-    meas_imu = np.where(has[:, None, None], np.nan_to_num(meas_velo) @ T_vi, np.eye(4))
-    sig_imu = [
-        to_imu_covariance(S, T_vi) if h else None for S, h in zip(sig_velo, has, strict=True)
-    ]
+    # Measurements sit on the records at the frames' times; the records between only propagate.
+    # The filter runs in the level frame; its errors are body-frame twists (T_true = T Exp(xi)),
+    # which a fixed change of the world frame leaves as they are.
+    meas_imu = np.tile(np.eye(4), (len(motion.imu.times_s), 1, 1))
+    meas_imu[rows[has]] = L @ np.nan_to_num(meas_velo[has]) @ T_vi
+    sig_imu: list[np.ndarray | None] = [None] * len(meas_imu)
+    for row, S in zip(rows[has], sig_velo[has], strict=True):
+        sig_imu[row] = to_imu_covariance(S, T_vi)
     traj = run_filter(
-        T_init_world_velo @ T_vi, v_init_world, P_init, motion.imu, meas_imu, sig_imu, noise
-    )
+        L @ T_init_world_velo @ T_vi, L[:3, :3] @ v_init_world, P_init, motion.imu, meas_imu,
+        sig_imu, noise,
+    )  # fmt: skip
     Ad = se3_adjoint(T_vi)
-    return traj.poses @ se3_inv(T_vi), Ad @ traj.pose_covariances @ Ad.T, traj.nis
+    pose_covs = Ad @ traj.pose_covariances[rows] @ Ad.T
+    return se3_inv(L) @ traj.poses[rows] @ se3_inv(T_vi), pose_covs, traj.nis[rows]
 
 
 def closed_loop_measurements(
@@ -151,23 +160,21 @@ def closed_loop_measurements(
     (F, 4, 4) measured T_world_velo, NaN where there was none; fusing them with :func:`fuse`
     repeats the online filter's arithmetic exactly.
     """
-    imu, T_vi = motion.imu, motion.T_velo_imu
-    T_iv = se3_inv(T_vi)
-    t = np.asarray(imu.times_s, dtype=float)
-    state, P = _nav(T_init_world_velo @ T_vi, v_init_world), np.asarray(P_init, dtype=float)
+    imu, T_vi, rows, L = motion.imu, motion.T_velo_imu, motion.rows, motion.T_level_world
+    T_iv, L_inv = se3_inv(T_vi), se3_inv(L)
+    state = _nav(L @ T_init_world_velo @ T_vi, L[:3, :3] @ v_init_world)
+    P = np.asarray(P_init, dtype=float)
     out = np.full((len(frames), 4, 4), np.nan)
     for k, frame in enumerate(frames):
         if k > 0:
-            state, P = propagate(
-                state, P, imu.gyro_radps[k - 1], imu.accel_mps2[k - 1], t[k] - t[k - 1],
-                noise,
-            )  # fmt: skip
+            state, P = propagate_records(state, P, imu, rows[k - 1], rows[k], noise)
         if not np.isfinite(sig_velo[k]).all():
             continue
-        m = localizer.measure(frame, state.T_world_body @ T_iv)
+        m = localizer.measure(frame, L_inv @ state.T_world_body @ T_iv)
         if m is None:
             continue
         out[k] = m.T_world_velo
-        step = update_pose(state, P, m.T_world_velo @ T_vi, to_imu_covariance(sig_velo[k], T_vi))
+        T_meas_imu = L @ m.T_world_velo @ T_vi
+        step = update_pose(state, P, T_meas_imu, to_imu_covariance(sig_velo[k], T_vi))
         state, P = step.state, step.P
     return out

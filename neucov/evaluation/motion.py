@@ -3,7 +3,7 @@
 Sources, in this order:
 
 1. the reader's ``imu()`` (the simulator's OXTS records, or KITTI raw OXTS through the
-   odometry -> raw table), when it has one record for every frame of the range;
+   odometry -> raw table), at any rate, when its records cover the frames' time span;
 2. otherwise records simulated from the ground truth (neucov.kalman.simulate_imu) with the
    given noise and bias, so a sequence without IMU still gets a motion model;
 3. neither IMU nor ground truth: a DataError.
@@ -18,7 +18,7 @@ y left, z up, like the Velodyne, so the identity is the right first guess.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,17 +35,36 @@ EXTRINSIC_FILE = "calib_imu_to_velo.txt"
 class MotionInput:
     """IMU records of the evaluated frames and the IMU's pose on the LiDAR.
 
-    imu : F records, one per frame, record k at the time of frame k (body = IMU frame).
+    imu : IMU records (body = IMU frame) from the first evaluated frame's time to the last's, at
+        the IMU's own rate, with a record at every frame's time (:func:`imu_timeline`); record i
+        holds over [t_i, t_{i+1}).
     T_velo_imu : (4, 4) IMU pose in the LiDAR frame.
     imu_source : "reader oxts" (KITTI raw), "reader simulated" (the simulator's OXTS records) or
         "ground truth" (records simulated here from the ground-truth poses).
     extrinsic_source : the file T_velo_imu was read from, or "assumed identity".
+    rows : (F,) the index in ``imu`` of each evaluated frame's record (0..F-1 when the IMU runs
+        at the scan rate).
+    T_level_world : (4, 4) rotation from the poses' world frame (the first scan's LiDAR frame,
+        tilted by the vehicle's roll and pitch there) to a level frame whose z axis is up, where
+        the filter's gravity is (0, 0, -g): from the OXTS roll and pitch of the sequence's first
+        record (:func:`level_frame`); the identity for an IMU simulated from ground truth, which
+        measures gravity along the world's z. A tilt of 0.5 deg left in would be a 0.09 m/s^2
+        accelerometer error.
+    level_source : where T_level_world came from.
     """
 
     imu: ImuRecords
     T_velo_imu: np.ndarray
     imu_source: str
     extrinsic_source: str
+    rows: np.ndarray
+    T_level_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    level_source: str = "world frame taken as level"
+
+    @property
+    def frame_times_s(self) -> np.ndarray:
+        """(F,) the evaluated frames' times, seconds."""
+        return np.asarray(self.imu.times_s, dtype=float)[self.rows]
 
 
 def read_imu_to_velo(path: str | Path) -> np.ndarray:
@@ -96,23 +115,73 @@ def imu_extrinsic(
     return np.eye(4), "assumed identity"
 
 
-def _imu_of_frames(imu: ImuRecords, frames: Sequence[int]) -> ImuRecords | None:
-    """The reader's records of exactly these frames, one each; None when some frame has none."""
-    rec_frames = np.asarray(imu.frames)
-    index = []
-    for f in frames:
-        hits = np.flatnonzero(rec_frames == f)
-        if len(hits) != 1:
-            return None
-        index.append(int(hits[0]))
-    idx = np.asarray(index)
-    return ImuRecords(
-        times_s=np.asarray(imu.times_s, dtype=float)[idx],
-        accel_mps2=np.asarray(imu.accel_mps2, dtype=float)[idx],
-        gyro_radps=np.asarray(imu.gyro_radps, dtype=float)[idx],
-        frames=np.asarray(frames),
+#: Record and frame times closer than this are the same instant (text timestamps round).
+_SAME_TIME_S = 1e-6
+
+
+def imu_timeline(
+    imu: ImuRecords, frames: Sequence[int], frame_times_s: np.ndarray
+) -> tuple[ImuRecords, np.ndarray] | None:
+    """The reader's records over the frames' time span, with a record at every frame's time.
+
+    Records at any rate (one per scan, or the OXTS's 100 Hz) are kept from the first frame's
+    time to the last's; a frame time that no record falls on gets a copy of the record before
+    it (the zero-order hold the filter applies anyway: record i holds over [t_i, t_{i+1})).
+
+    Returns the records (``frames``: the last evaluated frame at or before each record) and
+    (F,) the index of each frame's record, or None when the records do not cover the span (no
+    record at or before the first frame, none at or after the last).
+    """
+    t = np.asarray(imu.times_s, dtype=float)
+    ft = np.asarray(frame_times_s, dtype=float)
+    ok = np.isfinite(t)
+    if not ok.any() or not np.isfinite(ft).all():
+        return None
+    if t[ok][0] > ft[0] + _SAME_TIME_S or t[ok][-1] < ft[-1] - _SAME_TIME_S:
+        return None
+    inside = np.flatnonzero(ok & (t >= ft[0] - _SAME_TIME_S) & (t <= ft[-1] + _SAME_TIME_S))
+    held = np.searchsorted(t[ok], ft + _SAME_TIME_S, side="right") - 1  # record at each frame
+    held = np.flatnonzero(ok)[held]
+    on_record = np.abs(t[held] - ft) <= _SAME_TIME_S
+    times = np.concatenate([t[inside], ft[~on_record]])
+    source_rows = np.concatenate([inside, held[~on_record]])
+    order = np.argsort(times, kind="stable")
+    times, source_rows = times[order], source_rows[order]
+    frame_times = np.where(on_record, t[held], ft)
+    rows = np.searchsorted(times, frame_times - _SAME_TIME_S / 2)
+    frames = np.asarray([int(f) for f in frames])
+    owner = np.searchsorted(frame_times, times + _SAME_TIME_S / 2, side="right") - 1
+    timeline = ImuRecords(
+        times_s=times,
+        accel_mps2=np.asarray(imu.accel_mps2, dtype=float)[source_rows],
+        gyro_radps=np.asarray(imu.gyro_radps, dtype=float)[source_rows],
+        frames=frames[np.clip(owner, 0, None)],
         source=imu.source,
     )
+    return timeline, rows
+
+
+def level_frame(reader: SequenceReader, T_velo_imu: np.ndarray) -> tuple[np.ndarray, str]:
+    """T_level_world from the OXTS attitude of the sequence's first record (frame 0, the world).
+
+    R_level_imu = Ry(pitch) Rx(roll) (OXTS: R_map_imu = Rz(yaw) Ry(pitch) Rx(roll)), and the
+    world is the LiDAR frame of frame 0, so R_level_world = R_level_imu @ R_velo_imu^T. The
+    identity, said so, when the reader has no OXTS attitude at frame 0.
+    """
+    oxts = getattr(reader, "oxts", lambda: None)()
+    times = np.asarray(reader.times_s, dtype=float)
+    if oxts is None or len(oxts) == 0 or not np.isfinite(times[0]):
+        return np.eye(4), "no OXTS attitude: world frame taken as level"
+    roll, pitch = float(oxts.roll[0]), float(oxts.pitch[0])
+    if not (np.isfinite(roll) and np.isfinite(pitch)):
+        raise DataError(f"OXTS roll {roll} / pitch {pitch} of the first record", oxts.path, 0)
+    T = np.eye(4)
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    R_level_imu = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]]
+    )
+    T[:3, :3] = R_level_imu @ np.asarray(T_velo_imu)[:3, :3].T
+    return T, f"OXTS roll {np.rad2deg(roll):.3f} deg, pitch {np.rad2deg(pitch):.3f} deg at frame 0"
 
 
 def motion_input(
@@ -142,9 +211,15 @@ def motion_input(
     frames = [int(f) for f in frames]
     T_velo_imu, extrinsic_source = imu_extrinsic(reader, oxts_root)
     records = reader.imu() if settings.use_reader_imu else None
-    imu = None if records is None else _imu_of_frames(records, frames)
-    if imu is not None:
-        return MotionInput(imu, T_velo_imu, f"reader {imu.source}", extrinsic_source)
+    frame_times = np.asarray(reader.times_s, dtype=float)[frames]
+    timeline = None if records is None else imu_timeline(records, frames, frame_times)
+    if timeline is not None:
+        imu, rows = timeline
+        T_level_world, level_source = level_frame(reader, T_velo_imu)
+        return MotionInput(
+            imu, T_velo_imu, f"reader {imu.source}", extrinsic_source, rows, T_level_world,
+            level_source,
+        )  # fmt: skip
     try:
         T_world_velo = np.stack([reader.pose(f) for f in frames])
     except (NeucovError, IndexError, KeyError) as exc:
@@ -153,7 +228,7 @@ def motion_input(
             f"and no ground truth to simulate them from ({exc})",
             reader.root,
         ) from exc
-    times = np.asarray(reader.times_s, dtype=float)[frames]
+    times = frame_times
     if not np.isfinite(T_world_velo).all() or not np.isfinite(times).all():
         raise DataError(
             f"sequence {reader.sequence} has no IMU records and its ground truth or times for "
@@ -171,4 +246,4 @@ def motion_input(
         gravity=settings.gravity_mps2,
         frames=np.asarray(frames),
     )
-    return MotionInput(imu, T_velo_imu, "ground truth", extrinsic_source)
+    return MotionInput(imu, T_velo_imu, "ground truth", extrinsic_source, np.arange(len(frames)))

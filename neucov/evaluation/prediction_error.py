@@ -135,7 +135,7 @@ def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: flo
     Parameters
     ----------
     reader : the sequence (ground truth); localizer : ICP against its prior maps;
-    motion : IMU records of exactly `frames` (neucov.evaluation.motion_input);
+    motion : IMU records over `frames` (neucov.evaluation.motion_input);
     frames : (F,) consecutive frames, F >= 4; gravity_mps2 : the gravity the IMU measures (the
     kalman section's gravity_mps2).
     """
@@ -145,8 +145,7 @@ def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: flo
 
     frames = [int(f) for f in frames]
     T_gt = np.stack([reader.pose(f) for f in frames])
-    t = np.asarray(motion.imu.times_s, dtype=float)
-    v0 = velocities_from_poses(T_gt @ motion.T_velo_imu, t)[0]
+    v0 = velocities_from_poses(T_gt @ motion.T_velo_imu, motion.frame_times_s)[0]
     chain = icp_chain(localizer, motion, frames, T_gt[0], v0, gravity_mps2)
     xi = [
         se3_log(se3_inv(T_gt[k]) @ m.T_init_world_velo)

@@ -239,7 +239,8 @@ def results_table(evaluations: Sequence[SequenceEvaluation], config_hash: str = 
         notes.append(
             f"- {ev.sequence}: frames {ev.frames[0]}..{ev.frames[-1]} ({len(ev.frames)}, "
             f"{int(ev.measured.sum())} measured), IMU {ev.imu_source}, extrinsic "
-            f"{ev.extrinsic_source}, measurements {ev.measurement_mode}"
+            f"{ev.extrinsic_source}, level frame {ev.level_source}, measurements "
+            f"{ev.measurement_mode}"
         )
     return table_markdown(rows, notes)
 

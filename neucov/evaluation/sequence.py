@@ -83,6 +83,8 @@ class SequenceEvaluation:
     frames : (F,) evaluated frames; times_s : (F,); T_gt : (F, 4, 4) T_world_velo.
     measured : (F,) bool, frames that have a local map (a measurement).
     results : ICP only first, then the strategies in the order asked.
+    imu_source, extrinsic_source, level_source : where the IMU records, T_velo_imu and the
+        filter's level frame came from (neucov.evaluation.motion.MotionInput).
     """
 
     sequence: str
@@ -96,6 +98,7 @@ class SequenceEvaluation:
     measurement_mode: str
     seconds: float
     seed: int = 0
+    level_source: str = "world frame taken as level"
 
     def result(self, strategy: str) -> StrategyResult:
         for r in self.results:
@@ -171,7 +174,7 @@ def evaluate_sequence(
     reader : the sequence (ground truth for the initial state, the maps and the metrics).
     frames : (F,) ascending evaluated frames, F >= 3.
     localizer : ICP against the prior local maps.
-    motion : IMU records of exactly these frames (neucov.evaluation.motion.motion_input).
+    motion : IMU records over these frames (neucov.evaluation.motion.motion_input).
     strategies : covariances per strategy, each (M, 6, 6) for the M frames with a map, in order
         (neucov.evaluation.strategies.build_strategies with localizer.frames_with_map(frames)).
     settings : the kalman section: filter settings (the IMU noise model, the initial
@@ -188,10 +191,11 @@ def evaluate_sequence(
             f"measurement_mode must be one of {MEASUREMENT_MODES}, "
             f"got {settings.measurement_mode!r}"
         )
-    if len(frames) < 3 or list(np.asarray(motion.imu.frames)) != frames:
+    imu_frames = [int(f) for f in np.asarray(motion.imu.frames)[motion.rows]]
+    if len(frames) < 3 or imu_frames != frames:
         raise DataError(
-            f"sequence {reader.sequence}: need >= 3 frames with one IMU record each; frames "
-            f"{frames[:3]}..., IMU frames {list(np.asarray(motion.imu.frames))[:3]}...",
+            f"sequence {reader.sequence}: need >= 3 frames with an IMU record at each; frames "
+            f"{frames[:3]}..., IMU frames {imu_frames[:3]}...",
             reader.root,
         )
     try:
@@ -200,7 +204,7 @@ def evaluate_sequence(
         raise DataError(
             f"sequence {reader.sequence}: the evaluation needs ground truth ({exc})", reader.root
         ) from exc
-    times = np.asarray(motion.imu.times_s, dtype=float)
+    times = motion.frame_times_s
     v_init = velocities_from_poses(T_gt @ motion.T_velo_imu, times)[0]
     measured = np.array([localizer.has_map(f) for f in frames])
     if not measured.any():
@@ -248,6 +252,7 @@ def evaluate_sequence(
         results=tuple(results),
         imu_source=motion.imu_source,
         extrinsic_source=motion.extrinsic_source,
+        level_source=motion.level_source,
         measurement_mode=settings.measurement_mode,
         seconds=time.perf_counter() - t0,
     )

@@ -33,6 +33,7 @@ _EXPORTS = {
     "FilterTrajectory": "neucov.kalman.run",
     "PoseTrajectory": "neucov.kalman.run",
     "icp_only": "neucov.kalman.run",
+    "propagate_records": "neucov.kalman.run",
     "run_filter": "neucov.kalman.run",
 }
 
@@ -62,6 +63,7 @@ __all__ = [
     "pose_error",
     "pose_jacobian",
     "propagate",
+    "propagate_records",
     "run_filter",
     "simulate_imu",
     "update_pose",

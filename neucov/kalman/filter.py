@@ -63,9 +63,10 @@ class ImuNoise(_Section):
     gravity_mps2 : magnitude of gravity; the world frame has z up.
     """
 
-    # Effective per-record noise of the simulator's 2 Hz OXTS under the zero-order hold: one-step
-    # dead reckoning from the true state is off by 1.9 cm (mean) / 9 cm (max) and 0.55 deg, far
-    # more than the sensor's own 0.05 m/s^2 and 0.002 rad/s (the motion is not constant over 0.5 s).
+    # Per-record values well above a good IMU's own (the simulator's is 0.002 rad/s, 0.05 m/s^2):
+    # a filter that trusts the IMU that much is overconfident against ICP corrections whose errors
+    # are correlated from scan to scan, and a 10 Hz IMU's zero-order hold misses the motion
+    # between records. Profiles set their own (the demo's were chosen on its validation sequence).
     gyro_noise_radps: float = Field(0.01, ge=0)
     accel_noise_mps2: float = Field(0.3, ge=0)
     estimate_biases: bool = False

@@ -133,6 +133,18 @@ def run_filter(
     return _collect(t, steps)
 
 
+def propagate_records(
+    state: NavState, P: np.ndarray, imu: ImuRecords, start: int, stop: int, noise: ImuNoise
+) -> tuple[NavState, np.ndarray]:
+    """Propagate from the time of record ``start`` to that of record ``stop`` (> start) through
+    records start .. stop-1, each held over its interval (neucov.kalman.filter.propagate): one
+    scan interval when the IMU runs faster than the scans."""
+    t = imu.times_s
+    for i in range(start, stop):
+        state, P = propagate(state, P, imu.gyro_radps[i], imu.accel_mps2[i], t[i + 1] - t[i], noise)
+    return state, P
+
+
 def _check_imu(imu: ImuRecords, frames: np.ndarray) -> None:
     # Checked once up front, so a bad record fails before any work and names its frame.
     t = np.asarray(imu.times_s, dtype=float)

@@ -122,10 +122,18 @@ def _turn_curvature(s: np.ndarray, piece: Piece) -> np.ndarray:
     return np.where(inside, kappa_max * shape, 0.0)
 
 
-def build_route(drive_m: float, lead_in_m: float = 60.0, lead_out_m: float = 60.0) -> Route:
-    """The default layout, scaled to a drive of ``drive_m`` metres starting at station 0.
+def build_route(
+    drive_m: float,
+    lead_in_m: float = 60.0,
+    lead_out_m: float = 60.0,
+    rng: np.random.Generator | None = None,
+) -> Route:
+    """The route, scaled to a drive of ``drive_m`` metres starting at station 0.
 
-    street -> tunnel -> street, 90 deg left turn, street -> open field -> street. The turn keeps a
+    Default (``rng`` None): street -> tunnel -> street, 90 deg left turn, street -> open field ->
+    street. With ``rng`` a varied layout is drawn: the tunnel, the turn and the field in a random
+    order between streets, the turn to a random side by 60-120 deg, and the tunnel's and the
+    field's lengths scaled by 0.75-1.25 (the streets share what is left). The turn keeps a
     length of at least 20 m (a radius of about 10 m); the other pieces share the rest of the drive.
     The first and last streets extend ``lead_in_m`` before the start and ``lead_out_m`` past the
     end so the first and last scans see a street too.
@@ -134,15 +142,21 @@ def build_route(drive_m: float, lead_in_m: float = 60.0, lead_out_m: float = 60.
         raise ValueError(f"drive length must be positive, got {drive_m} m")
     turn_m = max(0.12 * drive_m, 20.0)
     rest = max(drive_m - turn_m, 1.0)
-    shares = [
-        ("street", 0.12),
-        ("tunnel", 0.28),
-        ("street", 0.08),
-        ("turn", None),
-        ("street", 0.08),
-        ("field", 0.32),
-        ("street", 0.12),
-    ]
+    features: list[tuple[str, float | None]] = [("tunnel", 0.28), ("turn", None), ("field", 0.32)]
+    turn_rad = np.pi / 2
+    if rng is not None:
+        order = rng.permutation(len(features))
+        features = [
+            (name, None if share is None else share * rng.uniform(0.75, 1.25))
+            for name, share in (features[i] for i in order)
+        ]
+        turn_rad = float(rng.choice([-1.0, 1.0]) * np.deg2rad(rng.uniform(60.0, 120.0)))
+    # Streets before, between and after the features, in the default's proportions 12:8:8:12.
+    scale = 1.0 if rng is None else (1.0 - sum(v for _, v in features if v is not None)) / 0.40
+    street_shares = iter([share * scale for share in (0.12, 0.08, 0.08, 0.12)])
+    shares: list[tuple[str, float | None]] = [("street", next(street_shares))]
+    for feature in features:
+        shares += [feature, ("street", next(street_shares))]
     pieces: list[Piece] = []
     s = -lead_in_m
     for index, (name, share) in enumerate(shares):
@@ -151,6 +165,6 @@ def build_route(drive_m: float, lead_in_m: float = 60.0, lead_out_m: float = 60.
             length += lead_in_m
         if index == len(shares) - 1:
             length += lead_out_m
-        pieces.append(Piece(name, s, s + length, np.pi / 2 if name == "turn" else 0.0))
+        pieces.append(Piece(name, s, s + length, turn_rad if name == "turn" else 0.0))
         s += length
     return Route(pieces)

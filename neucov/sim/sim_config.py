@@ -23,10 +23,11 @@ class SimConfig(_Section):
     sequences: tuple[str, ...] = ("00",)
     seed: int = 0
     n_scans: int = Field(100, ge=2)
-    # KITTI's 10 Hz; the demo profile drives at 2 Hz so 120 scans cover 600 m, enough for a
-    # tunnel and a field long enough to be degenerate (the sensor sees 120 m).
+    # KITTI's 10 Hz; a lower rate covers more road with fewer scans (the tests' long drives).
     scan_rate_hz: float = Field(10.0, gt=0)
     speed_mps: float = Field(8.0, gt=0)
+    varied_routes: bool = False
+    imu_rate_hz: float = Field(100.0, gt=0)
     n_beams: int = Field(64, ge=1)
     n_azimuth: int = Field(2000, ge=8)
     range_noise_m: float = Field(0.02, ge=0)

@@ -40,7 +40,7 @@ from neucov.sim.sim_config import SimConfig
 from neucov.sim.trajectory import plan_drive
 from neucov.sim.world import build_world
 
-_WORLD, _DRIVE, _SCAN, _IMU = 1, 2, 3, 4
+_WORLD, _DRIVE, _SCAN, _IMU, _ROUTE = 1, 2, 3, 4, 5
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,14 @@ class SimulationResult:
 
 def _rng(seed: int, sequence: str, *purpose: int) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(sequence.encode()), *purpose])
+
+
+def imu_times(last_scan_s: float, rate_hz: float) -> np.ndarray:
+    """Record times (s) at ``rate_hz`` from the first scan (t = 0) until one at or past the last
+    scan, so every scan interval is covered; a record falls on a scan time whenever the rates
+    allow (k / 100 and j / 10 are the same double when k = 10 j)."""
+    n = int(np.ceil(last_scan_s * rate_hz - 1e-9)) + 1
+    return np.arange(n) / rate_hz
 
 
 def simulate_sequence(
@@ -89,7 +97,10 @@ def simulate_sequence(
     root = Path(root)
     s = settings
     seed, n_scans = s.seed, s.n_scans
-    drive = plan_drive(n_scans, s.scan_rate_hz, s.speed_mps, _rng(seed, sequence, _DRIVE))
+    route_rng = _rng(seed, sequence, _ROUTE) if s.varied_routes else None
+    drive = plan_drive(
+        n_scans, s.scan_rate_hz, s.speed_mps, _rng(seed, sequence, _DRIVE), route_rng
+    )
     world = build_world(drive.route, _rng(seed, sequence, _WORLD))
     sensor = Hdl64e(
         n_beams=s.n_beams, n_azimuth=s.n_azimuth, range_noise_m=s.range_noise_m, dropout=s.dropout
@@ -111,7 +122,8 @@ def simulate_sequence(
     write_poses_velo(root, sequence, drive.T_world_velo, KITTI_TR_SEQ00)
     imu_rng = _rng(seed, sequence, _IMU)
     bias = draw_bias(s, imu_rng)
-    write_oxts(sequence_dir, drive.times_s, oxts_records(drive, s, bias, imu_rng))
+    imu_drive = drive.at(imu_times(drive.times_s[-1], s.imu_rate_hz))
+    write_oxts(sequence_dir, imu_drive.times_s, oxts_records(imu_drive, s, bias, imu_rng))
     atomic_write(
         sequence_dir / "calib_imu_to_velo.txt",
         "R: 1.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 1.0\nT: 0.0 0.0 0.0\n",

@@ -96,7 +96,7 @@ class Motion:
 
 @dataclass(frozen=True)
 class Drive:
-    """The ground-truth motion sampled at the scan times.
+    """The ground-truth motion sampled at a set of times (the scan times unless resampled).
 
     times_s : (F,) seconds from the first scan.
     station_m : (F,) distance along the route.
@@ -117,6 +117,10 @@ class Drive:
     segment: tuple[str, ...]
     route: Route
     motion: Motion
+
+    def at(self, times_s: np.ndarray) -> Drive:
+        """The same drive sampled at other times (seconds from the first scan)."""
+        return sample_drive(self.motion, self.route, times_s)
 
     @property
     def T_world_velo(self) -> np.ndarray:
@@ -150,20 +154,35 @@ def rotation_zyx(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.nda
 
 
 def plan_drive(
-    n_scans: int, scan_rate_hz: float, speed_mps: float, rng: np.random.Generator
+    n_scans: int,
+    scan_rate_hz: float,
+    speed_mps: float,
+    rng: np.random.Generator,
+    route_rng: np.random.Generator | None = None,
 ) -> Drive:
-    """Draw the motion, lay the route out for the distance it covers, and sample every scan time."""
+    """Draw the motion, lay the route out for the distance it covers, and sample every scan time.
+
+    route_rng : None lays out the default route (neucov.sim.route.build_route); a generator
+        draws a varied one (the order of the degenerate stretches, the turn's side and angle).
+    """
     motion = Motion.draw(speed_mps, rng)
     t = np.arange(n_scans) / scan_rate_hz
+    route = build_route(float(motion.station(t)[-1]), rng=route_rng)
+    return sample_drive(motion, route, t)
+
+
+def sample_drive(motion: Motion, route: Route, times_s: np.ndarray) -> Drive:
+    """The drive of ``motion`` along ``route`` sampled at ``times_s`` (N,) seconds (the scan
+    times, or the IMU's, which the same closed forms give at any rate)."""
+    t = np.asarray(times_s, dtype=np.float64)
     s = motion.station(t)
-    route = build_route(float(s[-1]))
     v, dv = motion.speed(t), motion.accel(t)
     yaw, kappa = route.heading(s), route.curvature(s)
     roll, pitch, droll, dpitch = motion.roll_pitch(t)
     dyaw = v * kappa
     tangent = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)])
     normal = np.column_stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)])
-    T = np.tile(np.eye(4), (n_scans, 1, 1))
+    T = np.tile(np.eye(4), (len(t), 1, 1))
     T[:, :3, :3] = rotation_zyx(roll, pitch, yaw)
     T[:, :2, 3] = route.point(s)
     T[:, 2, 3] = MOUNT_HEIGHT_M
