@@ -96,16 +96,19 @@ profiles:
   # sequence 00 by the pipeline's regime stage and printed beside these values), scans at 10 Hz,
   # eight simulated sequences held out whole (00-03 train, 04 validation, 05-07 test), a prior
   # map built from noisy mapping poses (1 cm / 0.05 deg per scan), Table 3 over the three test
-  # sequences. The Kalman settings (gyro noise matching the measured one-step yaw error, the
-  # floor) were chosen on sequence 00, never on a test sequence.
+  # sequences. The IMU runs at 100 Hz and every sequence has its own route. The filter's noise
+  # (gyro 0.01 rad/s, accel 0.1 m/s^2 per record, five and two times the simulated sensor's) is
+  # the best ADE of the fixed strategy over a 4 x 3 grid on validation sequence 04, never on a
+  # test sequence: at the sensor's own noise the filter is overconfident (NEES 160) because ICP's
+  # errors against a prior map are correlated from scan to scan (lag-1 correlation 0.5-0.8 on 04).
   demo:
     seed: 0
     sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], seed: 0, n_scans: 60,
-          scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024}
+          scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
                 pose_noise_m: 0.01, pose_noise_deg: 0.05}
-    perturbation: {regime: deployment, n_trials: 30, sigma_m: [0.022, 0.016, 0.010],
-                   sigma_deg: [0.05, 0.05, 0.17]}
+    perturbation: {regime: deployment, n_trials: 30, sigma_m: [0.018, 0.013, 0.009],
+                   sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
     # Whole sequences held out; the training split is a seeded subset of the four training
     # sequences' frames, the test sequences have every frame (the oracle needs each one).
@@ -119,7 +122,7 @@ profiles:
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
             sampling_gamma: 0.5, sampling_uniform_mix: 0.1}
     kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
-             gyro_noise_radps: 0.03,
+             gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # The same data in the paper's regime (1 m / 5 deg starts, wrong minima included): its Table 2
@@ -127,7 +130,7 @@ profiles:
   demo-paper:
     seed: 0
     sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], seed: 0, n_scans: 60,
-          scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024}
+          scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
                 pose_noise_m: 0.01, pose_noise_deg: 0.05}
     perturbation: {regime: paper, n_trials: 30, sigma_m: [1.0, 1.0, 1.0],
@@ -141,7 +144,7 @@ profiles:
     train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4}
     kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
-             gyro_noise_radps: 0.03,
+             gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # Tiny runs for the test suite.
