@@ -59,7 +59,10 @@ def main(kitti: Path, out: Path) -> None:
     sigma_deg = [round(max(s, 0.05), 3) for s in err.sigma_deg]
     perturbation = {"regime": "deployment", "n_trials": 30, "sigma_m": sigma_m,
                     "sigma_deg": sigma_deg}  # fmt: skip
-    kalman = {"strategies": ["fixed", "oracle", "hessian"], "floor_sensitivity": [0.25, 4.0]}
+    kalman = {
+        "strategies": ["fixed", "oracle", "hessian", "hessian_icp"],
+        "floor_sensitivity": [0.25, 4.0],
+    }
     cfg = build_config(deep_update(BASE, {"perturbation": perturbation, "kalman": kalman}))
     roots = {name: out / name for name in generate.TABLES}
     shard = generate.Shard("00", tuple(frames), ("test",) * len(frames))

@@ -36,7 +36,10 @@ from neucov.evaluation import (
     results_table,
 )
 from neucov.evaluation.fusion import to_imu_covariance
+from neucov.evaluation.strategies import build_strategies
+from neucov.generation import censi_covariance, hessian_covariance
 from neucov.generation import job as generate
+from neucov.icp.engine import IcpProblem
 from neucov.kalman import run_filter, simulate_imu, velocities_from_poses
 from neucov.lie import se3_adjoint, se3_exp, se3_inv, se3_log
 from neucov.store import CovarianceStore
@@ -180,6 +183,40 @@ def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_m
     np.testing.assert_allclose(ev.result("fixed").poses, dead_world, atol=1e-5)
     assert ev.result("fixed").ade_m > 10 * icp.ade_m  # 2 Hz IMU alone drifts; ICP does not
     assert icp.ade_m < 0.05
+
+
+@pytest.mark.parametrize("mode", ["shared", "closed_loop"])
+def test_closed_forms_at_the_icp_result_use_the_measured_pose_never_ground_truth(
+    reader, localizer, mode
+):
+    frames = list(range(40, 50))
+    settings = KalmanConfig(cov_floor_m=0.0, cov_floor_rad=0.0, measurement_mode=mode)
+    motion = motion_input(reader, frames, settings)
+    names = ["hessian_icp", "censi_icp"]
+    strategies = build_strategies(names, "00", frames, None, None, settings.floor_variances())
+    ev = evaluate_sequence(reader, frames, localizer, motion, strategies, settings)
+    radius = CFG.icp.max_correspondence_m
+    for name, closed_form in zip(names, (hessian_covariance, censi_covariance), strict=True):
+        r = ev.result(name)
+        for k, frame in enumerate(frames):
+            # The same closed form computed in world coordinates at the measured pose, with the
+            # map moved into the world: what a deployed system computes from its map and ICP.
+            problem, T_gt = localizer.problem(frame), reader.pose(frame)
+            world = IcpProblem(
+                problem.scan_points,
+                problem.map_points @ T_gt[:3, :3].T + T_gt[:3, 3],
+                problem.map_normals @ T_gt[:3, :3].T,
+            )
+            expected = closed_form(world, r.measurements[k], radius).cov
+            np.testing.assert_allclose(
+                r.measurement_covariances[k], expected, rtol=1e-5, atol=1e-14
+            )
+            at_truth = closed_form(problem, np.eye(4), radius).cov
+            assert not np.allclose(r.measurement_covariances[k], at_truth, rtol=1e-3, atol=0)
+        assert np.isfinite(r.ade_m) and r.nees is not None
+    if mode == "shared":
+        icp = ev.result("icp_only")
+        np.testing.assert_array_equal(ev.result("hessian_icp").measurements, icp.measurements)
 
 
 def test_closed_loop_gives_each_strategy_its_own_measurements(reader, localizer):

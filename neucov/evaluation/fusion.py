@@ -9,7 +9,7 @@ Ad(T_velo_imu). All twists are [u; omega].
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -153,18 +153,22 @@ def closed_loop_measurements(
     v_init_world: np.ndarray,
     P_init: np.ndarray,
     noise: ImuNoise,
-) -> np.ndarray:
+    covariance_at: Callable[[IcpMeasurement], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Run the filter online, ICP of each scan from the filter's own prediction.
 
-    Arguments as in :func:`fuse`, with the localizer in place of measurements. Returns the
-    (F, 4, 4) measured T_world_velo, NaN where there was none; fusing them with :func:`fuse`
-    repeats the online filter's arithmetic exactly.
+    Arguments as in :func:`fuse`, with the localizer in place of measurements; ``covariance_at``
+    (optional) gives each measurement's covariance from the measurement itself (a closed form at
+    the ICP result), in place of sig_velo, which then only marks the frames to measure. Returns
+    the (F, 4, 4) measured T_world_velo, NaN where there was none, and the (F, 6, 6) covariances
+    used; fusing them with :func:`fuse` repeats the online filter's arithmetic exactly.
     """
     imu, T_vi, rows, L = motion.imu, motion.T_velo_imu, motion.rows, motion.T_level_world
     T_iv, L_inv = se3_inv(T_vi), se3_inv(L)
     state = _nav(L @ T_init_world_velo @ T_vi, L[:3, :3] @ v_init_world)
     P = np.asarray(P_init, dtype=float)
     out = np.full((len(frames), 4, 4), np.nan)
+    used = np.full((len(frames), 6, 6), np.nan)
     for k, frame in enumerate(frames):
         if k > 0:
             state, P = propagate_records(state, P, imu, rows[k - 1], rows[k], noise)
@@ -174,7 +178,8 @@ def closed_loop_measurements(
         if m is None:
             continue
         out[k] = m.T_world_velo
+        used[k] = sig_velo[k] if covariance_at is None else covariance_at(m)
         T_meas_imu = L @ m.T_world_velo @ T_vi
-        step = update_pose(state, P, T_meas_imu, to_imu_covariance(sig_velo[k], T_vi))
+        step = update_pose(state, P, T_meas_imu, to_imu_covariance(used[k], T_vi))
         state, P = step.state, step.P
-    return out
+    return out, used

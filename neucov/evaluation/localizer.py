@@ -29,7 +29,12 @@ import numpy as np
 
 from neucov.datasets.reader import SequenceReader
 from neucov.errors import DataError
-from neucov.generation import LocalMapConfig, ProblemBuilder
+from neucov.generation import (
+    LocalMapConfig,
+    ProblemBuilder,
+    censi_covariance,
+    hessian_covariance,
+)
 from neucov.icp.engine import IcpEngine, IcpProblem
 from neucov.lie import se3_inv
 
@@ -64,15 +69,23 @@ class MapLocalizer:
     settings : the local-map settings of generation (the same maps, the same reduced scan),
         including the noise of the mapping poses (module docstring).
     seed : seeds the mapping-pose noise.
+    max_correspondence_m : the closed forms' correspondence radius (:meth:`closed_form`; cfg.icp's,
+        as dataset generation uses).
     """
 
     def __init__(
-        self, reader: SequenceReader, engine: IcpEngine, settings: LocalMapConfig, seed: int
+        self,
+        reader: SequenceReader,
+        engine: IcpEngine,
+        settings: LocalMapConfig,
+        seed: int,
+        max_correspondence_m: float = 1.0,
     ):
         self.reader = reader
         self.engine = engine
         self.settings = settings
         self.seed = seed
+        self.max_correspondence_m = float(max_correspondence_m)
         self.builder = ProblemBuilder(reader, settings, seed)
         self._problems: dict[int, IcpProblem | None] = {}
 
@@ -134,6 +147,24 @@ class MapLocalizer:
             inlier_rmse=float(result.inlier_rmse[0]),
             iterations=int(result.iterations[0]),
         )
+
+    def closed_form(self, measurement: IcpMeasurement, method: str) -> np.ndarray:
+        """(6, 6) the closed-form covariance ("hessian" or "censi",
+        neucov.generation.closed_forms) at the measurement's ICP result, scan frame, [u; omega].
+
+        Only what a deployed system has enters: the scan, its map and the pose ICP returned. The
+        map frame is anchored at the true pose, but the closed forms depend on the scan's pose
+        relative to the map alone, so they equal those computed in world coordinates at
+        T_world_velo.
+        """
+        methods = {"hessian": hessian_covariance, "censi": censi_covariance}
+        if method not in methods:
+            raise ValueError(f"closed_form: method must be one of {sorted(methods)}, got {method}")
+        problem = self.problem(measurement.frame)
+        if problem is None:
+            raise DataError("no local map for the closed form", frame=measurement.frame)
+        T_local = se3_inv(self.reader.pose(measurement.frame)) @ measurement.T_world_velo
+        return methods[method](problem, T_local, self.max_correspondence_m).cov
 
     def frames_with_map(self, frames: Sequence[int]) -> list[int]:
         """The frames of `frames` that get a measurement."""

@@ -21,8 +21,10 @@ LABELS = {
     "fixed_predicted": "Fixed covariance (mean of the predicted)",
     "predicted": "Predicted covariance",
     "oracle": "Oracle (Monte Carlo) covariance",
-    "hessian": "Hessian (closed form)",
-    "censi": "Censi (closed form)",
+    "hessian": "Hessian (closed form at ground truth)",
+    "censi": "Censi (closed form at ground truth)",
+    "hessian_icp": "Hessian (closed form at the ICP result)",
+    "censi_icp": "Censi (closed form at the ICP result)",
 }
 #: The paper's Table 3 (ADE, FDE in metres) on its one sequence.
 PAPER = {

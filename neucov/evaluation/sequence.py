@@ -25,6 +25,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import get_args
 
 import numpy as np
@@ -34,7 +35,7 @@ from neucov.errors import DataError, NeucovError
 from neucov.evaluation.fusion import closed_loop_measurements, fuse, icp_chain
 from neucov.evaluation.localizer import MapLocalizer
 from neucov.evaluation.motion import MotionInput
-from neucov.evaluation.strategies import StrategyCovariances
+from neucov.evaluation.strategies import StrategyCovariances, at_icp_result
 from neucov.kalman import (
     NeesSummary,
     ade,
@@ -219,20 +220,26 @@ def evaluate_sequence(
         _metrics("icp_only", chain.poses, None, None, T_gt, settings.alpha, measurements=shared)
     ]
     for strategy in strategies:
-        if strategy.covariances is None:
+        online = strategy.at_icp_result is not None
+        if strategy.covariances is None and not online:
             results.append(StrategyResult(strategy.name, skipped=strategy.skipped))
             continue
-        if np.shape(strategy.covariances) != (len(idx), 6, 6):
-            raise DataError(
-                f"strategy {strategy.name!r}, sequence {reader.sequence}: expected covariances "
-                f"({len(idx)}, 6, 6) for the frames with a map, "
-                f"got {np.shape(strategy.covariances)}"
-            )
         sig_velo = np.full((len(frames), 6, 6), np.nan)
-        sig_velo[idx] = strategy.covariances
+        if online:
+            covariance_at = partial(at_icp_result, strategy, localizer.closed_form, reader.sequence)
+            sig_velo[idx] = [covariance_at(chain.measurements[k]) for k in idx]
+        else:
+            covariance_at = None
+            if np.shape(strategy.covariances) != (len(idx), 6, 6):
+                raise DataError(
+                    f"strategy {strategy.name!r}, sequence {reader.sequence}: expected "
+                    f"covariances ({len(idx)}, 6, 6) for the frames with a map, "
+                    f"got {np.shape(strategy.covariances)}"
+                )
+            sig_velo[idx] = strategy.covariances
         meas = shared
         if settings.measurement_mode == "closed_loop":
-            meas = closed_loop_measurements(
+            meas, sig_velo = closed_loop_measurements(
                 localizer,
                 motion,
                 frames,
@@ -241,6 +248,7 @@ def evaluate_sequence(
                 v_init,
                 settings.P_init(),
                 settings.noise,
+                covariance_at,
             )
         results.append(_filter(strategy, meas, sig_velo, motion, T_gt, v_init, settings))
     return SequenceEvaluation(

@@ -42,6 +42,7 @@ def make_localizer(
         engine or make_engine(cfg.icp, cfg.generation.icp_threads),
         cfg.local_map,
         cfg.seed if seed is None else seed,
+        cfg.icp.max_correspondence_m,
     )
 
 

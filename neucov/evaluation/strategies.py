@@ -12,8 +12,11 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
     predicted  a CovariancePredictor (`neucov.learning.SequencePredictor` over a logged model,
                or any object with ``predict(sequence, frames)``)
     oracle     each frame's own Monte Carlo covariance from the table
-    hessian    the table's closed-form ``cov_hessian`` of each frame
-    censi      the table's closed-form ``cov_censi`` of each frame
+    hessian    the table's closed-form ``cov_hessian`` of each frame (at ground truth: a reference)
+    censi      the table's closed-form ``cov_censi`` of each frame (at ground truth: a reference)
+    hessian_icp, censi_icp  the same closed forms at each ICP result, as a deployed system has
+               them (the scan, its map and the pose ICP returned; computed while the filter runs,
+               neucov.evaluation.localizer.MapLocalizer.closed_form)
 
 Per-frame strategies need a row for every measured frame: when some are missing the strategy is
 skipped and the reason lists them (a partial oracle would not be comparable with the others). A
@@ -43,6 +46,8 @@ from neucov.store import CovarianceStore
 
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
 _TABLE_COLUMNS = {"oracle": "cov", "hessian": "cov_hessian", "censi": "cov_censi"}
+#: Strategies computed at each ICP result while the filter runs: name -> closed-form method.
+AT_ICP_RESULT = {"hessian_icp": "hessian", "censi_icp": "censi"}
 
 
 @runtime_checkable
@@ -57,13 +62,18 @@ class StrategyCovariances:
     """The measurement covariances of one strategy, or why it was skipped.
 
     name : strategy name.
-    covariances : (F, 6, 6) one per measured frame, or None when skipped.
+    covariances : (F, 6, 6) one per measured frame, or None when skipped or computed online.
     skipped : the reason, or None.
+    at_icp_result : the closed-form method ("hessian", "censi") when the covariances are computed
+        at each ICP result as the filter runs (neucov.evaluation.sequence), else None.
+    floor : (6,) variances the online covariances get added, as every other strategy's.
     """
 
     name: str
     covariances: np.ndarray | None
     skipped: str | None = None
+    at_icp_result: str | None = None
+    floor: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -127,6 +137,17 @@ def check_positive_definite(
             frame=int(frames[k]),
         )
     return C
+
+
+def at_icp_result(
+    strategy: StrategyCovariances, closed_form, sequence: str, measurement
+) -> np.ndarray:
+    """The online strategy's covariance of one ICP measurement: the closed form at its result
+    plus the strategy's floor, checked (``closed_form(measurement, method)`` computes it)."""
+    C = closed_form(measurement, strategy.at_icp_result)[None]
+    return check_positive_definite(
+        strategy.name, sequence, [measurement.frame], _floored(C, strategy.floor)
+    )[0]
 
 
 def _floored(C: np.ndarray, floor: np.ndarray | None) -> np.ndarray:
@@ -253,6 +274,9 @@ def build_strategies(
                     name, check_positive_definite(name, sequence, frames, _floored(mean, floor))
                 )
             )
+        elif name in AT_ICP_RESULT:
+            out.append(StrategyCovariances(name, None, at_icp_result=AT_ICP_RESULT[name],
+                                           floor=floor))  # fmt: skip
         elif table is None:
             out.append(StrategyCovariances(name, None, "no covariances table given"))
         else:

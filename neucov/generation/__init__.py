@@ -3,9 +3,11 @@ estimate, closed forms and splits, written to the covariances table.
 
 The entry function is `neucov.generation.job.process_shard` (with `plan` / `dry_run` around
 it; the flows in `neucov.flows.generate` run shards). What other stages may use is exported
-here: the start-distribution regime check, and the one builder of a scan's ICP problem.
+here: the start-distribution regime check, the one builder of a scan's ICP problem, and the
+closed-form covariances (the evaluation computes them at each ICP result).
 """
 
+from neucov.generation.closed_forms import censi_covariance, hessian_covariance
 from neucov.generation.localmap import LocalMapConfig, ProblemBuilder, ScanProblem, mapping_pose
 from neucov.generation.regime import REGIMES, RegimeMismatchError, check_regime
 
@@ -15,6 +17,8 @@ __all__ = [
     "ProblemBuilder",
     "RegimeMismatchError",
     "ScanProblem",
+    "censi_covariance",
     "check_regime",
+    "hessian_covariance",
     "mapping_pose",
 ]

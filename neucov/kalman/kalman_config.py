@@ -18,7 +18,10 @@ from neucov.sections import _Section
 #: How the filters get their ICP measurements (neucov.evaluation.sequence explains both).
 MeasurementMode = Literal["shared", "closed_loop"]
 #: The measurement covariances a filter can be fed (neucov.evaluation.strategies builds them).
-Strategy = Literal["fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"]
+Strategy = Literal[
+    "fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi", "hessian_icp",
+    "censi_icp",
+]  # fmt: skip
 
 
 class _Measurements(_Section):
