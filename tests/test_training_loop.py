@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from reference_kl import kl_reference
 
 from neucov.config import ModelConfig, TrainConfig
 from neucov.datasets import KittiOdometryReader
@@ -20,6 +21,7 @@ from neucov.learning.checkpoint import save_weights
 from neucov.learning.data import ScanPreparer, SplitData
 from neucov.learning.inference import predict_covariances
 from neucov.learning.loop import evaluate_split, fit
+from neucov.learning.loss import RESOLUTION_VAR
 from neucov.learning.model import build_model
 from neucov.learning.trainset import ScanStore, Target
 from neucov.learning.warmstart import checkpoint_state_dict, load_backbone
@@ -96,6 +98,23 @@ def test_early_stopping_returns_the_best_epoch_and_the_fitted_scale(splits, tmp_
     assert metrics.kl == pytest.approx(result.best_val_kl, rel=1e-9)
     geo = np.exp(0.5 * np.log(np.diagonal(train.Y, axis1=1, axis2=2)).mean(axis=0))
     np.testing.assert_allclose(result.model.head.axis_scale.numpy(), geo, rtol=1e-6)
+
+
+def test_early_stopping_on_the_median_kl_keeps_the_epoch_of_the_lowest_median(splits, tmp_path):
+    train, val = splits
+    prep = ScanPreparer(0.8)
+    s = SETTINGS.model_copy(update=dict(epochs=5, patience=2, lr=0.05, early_stopping="median_kl"))
+    result = fit(_model(), train, val, prep, s, tmp_path)
+    medians = [h.val.kl_median for h in result.history]
+    best = int(np.argmin(medians))
+    assert result.best_epoch == best
+    assert result.best_val_kl == result.history[best].val.kl  # reported: that epoch's mean KL
+    _, metrics, Y_hat = evaluate_split(result.model, val, prep, s)
+    # The median is the per-scan KL's, against an independent KL (torch.distributions).
+    floor = np.diag(RESOLUTION_VAR)
+    per_scan = kl_reference(Y_hat.astype(np.float64) + floor, val.Y + floor)
+    assert metrics.kl_median == pytest.approx(np.median(per_scan), rel=1e-4)
+    assert metrics.kl_median == pytest.approx(medians[best], rel=1e-9)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):

@@ -55,9 +55,10 @@ def metrics_of(Y_hat: np.ndarray, Y_gt: np.ndarray) -> CovarianceMetrics:
 
 
 def metrics_dict(m: CovarianceMetrics, prefix: str) -> dict[str, float]:
-    """{prefix_kl, prefix_mae, prefix_mae_x, prefix_mae_y, prefix_mae_yaw}."""
+    """{prefix_kl, prefix_kl_median, prefix_mae, prefix_mae_x, prefix_mae_y, prefix_mae_yaw}."""
     return {
         f"{prefix}_kl": m.kl,
+        f"{prefix}_kl_median": m.kl_median,
         f"{prefix}_mae": m.mae_upper,
         f"{prefix}_mae_x": m.mae_x,
         f"{prefix}_mae_y": m.mae_y,

@@ -41,7 +41,8 @@ class EpochRecord:
 
 @dataclass(frozen=True)
 class FitResult:
-    """The model holds the best epoch's weights (lowest validation KL)."""
+    """The model holds the best epoch's weights: the lowest validation score (the mean or the
+    median KL, TrainConfig.early_stopping); ``best_val_kl`` is that epoch's mean KL."""
 
     model: torch.nn.Module
     history: list[EpochRecord]
@@ -92,7 +93,9 @@ def fit(
     device = model_device(model)
     optimiser = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     history: list[EpochRecord] = []
-    start, best_kl, best_epoch, bad = 0, float("inf"), -1, 0
+    # best_score decides (the early_stopping criterion); best_kl is that epoch's mean KL, the
+    # number every run reports, so runs stopped on different criteria stay comparable.
+    start, best_score, best_kl, best_epoch, bad = 0, float("inf"), float("inf"), -1, 0
     last = checkpoint_dir / ckpt.LAST
     if resume and last.is_file():
         state = ckpt.load_checkpoint(last)
@@ -105,6 +108,7 @@ def fit(
             state["best_epoch"],
             state["bad_epochs"],
         )
+        best_score = state.get("best_val_score", best_kl)
         history = [_record_from_dict(h) for h in state["history"]]
         log.info("resumed from %s after epoch %d", last, state["epoch"])
     else:
@@ -145,8 +149,9 @@ def fit(
             n_samples,
         )
         history.append(record)
-        if val_metrics.kl < best_kl:
-            best_kl, best_epoch, bad = val_metrics.kl, epoch, 0
+        score = val_metrics.kl_median if s.early_stopping == "median_kl" else val_metrics.kl
+        if score < best_score:
+            best_score, best_kl, best_epoch, bad = score, val_metrics.kl, epoch, 0
             ckpt.save_atomic(
                 {"model": model.state_dict(), "epoch": epoch}, checkpoint_dir / ckpt.BEST
             )
@@ -159,6 +164,7 @@ def fit(
                 "optimiser": optimiser.state_dict(),
                 "epoch": epoch,
                 "best_val_kl": best_kl,
+                "best_val_score": best_score,
                 "best_epoch": best_epoch,
                 "bad_epochs": bad,
                 "history": [asdict(h) for h in history],
@@ -168,14 +174,16 @@ def fit(
             last,
         )
         log.info(
-            "epoch %d/%d: train loss %.4g KL %.4g, val KL %.4g (best %.4g at %d) %.1f s, "
-            "ETA %.0f s",
+            "epoch %d/%d: train loss %.4g KL %.4g, val KL %.4g, median %.4g (best by %s: %.4g "
+            "at %d) %.1f s, ETA %.0f s",
             epoch + 1,
             s.epochs,
             record.train_loss,
             train_metrics.kl,
             val_metrics.kl,
-            best_kl,
+            val_metrics.kl_median,
+            s.early_stopping,
+            best_score,
             best_epoch + 1,
             record.seconds,
             eta_s([h.seconds for h in history[resumed_from:]], s.epochs - epoch - 1),

@@ -161,20 +161,25 @@ def mae_axis(Y_hat: Tensor, Y_gt: Tensor, axis: str) -> Tensor:
 
 @dataclass(frozen=True)
 class CovarianceMetrics:
-    """Batch averages: KL(N(0, Y_hat) || N(0, Y_gt)), MAE (upper triangle), MAE of x, y, yaw."""
+    """Batch averages: KL(N(0, Y_hat) || N(0, Y_gt)), MAE (upper triangle), MAE of x, y, yaw;
+    and the median KL over the batch's scans (robust to the few targets that set the mean)."""
 
     kl: float
     mae_upper: float
     mae_x: float
     mae_y: float
     mae_yaw: float
+    kl_median: float = float("nan")
 
 
 @torch.no_grad()
 def covariance_metrics(Y_hat: Tensor, Y_gt: Tensor) -> CovarianceMetrics:
     """Metrics of (B, 6, 6) predictions against ground truth (both regularised for the KL)."""
+    kl = gaussian_kl(Y_hat, Y_gt)
     return CovarianceMetrics(
-        kl=float(gaussian_kl(Y_hat, Y_gt).mean()),
+        kl=float(kl.mean()),
+        # torch.median takes the lower middle of an even count; the metric is the usual median.
+        kl_median=float(torch.quantile(kl, 0.5)) if kl.numel() else float("nan"),
         mae_upper=float(mae_upper(Y_hat, Y_gt)),
         mae_x=float(mae_axis(Y_hat, Y_gt, "x")),
         mae_y=float(mae_axis(Y_hat, Y_gt, "y")),

@@ -41,7 +41,9 @@ class TrainConfig(_Section):
     with probability proportional to max |Y_ij|, "tempered" proportional to max |Y_ij|^gamma
     (``sampling_gamma``) mixed with the uniform law (``sampling_uniform_mix``), "uniform" gives
     every scan the same weight; the effective sample size of the weights is logged.
-    ``patience`` epochs without a better validation KL stop the run.
+    ``patience`` epochs without a better validation score stop the run, and the best epoch's
+    weights are kept; ``early_stopping`` names the score: "mean_kl" (the paper's validation KL)
+    or "median_kl" (the median over the validation scans, which a few wide targets cannot set).
     ``init_from`` is an MLflow model URI or a checkpoint path whose backbone weights start the
     run. ``num_threads`` 0 leaves torch's default. ``table_version`` reads the covariances table
     as it was at that Delta version (None: the newest; the version read is logged either way).
@@ -60,6 +62,7 @@ class TrainConfig(_Section):
     beta: float = Field(0.9, ge=0)
     huber_delta: float = Field(1.0, gt=0)
     patience: int = Field(5, ge=1)
+    early_stopping: Literal["mean_kl", "median_kl"] = "mean_kl"
     augment: bool = True
     max_translation_m: float = Field(2.0, ge=0)
     max_yaw_deg: float = Field(180.0, ge=0, le=180)
