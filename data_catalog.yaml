@@ -120,8 +120,8 @@ profiles:
             n_points: 2048}
     train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
-            sampling_gamma: 0.5, sampling_uniform_mix: 0.1}
-    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
+            sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl}
+    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian, hessian_icp],
              gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
@@ -143,7 +143,7 @@ profiles:
             n_points: 2048}
     train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4}
-    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian],
+    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian, hessian_icp],
              gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}

@@ -537,6 +537,32 @@ def train(
     )
 
 
+@app.command("learning-curve")
+@handle_errors
+def learning_curve_command(
+    dataset: DatasetOpt = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    sizes: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated training-set sizes (default: n/8, n/4, n/2, n)."),
+    ] = None,
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds, one run each.")] = "0",
+) -> None:
+    """Test KL against the number of training scans (flow `learning_curve`), in MLflow."""
+    spec = _spec(profile, overrides, dataset)
+    with _prefect():
+        from neucov.flows.train import learning_curve_flow
+
+        result = learning_curve_flow(
+            spec=spec,
+            sizes=[int(v) for v in sizes.split(",")] if sizes else None,
+            seeds=[int(v) for v in seeds.split(",")],
+        )
+    out.print(result["markdown"])
+    out.print(f"plot: {result['plot']}")
+
+
 @app.command("evaluate-model")
 @handle_errors
 def evaluate_model_command(
@@ -578,7 +604,11 @@ def evaluate_kalman_command(
         typer.Option(help="Model for the predicted strategy (default: the registered champion)."),
     ] = None,
     strategies: Annotated[
-        str | None, typer.Option(help="Comma-separated: fixed,predicted,oracle,hessian,censi.")
+        str | None,
+        typer.Option(
+            help="Comma-separated: fixed, fixed_predicted, predicted, oracle, hessian, censi, "
+            "hessian_icp, censi_icp (closed forms at the ICP result)."
+        ),
     ] = None,
 ) -> None:
     """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""

@@ -489,6 +489,69 @@ def _epoch_metrics(r) -> None:
     log_metrics(values, step=r.epoch)
 
 
+@dataclass(frozen=True)
+class CurveRun:
+    """A tracked learning curve: its MLflow run, its points, the table and the plot."""
+
+    run_id: str
+    points: list
+    markdown: str
+    plot: Path
+
+
+def track_learning_curve(
+    catalog,
+    cfg: NeucovConfig,
+    sizes: list[int],
+    seeds: list[int],
+    dataset: str = "sim",
+) -> CurveRun:
+    """The learning curve (`neucov.learning.curve.learning_curve`) inside one MLflow run: the
+    configuration, one ``curve.*`` metric per point (step = training scans, one series per
+    seed), and the table and plot as artifacts (also under the reports folder)."""
+    from neucov import learning
+    from neucov.learning.curve import curve_markdown, learning_curve, plot_curve
+
+    data = learning.load_data(catalog.store(), lambda seq: catalog.open_sequence(dataset, seq), cfg)
+    key = learning.training_key(cfg)
+    folder = catalog.path("reports") / "learning_curve" / key
+    with run(catalog, EXPERIMENT, f"learning-curve-{key}") as active:
+        log_config(
+            cfg,
+            {
+                "neucov.kind": "learning_curve",
+                "neucov.variant": learning.variant_name(cfg),
+                "neucov.data_hash": cfg.result_hash(),
+                "neucov.regime": cfg.perturbation.regime,
+                "neucov.curve_sizes": ",".join(str(n) for n in sizes),
+                "neucov.curve_seeds": ",".join(str(n) for n in seeds),
+            },
+        )
+
+        def log_point(point) -> None:
+            log.info(
+                "learning curve: %d training scans, seed %d: test KL median %.4g (%.0f s)",
+                point.n_train, point.seed, point.test_kl_median, point.seconds,
+            )  # fmt: skip
+            metrics = {
+                f"curve.seed{point.seed}.test_kl_median": point.test_kl_median,
+                f"curve.seed{point.seed}.test_kl_mean": point.test_kl_mean,
+                f"curve.seed{point.seed}.best_val_kl": point.best_val_kl,
+            }
+            mlflow.log_metrics(metrics, step=point.n_train)
+
+        points = learning_curve(
+            data, cfg, sizes, catalog.path("checkpoints") / f"curve-{key}", seeds, log_point
+        )
+        markdown = curve_markdown(points)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "learning_curve.md").write_text(markdown + "\n")
+        plot = plot_curve(points, folder / "learning_curve.png", f"learning curve ({key})")
+        mlflow.log_artifact(str(folder / "learning_curve.md"), "learning_curve")
+        mlflow.log_artifact(str(plot), "learning_curve")
+        return CurveRun(active.info.run_id, points, markdown, plot)
+
+
 def track_training(
     catalog,
     cfg: NeucovConfig,

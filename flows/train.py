@@ -84,6 +84,34 @@ def train_covariance_model(
     }
 
 
+@flow(name="learning_curve", log_prints=True, flow_run_name=run_namer("curve"))
+def learning_curve_flow(
+    spec: RunSpec = RunSpec(), sizes: list[int] | None = None, seeds: list[int] | None = None
+) -> dict[str, Any]:
+    """Test KL against the number of training scans (neucov.learning.curve), tracked in MLflow.
+    ``sizes`` default: four sizes doubling up to the training split's size."""
+    spec = spec.resolved()
+    if not sizes:
+        n = spec.cfg.split.n_train
+        sizes = sorted({max(1, n // 8), max(1, n // 4), max(1, n // 2), n})
+    result = tracking.track_learning_curve(
+        spec.catalog(), spec.cfg, list(sizes), list(seeds or [0]), spec.dataset
+    )
+    _link_mlflow_run(result.run_id)
+    create_markdown_artifact(
+        markdown="# Learning curve\n\n" + result.markdown, key="learning-curve",
+        description="test KL against training scans",
+    )  # fmt: skip
+    print(result.markdown)
+    print(f"plot: {result.plot}")
+    return {
+        "run_id": result.run_id,
+        "markdown": result.markdown,
+        "plot": str(result.plot),
+        "points": [p.__dict__ for p in result.points],
+    }
+
+
 @flow(name="evaluate_covariance_model", log_prints=True, flow_run_name=run_namer("table2"))
 def evaluate_covariance_model(
     spec: RunSpec = RunSpec(), model_uris: dict[str, str] | None = None
