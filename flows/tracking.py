@@ -577,6 +577,7 @@ def track_training(
     run_name = run_name or f"{variant}-{key}"
     checkpoint_dir = catalog.path("checkpoints") / run_name
     previous_run = learning.previous_run_id(checkpoint_dir) if resume else None
+    use_catalog(catalog)  # a models:/ URI of init_from lives in the catalog's tracking store
     state = init_state(cfg.train.init_from) if cfg.train.init_from else None
     entry = catalog.entry("covariance_model")
     name, alias = str(entry.get("name")), str(entry.get("alias", "champion"))

@@ -7,6 +7,9 @@ the model loaded back from the registry must reproduce the test metrics logged w
 
 from __future__ import annotations
 
+import tempfile
+
+import mlflow
 import numpy as np
 import pytest
 import torch
@@ -152,6 +155,9 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     warm_cfg = catalog.config(
         "test", {**DATA, "train": {**tiny["train"], "init_from": pre.model_uri}}
     )
+    # As in a new process (`neucov pretrain`, then `neucov train --init-from`): MLflow points
+    # elsewhere until the training call points it at the catalog's store.
+    mlflow.set_tracking_uri(f"sqlite:///{tempfile.mkdtemp()}/elsewhere.db")
     warm = track_training(catalog, warm_cfg)
     assert warm.trained.variant == "cylinder3d-pretrained" and warm.version == "2"
     assert warm.trained.warm_start.loaded and warm.trained.warm_start.missing == ()
