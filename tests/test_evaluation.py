@@ -487,8 +487,12 @@ def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer,
         assert r.nees is not None and np.isfinite(r.nees.mean_nees) and r.nis.n_steps == 35
     rows = kf_rows(ev, "abc", model_uri="models:/m@champion")
     assert [r["strategy"] for r in rows] == [
-        "icp_only", "fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi"
+        "icp_only", "fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi",
+        "hessian_icp", "censi_icp",
     ]  # fmt: skip
+    # At the ICP result the closed forms are what a deployed system has; at ground truth they
+    # are a reference. ICP ends within centimetres of the truth here, so the two agree closely.
+    assert ade["hessian_icp"] == pytest.approx(ade["hessian"], rel=0.2)
     tables.to_table("kf_results", rows)  # fits the schema
     assert "| 00 | Oracle (Monte Carlo) covariance |" in table and "0.05609 / 0.05321" in table
 
