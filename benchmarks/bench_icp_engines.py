@@ -2,7 +2,8 @@
 
 For each reference frame: the local map (scans k-20..k+10 without k, moved with the ground truth
 into scan k's frame, 1 m voxels, Open3D normals with hybrid radius 3 m / 30 neighbours), the scan
-at 0.1 m, n initial poses T = exp(xi), xi ~ N(0, diag(1 m, 1 m, 1 m, 5 deg, 5 deg, 5 deg)).
+at 0.1 m, n initial poses T = exp(xi), xi ~ N(0, diag(1 m, 1 m, 1 m, 5 deg, 5 deg, 5 deg)), or with
+``--regime deployment`` the deployment regime's centimetre starts (REGIME_SIGMA).
 
 - reference: Open3dEngine at its fastest setting here, one Open3D thread per process and one
   process per core; run twice, from two seeds, for the covariance noise floor;
@@ -25,12 +26,18 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.generation.covariance import kl_gaussian
 from neucov.icp.engine import IcpConfig, IcpProblem
 from neucov.icp.fast_engine import FastEngine
 from neucov.lie import se3_exp, se3_log
 
-SIGMA = np.r_[1.0, 1.0, 1.0, np.deg2rad([5.0, 5.0, 5.0])]
+#: Start sigmas (m, m, m, rad, rad, rad) per regime: the paper's 1 m / 5 deg, and the deployment
+#: regime's on this sample (the filter's one-step prediction error that
+#: scripts/kitti_deployment.py measures on KITTI 00 frames 0-40).
+REGIME_SIGMA = {
+    "paper": np.r_[1.0, 1.0, 1.0, np.deg2rad([5.0, 5.0, 5.0])],
+    "deployment": np.r_[0.0587, 0.0241, 0.0174, np.deg2rad([0.087, 0.098, 0.100])],
+}
+SIGMA = REGIME_SIGMA["paper"]
 
 
 def kitti_problem(root: Path, k: int) -> IcpProblem:
@@ -53,8 +60,8 @@ def kitti_problem(root: Path, k: int) -> IcpProblem:
     return IcpProblem(scan, local.points, local.normals)
 
 
-def initial_poses(n: int, seed: int) -> np.ndarray:
-    return se3_exp(np.random.default_rng(seed).normal(size=(n, 6)) * SIGMA)
+def initial_poses(n: int, seed: int, sigma: np.ndarray = SIGMA) -> np.ndarray:
+    return se3_exp(np.random.default_rng(seed).normal(size=(n, 6)) * sigma)
 
 
 def _reference_worker(args):
@@ -79,13 +86,18 @@ def covariance(T_hat: np.ndarray) -> np.ndarray:
 
 
 def kl_or_nan(Y_p: np.ndarray, Y_q: np.ndarray) -> float:
-    """KL(N(0, Y_p) || N(0, Y_q)); NaN when a covariance is singular (n < 7 trials, say)."""
+    """Bare KL(N(0, Y_p) || N(0, Y_q)) (no resolution floor, the library's KL,
+    neucov.learning.loss); NaN when a covariance is singular (n < 7 trials, say)."""
+    import torch
+
     from neucov.errors import NeucovError
+    from neucov.learning.loss import gaussian_kl
 
     try:
-        return float(kl_gaussian(Y_p, Y_q))
+        kl = gaussian_kl(torch.as_tensor(Y_p), torch.as_tensor(Y_q), resolution_var=None)
     except NeucovError:
         return float("nan")
+    return float(kl)
 
 
 def agreement(Ta, Tb):
@@ -94,11 +106,13 @@ def agreement(Ta, Tb):
     return float(np.mean((np.linalg.norm(D[:, :3, 3], axis=1) < 0.01) & (ang < 0.05)))
 
 
-def bench_frame(root: Path, k: int, n: int, n_proc: int, params: IcpConfig) -> dict:
+def bench_frame(
+    root: Path, k: int, n: int, n_proc: int, params: IcpConfig, sigma: np.ndarray = SIGMA
+) -> dict:
     t = time.perf_counter()
     problem = kitti_problem(root, k)
     t_problem = time.perf_counter() - t
-    T0a, T0b = initial_poses(n, 1000 + k), initial_poses(n, 2000 + k)
+    T0a, T0b = initial_poses(n, 1000 + k, sigma), initial_poses(n, 2000 + k, sigma)
     ref_a, s_ref = run_reference(problem, T0a, params, n_proc)
     ref_b, _ = run_reference(problem, T0b, params, n_proc)
 
@@ -153,11 +167,14 @@ def main() -> None:
     ap.add_argument("--kitti-root", type=Path, default=default_root)
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--output", type=Path)
+    ap.add_argument("--regime", choices=sorted(REGIME_SIGMA), default="paper")
     args = ap.parse_args()
     params = IcpConfig()
+    sigma = REGIME_SIGMA[args.regime]
+    print(f"regime {args.regime}: start sigmas {np.round(sigma, 5).tolist()} (m, rad)")
     rows = []
     for k in args.frames:
-        row = bench_frame(args.kitti_root, k, args.n_trials, args.cores, params)
+        row = bench_frame(args.kitti_root, k, args.n_trials, args.cores, params, sigma)
         rows.append(row)
         p = row["profile"]
         print(
@@ -184,7 +201,8 @@ def main() -> None:
     total["speedup"] = total["fast_trials_per_s"] / total["reference_trials_per_s"]
     print(f"overall: x{total['speedup']:.1f}")
     if args.output:
-        args.output.write_text(json.dumps({"frames": rows, "overall": total}, indent=2))
+        out = {"regime": args.regime, "frames": rows, "overall": total}
+        args.output.write_text(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
