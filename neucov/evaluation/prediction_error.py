@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.figures import save_figure
+
 
 @dataclass(frozen=True)
 class PredictionError:
@@ -118,11 +120,9 @@ def plot_prediction_error(error: PredictionError, path: str | Path, title: str =
         ax.set_title(f"{names[i]}: rms {sd:.3g}")
     fig.suptitle(title or f"one-step IMU prediction error ({len(error.errors)} steps)")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    saved = save_figure(fig, path)
     plt.close(fig)
-    return path
+    return saved
 
 
 def chain_prediction_errors(reader, localizer, motion, frames, gravity_mps2: float):

@@ -13,6 +13,7 @@ import numpy as np
 
 from neucov.evaluation.report import LABELS, label
 from neucov.evaluation.sequence import SequenceEvaluation
+from neucov.figures import save_figure
 from neucov.kalman.metrics import covariance_ellipse
 
 _COLOURS = {
@@ -35,12 +36,7 @@ def _figure(width_in: float = 8.0, height_in: float = 6.0):
 
 
 def _save(fig, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def _ran(evaluation: SequenceEvaluation, strategies: Sequence[str] | None):

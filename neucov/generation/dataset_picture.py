@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.figures import save_figure
 from neucov.sql import AXES, connect
 
 UNITS = ("cm", "cm", "cm", "deg", "deg", "deg")
@@ -83,9 +84,7 @@ def _plot(p: SequencePicture, path: Path) -> Path:
     ax_t.legend(loc="upper right", ncols=3)
     ax_r.legend(loc="upper right", ncols=3)
     ax_t.set_title(f"sequence {p.sequence}: ICP error standard deviation along the drive")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def markdown(sequences: list[SequencePicture]) -> str:

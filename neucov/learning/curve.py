@@ -20,6 +20,7 @@ import numpy as np
 
 from neucov.config import NeucovConfig
 from neucov.errors import NeucovError
+from neucov.figures import save_figure
 from neucov.learning.data import SplitData, TrainingData
 from neucov.learning.fit import train_model
 from neucov.learning.table2 import kl_per_scan
@@ -146,8 +147,6 @@ def plot_curve(points: Sequence[CurvePoint], path: str | Path, title: str = "") 
     ax.set_title(title or "learning curve")
     ax.legend()
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    saved = save_figure(fig, path)
     plt.close(fig)
-    return path
+    return saved

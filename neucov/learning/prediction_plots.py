@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.figures import save_figure
 from neucov.kalman.metrics import covariance_ellipse
 
 AXIS_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -37,9 +38,9 @@ def plot_variances(Y_hat: np.ndarray, Y_gt: np.ndarray, path: Path, title: str =
         ax.set_ylabel("predicted")
     fig.suptitle(title or "predicted vs ground-truth variance")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    saved = save_figure(fig, path)
     plt.close(fig)
-    return path
+    return saved
 
 
 def plot_scan_ellipses(
@@ -64,6 +65,6 @@ def plot_scan_ellipses(
         ax.set_title(f"{label}: ellipses x{gain:.3g}")
         ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    saved = save_figure(fig, path)
     plt.close(fig)
-    return path
+    return saved
