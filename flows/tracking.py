@@ -538,7 +538,7 @@ def track_learning_curve(
                 f"curve.seed{point.seed}.test_kl_mean": point.test_kl_mean,
                 f"curve.seed{point.seed}.best_val_kl": point.best_val_kl,
             }
-            mlflow.log_metrics(metrics, step=point.n_train)
+            log_metrics(metrics, step=point.n_train)
 
         points = learning_curve(
             data, cfg, sizes, catalog.path("checkpoints") / f"curve-{key}", seeds, log_point

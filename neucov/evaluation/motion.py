@@ -27,6 +27,7 @@ from neucov.datasets.reader import ImuRecords, SequenceReader
 from neucov.errors import DataError, NeucovError
 from neucov.kalman import simulate_imu
 from neucov.kalman.kalman_config import KalmanConfig
+from neucov.lie import so3_exp
 
 EXTRINSIC_FILE = "calib_imu_to_velo.txt"
 
@@ -176,10 +177,7 @@ def level_frame(reader: SequenceReader, T_velo_imu: np.ndarray) -> tuple[np.ndar
     if not (np.isfinite(roll) and np.isfinite(pitch)):
         raise DataError(f"OXTS roll {roll} / pitch {pitch} of the first record", oxts.path, 0)
     T = np.eye(4)
-    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-    R_level_imu = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]) @ np.array(
-        [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]]
-    )
+    R_level_imu = so3_exp(np.array([0.0, pitch, 0.0])) @ so3_exp(np.array([roll, 0.0, 0.0]))
     T[:3, :3] = R_level_imu @ np.asarray(T_velo_imu)[:3, :3].T
     return T, f"OXTS roll {np.rad2deg(roll):.3f} deg, pitch {np.rad2deg(pitch):.3f} deg at frame 0"
 

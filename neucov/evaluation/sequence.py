@@ -225,9 +225,13 @@ def evaluate_sequence(
             results.append(StrategyResult(strategy.name, skipped=strategy.skipped))
             continue
         sig_velo = np.full((len(frames), 6, 6), np.nan)
+        closed_loop = settings.measurement_mode == "closed_loop"
         if online:
             covariance_at = partial(at_icp_result, strategy, localizer.closed_form, reader.sequence)
-            sig_velo[idx] = [covariance_at(chain.measurements[k]) for k in idx]
+            # Closed loop computes them at its own measurements; here they only mark the frames.
+            sig_velo[idx] = (
+                np.eye(6) if closed_loop else [covariance_at(chain.measurements[k]) for k in idx]
+            )
         else:
             covariance_at = None
             if np.shape(strategy.covariances) != (len(idx), 6, 6):
@@ -238,7 +242,7 @@ def evaluate_sequence(
                 )
             sig_velo[idx] = strategy.covariances
         meas = shared
-        if settings.measurement_mode == "closed_loop":
+        if closed_loop:
             meas, sig_velo = closed_loop_measurements(
                 localizer,
                 motion,

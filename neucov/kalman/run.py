@@ -122,8 +122,7 @@ def run_filter(
     steps: list[FilterStep] = []
     for k in range(F):
         if k > 0:
-            gyro, accel = imu.gyro_radps[k - 1], imu.accel_mps2[k - 1]
-            state, P = propagate(state, P, gyro, accel, t[k] - t[k - 1], noise)
+            state, P = propagate_records(state, P, imu, k - 1, k, noise)
         if sigmas[k] is None:
             steps.append(FilterStep(state, P))
             continue
@@ -139,7 +138,7 @@ def propagate_records(
     """Propagate from the time of record ``start`` to that of record ``stop`` (> start) through
     records start .. stop-1, each held over its interval (neucov.kalman.filter.propagate): one
     scan interval when the IMU runs faster than the scans."""
-    t = imu.times_s
+    t = np.asarray(imu.times_s, dtype=float)
     for i in range(start, stop):
         state, P = propagate(state, P, imu.gyro_radps[i], imu.accel_mps2[i], t[i + 1] - t[i], noise)
     return state, P
