@@ -110,7 +110,7 @@ def evaluate_kalman(
         spec = spec.with_config(kalman={"strategies": list(strategies)})
     catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     if predictor is None and "predicted" in cfg.kalman.strategies:
-        predictor = _predictor(model_uri, catalog, dataset, cfg.result_hash())
+        predictor = _predictor(model_uri, catalog, dataset, tracking.model_data_key(cfg))
     params = evaluation_params(cfg, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
     sequences = sequences or catalog.sequences(dataset)

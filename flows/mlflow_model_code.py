@@ -12,6 +12,9 @@ Signature (stored with the model):
               points       array of doubles, the scan's (N, 3) points in the LiDAR frame [m],
                            flattened row-major (an (N, 3) array per cell is accepted too)
               reflectance  optional array of N doubles in [0, 1] (zeros when absent)
+              closed_form  a hybrid model's input: 36 doubles, the row-major (6, 6) closed-form
+                           covariance at the scan's ICP result [m^2, rad^2] (the point-to-plane
+                           Hessian's sigma^2 H^-1); ignored by a scan-only model
     output  (B, 36) float64: row-major 6x6 covariance Y_hat [m^2, rad^2], twist order
             [u; omega] = (x, y, z, roll, pitch, yaw)
 """
@@ -27,7 +30,7 @@ from mlflow.pyfunc import PythonModel
 
 from neucov.errors import DataError
 from neucov.learning.checkpoint import WEIGHTS
-from neucov.learning.predictor import WeightsModel, parse_scans
+from neucov.learning.predictor import WeightsModel, parse_closed_forms, parse_scans
 
 
 class CovariancePyfunc(PythonModel):
@@ -46,7 +49,15 @@ class CovariancePyfunc(PythonModel):
             raise DataError(f"model input needs a 'points' column, got {list(model_input)}")
         refl = list(model_input["reflectance"]) if "reflectance" in model_input else None
         scans = parse_scans(list(model_input["points"]), refl)
-        return self.weights.predict(scans).reshape(len(scans), 36)
+        closed_forms = None
+        if self.weights.closed_form_input is not None:
+            if "closed_form" not in model_input:
+                raise DataError(
+                    "this covariance model is a hybrid: its input needs a 'closed_form' column "
+                    "(36 doubles, the closed form at each scan's ICP result)"
+                )
+            closed_forms = parse_closed_forms(list(model_input["closed_form"]))
+        return self.weights.predict(scans, closed_forms).reshape(len(scans), 36)
 
 
 set_model(CovariancePyfunc())

@@ -125,7 +125,8 @@ def neucov_pipeline(
     catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     sequences = [sequence] if sequence else list(cfg.sim.sequences)
     stages: dict[str, float] = {}
-    n_stages = 5 + (cfg.perturbation.regime == "deployment")
+    compared = [m for m in cfg.train.compare_closed_form_inputs if m != cfg.model.closed_form_input]
+    n_stages = 5 + (cfg.perturbation.regime == "deployment") + len(compared)
 
     def stage(name: str, fn, *args, **kwargs):
         print(f"[neucov] stage {len(stages) + 1}/{n_stages}: {name}")
@@ -153,6 +154,12 @@ def neucov_pipeline(
         )
     generated = stage("generate covariances", generate_covariances, spec=spec, sequences=sequences)
     trained = stage("train covariance model", train_covariance_model, spec=spec)
+    for method in compared:
+        stage(
+            f"train the comparison model (closed_form_input {method})",
+            train_covariance_model,
+            spec=spec.with_config(model={"closed_form_input": method}),
+        )
     models = stage("evaluate model (Table 2)", evaluate_covariance_model, spec=spec)
     kalman_sequences = held["held_out_test"] or sequences
     kf_rows = stage(

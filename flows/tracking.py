@@ -125,14 +125,20 @@ def model_requirements() -> list[str]:
     return [f"{n}=={version(n).split('+')[0]}" for n in names]
 
 
-def input_example(preparer: ScanPreparer, n_scans: int = 2, n_points: int = 256):
-    """Two small synthetic scans (a batch of 2: the model takes any batch size)."""
+def input_example(
+    preparer: ScanPreparer, n_scans: int = 2, n_points: int = 256, closed_form: bool = False
+):
+    """Two small synthetic scans (a batch of 2: the model takes any batch size), with a
+    closed-form covariance each for a hybrid model."""
     rng = np.random.default_rng(0)
     scans = []
     for _ in range(n_scans):
         points = rng.uniform(-20.0, 20.0, size=(n_points, 3)) * np.array([1.0, 1.0, 0.1])
         scans.append((points, rng.uniform(0.0, 1.0, n_points)))
-    return scans_frame(scans)
+    C = None
+    if closed_form:
+        C = np.broadcast_to(np.diag([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6]), (n_scans, 6, 6))
+    return scans_frame(scans, C)
 
 
 def log_covariance_model(
@@ -156,7 +162,7 @@ def log_covariance_model(
             code_paths=[str(package)],
             artifacts={WEIGHTS: str(weights)},
             signature=signature(),
-            input_example=input_example(preparer),
+            input_example=input_example(preparer, closed_form=model.closed_form_input is not None),
             registered_model_name=registered_name,
             pip_requirements=model_requirements(),
         )
@@ -171,6 +177,14 @@ def champion_alias(alias: str, data_hash: str) -> str:
     (the same config hash, which includes the start-distribution regime and the engine), so each
     data hash has its own champion; a simulator model never dethrones a KITTI one."""
     return f"{alias}-{data_hash}"
+
+
+def model_data_key(cfg: NeucovConfig) -> str:
+    """What makes two runs' validation KLs comparable: the data hash, and the KL direction they
+    were scored in when it is not the paper's (a KL(Y || Y_hat) of 9 and a KL(Y_hat || Y) of 2.3
+    measure different things). The per-data champion alias is keyed by it."""
+    direction = cfg.train.kl_direction
+    return cfg.result_hash() + ("" if direction == "prediction_to_target" else "-kl-target")
 
 
 def champion_metric(client, name: str, alias: str) -> tuple[str | None, float, str | None]:
@@ -269,6 +283,9 @@ def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str) -> str:
         for r in rows:
             values = {
                 "table2_kl": r.kl,
+                "table2_kl_median": r.kl_median,
+                "table2_kl_target": r.kl_target_mean,
+                "table2_kl_target_median": r.kl_target_median,
                 "table2_mae": r.mae,
                 "table2_mae_x": r.mae_x,
                 "table2_mae_y": r.mae_y,
@@ -285,17 +302,19 @@ def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str) -> str:
 # -- the logged model's interface ---------------------------------------------------------------
 
 
-def scans_frame(scans: RawScans) -> pd.DataFrame:
-    """The pyfunc input for [(points (N, 3), reflectance (N,) or None), ...]."""
-    return pd.DataFrame(
-        {
-            "points": [np.asarray(p, dtype=np.float64).reshape(-1) for p, _ in scans],
-            "reflectance": [
-                np.zeros(len(p)) if r is None else np.asarray(r, dtype=np.float64).reshape(-1)
-                for p, r in scans
-            ],
-        }
-    )
+def scans_frame(scans: RawScans, closed_forms: np.ndarray | None = None) -> pd.DataFrame:
+    """The pyfunc input for [(points (N, 3), reflectance (N,) or None), ...] and, for a hybrid
+    model, each scan's (6, 6) closed form at its ICP result."""
+    columns = {
+        "points": [np.asarray(p, dtype=np.float64).reshape(-1) for p, _ in scans],
+        "reflectance": [
+            np.zeros(len(p)) if r is None else np.asarray(r, dtype=np.float64).reshape(-1)
+            for p, r in scans
+        ],
+    }
+    if closed_forms is not None:
+        columns["closed_form"] = [np.asarray(c, dtype=np.float64).reshape(36) for c in closed_forms]
+    return pd.DataFrame(columns)
 
 
 def signature():
@@ -308,6 +327,7 @@ def signature():
             [
                 ColSpec(Array("double"), "points"),
                 ColSpec(Array("double"), "reflectance", required=False),
+                ColSpec(Array("double"), "closed_form", required=False),
             ]
         ),
         outputs=Schema([TensorSpec(np.dtype("float64"), (-1, 36))]),
@@ -326,10 +346,14 @@ def model_regime(model_uri: str) -> str | None:
 def load_scan_model(model_uri: str) -> ScanCovarianceModel:
     """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out)."""
     model = mlflow.pyfunc.load_model(model_uri)
+    wrapped = model.unwrap_python_model()
     return ScanCovarianceModel(
         model_uri,
         model_regime(model_uri),
-        lambda raw: np.asarray(model.predict(scans_frame(raw))).reshape(-1, 6, 6),
+        lambda raw, closed_forms=None: np.asarray(
+            model.predict(scans_frame(raw, closed_forms))
+        ).reshape(-1, 6, 6),
+        getattr(getattr(wrapped, "weights", None), "closed_form_input", None),
     )
 
 
@@ -365,7 +389,8 @@ def init_state(source: str):
 
 def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
     """variant -> model URI of the run with the best validation KL per variant, among the runs
-    of the covariance experiment trained on this configuration's data."""
+    of the covariance experiment trained on this configuration's data and scored in its KL
+    direction (`train.kl_direction`)."""
     from neucov.learning.scoring import VARIANTS
 
     use_catalog(catalog)
@@ -381,6 +406,10 @@ def find_models(catalog, cfg: NeucovConfig) -> dict[str, str]:
     for r in runs:
         variant, uri = r.data.tags.get("neucov.variant"), r.data.tags.get("neucov.model_uri")
         kl = r.data.metrics.get(BEST_METRIC)
+        if r.data.tags.get("neucov.kl_direction", "prediction_to_target") != (
+            cfg.train.kl_direction
+        ):
+            continue  # scored in the other KL direction: not comparable
         if variant and uri and kl is not None and kl < best.get(variant, (np.inf, ""))[0]:
             best[variant] = (kl, uri)
     return {v: best[v][1] for v in VARIANTS if v in best}
@@ -592,6 +621,7 @@ def track_training(
                     "neucov.regime": cfg.perturbation.regime,
                     "neucov.engine": engine_name(cfg.icp),
                     "neucov.training_key": key,
+                    "neucov.kl_direction": cfg.train.kl_direction,
                 },
             )
             _log_dataset(catalog, cfg, data, dataset)
@@ -644,7 +674,7 @@ def track_training(
                 },
             )
             champion = promote_if_better(
-                name, alias, logged.version, trained.best_val_kl, cfg.result_hash()
+                name, alias, logged.version, trained.best_val_kl, model_data_key(cfg)
             )
     return TrainingRun(
         run_id, logged.model_uri, name if register else "", logged.version, champion, trained

@@ -71,7 +71,8 @@ def train_covariance_model(
     trained = run.trained
     print(
         f"{trained.variant}: best val KL {trained.best_val_kl:.4g} (epoch {trained.best_epoch}), "
-        f"test KL {trained.test.kl:.4g}; {run.model_uri} version {run.version} "
+        f"test KL {trained.test.mean_kl(spec.cfg.train.kl_direction):.4g} "
+        f"({spec.cfg.train.kl_direction}); {run.model_uri} version {run.version} "
         f"champion {run.champion}"
     )
     return {
@@ -80,7 +81,7 @@ def train_covariance_model(
         "version": run.version,
         "champion": run.champion,
         "best_val_kl": trained.best_val_kl,
-        "test_kl": trained.test.kl,
+        "test_kl": trained.test.mean_kl(spec.cfg.train.kl_direction),
     }
 
 

@@ -22,8 +22,10 @@ SPLITS = ("train", "val", "test")
 @dataclass(frozen=True)
 class CovarianceRow:
     """One reference scan's row: which scan, its split, the Monte Carlo covariance (the paper's
-    Y) and the closed-form estimates at the ground-truth pose, [u; omega] order, m^2 / rad^2.
-    A closed form the table lacks is NaN."""
+    Y) and the closed-form estimates at the ground-truth pose (``Y_hessian``, ``Y_censi``: a
+    reference) and at an ICP result of the regime's start law (``*_icp``: what a deployed system
+    has), [u; omega] order, m^2 / rad^2. A closed form the table lacks is NaN (rows written
+    before a column existed)."""
 
     sequence: str
     frame: int
@@ -32,6 +34,18 @@ class CovarianceRow:
     Y_hessian: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
     Y_censi: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
     regime: str | None = None
+    Y_hessian_icp: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
+    Y_censi_icp: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
+
+    def closed_form(self, method: str) -> np.ndarray:
+        """(6, 6) the closed form ``method``: "hessian", "censi", "hessian_icp", "censi_icp"."""
+        if method not in CLOSED_FORMS:
+            raise DataError(f"unknown closed form {method!r}; expected one of {CLOSED_FORMS}")
+        return getattr(self, f"Y_{method}")
+
+
+#: The closed-form columns of a covariance row, at ground truth and at the ICP result.
+CLOSED_FORMS = ("hessian", "censi", "hessian_icp", "censi_icp")
 
 
 def _matrix(value) -> np.ndarray:
@@ -88,10 +102,8 @@ class CovarianceStore:
                 if value is not None:
                     where.append(f"{column} = ${column}")
                     params[column] = value
-            select = [
-                c if c in columns else f"NULL AS {c}"
-                for c in ("cov_hessian", "cov_censi", "regime")
-            ]
+            optional = ("regime", *(f"cov_{m}" for m in CLOSED_FORMS))
+            select = [c if c in columns else f"NULL AS {c}" for c in optional]
             rows = con.execute(
                 f"SELECT sequence, frame, split, cov, {', '.join(select)} FROM covariances "
                 f"WHERE {' AND '.join(where)} QUALIFY row_number() OVER "
@@ -103,7 +115,12 @@ class CovarianceStore:
             con.close()
         return [
             CovarianceRow(
-                seq, int(frame), split_, _matrix(cov), _matrix(hess), _matrix(censi), regime
+                seq,
+                int(frame),
+                split_,
+                _matrix(cov),
+                regime=regime,
+                **{f"Y_{m}": _matrix(v) for m, v in zip(CLOSED_FORMS, forms, strict=True)},
             )
-            for seq, frame, split_, cov, hess, censi, regime in rows
+            for seq, frame, split_, cov, regime, *forms in rows
         ]

@@ -67,6 +67,8 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("cov_centered", _fixed(36)),
             ("cov_hessian", _fixed(36)),
             ("cov_censi", _fixed(36)),
+            ("cov_hessian_icp", _fixed(36)),
+            ("cov_censi_icp", _fixed(36)),
             ("regime", pa.string()),
             ("cov_converged", _fixed(36)),
             ("n_converged", pa.int32()),
@@ -179,7 +181,9 @@ KEYS: dict[str, tuple[str, ...]] = {
 
 #: Columns a row may leave out (they are null then): bookkeeping, not results.
 OPTIONAL_COLUMNS: dict[str, frozenset[str]] = {
-    "covariances": frozenset({"inputs_hash", "engine_backend", "frame_seconds"}),
+    "covariances": frozenset(
+        {"inputs_hash", "engine_backend", "frame_seconds", "cov_hessian_icp", "cov_censi_icp"}
+    ),
     "failures": frozenset({"inputs_hash", "attempts", "resolved_at"}),
 }
 

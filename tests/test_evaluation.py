@@ -219,6 +219,54 @@ def test_closed_forms_at_the_icp_result_use_the_measured_pose_never_ground_truth
         np.testing.assert_array_equal(ev.result("hessian_icp").measurements, icp.measurements)
 
 
+class DoublingHybrid:
+    """A hybrid predictor: records the closed form it is given and returns twice it."""
+
+    closed_form_input = "hessian"
+
+    def __init__(self):
+        self.seen: dict[int, np.ndarray] = {}
+
+    def predict_at(self, sequence, frame, closed_form):
+        self.seen[int(frame)] = np.array(closed_form)
+        return 2.0 * closed_form
+
+    def predict(self, sequence, frames):
+        raise AssertionError("a hybrid is never asked for predictions from the scans alone")
+
+
+@pytest.mark.parametrize("mode", ["shared", "closed_loop"])
+def test_a_hybrid_model_gets_the_closed_form_at_each_icp_result_never_at_ground_truth(
+    reader, localizer, mode
+):
+    frames = list(range(40, 46))
+    settings = KalmanConfig(cov_floor_m=0.0, cov_floor_rad=0.0, measurement_mode=mode)
+    motion = motion_input(reader, frames, settings)
+    hybrid = DoublingHybrid()
+    names = ["hessian_icp", "predicted", "fixed_predicted"]
+    strategies = build_strategies(names, "00", frames, None, hybrid, settings.floor_variances())
+    assert "each ICP result" in strategies[2].skipped
+    ev = evaluate_sequence(reader, frames, localizer, motion, strategies, settings)
+    r = ev.result("predicted")
+    radius = CFG.icp.max_correspondence_m
+    for k, frame in enumerate(frames):
+        problem, T_gt = localizer.problem(frame), reader.pose(frame)
+        world = IcpProblem(
+            problem.scan_points,
+            problem.map_points @ T_gt[:3, :3].T + T_gt[:3, 3],
+            problem.map_normals @ T_gt[:3, :3].T,
+        )
+        expected = hessian_covariance(world, r.measurements[k], radius).cov
+        np.testing.assert_allclose(hybrid.seen[frame], expected, rtol=1e-5, atol=1e-14)
+        np.testing.assert_allclose(r.measurement_covariances[k], 2 * expected, rtol=1e-5)
+        at_truth = hessian_covariance(problem, np.eye(4), radius).cov
+        assert not np.allclose(hybrid.seen[frame], at_truth, rtol=1e-3, atol=0)
+    if mode == "shared":
+        np.testing.assert_allclose(
+            r.measurement_covariances, 2 * ev.result("hessian_icp").measurement_covariances
+        )
+
+
 def test_closed_loop_gives_each_strategy_its_own_measurements(reader, localizer):
     frames = list(range(44, 54))
     motion = motion_input(reader, frames, KalmanConfig())

@@ -3,6 +3,7 @@ closed forms, in float64."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch.distributions import MultivariateNormal, kl_divergence
@@ -196,3 +197,40 @@ def test_raw_outputs_reach_covariances_spanning_ten_decades():
         opt.step()
         sched.step()
     assert float(kl.detach().max()) < 1e-4
+
+
+def test_the_target_to_prediction_kl_is_torch_distributions_kl_with_the_arguments_swapped():
+    from neucov.learning.loss import directed_kl
+
+    rng = np.random.default_rng(3)
+    floor = torch.diag(torch.tensor(RESOLUTION_VAR, dtype=torch.float64))
+    for _ in range(3):
+        A, B = rng.normal(size=(2, 6, 6)) * 1e-2
+        P, Q = torch.as_tensor(A @ A.T), torch.as_tensor(B @ B.T)
+        expected = kl_divergence(
+            MultivariateNormal(torch.zeros(6, dtype=torch.float64), Q + floor),
+            MultivariateNormal(torch.zeros(6, dtype=torch.float64), P + floor),
+        )
+        got = directed_kl(P, Q, "target_to_prediction")
+        assert float(got) == pytest.approx(float(expected), rel=1e-5)
+
+
+def test_on_single_draw_targets_only_the_target_to_prediction_kl_is_minimised_by_the_truth():
+    """Targets b b^T with b ~ N(0, S): the expected KL(target || c S) is least at c = 1 (a
+    proper score), while the paper's direction keeps falling as the prediction shrinks."""
+    from neucov.learning.loss import directed_kl
+
+    rng = np.random.default_rng(4)
+    S = np.diag([1e-4, 4e-5, 2e-5, 1e-7, 1e-7, 4e-7])
+    b = rng.multivariate_normal(np.zeros(6), S, size=4000)
+    Y = torch.as_tensor(b[:, :, None] * b[:, None, :])
+    scales = [0.25, 0.5, 1.0, 2.0, 4.0]
+
+    def mean_kl(c, direction):
+        P = torch.as_tensor(c * S).expand_as(Y)
+        return float(directed_kl(P, Y, direction).mean())
+
+    proper = [mean_kl(c, "target_to_prediction") for c in scales]
+    paper = [mean_kl(c, "prediction_to_target") for c in scales]
+    assert int(np.argmin(proper)) == scales.index(1.0), proper
+    assert paper == sorted(paper), paper

@@ -175,8 +175,13 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     ev = table2(catalog, cfg)
     methods = [r.method for r in ev.rows]
     assert methods[:2] == ["Cylinder3D", "Cylinder3D pretrained"]
-    assert methods[2:] == ["mean covariance (train)", "Hessian (closed form)",
-                           "Censi (closed form)", "noise reference (MC half vs half)"]  # fmt: skip
+    assert methods[2:7] == [
+        "mean covariance (train)", "Hessian at the ICP result", "Censi at the ICP result",
+        "Hessian at ground truth", "Censi at ground truth",
+    ]  # fmt: skip
+    assert methods[7].startswith("Hessian at the ICP result x ")
+    assert methods[8].startswith("Censi at the ICP result x ")
+    assert methods[9:] == ["zero (the floor alone)", "noise reference (MC half vs half)"]
     by_name = {r.method: r for r in ev.rows}
     noise = by_name["noise reference (MC half vs half)"]
     assert noise.kind == "reference" and np.isfinite(noise.kl_median) and noise.n_scans == 10
@@ -257,3 +262,39 @@ def test_the_run_names_its_table_version_and_that_version_reads_the_same_trainin
     assert [(t.sequence, t.frame) for t in again["train"].targets] == key
     assert np.array_equal(again["train"].Y, before["train"].Y)
     assert len(newest["train"]) == len(key) + 1 and newest.table_version > version
+
+
+def test_the_hybrid_trains_and_is_scored_on_the_closed_form_at_the_icp_result(world):
+    from neucov.flows import tracking
+    from neucov.learning.fit import load_data
+
+    catalog, cfg = world
+    hybrid_cfg = catalog.config(
+        "test",
+        {
+            **DATA,
+            "model": {"size": "tiny", "scan_voxel_m": 0.5, "closed_form_input": "hessian"},
+            "train": {"epochs": 2, "num_threads": 1},
+        },
+    )
+    data = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), hybrid_cfg)
+    test = data["test"]
+    at_icp = np.stack([t.Y_hessian_icp for t in test.targets])
+    at_truth = np.stack([t.Y_hessian for t in test.targets])
+    np.testing.assert_array_equal(test.C, at_icp)
+    assert not np.allclose(test.C, at_truth, rtol=1e-6, atol=0)
+    run = track_training(catalog, hybrid_cfg)
+    assert run.trained.variant == "cylinder3d-hybrid"
+    model = tracking.load_scan_model(run.model_uri)
+    assert model.closed_form_input == "hessian"
+    raw = [store_scan(catalog, t) for t in test.targets]
+    np.testing.assert_allclose(
+        model.predict(raw, test.C), run.trained.Y_test, rtol=1e-5, atol=1e-10
+    )
+    with pytest.raises(Exception, match="closed_form"):
+        model.predict(raw)
+    ev = table2(catalog, hybrid_cfg)
+    by_name = {r.method: r for r in ev.rows}
+    assert by_name["Cylinder3D hybrid"].kl == pytest.approx(run.trained.test.kl, rel=1e-6)
+    assert by_name["Hessian at the ICP result"].kind == "baseline"
+    assert by_name["Hessian at ground truth"].kind == "reference"

@@ -10,7 +10,9 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
                fixed covariance as the paper's last sentence reads it (needs no Monte Carlo
                covariance of the test sequence)
     predicted  a CovariancePredictor (`neucov.learning.SequencePredictor` over a logged model,
-               or any object with ``predict(sequence, frames)``)
+               or any object with ``predict(sequence, frames)``); a hybrid predictor (its
+               ``closed_form_input`` set) predicts online instead, from each scan and the
+               closed form at the ICP result the filter just got (``predict_at``)
     oracle     each frame's own Monte Carlo covariance from the table
     hessian    the table's closed-form ``cov_hessian`` of each frame (at ground truth: a reference)
     censi      the table's closed-form ``cov_censi`` of each frame (at ground truth: a reference)
@@ -34,7 +36,7 @@ DataError naming the strategy, sequence and frame.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol, get_args, runtime_checkable
 
@@ -67,6 +69,8 @@ class StrategyCovariances:
     at_icp_result : the closed-form method ("hessian", "censi") when the covariances are computed
         at each ICP result as the filter runs (neucov.evaluation.sequence), else None.
     floor : (6,) variances the online covariances get added, as every other strategy's.
+    correction : for a hybrid model, (frame, closed form) -> its covariance of the frame: the
+        online closed form goes through it before the floor.
     """
 
     name: str
@@ -74,6 +78,7 @@ class StrategyCovariances:
     skipped: str | None = None
     at_icp_result: str | None = None
     floor: np.ndarray | None = None
+    correction: Callable[[int, np.ndarray], np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -143,8 +148,18 @@ def at_icp_result(
     strategy: StrategyCovariances, closed_form, sequence: str, measurement
 ) -> np.ndarray:
     """The online strategy's covariance of one ICP measurement: the closed form at its result
-    plus the strategy's floor, checked (``closed_form(measurement, method)`` computes it)."""
-    C = closed_form(measurement, strategy.at_icp_result)[None]
+    (through a hybrid model's correction, when the strategy has one) plus the strategy's floor,
+    checked (``closed_form(measurement, method)`` computes it)."""
+    C = closed_form(measurement, strategy.at_icp_result)
+    if strategy.correction is not None:
+        try:
+            C = strategy.correction(measurement.frame, C)
+        except Exception as exc:
+            raise NeucovError(
+                f"strategy {strategy.name!r}, sequence {sequence}, frame {measurement.frame}: "
+                f"the hybrid model failed: {type(exc).__name__}: {exc}"
+            ) from exc
+    C = np.asarray(C, dtype=float)[None]
     return check_positive_definite(
         strategy.name, sequence, [measurement.frame], _floored(C, strategy.floor)
     )[0]
@@ -251,10 +266,27 @@ def build_strategies(
         raise NeucovError(f"unknown covariance strategies {unknown}; known: {list(STRATEGIES)}")
     out = []
     predicted = None
-    if "predicted" in names or "fixed_predicted" in names:
+    hybrid = getattr(predictor, "closed_form_input", None)
+    if ("predicted" in names or "fixed_predicted" in names) and hybrid is None:
         predicted = raw_predictions(predictor, sequence, frames)
     for name in names:
-        if name == "predicted":
+        if name == "predicted" and hybrid is not None:
+            out.append(
+                StrategyCovariances(
+                    name,
+                    None,
+                    at_icp_result=hybrid,
+                    floor=floor,
+                    correction=lambda frame, C: predictor.predict_at(sequence, frame, C),
+                )
+            )
+        elif name == "fixed_predicted" and hybrid is not None:
+            out.append(
+                StrategyCovariances(
+                    name, None, "a hybrid model predicts at each ICP result, not per sequence"
+                )
+            )
+        elif name == "predicted":
             C = predicted.covariances
             out.append(
                 StrategyCovariances("predicted", None, predicted.skipped)

@@ -286,6 +286,14 @@ def one_blas_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
+def icp_result_pose(xi_err: np.ndarray) -> np.ndarray:
+    """(4, 4) the ICP result of a trial in the local map's frame, where the ground truth is the
+    identity: xi_err = log(T_gt^-1 T_hat) = log(T_hat)."""
+    from neucov.lie import se3_exp
+
+    return se3_exp(np.asarray(xi_err, dtype=np.float64))
+
+
 def process_frame(
     frame: int,
     builder: ProblemBuilder,
@@ -328,6 +336,11 @@ def process_frame(
         T_gt = np.eye(4)
         cov_hessian = baselines.hessian_covariance(problem, T_gt, cfg.icp.max_correspondence_m)
         cov_censi = baselines.censi_covariance(problem, T_gt, cfg.icp.max_correspondence_m)
+        # As a deployed system has them: at the pose ICP returned from the first trial's start
+        # (a draw of the regime's start law), never at the ground truth it does not know.
+        T_icp = icp_result_pose(mc.xi_err[0])
+        cov_hessian_icp = baselines.hessian_covariance(problem, T_icp, cfg.icp.max_correspondence_m)
+        cov_censi_icp = baselines.censi_covariance(problem, T_icp, cfg.icp.max_correspondence_m)
     except Exception as exc:
         exc.neucov_stage = stage  # type: ignore[attr-defined]
         raise
@@ -341,6 +354,8 @@ def process_frame(
         "cov_centered": est.cov_centered,
         "cov_hessian": np.asarray(cov_hessian.cov),
         "cov_censi": np.asarray(cov_censi.cov),
+        "cov_hessian_icp": np.asarray(cov_hessian_icp.cov),
+        "cov_censi_icp": np.asarray(cov_censi_icp.cov),
         "regime": pt_cfg.regime,
         "cov_converged": est.cov_converged,
         "n_converged": est.n_converged,

@@ -21,7 +21,7 @@ import numpy as np
 from neucov.config import NeucovConfig
 from neucov.errors import NeucovError
 from neucov.figures import save_figure
-from neucov.learning.data import SplitData, TrainingData
+from neucov.learning.data import TrainingData
 from neucov.learning.fit import train_model
 from neucov.learning.table2 import kl_per_scan
 
@@ -31,7 +31,8 @@ class CurvePoint:
     """One training run of the curve.
 
     n_train : training scans used; seed : the subset's and the training's seed.
-    test_kl_median, test_kl_mean : floored KL over the test scans; test_kl_bare_median : bare.
+    test_kl_median, test_kl_mean : floored KL over the test scans, in the run's
+        ``train.kl_direction``; test_kl_bare_median : bare.
     best_val_kl : the run's mean validation KL at its best epoch; best_epoch : that epoch.
     seconds : the run's wall-clock time.
     """
@@ -85,7 +86,7 @@ def learning_curve(
         run_cfg = cfg.model_copy(update={"train": cfg.train.model_copy(update={"seed": int(seed)})})
         for n in sorted(int(s) for s in sizes):
             index = nested_subset(len(train), n, int(seed))
-            subset = SplitData(train.split, [train.targets[i] for i in index], train.store)
+            subset = train.subset(index)
             t0 = time.perf_counter()
             trained = train_model(
                 replace(data, splits={**data.splits, "train": subset}),
@@ -93,8 +94,9 @@ def learning_curve(
                 Path(checkpoint_root) / f"n{n}-seed{seed}",
                 resume=False,
             )
-            kl = kl_per_scan(trained.Y_test, test.Y)
-            bare = kl_per_scan(trained.Y_test, test.Y, floored=False)
+            direction = cfg.train.kl_direction
+            kl = kl_per_scan(trained.Y_test, test.Y, direction=direction)
+            bare = kl_per_scan(trained.Y_test, test.Y, floored=False, direction=direction)
             point = CurvePoint(
                 n_train=n,
                 seed=int(seed),

@@ -121,15 +121,19 @@ class ScanPreparer:
 
 @dataclass(frozen=True)
 class Batch:
-    """Network inputs and targets: scans [(points, reflectance)], Y (B, 6, 6) float64."""
+    """Network inputs and targets: scans [(points, reflectance)], Y (B, 6, 6) float64, and the
+    hybrid network's closed forms at the ICP result (B, 6, 6) float64 (None for a split loaded
+    without them), moved with the scans by the augmentation."""
 
     scans: list[tuple[Tensor, Tensor]]
     Y: Tensor
     keys: list[tuple[str, int]]
+    closed_form: Tensor | None = None
 
     def to(self, device: torch.device) -> Batch:
         scans = [(p.to(device), r.to(device)) for p, r in self.scans]
-        return Batch(scans, self.Y.to(device), self.keys)
+        C = None if self.closed_form is None else self.closed_form.to(device)
+        return Batch(scans, self.Y.to(device), self.keys, C)
 
 
 @dataclass(frozen=True)
@@ -141,13 +145,37 @@ class AugmentSpec:
 
 
 class SplitData:
-    """Targets of one split with their reduced scans (read through a ScanStore)."""
+    """Targets of one split with their reduced scans (read through a ScanStore).
 
-    def __init__(self, split: str, targets: Sequence[Target], store: ScanStore):
+    ``closed_form`` names the covariance-row column the hybrid network takes beside each scan
+    (`neucov.store.CLOSED_FORMS`, "hessian_icp": at the ICP result); its matrices are ``C``.
+    """
+
+    def __init__(
+        self,
+        split: str,
+        targets: Sequence[Target],
+        store: ScanStore,
+        closed_form: str | None = None,
+    ):
         self.split = split
         self.targets = list(targets)
         self.store = store
+        self.closed_form = closed_form
         self.Y = np.stack([t.Y for t in self.targets]) if self.targets else np.zeros((0, 6, 6))
+        self.C = (
+            None
+            if closed_form is None
+            else np.stack([t.closed_form(closed_form) for t in self.targets])
+            if self.targets
+            else np.zeros((0, 6, 6))
+        )
+
+    def subset(self, indices: Sequence[int]) -> SplitData:
+        """The targets at ``indices`` (a nested training subset), same store and closed form."""
+        return SplitData(
+            self.split, [self.targets[i] for i in indices], self.store, self.closed_form
+        )
 
     def __len__(self) -> int:
         return len(self.targets)
@@ -164,19 +192,24 @@ class SplitData:
         aug: AugmentSpec | None = None,
     ) -> Batch:
         """The samples at ``indices``; with ``aug`` each is moved by its own random T."""
-        scans, Ys = [], []
+        scans, Ys, Cs = [], [], []
         for i in indices:
             points, refl = self.scan(i)
             Y = self.Y[i]
+            C = None if self.C is None else self.C[i]
             if aug is not None and rng is not None:
                 T = random_planar_transform(
                     rng, aug.max_translation_m, math.radians(aug.max_yaw_deg)
                 )
-                points, Y = augment(points.astype(np.float64), Y, T)
+                extra = [] if C is None else [C]
+                points, Y, *moved = augment(points.astype(np.float64), Y, T, *extra)
+                C = moved[0] if moved else None
             scans.append(preparer.finish(points, refl, rng))
             Ys.append(Y)
+            Cs.append(C)
         keys = [(self.targets[i].sequence, self.targets[i].frame) for i in indices]
-        return Batch(scans, torch.as_tensor(np.stack(Ys), dtype=torch.float64), keys)
+        C_batch = None if self.C is None else torch.as_tensor(np.stack(Cs), dtype=torch.float64)
+        return Batch(scans, torch.as_tensor(np.stack(Ys), dtype=torch.float64), keys, C_batch)
 
     def ordered_batches(self, batch_size: int, preparer: ScanPreparer) -> Iterator[Batch]:
         """Every sample once, in table order, unaugmented (validation, test)."""
@@ -221,8 +254,12 @@ def load_training_data(
     config_hash: str,
     engine: str,
     splits: Sequence[str] = SPLITS,
+    closed_form: str | None = None,
 ) -> TrainingData:
     """Targets of the splits from the covariance store and their scans through the readers.
+
+    ``closed_form`` (a hybrid network's input column, "hessian_icp"): rows without a finite one
+    (written before the column existed) are skipped and counted like the others.
 
     Every split is read from one version of the table: the store's version, else the newest
     when the call starts (recorded in the result), so rows committed meanwhile never mix in.
@@ -237,8 +274,8 @@ def load_training_data(
     scans = ScanStore(reader_for, preparer.reduce)
     out, skipped = {}, {}
     for split in splits:
-        targets, report = load_targets(store, split, config_hash, engine)
-        out[split] = SplitData(split, scans.check(targets, report), scans)
+        targets, report = load_targets(store, split, config_hash, engine, closed_form)
+        out[split] = SplitData(split, scans.check(targets, report), scans, closed_form)
         skipped[split] = report
     if "train" in out and len(out["train"]) == 0:
         raise DataError(

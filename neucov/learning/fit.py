@@ -61,15 +61,18 @@ def preparer_for(cfg: NeucovConfig) -> ScanPreparer:
 
 
 def variant_name(cfg: NeucovConfig) -> str:
-    """pointnet2, cylinder3d or cylinder3d-pretrained (the rows of the paper's Table 2)."""
-    return cfg.model.backbone + ("-pretrained" if cfg.train.init_from else "")
+    """pointnet2, cylinder3d or cylinder3d-pretrained (the rows of the paper's Table 2), with
+    "-hybrid" after the backbone for the closed-form correction (cylinder3d-hybrid, ...)."""
+    hybrid = "-hybrid" if cfg.model.closed_form_input != "none" else ""
+    return cfg.model.backbone + hybrid + ("-pretrained" if cfg.train.init_from else "")
 
 
 def training_key(cfg: NeucovConfig) -> str:
     """Hash of what a checkpoint may be resumed under: data, model and training settings
     except those that only stop or observe the run (epochs, threads, device, plots)."""
     train = cfg.train.model_dump(
-        mode="json", exclude={"epochs", "num_threads", "device", "n_plot_scans"}
+        mode="json",
+        exclude={"epochs", "num_threads", "device", "n_plot_scans", "compare_closed_form_inputs"},
     )
     return stable_hash(
         {
@@ -91,8 +94,20 @@ def load_data(
     if cfg.train.table_version is not None:
         store = store.at_version(cfg.train.table_version)
     return load_training_data(
-        store, reader_for, preparer_for(cfg), cfg.result_hash(), engine_name(cfg.icp)
+        store,
+        reader_for,
+        preparer_for(cfg),
+        cfg.result_hash(),
+        engine_name(cfg.icp),
+        closed_form=closed_form_column(cfg),
     )
+
+
+def closed_form_column(cfg: NeucovConfig) -> str | None:
+    """The covariance-row column a hybrid model takes (`neucov.store.CLOSED_FORMS`): the
+    closed form at the ICP result, never the one at ground truth; None for scan-only."""
+    method = cfg.model.closed_form_input
+    return None if method == "none" else f"{method}_icp"
 
 
 def previous_run_id(checkpoint_dir: Path) -> str | None:
@@ -190,7 +205,11 @@ def training_plots(
     n = min(n_plot_scans, len(val))
     if n:
         scans = [val.scan(i) for i in range(n)]
-        Y_hat = predict_covariances(trained.model, [trained.preparer.finish(*s) for s in scans])
+        Y_hat = predict_covariances(
+            trained.model,
+            [trained.preparer.finish(*s) for s in scans],
+            closed_forms=None if val.C is None else val.C[:n],
+        )
         labels = [f"{t.sequence}:{t.frame}" for t in val.targets[:n]]
         paths.append(
             plot_scan_ellipses(

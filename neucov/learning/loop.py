@@ -18,7 +18,7 @@ import torch
 from neucov.learning import checkpoint as ckpt
 from neucov.learning.data import ScanPreparer, SplitData
 from neucov.learning.inference import metrics_of, model_device, predict_cholesky
-from neucov.learning.loss import CovarianceMetrics, covariance_loss
+from neucov.learning.loss import CovarianceMetrics, covariance_loss, fit_closed_form_scale
 from neucov.learning.progress import StepProgress, eta_s
 from neucov.learning.train_config import TrainConfig
 from neucov.models import covariance_from_cholesky, fit_axis_scale
@@ -42,7 +42,8 @@ class EpochRecord:
 @dataclass(frozen=True)
 class FitResult:
     """The model holds the best epoch's weights: the lowest validation score (the mean or the
-    median KL, TrainConfig.early_stopping); ``best_val_kl`` is that epoch's mean KL."""
+    median KL, TrainConfig.early_stopping, in TrainConfig.kl_direction); ``best_val_kl`` is that
+    epoch's mean KL in the same direction."""
 
     model: torch.nn.Module
     history: list[EpochRecord]
@@ -55,8 +56,8 @@ class FitResult:
 
 
 def _loss(model, batch, s: TrainConfig):
-    L = model(batch.scans)
-    return L, covariance_loss(L, batch.Y, s.alpha, s.beta, s.huber_delta)
+    L = model(batch.scans, batch.closed_form)
+    return L, covariance_loss(L, batch.Y, s.alpha, s.beta, s.huber_delta, s.kl_direction)
 
 
 def evaluate_split(
@@ -64,9 +65,9 @@ def evaluate_split(
 ) -> tuple[float, CovarianceMetrics, np.ndarray]:
     """Loss, metrics and (B, 6, 6) predictions of a whole split, unaugmented."""
     scans = [preparer.finish(*data.scan(i)) for i in range(len(data))]
-    L = predict_cholesky(model, scans, s.batch_size)
+    L = predict_cholesky(model, scans, s.batch_size, data.C)
     Y = torch.as_tensor(data.Y)
-    loss = float(covariance_loss(L, Y, s.alpha, s.beta, s.huber_delta).total)
+    loss = float(covariance_loss(L, Y, s.alpha, s.beta, s.huber_delta, s.kl_direction).total)
     Y_hat = covariance_from_cholesky(L).numpy()
     return loss, metrics_of(Y_hat, data.Y), Y_hat
 
@@ -113,6 +114,10 @@ def fit(
         log.info("resumed from %s after epoch %d", last, state["epoch"])
     else:
         model.head.set_axis_scale(fit_axis_scale(torch.as_tensor(train.Y)))
+        if train.C is not None and hasattr(model.head, "set_correction_scale"):
+            scale = fit_closed_form_scale(train.Y, train.C, s.kl_direction)
+            model.head.set_correction_scale(scale)
+            log.info("hybrid head starts at %.4g x the closed form (fitted on train)", scale)
     resumed_from = start
     n_samples = s.samples_per_epoch or len(train)
     stopped = bad >= s.patience
@@ -149,9 +154,14 @@ def fit(
             n_samples,
         )
         history.append(record)
-        score = val_metrics.kl_median if s.early_stopping == "median_kl" else val_metrics.kl
+        score = val_metrics.score(s.kl_direction, s.early_stopping)
         if score < best_score:
-            best_score, best_kl, best_epoch, bad = score, val_metrics.kl, epoch, 0
+            best_score, best_kl, best_epoch, bad = (
+                score,
+                val_metrics.mean_kl(s.kl_direction),
+                epoch,
+                0,
+            )
             ckpt.save_atomic(
                 {"model": model.state_dict(), "epoch": epoch}, checkpoint_dir / ckpt.BEST
             )
@@ -174,14 +184,15 @@ def fit(
             last,
         )
         log.info(
-            "epoch %d/%d: train loss %.4g KL %.4g, val KL %.4g, median %.4g (best by %s: %.4g "
-            "at %d) %.1f s, ETA %.0f s",
+            "epoch %d/%d: train loss %.4g KL %.4g, val KL %.4g, median %.4g (%s; best by %s: "
+            "%.4g at %d) %.1f s, ETA %.0f s",
             epoch + 1,
             s.epochs,
             record.train_loss,
-            train_metrics.kl,
-            val_metrics.kl,
-            val_metrics.kl_median,
+            train_metrics.mean_kl(s.kl_direction),
+            val_metrics.mean_kl(s.kl_direction),
+            val_metrics.score(s.kl_direction, "median_kl"),
+            s.kl_direction,
             s.early_stopping,
             best_score,
             best_epoch + 1,

@@ -128,18 +128,19 @@ def covariance_loss(
     alpha: float = ALPHA,
     beta: float = BETA,
     delta: float = _TRAIN.huber_delta,
+    direction: str = "prediction_to_target",
 ) -> CovarianceLoss:
     """The paper's loss for (B, 6, 6) predicted factors L_hat (Y_hat = L_hat L_hat^T) and Y_gt.
 
     Y_gt is in [m^2, rad^2], twist order [u; omega]. Both Y_hat = L_hat L_hat^T and Y_gt are
     regularised as the module says (the same regularisation as :func:`covariance_metrics`), so
-    ``kl`` equals the metrics' KL of the same prediction.
+    ``kl`` equals the metrics' KL of the same prediction in ``direction`` (`directed_kl`).
     """
     if L_hat.shape != Y_gt.shape:
         raise ValueError(f"L_hat {tuple(L_hat.shape)} and Y_gt {tuple(Y_gt.shape)} differ")
     L_hat = L_hat.double()
     Y_hat = L_hat @ L_hat.mT
-    kl = gaussian_kl(Y_hat, Y_gt).mean()
+    kl = directed_kl(Y_hat, Y_gt, direction).mean()
     huber = huber_upper(Y_hat, Y_gt, delta).mean()
     return CovarianceLoss(alpha * kl + beta * huber, kl, huber)
 
@@ -159,10 +160,60 @@ def mae_axis(Y_hat: Tensor, Y_gt: Tensor, axis: str) -> Tensor:
     return (Y_hat[..., a, a].double() - Y_gt[..., a, a].double()).abs().mean()
 
 
+#: The two directions of the KL between a prediction and its target (`train.kl_direction`).
+KL_DIRECTIONS = ("prediction_to_target", "target_to_prediction")
+
+
+def directed_kl(
+    Y_hat: Tensor,
+    Y_gt: Tensor,
+    direction: str = "prediction_to_target",
+    resolution_var: tuple[float, ...] | None = RESOLUTION_VAR,
+) -> Tensor:
+    """(...,) KL(N(0, Y_hat) || N(0, Y_gt)) ("prediction_to_target", the paper's) or
+    KL(N(0, Y_gt) || N(0, Y_hat)) ("target_to_prediction").
+
+    Why both. When a target is one draw of a random matrix, as the deployment regime's uncentred
+    Y = b b^T + (small spread) is (b: ICP's error against this scan's prior map, which the map's
+    noise sets and the scan cannot show), the paper's direction is minimised by predicting
+    almost nothing: on the demo's test scans the zero matrix scores the same median KL as the
+    trained models (2.323), below the Hessian's 6.85. The other direction is, up to a constant
+    per target, the Gaussian negative log-likelihood of the target's errors under the
+    prediction: a proper scoring rule, minimised in expectation by the covariance of b itself.
+    """
+    if direction not in KL_DIRECTIONS:
+        raise ValueError(f"KL direction must be one of {KL_DIRECTIONS}, got {direction!r}")
+    if direction == "target_to_prediction":
+        Y_hat, Y_gt = Y_gt, Y_hat
+    return gaussian_kl(Y_hat, Y_gt, resolution_var)
+
+
+@torch.no_grad()
+def fit_closed_form_scale(
+    Y: Tensor,
+    C: Tensor,
+    direction: str = "prediction_to_target",
+    log10_range: tuple[float, float] = (-4.0, 5.0),
+    step: float = 0.02,
+) -> float:
+    """The scale c > 0 that minimises the mean KL (in ``direction``) of c * C against Y over a
+    set of scans: (B, 6, 6) targets and closed forms, searched on a log10 grid (the mean KL of a
+    scaled covariance is unimodal in log c). Returns c; DataError when nothing is finite."""
+    Y, C = torch.as_tensor(Y, dtype=torch.float64), torch.as_tensor(C, dtype=torch.float64)
+    finite = torch.isfinite(Y).all(dim=(-2, -1)) & torch.isfinite(C).all(dim=(-2, -1))
+    if not bool(finite.any()):
+        raise DataError("fit_closed_form_scale: no scan with a finite target and closed form")
+    Y, C = Y[finite], C[finite]
+    grid = torch.arange(log10_range[0], log10_range[1] + step / 2, step, dtype=torch.float64)
+    means = torch.stack([directed_kl(10.0**g * C, Y, direction).mean() for g in grid])
+    return float(10.0 ** grid[int(torch.argmin(means))])
+
+
 @dataclass(frozen=True)
 class CovarianceMetrics:
     """Batch averages: KL(N(0, Y_hat) || N(0, Y_gt)), MAE (upper triangle), MAE of x, y, yaw;
-    and the median KL over the batch's scans (robust to the few targets that set the mean)."""
+    the median KL over the batch's scans (robust to the few targets that set the mean); and
+    ``kl_target``, ``kl_target_median``: the same of KL(N(0, Y_gt) || N(0, Y_hat))."""
 
     kl: float
     mae_upper: float
@@ -170,16 +221,36 @@ class CovarianceMetrics:
     mae_y: float
     mae_yaw: float
     kl_median: float = float("nan")
+    kl_target: float = float("nan")
+    kl_target_median: float = float("nan")
+
+    def mean_kl(self, direction: str) -> float:
+        """The mean KL in ``direction`` (KL_DIRECTIONS)."""
+        return self.kl if direction == "prediction_to_target" else self.kl_target
+
+    def score(self, direction: str, statistic: str) -> float:
+        """The early-stopping score: the mean ("mean_kl") or median ("median_kl") KL in
+        ``direction``."""
+        if statistic == "median_kl":
+            return self.kl_median if direction == "prediction_to_target" else self.kl_target_median
+        return self.mean_kl(direction)
 
 
 @torch.no_grad()
 def covariance_metrics(Y_hat: Tensor, Y_gt: Tensor) -> CovarianceMetrics:
     """Metrics of (B, 6, 6) predictions against ground truth (both regularised for the KL)."""
     kl = gaussian_kl(Y_hat, Y_gt)
+    kl_target = gaussian_kl(Y_gt, Y_hat)
+
+    def median(values: Tensor) -> float:
+        # torch.median takes the lower middle of an even count; the metric is the usual median.
+        return float(torch.quantile(values, 0.5)) if values.numel() else float("nan")
+
     return CovarianceMetrics(
         kl=float(kl.mean()),
-        # torch.median takes the lower middle of an even count; the metric is the usual median.
-        kl_median=float(torch.quantile(kl, 0.5)) if kl.numel() else float("nan"),
+        kl_median=median(kl),
+        kl_target=float(kl_target.mean()),
+        kl_target_median=median(kl_target),
         mae_upper=float(mae_upper(Y_hat, Y_gt)),
         mae_x=float(mae_axis(Y_hat, Y_gt, "x")),
         mae_y=float(mae_axis(Y_hat, Y_gt, "y")),

@@ -39,8 +39,20 @@ class CovarianceNet(nn.Module):
     def head(self) -> nn.Module:
         return self.net.covariance_head
 
-    def forward(self, scans: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
-        return self.registered.chol(self.net, scans)
+    @property
+    def closed_form_input(self) -> str | None:
+        """The closed form a hybrid network takes beside each scan ("hessian": the point-to-plane
+        Hessian's covariance at the ICP result), None for a scan-only network."""
+        return "hessian" if getattr(self.net_config, "closed_form_input", False) else None
+
+    def forward(
+        self, scans: Sequence[tuple[Tensor, Tensor]], closed_form: Tensor | None = None
+    ) -> Tensor:
+        """``closed_form`` (B, 6, 6) [m^2, rad^2] at each scan's ICP result: required by a
+        hybrid network, ignored by a scan-only one (its batches may carry it all the same)."""
+        if self.closed_form_input is None:
+            closed_form = None
+        return self.registered.chol(self.net, scans, closed_form)
 
     def spec(self) -> dict[str, Any]:
         """What rebuilds this network: backbone name and its dataclass config (JSON-able)."""
@@ -49,7 +61,10 @@ class CovarianceNet(nn.Module):
 
 def build_model(cfg: ModelConfig) -> CovarianceNet:
     """The network the configuration names (untrained; the head's scale is ones)."""
-    return CovarianceNet(cfg.backbone, backbone(cfg.backbone).config(cfg.size, cfg.covariance_from))
+    net_config = backbone(cfg.backbone).config(cfg.size, cfg.covariance_from)
+    if cfg.closed_form_input != "none":
+        net_config = dataclasses.replace(net_config, closed_form_input=True)
+    return CovarianceNet(cfg.backbone, net_config)
 
 
 def model_from_spec(spec: dict[str, Any]) -> CovarianceNet:

@@ -22,12 +22,14 @@ class ScanCovarianceModel:
 
     ``uri`` names the model (a tracking URI or a file); ``regime`` is the start-distribution
     regime it was trained under (None when not recorded); stages refuse a model of another
-    regime.
+    regime. ``closed_form_input`` ("hessian" for a hybrid, None for scan-only): a hybrid's
+    ``predict(scans, closed_forms)`` takes each scan's (6, 6) closed form at its ICP result.
     """
 
     uri: str
     regime: str | None
-    predict: Callable[[RawScans], np.ndarray]
+    predict: Callable[..., np.ndarray]
+    closed_form_input: str | None = None
 
 
 class SequencePredictor:
@@ -48,6 +50,7 @@ class SequencePredictor:
     ):
         self.model, self.batch_size = model, batch_size
         self.model_uri, self.regime = model.uri, model.regime
+        self.closed_form_input = model.closed_form_input
         self._reader_for = reader_for
         self._readers: dict[str, object] = {}
 
@@ -56,7 +59,21 @@ class SequencePredictor:
             self._readers[sequence] = self._reader_for(sequence)
         return self._readers[sequence]
 
+    def predict_at(self, sequence: str, frame: int, closed_form: np.ndarray) -> np.ndarray:
+        """(6, 6) a hybrid's covariance of one frame's scan, given the closed form at the ICP
+        result the filter just got for it (what a deployed system has)."""
+        s = self._reader(sequence).scan(int(frame))
+        C = np.asarray(closed_form, dtype=np.float64).reshape(1, 6, 6)
+        return self.model.predict([(s.points_velo, s.reflectance)], C)[0]
+
     def predict(self, sequence: str, frames: Sequence[int]) -> np.ndarray:
+        if self.closed_form_input is not None:
+            from neucov.errors import DataError
+
+            raise DataError(
+                f"model {self.model_uri} is a hybrid: it predicts at each ICP result "
+                "(predict_at), not from the scans alone"
+            )
         reader = self._reader(sequence)
         out = []
         for start in range(0, len(frames), self.batch_size):
@@ -66,6 +83,20 @@ class SequencePredictor:
             ]
             out.append(self.model.predict(scans))
         return np.concatenate(out) if out else np.zeros((0, 6, 6))
+
+
+def parse_closed_forms(cells) -> np.ndarray:
+    """(B, 6, 6) closed forms from column cells of 36 doubles (row-major); DataError naming
+    the row that is not 36 finite numbers."""
+    from neucov.errors import DataError
+
+    out = []
+    for i, cell in enumerate(cells):
+        C = np.asarray(cell, dtype=np.float64).reshape(-1)
+        if C.size != 36 or not np.all(np.isfinite(C)):
+            raise DataError(f"model input row {i}: closed_form must be 36 finite doubles")
+        out.append(C.reshape(6, 6))
+    return np.stack(out) if out else np.zeros((0, 6, 6))
 
 
 def parse_scans(points_cells, reflectance_cells=None) -> RawScans:
@@ -101,8 +132,12 @@ class WeightsModel:
         self.model, self.preparer = load_weights(path)
         self.batch_size = batch_size
 
-    def predict(self, scans: RawScans) -> np.ndarray:
+    @property
+    def closed_form_input(self) -> str | None:
+        return self.model.closed_form_input
+
+    def predict(self, scans: RawScans, closed_forms: np.ndarray | None = None) -> np.ndarray:
         from neucov.learning.inference import predict_covariances
 
         prepared = [self.preparer(p, r) for p, r in scans]
-        return predict_covariances(self.model, prepared, self.batch_size)
+        return predict_covariances(self.model, prepared, self.batch_size, closed_forms)

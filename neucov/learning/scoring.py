@@ -29,13 +29,19 @@ from neucov.models.backbones import BACKBONES
 from neucov.store import CovarianceStore
 
 SINGULAR_RATIO = 1e-12
-#: Table 2's variants in the paper's order: every backbone, then the pre-trained ones.
-VARIANTS = [b.name for b in BACKBONES.values()] + [
-    f"{b.name}-pretrained" for b in BACKBONES.values() if b.segmentation
-]
+#: Table 2's variants: the paper's (every backbone, then the pre-trained ones), then the hybrids
+#: (scan and the closed form at the ICP result, `neucov.models.head.ClosedFormCorrectionHead`).
+VARIANTS = (
+    [b.name for b in BACKBONES.values()]
+    + [f"{b.name}-pretrained" for b in BACKBONES.values() if b.segmentation]
+    + [f"{b.name}-hybrid" for b in BACKBONES.values()]
+    + [f"{b.name}-hybrid-pretrained" for b in BACKBONES.values() if b.segmentation]
+)
 LABELS = {
     **{b.name: b.label for b in BACKBONES.values()},
     **{f"{b.name}-pretrained": f"{b.label} pretrained" for b in BACKBONES.values()},
+    **{f"{b.name}-hybrid": f"{b.label} hybrid" for b in BACKBONES.values()},
+    **{f"{b.name}-hybrid-pretrained": f"{b.label} hybrid pretrained" for b in BACKBONES.values()},
 }
 PAPER_KL = {
     **{b.name: b.paper_kl for b in BACKBONES.values() if b.paper_kl is not None},
@@ -66,6 +72,9 @@ class Table2Row:
     kl_bare_mean: float = float("nan")
     kl_bare_median: float = float("nan")
     kl_per_scan: np.ndarray | None = None  # (B,) floored, NaN where invalid
+    kl_target_median: float = float("nan")  # KL(N(0, Y) || N(0, Y_hat)), floored
+    kl_target_mean: float = float("nan")
+    kl_target_per_scan: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -92,6 +101,10 @@ def row_for(method: str, kind: str, Y_hat: np.ndarray, Y_gt: np.ndarray, **extra
     p, g = torch.as_tensor(Y_hat[valid]), torch.as_tensor(Y_gt[valid])
     per_scan = np.full(len(Y_hat), np.nan)
     per_scan[valid] = kl_per_scan(Y_hat[valid], Y_gt[valid])
+    per_scan_target = np.full(len(Y_hat), np.nan)
+    per_scan_target[valid] = kl_per_scan(
+        Y_hat[valid], Y_gt[valid], direction="target_to_prediction"
+    )
     bare = kl_per_scan(Y_hat[valid], Y_gt[valid], floored=False)
     bare = bare[np.isfinite(bare)]
     return Table2Row(
@@ -108,6 +121,9 @@ def row_for(method: str, kind: str, Y_hat: np.ndarray, Y_gt: np.ndarray, **extra
         kl_bare_mean=float(bare.mean()) if len(bare) else float("nan"),
         kl_bare_median=float(np.median(bare)) if len(bare) else float("nan"),
         kl_per_scan=per_scan,
+        kl_target_median=float(np.nanmedian(per_scan_target)),
+        kl_target_mean=float(np.nanmean(per_scan_target)),
+        kl_target_per_scan=per_scan_target,
         **extra,
     )
 
@@ -125,9 +141,20 @@ def _usable(Y: np.ndarray) -> bool:
 
 
 def closed_form(targets: list[Target], which: str) -> np.ndarray:
-    """(B, 6, 6) the targets' own closed-form estimate (``which``: "hessian" or "censi"), from
-    the same covariance-store rows as the targets (NaN where the table has none)."""
-    return np.stack([getattr(t, f"Y_{which}") for t in targets])
+    """(B, 6, 6) the targets' own closed-form estimate (``which``: one of
+    `neucov.store.CLOSED_FORMS`), from the same covariance-store rows as the targets (NaN where
+    the table has none)."""
+    return np.stack([t.closed_form(which) for t in targets])
+
+
+#: Table 2's closed-form rows: label, kind, column. At the ICP result they are baselines (what a
+#: deployed system has); at the ground truth, references.
+CLOSED_FORM_ROWS = (
+    ("Hessian at the ICP result", "baseline", "hessian_icp"),
+    ("Censi at the ICP result", "baseline", "censi_icp"),
+    ("Hessian at ground truth", "reference", "hessian"),
+    ("Censi at ground truth", "reference", "censi"),
+)
 
 
 def markdown_table(rows: list[Table2Row]) -> str:
@@ -137,14 +164,15 @@ def markdown_table(rows: list[Table2Row]) -> str:
         return "" if v is None else ("nan" if v != v else f"{v:.4g}")
 
     lines = [
-        "| method | KL median | KL mean | bare KL median | bare KL mean | MAE | MAE x | MAE y "
-        "| MAE yaw | scans (invalid) | paper KL |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| method | KL median | KL mean | bare KL median | bare KL mean | KL(Y‖Ŷ) median "
+        "| KL(Y‖Ŷ) mean | MAE | MAE x | MAE y | MAE yaw | scans (invalid) | paper KL |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r.method} | {f(r.kl_median)} | {f(r.kl)} | {f(r.kl_bare_median)} "
-            f"| {f(r.kl_bare_mean)} | {f(r.mae)} | {f(r.mae_x)} | {f(r.mae_y)} | "
+            f"| {f(r.kl_bare_mean)} | {f(r.kl_target_median)} | {f(r.kl_target_mean)} "
+            f"| {f(r.mae)} | {f(r.mae_x)} | {f(r.mae_y)} | "
             f"{f(r.mae_yaw)} | {r.n_scans} ({r.n_invalid}) | {f(r.paper_kl)} |"
         )
     return "\n".join(lines)
@@ -182,16 +210,53 @@ def write_predictions(
     return [str(root)]
 
 
+def calibrated_closed_form_rows(
+    train: list[Target], test: list[Target], direction: str
+) -> list[Table2Row]:
+    """The closed forms at the ICP result times one scale fitted on the training split (the
+    mean KL in ``direction``, `fit_closed_form_scale`): the strongest closed-form baseline a
+    deployed system could have without learning, the one a hybrid must beat."""
+    from neucov.learning.loss import fit_closed_form_scale
+
+    rows, Y_gt = [], np.stack([t.Y for t in test])
+    for name, column in (("Hessian", "hessian_icp"), ("Censi", "censi_icp")):
+        C_train, C_test = closed_form(train, column), closed_form(test, column)
+        if not (np.isfinite(C_train).all(axis=(1, 2)).any() and np.isfinite(C_test).all()):
+            continue
+        Y_train = np.stack([t.Y for t in train])
+        scale = fit_closed_form_scale(torch.as_tensor(Y_train), torch.as_tensor(C_train), direction)
+        label = f"{name} at the ICP result x {scale:.3g} (scale fitted on train)"
+        rows.append(row_for(label, "baseline", scale * C_test, Y_gt))
+    return rows
+
+
 #: Scans read and predicted at once by `evaluate_model`.
 PREDICT_BATCH = 64
 
 
 def _raw_batches(store: ScanStore, targets: list[Target], size: int):
     for i in range(0, len(targets), size):
-        yield [
-            (s.points_velo, s.reflectance)
-            for s in (store.reader(t.sequence).scan(t.frame) for t in targets[i : i + size])
-        ]
+        yield (
+            i,
+            [
+                (s.points_velo, s.reflectance)
+                for s in (store.reader(t.sequence).scan(t.frame) for t in targets[i : i + size])
+            ],
+        )
+
+
+def predict_with_closed_forms(
+    model: ScanCovarianceModel, raw: list, closed_forms: np.ndarray | None
+) -> np.ndarray:
+    """(B, 6, 6) the model's covariances of raw scans; a hybrid gets each scan's closed form at
+    the ICP result, and a scan whose closed form is not finite gets NaN (counted invalid)."""
+    if model.closed_form_input is None:
+        return model.predict(raw)
+    out = np.full((len(raw), 6, 6), np.nan)
+    ok = np.flatnonzero(np.isfinite(closed_forms).all(axis=(1, 2)))
+    if len(ok):
+        out[ok] = model.predict([raw[i] for i in ok], closed_forms[ok])
+    return out
 
 
 def evaluate_model(
@@ -227,12 +292,20 @@ def evaluate_model(
     rows, files = [], []
     for variant, model in models.items():
         check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
+        # A hybrid's input is the closed form at the ICP result, never the one at ground truth.
+        C = (
+            None
+            if model.closed_form_input is None
+            else closed_form(test, f"{model.closed_form_input}_icp")
+        )
         Y_hat = np.concatenate(
             [
                 # Raw float64 scans straight from the readers, a batch at a time: memory stays
                 # bounded by the batch whatever the size of the test split.
-                model.predict(raw)
-                for raw in _raw_batches(scans, test, PREDICT_BATCH)
+                predict_with_closed_forms(
+                    model, raw, None if C is None else C[start : start + len(raw)]
+                )
+                for start, raw in _raw_batches(scans, test, PREDICT_BATCH)
             ]
         )
         rows.append(
@@ -253,8 +326,14 @@ def evaluate_model(
             "mean covariance (train)", "baseline", np.broadcast_to(mean, Y_gt.shape).copy(), Y_gt
         )
     )
-    rows.append(row_for("Hessian (closed form)", "baseline", closed_form(test, "hessian"), Y_gt))
-    rows.append(row_for("Censi (closed form)", "baseline", closed_form(test, "censi"), Y_gt))
+    for label, kind, column in CLOSED_FORM_ROWS:
+        C = closed_form(test, column)
+        if np.isfinite(C).all(axis=(1, 2)).any():
+            rows.append(row_for(label, kind, C, Y_gt))
+    rows += calibrated_closed_form_rows(train, test, cfg.train.kl_direction)
+    # What the paper's direction gives a prediction of nothing (the floor alone): a method that
+    # does not beat it there has learnt nothing that direction can see.
+    rows.append(row_for("zero (the floor alone)", "reference", np.zeros_like(Y_gt), Y_gt))
     keys = [(t.sequence, t.frame) for t in test]
     Y_even, Y_odd = table2.trial_halves(store.uri("trials"), keys, h, engine)
     if np.isfinite(Y_even).all(axis=(1, 2)).any():
@@ -269,15 +348,25 @@ def evaluate_model(
     if segments_for is not None:
         by_sequence = {s: segments_for(s) for s in sorted({t.sequence for t in test})}
         segments = [by_sequence[t.sequence].get(t.frame) for t in test]
-        seg_text = table2.segment_markdown(
-            {r.method: r.kl_per_scan for r in rows if r.kl_per_scan is not None}, segments
-        )
-        if seg_text:
-            text += "\n\nMedian KL (floored) per segment (scans):\n\n" + seg_text
+        for title, attribute in (
+            ("Median KL (floored) per segment (scans)", "kl_per_scan"),
+            ("Median KL(Y‖Ŷ) (floored) per segment (scans)", "kl_target_per_scan"),
+        ):
+            per_scan = {r.method: getattr(r, attribute) for r in rows}
+            seg_text = table2.segment_markdown(
+                {m: v for m, v in per_scan.items() if v is not None}, segments
+            )
+            if seg_text:
+                text += f"\n\n{title}:\n\n" + seg_text
     text += (
-        "\n\nKL is KL(N(0, Y_hat) || N(0, Y)); 'floored' adds diag((1 mm)^2, (0.1 mrad)^2) to "
+        "\n\nKL is KL(N(0, Y_hat) || N(0, Y)), the paper's; KL(Y‖Ŷ) is KL(N(0, Y) || "
+        "N(0, Y_hat)), up to a constant per scan the Gaussian log-loss of the target under the "
+        "prediction, the proper score when a target is one draw (the deployment regime: "
+        "neucov.learning.loss.directed_kl). 'floored' adds diag((1 mm)^2, (0.1 mrad)^2) to "
         "both sides, the loss's own regularisation. The noise reference compares two halves of "
-        "each scan's Monte Carlo trials: the disagreement of two equally good estimates."
+        "each scan's Monte Carlo trials: the disagreement of two equally good estimates (in the "
+        "deployment regime both halves share the scan's error against its map, so it bounds the "
+        "Monte Carlo noise, not what a prediction from the scan can reach)."
     )
     if n_singular:
         text += (

@@ -23,11 +23,18 @@ import numpy as np
 import torch
 
 from neucov.errors import DataError
-from neucov.learning.loss import gaussian_kl
+from neucov.learning.loss import directed_kl
 
 
-def kl_per_scan(Y_hat: np.ndarray, Y_gt: np.ndarray, floored: bool = True) -> np.ndarray:
-    """(B,) KL(N(0, Y_hat) || N(0, Y_gt)) of each scan; NaN where a matrix cannot be factorised.
+def kl_per_scan(
+    Y_hat: np.ndarray,
+    Y_gt: np.ndarray,
+    floored: bool = True,
+    direction: str = "prediction_to_target",
+) -> np.ndarray:
+    """(B,) KL(N(0, Y_hat) || N(0, Y_gt)) of each scan (or, ``direction``
+    "target_to_prediction", KL(N(0, Y_gt) || N(0, Y_hat))); NaN where a matrix cannot be
+    factorised.
 
     floored : with the resolution floor of neucov.learning.loss on both sides (the loss's
         regularisation), else bare (jitter only).
@@ -40,7 +47,7 @@ def kl_per_scan(Y_hat: np.ndarray, Y_gt: np.ndarray, floored: bool = True) -> np
         if not (np.isfinite(p).all() and np.isfinite(g).all()):
             continue
         with contextlib.suppress(DataError):  # not factorisable: stays NaN
-            out[i] = float(gaussian_kl(torch.as_tensor(p), torch.as_tensor(g), **kw))
+            out[i] = float(directed_kl(torch.as_tensor(p), torch.as_tensor(g), direction, **kw))
     return out
 
 

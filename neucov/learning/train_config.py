@@ -24,6 +24,9 @@ class ModelConfig(_Section):
     trains in minutes on a CPU, "tiny" is for tests. ``covariance_from`` is Cylinder3D's level
     the head pools ("bottleneck" skips the decoder, about 2.5x faster). ``n_points`` is the
     fixed point count of a PointNet++ input (scans are sub-sampled or padded to it).
+    ``closed_form_input`` "hessian" makes the hybrid variant: the head also takes the
+    point-to-plane Hessian's covariance at the ICP result and predicts a learned correction of
+    it (`neucov.models.head.ClosedFormCorrectionHead`); "none" is the paper's scan-only model.
     """
 
     backbone: Literal["cylinder3d", "pointnet2"] = "cylinder3d"
@@ -31,6 +34,7 @@ class ModelConfig(_Section):
     covariance_from: Literal["decoder", "bottleneck"] = "decoder"
     scan_voxel_m: float = Field(0.1, ge=0)
     n_points: int = Field(16384, ge=16)
+    closed_form_input: Literal["none", "hessian"] = "none"
 
 
 class TrainConfig(_Section):
@@ -44,8 +48,16 @@ class TrainConfig(_Section):
     ``patience`` epochs without a better validation score stop the run, and the best epoch's
     weights are kept; ``early_stopping`` names the score: "mean_kl" (the paper's validation KL)
     or "median_kl" (the median over the validation scans, which a few wide targets cannot set).
+    ``kl_direction`` is the KL of the loss and of that score: "prediction_to_target",
+    KL(N(0, Y_hat) || N(0, Y)), the paper's; "target_to_prediction", KL(N(0, Y) || N(0, Y_hat)),
+    the proper score when each target is one draw of a random matrix, as in the deployment
+    regime (`neucov.learning.loss.directed_kl` says why).
     ``init_from`` is an MLflow model URI or a checkpoint path whose backbone weights start the
-    run. ``num_threads`` 0 leaves torch's default. ``table_version`` reads the covariances table
+    run. ``compare_closed_form_inputs``: models the pipeline also trains, beside the configured
+    one, with ``model.closed_form_input`` set to each value ("none": the paper's scan-only
+    model, "hessian": the hybrid), so Table 2 compares them on the same data; the configured
+    model stays the one the filter uses. ``num_threads`` 0 leaves torch's default.
+    ``table_version`` reads the covariances table
     as it was at that Delta version (None: the newest; the version read is logged either way).
     """
 
@@ -63,6 +75,7 @@ class TrainConfig(_Section):
     huber_delta: float = Field(1.0, gt=0)
     patience: int = Field(5, ge=1)
     early_stopping: Literal["mean_kl", "median_kl"] = "mean_kl"
+    kl_direction: Literal["prediction_to_target", "target_to_prediction"] = "prediction_to_target"
     augment: bool = True
     max_translation_m: float = Field(2.0, ge=0)
     max_yaw_deg: float = Field(180.0, ge=0, le=180)
@@ -74,6 +87,7 @@ class TrainConfig(_Section):
     pretrain_epochs: int = Field(10, ge=1)
     pretrain_lr: float = Field(1e-3, gt=0)
     pretrain_val_frac: float = Field(0.2, ge=0, lt=1)
+    compare_closed_form_inputs: tuple[Literal["none", "hessian"], ...] = ()
 
     @property
     def augment_spec(self) -> AugmentSpec | None:

@@ -30,19 +30,25 @@ class SkipReport:
 
     nonfinite_target: list[tuple[str, int]] = field(default_factory=list)
     missing_scan: list[tuple[str, int]] = field(default_factory=list)
+    missing_closed_form: list[tuple[str, int]] = field(default_factory=list)
 
     @property
     def total(self) -> int:
-        return len(self.nonfinite_target) + len(self.missing_scan)
+        return len(self.nonfinite_target) + len(self.missing_scan) + len(self.missing_closed_form)
 
 
 def load_targets(
-    store: CovarianceStore, split: str, config_hash: str, engine: str
+    store: CovarianceStore,
+    split: str,
+    config_hash: str,
+    engine: str,
+    closed_form: str | None = None,
 ) -> tuple[list[Target], SkipReport]:
     """Rows of one split from the covariance store (at the store's table version).
 
-    Raises DataError when the table has no split column; rows whose covariance is not finite are
-    skipped and counted in the SkipReport.
+    Raises DataError when the table has no split column; rows whose covariance (or, when
+    ``closed_form`` names a column, whose closed form) is not finite are skipped and counted in
+    the SkipReport.
     """
     skipped = SkipReport()
     targets = []
@@ -54,6 +60,17 @@ def load_targets(
                 store.uri("covariances"),
                 row.sequence,
                 row.frame,
+            )
+            continue
+        if closed_form is not None and not np.all(np.isfinite(row.closed_form(closed_form))):
+            skipped.missing_closed_form.append((row.sequence, row.frame))
+            log.warning(
+                "%s: sequence %s frame %d: no finite cov_%s (written before the column "
+                "existed?), skipped",
+                store.uri("covariances"),
+                row.sequence,
+                row.frame,
+                closed_form,
             )
             continue
         targets.append(row)
@@ -109,12 +126,16 @@ def random_planar_transform(
     return T
 
 
-def augment(points: np.ndarray, Y: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Move a scan (N,3) by T (4,4) and its covariance with the adjoint: Y' = Ad_T Y Ad_T^T."""
+def augment(
+    points: np.ndarray, Y: np.ndarray, T: np.ndarray, *more: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """Move a scan (N,3) by T (4,4) and its covariance with the adjoint: Y' = Ad_T Y Ad_T^T;
+    every further (6, 6) covariance of the same scan (a closed form) moves alike.
+    Returns (points', Y', *more')."""
     from neucov.lie import se3_adjoint
 
     Ad = se3_adjoint(T)
-    return points @ T[:3, :3].T + T[:3, 3], Ad @ Y @ Ad.T
+    return (points @ T[:3, :3].T + T[:3, 3], *(Ad @ C @ Ad.T for C in (Y, *more)))
 
 
 class ScanStore:

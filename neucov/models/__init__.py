@@ -10,7 +10,9 @@ takes L directly.
 from neucov.models.cylinder3d import Cylinder3D, Cylinder3DConfig, Cylinder3DOutput
 from neucov.models.cylinder_partition import CylinderGrid, collate_scans, cylinder_partition
 from neucov.models.head import (
+    ClosedFormCorrectionHead,
     CovarianceHead,
+    closed_form_features,
     covariance_from_cholesky,
     fit_axis_scale,
     raw_to_cholesky,
@@ -19,6 +21,7 @@ from neucov.models.pointnet2 import PointNet2, PointNet2Config, PointNet2Output
 from neucov.models.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
 
 __all__ = [
+    "ClosedFormCorrectionHead",
     "CovarianceHead",
     "Cylinder3D",
     "Cylinder3DConfig",
@@ -31,6 +34,7 @@ __all__ = [
     "SparseInverseConv3d",
     "SparseTensor",
     "SubMConv3d",
+    "closed_form_features",
     "collate_scans",
     "covariance_from_cholesky",
     "cylinder_partition",

@@ -35,7 +35,8 @@ class Backbone:
     network : the torch module, built from its dataclass config.
     config : (size, covariance_from) -> the network's config of a named size.
     config_from_json : the inverse of ``dataclasses.asdict`` of that config (a logged model).
-    chol : (network, scans) -> (B, 6, 6) Cholesky factors of the predicted covariances.
+    chol : (network, scans, closed_form=None) -> (B, 6, 6) Cholesky factors of the predicted
+        covariances (``closed_form`` (B, 6, 6) for a hybrid network, None otherwise).
     fixed_points : every scan must have the same point count (``model.n_points``).
     segmentation : the network has a segmentation head (pre-training on labels).
     paper_kl, paper_kl_pretrained : the paper's Table 2 KL (None: not in the paper).
@@ -46,7 +47,7 @@ class Backbone:
     network: type[nn.Module]
     config: Callable[[str, str], Any]
     config_from_json: Callable[[dict[str, Any]], Any]
-    chol: Callable[[nn.Module, Scans], Tensor]
+    chol: Callable[..., Tensor]
     fixed_points: bool
     segmentation: bool
     paper_kl: float | None = None
@@ -75,9 +76,9 @@ def _cylinder_from_json(values: dict[str, Any]) -> Cylinder3DConfig:
     return Cylinder3DConfig(grid=grid, **values)
 
 
-def _cylinder_chol(net: nn.Module, scans: Scans) -> Tensor:
+def _cylinder_chol(net: nn.Module, scans: Scans, closed_form: Tensor | None = None) -> Tensor:
     points, refl, batch = collate_scans(scans)
-    return net(points, refl, batch, len(scans), segmentation=False).chol
+    return net(points, refl, batch, len(scans), segmentation=False, closed_form=closed_form).chol
 
 
 def _pointnet2_config(size: str, covariance_from: str) -> PointNet2Config:
@@ -114,10 +115,10 @@ def _pointnet2_from_json(values: dict[str, Any]) -> PointNet2Config:
     )
 
 
-def _pointnet2_chol(net: nn.Module, scans: Scans) -> Tensor:
+def _pointnet2_chol(net: nn.Module, scans: Scans, closed_form: Tensor | None = None) -> Tensor:
     points = torch.stack([p for p, _ in scans])
     refl = torch.stack([r.reshape(-1, 1) for _, r in scans])
-    return net(points, refl).chol
+    return net(points, refl, closed_form).chol
 
 
 #: In the paper's Table 2 order.

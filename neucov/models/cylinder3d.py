@@ -34,7 +34,7 @@ from neucov.models.cylinder_partition import (
     cylinder_partition,
     scatter_max,
 )
-from neucov.models.head import DEFAULT_DIAG_FLOOR, CovarianceHead, covariance_from_cholesky
+from neucov.models.head import DEFAULT_DIAG_FLOOR, covariance_from_cholesky, make_head
 from neucov.models.sparse import SparseTensor, SubMConv3d
 
 
@@ -63,6 +63,7 @@ class Cylinder3DConfig:
     covariance_from: Literal["decoder", "bottleneck"] = "decoder"
     head_hidden: tuple[int, ...] = (256, 128)
     diag_floor: float = DEFAULT_DIAG_FLOOR
+    closed_form_input: bool = False
 
     @classmethod
     def small(cls, **overrides) -> Cylinder3DConfig:
@@ -156,8 +157,11 @@ class Cylinder3D(nn.Module):
         )
         self.recon = ReconBlock(2 * w, 2 * w)
         self.logits = SubMConv3d(4 * w, config.num_classes, 3, bias=True)
-        self.covariance_head = CovarianceHead(
-            2 * config.covariance_features, config.head_hidden, diag_floor=config.diag_floor
+        self.covariance_head = make_head(
+            2 * config.covariance_features,
+            config.head_hidden,
+            config.diag_floor,
+            config.closed_form_input,
         )
 
     def encode(
@@ -184,8 +188,10 @@ class Cylinder3D(nn.Module):
         batch_size: int | None = None,
         segmentation: bool = True,
         covariance: bool = True,
+        closed_form: Tensor | None = None,
     ) -> Cylinder3DOutput:
-        """Run the network; ``segmentation`` / ``covariance`` choose the heads."""
+        """Run the network; ``segmentation`` / ``covariance`` choose the heads. ``closed_form``
+        (B, 6, 6): the hybrid head's closed-form covariances (``config.closed_form_input``)."""
         x, part = self.encode(points, reflectance, batch_index, batch_size)
         x = self.context(x)
         skips = []
@@ -204,5 +210,5 @@ class Cylinder3D(nn.Module):
         if covariance:
             source = decoder if self.config.covariance_from == "decoder" else bottleneck
             pooled = global_pool(source)
-            chol = self.covariance_head(pooled)
+            chol = self.covariance_head(pooled, closed_form)
         return Cylinder3DOutput(part, logits, pooled, chol)

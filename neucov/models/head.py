@@ -132,10 +132,106 @@ class CovarianceHead(nn.Module):
             raise ValueError(f"axis_scale must be 6 positive numbers, got {axis_scale.tolist()}")
         self.axis_scale.copy_(axis_scale.to(self.axis_scale))
 
-    def forward(self, features: Tensor) -> Tensor:
+    def forward(self, features: Tensor, closed_form: Tensor | None = None) -> Tensor:
+        if closed_form is not None:
+            raise DataError("a scan-only covariance head takes no closed form")
         raw = self.out(self.mlp(features))
         return raw_to_cholesky(raw, self.axis_scale, self.diag_floor)
 
     def extra_repr(self) -> str:
         log_scale = [round(math.log10(v), 2) for v in self.axis_scale.tolist()]
         return f"diag_floor={self.diag_floor:g}, log10(s)={log_scale}"
+
+
+#: The matrix-log features are divided by this, so a closed form 1e4 times the axis scale's
+#: square enters the MLP at about 1.
+LOG_FEATURE_SCALE = 10.0
+#: Eigenvalues of the scaled closed form below this fraction of its largest are raised to it
+#: before the logarithm and the factorisation (a degenerate direction is then finite).
+CLOSED_FORM_EIG_FLOOR = 1e-12
+
+
+def closed_form_features(closed_form: Tensor, axis_scale: Tensor) -> tuple[Tensor, Tensor]:
+    """The hybrid head's view of a closed-form covariance C (B, 6, 6) [m^2, rad^2].
+
+    Returns (features (B, 21), factor (B, 6, 6) float64): the lower triangle of log(S^-1 C S^-1)
+    (off-diagonals times sqrt 2, so the features' norm is the Frobenius norm of the matrix log:
+    eigenvalues and eigenvectors alike) divided by LOG_FEATURE_SCALE, and the Cholesky factor of
+    C. S = diag(axis_scale). Raises DataError when C is not finite.
+    """
+    C = closed_form.double()
+    if C.shape[-2:] != (DIM, DIM):
+        raise DataError(f"closed forms must be (B, 6, 6), got {tuple(C.shape)}")
+    if not bool(torch.isfinite(C).all()):
+        raise DataError("a closed-form covariance given to the hybrid head is not finite")
+    s = axis_scale.to(C)
+    C_scaled = 0.5 * (C + C.mT) / (s[:, None] * s[None, :])
+    w, V = torch.linalg.eigh(C_scaled)
+    w = w.clamp_min(CLOSED_FORM_EIG_FLOOR * w[..., -1:].clamp_min(torch.finfo(C.dtype).tiny))
+    log_C = V @ torch.diag_embed(torch.log(w)) @ V.mT
+    rows, cols = _tril(C.device)
+    weight = torch.where(rows == cols, 1.0, math.sqrt(2.0)).to(C)
+    features = log_C[..., rows, cols] * weight / LOG_FEATURE_SCALE
+    factor = s[:, None] * torch.linalg.cholesky(V @ torch.diag_embed(w) @ V.mT)
+    return features, factor
+
+
+class ClosedFormCorrectionHead(CovarianceHead):
+    """The hybrid head: pooled scan features and a closed-form covariance C in, the covariance
+    as a learned correction of C out.
+
+        L = L_C M,   Y_hat = L_C (M M^T) L_C^T
+
+    L_C is the Cholesky factor of C (the point-to-plane Hessian's sigma^2 H^-1 at the ICP
+    result), M a lower-triangular factor in C's whitened frame built from the MLP's 21 raw
+    outputs exactly as `raw_to_cholesky` builds L (axis scale one: M M^T is the correction,
+    log-Cholesky parameterised). The MLP sees the scan's features beside the 21 matrix-log
+    features of C (`closed_form_features`), so the correction can depend on the closed form's
+    eigen-structure (a degenerate direction) and on what the scan shows. The last layer starts
+    at M = I: an untrained hybrid predicts the closed form itself. ``axis_scale`` only scales
+    the features (fitted on the training targets as for the scan-only head).
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: Sequence[int] = (256, 128),
+        axis_scale: Tensor | None = None,
+        diag_floor: float = DEFAULT_DIAG_FLOOR,
+    ):
+        super().__init__(in_features + N_RAW, hidden, axis_scale, diag_floor)
+
+    def set_correction_scale(self, scale: float) -> None:
+        """Start the correction at M = sqrt(scale) I: an untrained hybrid then predicts
+        scale * C (the closed form calibrated on the training set, `fit_closed_form_scale`)."""
+        if not scale > 0:
+            raise ValueError(f"correction scale must be positive, got {scale}")
+        rows, cols = _tril(self.out.bias.device)
+        with torch.no_grad():
+            identity = cholesky_to_raw(torch.eye(DIM, dtype=torch.float64), torch.ones(DIM))
+            bias = identity + torch.where(rows == cols, 0.5 * math.log(scale), 0.0).double()
+            self.out.bias.copy_(bias.to(self.out.bias))
+
+    def forward(self, features: Tensor, closed_form: Tensor | None = None) -> Tensor:
+        if closed_form is None:
+            raise DataError(
+                "this covariance model is a hybrid: it needs the closed-form covariance at the "
+                "ICP result beside each scan"
+            )
+        if closed_form.shape != (len(features), DIM, DIM):
+            raise DataError(
+                f"closed forms must be ({len(features)}, 6, 6), got {tuple(closed_form.shape)}"
+            )
+        with torch.no_grad():
+            cf_features, factor = closed_form_features(closed_form, self.axis_scale)
+        raw = self.out(self.mlp(torch.cat((features, cf_features.to(features)), dim=1)))
+        M = raw_to_cholesky(raw, torch.ones_like(self.axis_scale), self.diag_floor)
+        return (factor @ M.double()).to(features.dtype)
+
+
+def make_head(
+    in_features: int, hidden: Sequence[int], diag_floor: float, closed_form_input: bool
+) -> CovarianceHead:
+    """The scan-only head, or the hybrid one when the network takes a closed form."""
+    cls = ClosedFormCorrectionHead if closed_form_input else CovarianceHead
+    return cls(in_features, hidden, diag_floor=diag_floor)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from neucov.models.head import DEFAULT_DIAG_FLOOR, CovarianceHead, covariance_from_cholesky
+from neucov.models.head import DEFAULT_DIAG_FLOOR, covariance_from_cholesky, make_head
 
 QUERY_CHUNK = 1 << 22  # distance-matrix entries per ball-query chunk
 
@@ -148,6 +148,7 @@ class PointNet2Config:
     in_features: int = 1
     head_hidden: tuple[int, ...] = (256, 128)
     diag_floor: float = DEFAULT_DIAG_FLOOR
+    closed_form_input: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,12 +177,18 @@ class PointNet2(nn.Module):
             self.levels.append(SetAbstraction(n_centres, radius, n_samples, channels, widths))
             channels = self.levels[-1].out_channels
         self.levels.append(SetAbstraction(None, 1.0, 0, channels, config.global_widths))
-        self.covariance_head = CovarianceHead(
-            self.levels[-1].out_channels, config.head_hidden, diag_floor=config.diag_floor
+        self.covariance_head = make_head(
+            self.levels[-1].out_channels,
+            config.head_hidden,
+            config.diag_floor,
+            config.closed_form_input,
         )
 
-    def forward(self, points: Tensor, features: Tensor | None = None) -> PointNet2Output:
-        """points (B, N, 3) [m], features (B, N, in_features) or None."""
+    def forward(
+        self, points: Tensor, features: Tensor | None = None, closed_form: Tensor | None = None
+    ) -> PointNet2Output:
+        """points (B, N, 3) [m], features (B, N, in_features) or None; ``closed_form``
+        (B, 6, 6) for the hybrid head (``config.closed_form_input``)."""
         if points.ndim != 3 or points.shape[-1] != 3:
             raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
         if (features is None) != (self.config.in_features == 0):
@@ -190,4 +197,4 @@ class PointNet2(nn.Module):
         for level in self.levels:
             points, features = level(points, features)
         pooled = features[:, 0]
-        return PointNet2Output(pooled, self.covariance_head(pooled))
+        return PointNet2Output(pooled, self.covariance_head(pooled, closed_form))
