@@ -150,14 +150,16 @@ profiles:
              gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
-  # The demo at study size (`neucov demo --profile study`, under an hour on 2 cores): twelve
-  # simulated sequences of 100 scans, each its own route (00-07 train, 08 validation, 09-11
+  # The demo at study size (`neucov demo --profile study`, under an hour on 2 cores): thirteen
+  # simulated sequences of 100 scans, each its own route (00-07 train, 08 validation, 09-12
   # test), 50 deployment-regime trials per scan, the hybrid and the scan-only Cylinder3D trained
-  # four times longer on 600 training scans. The regime's sigmas and the filter's noise are the
-  # demo's (measured on training sequence 00 and chosen on validation sequence 04 there).
+  # twelve times longer (12 epochs of 200 samples) on 600 training scans. The regime's sigmas
+  # and the filter's noise are the demo's (measured on training sequence 00 and chosen on
+  # validation sequence 04 there).
   study:
     seed: 0
-    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11"],
+    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11",
+                      "12"],
           seed: 0, n_scans: 100, scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024,
           varied_routes: true}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
@@ -166,11 +168,11 @@ profiles:
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
     split: {mode: sequence, seed: 0, n_train: 600, n_val: 80, n_test: 1000,
-            val_sequences: ["08"], test_sequences: ["09", "10", "11"]}
+            val_sequences: ["08"], test_sequences: ["09", "10", "11", "12"]}
     generation: {shard_size: 25, task_runner: threads, max_workers: 1, icp_threads: 2}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048, closed_form_input: hessian}
-    train: {epochs: 8, batch_size: 8, samples_per_epoch: 160, lr: 3.0e-3, patience: 3,
+    train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 3.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
             sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
             kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}

@@ -163,13 +163,10 @@ class SplitData:
         self.store = store
         self.closed_form = closed_form
         self.Y = np.stack([t.Y for t in self.targets]) if self.targets else np.zeros((0, 6, 6))
-        self.C = (
-            None
-            if closed_form is None
-            else np.stack([t.closed_form(closed_form) for t in self.targets])
-            if self.targets
-            else np.zeros((0, 6, 6))
-        )
+        self.C = None
+        if closed_form is not None:
+            forms = [t.closed_form(closed_form) for t in self.targets]
+            self.C = np.stack(forms) if forms else np.zeros((0, 6, 6))
 
     def subset(self, indices: Sequence[int]) -> SplitData:
         """The targets at ``indices`` (a nested training subset), same store and closed form."""
