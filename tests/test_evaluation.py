@@ -36,7 +36,11 @@ from neucov.evaluation import (
     results_table,
 )
 from neucov.evaluation.fusion import to_imu_covariance
-from neucov.evaluation.strategies import build_strategies
+from neucov.evaluation.strategies import (
+    at_icp_result,
+    build_strategies,
+    scale_strategy,
+)
 from neucov.generation import censi_covariance, hessian_covariance
 from neucov.generation import job as generate
 from neucov.icp.engine import IcpProblem
@@ -601,3 +605,24 @@ def test_icp_localisation_on_real_kitti_matches_the_papers_scale(kitti_root):
     # on its sequence); the filter with a fixed 2 cm / 0.1 deg covariance 0.045 / 0.022 m.
     assert ev.result("icp_only").ade_m < 0.08
     assert ev.result("fixed").ade_m < 0.08 and np.isfinite(ev.result("fixed").nis.mean_nees)
+
+
+def test_a_covariance_scale_multiplies_the_covariances_before_the_floor():
+    from types import SimpleNamespace
+
+    C = np.stack([np.diag([1e-4] * 3 + [1e-6] * 3) * (k + 1) for k in range(3)])
+    floor = np.array([4e-6] * 3 + [4e-8] * 3)
+    given = StrategyCovariances("fixed", C + np.diag(floor))
+    scaled = scale_strategy(given, 0.25, "00", [0, 1, 2], floor)
+    np.testing.assert_allclose(scaled.covariances, 0.25 * C + np.diag(floor))
+    assert scale_strategy(given, 1.0, "00", [0, 1, 2], floor) is given
+    online = StrategyCovariances("hessian_icp", None, at_icp_result="hessian", floor=floor)
+    got = at_icp_result(
+        scale_strategy(online, 0.25, "00", [7], floor),
+        lambda measurement, method: C[1],
+        "00",
+        SimpleNamespace(frame=7),
+    )
+    np.testing.assert_allclose(got, 0.25 * C[1] + np.diag(floor))
+    with pytest.raises(NeucovError, match="scale"):
+        scale_strategy(given, 0.0, "00", [0, 1, 2], floor)

@@ -19,6 +19,7 @@ from neucov.evaluation.strategies import (
     CovariancePredictor,
     build_strategies,
     load_table_covariances,
+    scale_strategy,
     table_strategy,
 )
 from neucov.icp.engine import IcpEngine
@@ -131,7 +132,11 @@ def evaluate(
             f"covariances table {store.uri('covariances')} ({reader.sequence})",
         )
     floor = settings.floor_variances()
-    covariances = build_strategies(strategies, reader.sequence, measured, table, predictor, floor)
+    built = build_strategies(strategies, reader.sequence, measured, table, predictor, floor)
+    scales = settings.covariance_scale
+    covariances = [
+        scale_strategy(s, scales.get(s.name, 1.0), reader.sequence, measured, floor) for s in built
+    ]
     if table is not None:
         for factor in settings.floor_sensitivity:
             oracle = table_strategy("oracle", table, reader.sequence, measured, floor * factor)

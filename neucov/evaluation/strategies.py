@@ -37,7 +37,7 @@ DataError naming the strategy, sequence and frame.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol, get_args, runtime_checkable
 
 import numpy as np
@@ -79,6 +79,7 @@ class StrategyCovariances:
     at_icp_result: str | None = None
     floor: np.ndarray | None = None
     correction: Callable[[int, np.ndarray], np.ndarray] | None = None
+    scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,7 @@ def at_icp_result(
                 f"strategy {strategy.name!r}, sequence {sequence}, frame {measurement.frame}: "
                 f"the hybrid model failed: {type(exc).__name__}: {exc}"
             ) from exc
-    C = np.asarray(C, dtype=float)[None]
+    C = strategy.scale * np.asarray(C, dtype=float)[None]
     return check_positive_definite(
         strategy.name, sequence, [measurement.frame], _floored(C, strategy.floor)
     )[0]
@@ -247,6 +248,29 @@ def raw_predictions(
             f"failed on {len(frames)} frames: {type(exc).__name__}: {exc}"
         ) from exc
     return StrategyCovariances("predicted", np.asarray(C, dtype=float))
+
+
+def scale_strategy(
+    strategy: StrategyCovariances,
+    scale: float,
+    sequence: str,
+    frames: Sequence[int],
+    floor: np.ndarray | None = None,
+) -> StrategyCovariances:
+    """The strategy with its covariances times ``scale`` before the floor (kalman
+    ``covariance_scale``): C' = scale (C - floor) + floor for covariances given up front, the
+    online ones scaled as they are computed. A skipped strategy stays as it is."""
+    if scale == 1.0 or strategy.skipped is not None:
+        return strategy
+    if not scale > 0:
+        raise NeucovError(f"strategy {strategy.name!r}: covariance scale must be > 0, got {scale}")
+    if strategy.covariances is None:
+        return replace(strategy, scale=scale)
+    F = 0.0 if floor is None else np.diag(np.asarray(floor, dtype=float))
+    C = scale * (strategy.covariances - F) + F
+    return replace(
+        strategy, covariances=check_positive_definite(strategy.name, sequence, frames, C)
+    )
 
 
 def build_strategies(

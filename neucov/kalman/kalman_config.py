@@ -48,7 +48,11 @@ class KalmanConfig(ImuNoise, _Measurements):
     ``cov_floor_m``, ``cov_floor_rad``: standard deviations of the floor added to every
     strategy's measurement covariance (neucov.evaluation.strategies explains why); 0 disables it.
     ``floor_sensitivity``: factors of the floor for extra rows of the oracle strategy (e.g.
-    (0.1, 10.0)), so a reader sees how much the floor decides. ``alpha``: significance level of
+    (0.1, 10.0)), so a reader sees how much the floor decides. ``covariance_scale``: strategy
+    -> a factor on its covariances before the floor (default 1), a filter setting to choose on
+    a validation sequence like the IMU noise (a covariance that describes ICP's error is not the
+    one a filter with white measurement noise does best with when the errors are correlated
+    from scan to scan). ``alpha``: significance level of
     the NEES and NIS chi-square bounds. ``use_reader_imu``: False forces an IMU simulated from
     ground truth even when the reader has records; ``sim_imu_*``: that IMU's white noise (per
     record) and constant biases, body frame (neucov.evaluation.motion). The prior map's pose
@@ -63,6 +67,7 @@ class KalmanConfig(ImuNoise, _Measurements):
     cov_floor_m: float = Field(0.01, ge=0)
     cov_floor_rad: float = Field(0.001, ge=0)
     floor_sensitivity: tuple[float, ...] = ()
+    covariance_scale: dict[Strategy, float] = Field(default_factory=dict)
     alpha: float = Field(0.05, gt=0, lt=1)
     use_reader_imu: bool = True
     sim_imu_accel_noise_mps2: float = Field(0.05, ge=0)
