@@ -67,17 +67,22 @@ def connect(
         con.execute(sql)
     errors: dict[str, str] = {}
     for name, root in tables.items():
-        casts = ", ".join(
-            f"{col}::DOUBLE[{n}] AS {col}" for col, n in ARRAY_COLUMNS.get(name, {}).items()
-        )
-        replace = f" REPLACE ({casts})" if casts else ""
         try:
             source = tbl.dataset(root, name, (versions or {}).get(name))
         except DataError as exc:
             errors[name] = str(exc)
             source = tbl.empty_dataset(name)
+        # A table written before a release added an array column lacks it: the view shows it
+        # as NULL, so every query sees the same columns whatever release wrote the table.
+        present = set(source.schema.names)
+        arrays = ARRAY_COLUMNS.get(name, {})
+        casts = ", ".join(f"{c}::DOUBLE[{n}] AS {c}" for c, n in arrays.items() if c in present)
+        added = "".join(
+            f", NULL::DOUBLE[{n}] AS {c}" for c, n in arrays.items() if c not in present
+        )
+        replace = f" REPLACE ({casts})" if casts else ""
         con.register(f"_src_{name}", source)
-        con.execute(f"CREATE VIEW {name} AS SELECT *{replace} FROM _src_{name}")
+        con.execute(f"CREATE VIEW {name} AS SELECT *{replace}{added} FROM _src_{name}")
     _ERRORS[id(con)] = errors
     return con
 

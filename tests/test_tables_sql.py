@@ -83,3 +83,31 @@ def test_empty_tables_are_queryable(tmp_path):
         assert con.sql(f"SELECT count(*) FROM {name}").fetchall() == [(0,)]
     cols = [c[0] for c in con.sql("DESCRIBE covariances").fetchall()]
     assert {"sequence", "frame", "cov", "split", "engine"} <= set(cols)
+
+
+def test_a_table_written_before_the_closed_forms_at_the_icp_result_still_reads(tmp_path):
+    """A release added cov_hessian_icp and cov_censi_icp: a table without them reads them as
+    NULL through SQL, and the store's rows as NaN; the next write adds the columns."""
+    from deltalake import write_deltalake
+
+    from neucov.store import CovarianceStore
+
+    rng = np.random.default_rng(1)
+    root = tmp_path / "covariances"
+    new = tables.to_table("covariances", [_cov_row(1, _random_cov(rng))], "00")
+    old = new.drop_columns(["cov_hessian_icp", "cov_censi_icp"])
+    write_deltalake(str(root), old, partition_by=["sequence"])
+    con = connect({"covariances": root})
+    assert con.sql(
+        "SELECT cov_hessian_icp IS NULL, cov_censi_icp IS NULL FROM covariances"
+    ).fetchall() == [(True, True)]
+    con.close()
+    (row,) = CovarianceStore({"covariances": str(root)}).rows("h1", "open3d")
+    assert np.isnan(row.Y_hessian_icp).all() and np.isfinite(row.Y_hessian).all()
+    C = _random_cov(rng)
+    added = _cov_row(2, C)
+    added.update(cov_hessian_icp=C, cov_censi_icp=C)
+    tables.write(root, "covariances", tables.to_table("covariances", [added], "00"))
+    rows = CovarianceStore({"covariances": str(root)}).rows("h1", "open3d")
+    assert np.isnan(rows[0].Y_hessian_icp).all()
+    np.testing.assert_allclose(rows[1].Y_hessian_icp, C)
