@@ -575,7 +575,8 @@ def track_learning_curve(
         markdown = curve_markdown(points)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "learning_curve.md").write_text(markdown + "\n")
-        plot = plot_curve(points, folder / "learning_curve.png", f"learning curve ({key})")
+        title = f"learning curve ({key}, KL {cfg.train.kl_direction.replace('_', ' ')})"
+        plot = plot_curve(points, folder / "learning_curve.png", title)
         mlflow.log_artifact(str(folder / "learning_curve.md"), "learning_curve")
         mlflow.log_artifact(str(plot), "learning_curve")
         return CurveRun(active.info.run_id, points, markdown, plot)

@@ -189,6 +189,17 @@ def test_shared_measurements_are_fused_by_every_strategy_and_large_covariances_m
     assert icp.ade_m < 0.05
 
 
+def world_problem(localizer, reader, frame) -> IcpProblem:
+    """The frame's ICP problem with the map moved into the world: the closed form computed on
+    it at the measured pose is what a deployed system computes from its map and ICP."""
+    problem, T_gt = localizer.problem(frame), reader.pose(frame)
+    return IcpProblem(
+        problem.scan_points,
+        problem.map_points @ T_gt[:3, :3].T + T_gt[:3, 3],
+        problem.map_normals @ T_gt[:3, :3].T,
+    )
+
+
 @pytest.mark.parametrize("mode", ["shared", "closed_loop"])
 def test_closed_forms_at_the_icp_result_use_the_measured_pose_never_ground_truth(
     reader, localizer, mode
@@ -203,14 +214,7 @@ def test_closed_forms_at_the_icp_result_use_the_measured_pose_never_ground_truth
     for name, closed_form in zip(names, (hessian_covariance, censi_covariance), strict=True):
         r = ev.result(name)
         for k, frame in enumerate(frames):
-            # The same closed form computed in world coordinates at the measured pose, with the
-            # map moved into the world: what a deployed system computes from its map and ICP.
-            problem, T_gt = localizer.problem(frame), reader.pose(frame)
-            world = IcpProblem(
-                problem.scan_points,
-                problem.map_points @ T_gt[:3, :3].T + T_gt[:3, 3],
-                problem.map_normals @ T_gt[:3, :3].T,
-            )
+            problem, world = localizer.problem(frame), world_problem(localizer, reader, frame)
             expected = closed_form(world, r.measurements[k], radius).cov
             np.testing.assert_allclose(
                 r.measurement_covariances[k], expected, rtol=1e-5, atol=1e-14
@@ -254,12 +258,7 @@ def test_a_hybrid_model_gets_the_closed_form_at_each_icp_result_never_at_ground_
     r = ev.result("predicted")
     radius = CFG.icp.max_correspondence_m
     for k, frame in enumerate(frames):
-        problem, T_gt = localizer.problem(frame), reader.pose(frame)
-        world = IcpProblem(
-            problem.scan_points,
-            problem.map_points @ T_gt[:3, :3].T + T_gt[:3, 3],
-            problem.map_normals @ T_gt[:3, :3].T,
-        )
+        problem, world = localizer.problem(frame), world_problem(localizer, reader, frame)
         expected = hessian_covariance(world, r.measurements[k], radius).cov
         np.testing.assert_allclose(hybrid.seen[frame], expected, rtol=1e-5, atol=1e-14)
         np.testing.assert_allclose(r.measurement_covariances[k], 2 * expected, rtol=1e-5)
