@@ -48,6 +48,12 @@ class CovarianceRow:
 CLOSED_FORMS = ("hessian", "censi", "hessian_icp", "censi_icp")
 
 
+def icp_closed_form(method: str | None) -> str | None:
+    """The closed form a hybrid taking ``method`` ("hessian") reads from a covariance row: the
+    one at the ICP result ("hessian_icp"), never the one at ground truth; None stays None."""
+    return None if method is None else f"{method}_icp"
+
+
 def _matrix(value) -> np.ndarray:
     if value is None:
         return np.full((6, 6), np.nan)
@@ -102,10 +108,11 @@ class CovarianceStore:
                 if value is not None:
                     where.append(f"{column} = ${column}")
                     params[column] = value
-            optional = ("regime", *(f"cov_{m}" for m in CLOSED_FORMS))
-            select = [c if c in columns else f"NULL AS {c}" for c in optional]
+            # Array columns a table lacks are NULL in the view already (neucov.sql.connect).
+            regime = "regime" if "regime" in columns else "NULL AS regime"
+            forms = ", ".join(f"cov_{m}" for m in CLOSED_FORMS)
             rows = con.execute(
-                f"SELECT sequence, frame, split, cov, {', '.join(select)} FROM covariances "
+                f"SELECT sequence, frame, split, cov, {regime}, {forms} FROM covariances "
                 f"WHERE {' AND '.join(where)} QUALIFY row_number() OVER "
                 "(PARTITION BY sequence, frame ORDER BY created_at DESC) = 1 "
                 "ORDER BY sequence, frame",

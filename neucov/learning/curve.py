@@ -81,7 +81,7 @@ def learning_curve(
     train, test = data["train"], data["test"]
     if len(test) == 0:
         raise NeucovError("learning curve: the test split is empty")
-    points = []
+    points, direction = [], cfg.train.kl_direction
     for seed in seeds:
         run_cfg = cfg.model_copy(update={"train": cfg.train.model_copy(update={"seed": int(seed)})})
         for n in sorted(int(s) for s in sizes):
@@ -94,7 +94,6 @@ def learning_curve(
                 Path(checkpoint_root) / f"n{n}-seed{seed}",
                 resume=False,
             )
-            direction = cfg.train.kl_direction
             kl = kl_per_scan(trained.Y_test, test.Y, direction=direction)
             bare = kl_per_scan(trained.Y_test, test.Y, floored=False, direction=direction)
             point = CurvePoint(

@@ -28,7 +28,7 @@ from neucov.learning.model import CovarianceNet, build_model
 from neucov.learning.prediction_plots import plot_scan_ellipses, plot_variances
 from neucov.learning.warmstart import WarmStart, load_backbone
 from neucov.models.backbones import backbone
-from neucov.store import CovarianceStore
+from neucov.store import CovarianceStore, icp_closed_form
 
 log = logging.getLogger(__name__)
 
@@ -104,10 +104,10 @@ def load_data(
 
 
 def closed_form_column(cfg: NeucovConfig) -> str | None:
-    """The covariance-row column a hybrid model takes (`neucov.store.CLOSED_FORMS`): the
-    closed form at the ICP result, never the one at ground truth; None for scan-only."""
+    """The covariance-row column a hybrid model takes (`neucov.store.icp_closed_form`); None
+    for scan-only."""
     method = cfg.model.closed_form_input
-    return None if method == "none" else f"{method}_icp"
+    return icp_closed_form(None if method == "none" else method)
 
 
 def previous_run_id(checkpoint_dir: Path) -> str | None:

@@ -191,7 +191,7 @@ def fit(
             record.train_loss,
             train_metrics.mean_kl(s.kl_direction),
             val_metrics.mean_kl(s.kl_direction),
-            val_metrics.score(s.kl_direction, "median_kl"),
+            val_metrics.median_kl(s.kl_direction),
             s.kl_direction,
             s.early_stopping,
             best_score,

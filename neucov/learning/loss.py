@@ -228,12 +228,14 @@ class CovarianceMetrics:
         """The mean KL in ``direction`` (KL_DIRECTIONS)."""
         return self.kl if direction == "prediction_to_target" else self.kl_target
 
+    def median_kl(self, direction: str) -> float:
+        """The median KL in ``direction``."""
+        return self.kl_median if direction == "prediction_to_target" else self.kl_target_median
+
     def score(self, direction: str, statistic: str) -> float:
         """The early-stopping score: the mean ("mean_kl") or median ("median_kl") KL in
         ``direction``."""
-        if statistic == "median_kl":
-            return self.kl_median if direction == "prediction_to_target" else self.kl_target_median
-        return self.mean_kl(direction)
+        return self.median_kl(direction) if statistic == "median_kl" else self.mean_kl(direction)
 
 
 @torch.no_grad()

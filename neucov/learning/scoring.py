@@ -26,7 +26,7 @@ from neucov.learning.loss import gaussian_kl, mae_axis, mae_upper
 from neucov.learning.predictor import ScanCovarianceModel
 from neucov.learning.trainset import ScanStore, Target, load_targets
 from neucov.models.backbones import BACKBONES
-from neucov.store import CovarianceStore
+from neucov.store import CovarianceStore, icp_closed_form
 
 SINGULAR_RATIO = 1e-12
 #: Table 2's variants: the paper's (every backbone, then the pre-trained ones), then the hybrids
@@ -218,15 +218,17 @@ def calibrated_closed_form_rows(
     deployed system could have without learning, the one a hybrid must beat."""
     from neucov.learning.loss import fit_closed_form_scale
 
-    rows, Y_gt = [], np.stack([t.Y for t in test])
-    for name, column in (("Hessian", "hessian_icp"), ("Censi", "censi_icp")):
+    rows = []
+    Y_train, Y_gt = np.stack([t.Y for t in train]), np.stack([t.Y for t in test])
+    for label, kind, column in CLOSED_FORM_ROWS:
         C_train, C_test = closed_form(train, column), closed_form(test, column)
-        if not (np.isfinite(C_train).all(axis=(1, 2)).any() and np.isfinite(C_test).all()):
+        usable = np.isfinite(C_train).all(axis=(1, 2)).any() and np.isfinite(C_test).all()
+        if kind != "baseline" or not usable:
             continue
-        Y_train = np.stack([t.Y for t in train])
         scale = fit_closed_form_scale(torch.as_tensor(Y_train), torch.as_tensor(C_train), direction)
-        label = f"{name} at the ICP result x {scale:.3g} (scale fitted on train)"
-        rows.append(row_for(label, "baseline", scale * C_test, Y_gt))
+        rows.append(
+            row_for(f"{label} x {scale:.3g} (scale fitted on train)", kind, scale * C_test, Y_gt)
+        )
     return rows
 
 
@@ -293,11 +295,8 @@ def evaluate_model(
     for variant, model in models.items():
         check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
         # A hybrid's input is the closed form at the ICP result, never the one at ground truth.
-        C = (
-            None
-            if model.closed_form_input is None
-            else closed_form(test, f"{model.closed_form_input}_icp")
-        )
+        column = icp_closed_form(model.closed_form_input)
+        C = None if column is None else closed_form(test, column)
         Y_hat = np.concatenate(
             [
                 # Raw float64 scans straight from the readers, a batch at a time: memory stays
