@@ -21,7 +21,9 @@ in place on first use, their files kept under ``_legacy_parquet/``, never delete
 
 from __future__ import annotations
 
+import atexit
 import functools
+import gc
 import logging
 import os
 import platform
@@ -41,6 +43,15 @@ import pyarrow.dataset as pads
 from neucov.errors import DataError, NeucovError
 
 log = logging.getLogger(__name__)
+
+# Arrow objects caught in reference cycles (datasets, scanners, DuckDB views over them) would
+# otherwise be freed in the interpreter's final teardown, after Arrow's thread pools are gone, and
+# a still-joinable native thread aborts the process ("terminate called without an active
+# exception", exit 134). Measured on a generation job run four times over the same tables: 8 of
+# 24 runs aborted before this line (every one a re-run with nothing left to do), 0 of 16 re-runs
+# with it; apache/arrow#34314 describes the same abort. Collecting them at exit, while Arrow is
+# alive, joins those threads in order.
+atexit.register(gc.collect)
 
 
 class TableWriteError(NeucovError):
