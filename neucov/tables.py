@@ -11,9 +11,11 @@ Every write is a merge on the table's key (:data:`KEYS`):
 
 Concurrent writers are serialised by Delta's optimistic concurrency: a merge that read a version
 another writer has since changed fails to commit and is retried against the new version, so two
-overlapping jobs cannot both insert the same key. Each commit carries the provenance of the process
-that made it (neucov version and commit, Open3D, torch, DuckDB, deltalake, host, the ICP backend)
-in its commit metadata; ``history`` returns it. Readers name a version to read the table as it was.
+overlapping jobs cannot both insert the same key. On S3 that rests on the store's conditional
+writes, which each process checks before its first write there (:mod:`neucov.object_store`).
+Each commit carries the provenance of the process that made it (neucov version and commit,
+Open3D, torch, DuckDB, deltalake, host, the ICP backend) in its commit metadata; ``history``
+returns it. Readers name a version to read the table as it was.
 
 Plain Parquet folders written by neucov before Delta (``sequence=XX/*.parquet``) are converted
 in place on first use, their files kept under ``_legacy_parquet/``, never deleted.
@@ -41,6 +43,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 
 from neucov.errors import DataError, NeucovError
+from neucov.object_store import StoreNotAtomicError, require_atomic_commits, storage_options
 
 log = logging.getLogger(__name__)
 
@@ -269,30 +272,13 @@ def location(root: str | Path) -> str:
     return str(root) if is_remote(root) else str(Path(root).expanduser().resolve())
 
 
-def storage_options(root: str | Path) -> dict[str, str] | None:
-    """Object-store options from the environment (credentials never live in the catalog).
-
-    S3: the usual AWS_* variables; AWS_ENDPOINT_URL for an S3-compatible server (http allowed
-    when the endpoint is http). Concurrent writers on S3 rely on its conditional writes.
-    """
-    if not str(root).startswith(("s3://", "s3a://")):
-        return None
-    opts = {
-        k: os.environ[k]
-        for k in (
-            "AWS_ACCESS_KEY_ID",
-            "AWS_SECRET_ACCESS_KEY",
-            "AWS_SESSION_TOKEN",
-            "AWS_REGION",
-            "AWS_ENDPOINT_URL",
-        )
-        if os.environ.get(k)
-    }
-    opts.setdefault("AWS_REGION", os.environ.get("AWS_DEFAULT_REGION", "us-east-1"))
-    if opts.get("AWS_ENDPOINT_URL", "").startswith("http://"):
-        opts["AWS_ALLOW_HTTP"] = "true"
-    opts.setdefault("conditional_put", "etag")
-    return opts
+def _require_atomic_commits(root: str | Path) -> None:
+    """Refuse, before the first write, an S3 store that would let concurrent commits replace
+    each other (see :mod:`neucov.object_store`)."""
+    try:
+        require_atomic_commits(root)
+    except (StoreNotAtomicError, OSError) as exc:
+        raise TableWriteError(f"table root {root}: {exc}") from exc
 
 
 def exists(root: str | Path) -> bool:
@@ -443,6 +429,7 @@ def write(
     if table.num_rows == 0:
         return {"num_target_rows_inserted": 0}
     _check_unique(name, table)
+    _require_atomic_commits(root)
     props = CommitProperties(custom_metadata=provenance(**(metadata or {})))
     for attempt in range(MAX_COMMIT_ATTEMPTS):
         try:
@@ -498,6 +485,7 @@ def update(
     from deltalake import CommitProperties
     from deltalake.exceptions import CommitFailedError
 
+    _require_atomic_commits(root)
     for _attempt in range(MAX_COMMIT_ATTEMPTS):
         dt = open_table(root)
         if dt is None:
@@ -517,8 +505,10 @@ def update(
 
 
 def check_writable(root: str | Path) -> None:
-    """Fail fast, before any work, when the table's folder cannot be written."""
+    """Fail fast, before any work, when the table's folder cannot be written (or, on S3, when
+    the store would not keep concurrent commits apart)."""
     if is_remote(root):
+        _require_atomic_commits(root)
         return
     folder = Path(location(root))
     probe_dir = folder if folder.exists() else next(p for p in folder.parents if p.exists())

@@ -17,6 +17,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 import gen_worker  # noqa: E402
+from test_object_store import failure_row  # noqa: E402
 from test_tables_reliability import WORKER, _assert_same, _covs, _kill_loop, _trial_keys  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.services]
@@ -75,6 +76,49 @@ def local_reference(sim_root, tmp_path_factory):
     root = tmp_path_factory.mktemp("local-reference")
     gen_worker.main(str(sim_root), str(root), "0:29", 6)
     return _covs(root)
+
+
+def test_the_server_honours_conditional_writes_and_the_probe_leaves_nothing(s3):
+    """moto >= 5.0.15 answers a second If-None-Match PUT with 412 (5.0.0 overwrote the object,
+    and concurrent commits then replaced each other: 3 of 9 rows left after eight at once)."""
+    import boto3
+
+    from neucov import object_store
+
+    object_store._checked.clear()
+    object_store.require_atomic_commits(f"{s3}/probe-check/trials")
+    listed = boto3.client("s3").list_objects_v2(Bucket=BUCKET, Prefix="probe-check/")
+    assert listed.get("KeyCount", 0) == 0
+
+
+def test_eight_writers_committing_at_once_keep_every_row(s3):
+    """The race the probe guards against, through neucov's write path: eight threads merge a row
+    each at the same moment; every commit survives (against moto 5.0.0, deltalake alone kept 3 of
+    9 appends)."""
+    import threading
+
+    from neucov import tables
+
+    root = f"{s3}/race/failures"
+    start = threading.Barrier(8)
+    errors = []
+
+    def one(frame: int) -> None:
+        table = failure_row(frame)
+        start.wait()
+        try:
+            tables.write(root, "failures", table)
+        except Exception as exc:  # noqa: BLE001 (reported below)
+            errors.append(exc)
+
+    threads = [threading.Thread(target=one, args=(f,)) for f in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    frames = sorted(tables.read(root, "failures", columns=["frame"])["frame"].to_pylist())
+    assert frames == list(range(8))
 
 
 def test_overlapping_writers_and_kills_on_s3_lose_and_duplicate_nothing(
