@@ -99,7 +99,8 @@ profiles:
   # sequences. The IMU runs at 100 Hz and every sequence has its own route. The filter's noise
   # (gyro 0.01 rad/s, accel 0.1 m/s^2 per record, five and two times the simulated sensor's) is
   # the best ADE of the fixed strategy over a 4 x 3 grid on validation sequence 04, never on a
-  # test sequence: at the sensor's own noise the filter is overconfident (NEES 160) because ICP's
+  # test sequence (`neucov tune-kalman --profile demo`, a 4 x 5 grid, picks the same: 1.30 cm
+  # against ICP only's 1.64): at the sensor's own noise the filter is overconfident (NEES 160) because ICP's
   # errors against a prior map are correlated from scan to scan (lag-1 correlation 0.5-0.8 on 04).
   demo:
     seed: 0
@@ -154,8 +155,8 @@ profiles:
   # simulated sequences of 100 scans, each its own route (00-07 train, 08 validation, 09-12
   # test), 50 deployment-regime trials per scan, the hybrid and the scan-only Cylinder3D trained
   # twelve times longer (12 epochs of 200 samples) on 600 training scans. The regime's sigmas
-  # and the filter's noise are the demo's (measured on training sequence 00 and chosen on
-  # validation sequence 04 there).
+  # are the demo's (measured on its training sequence 00); the filter's noise is chosen on this
+  # profile's own validation sequence (below).
   study:
     seed: 0
     sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11",
@@ -176,9 +177,12 @@ profiles:
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
             sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
             kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}
+    # The filter's IMU noise chosen on validation sequence 08 by the fixed strategy's ADE
+    # (`neucov tune-kalman --profile study`: 4 x 5 grid, 1.54 cm against 2.14 with the demo's
+    # 0.01 / 0.1, ICP only 1.69).
     kalman: {strategies: [fixed, predicted, oracle, hessian, hessian_icp, censi_icp],
-             gyro_noise_radps: 0.01,
-             accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
+             gyro_noise_radps: 0.1,
+             accel_noise_mps2: 1.0, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # Tiny runs for the test suite.
   test:

@@ -633,6 +633,53 @@ def evaluate_kalman_command(
             out.print(f"- {r['sequence']} {r['strategy']}: skipped, {r['skipped_reason']}")
 
 
+@app.command("tune-kalman")
+@handle_errors
+def tune_kalman_command(
+    dataset: DatasetOpt = "sim",
+    sequence: SequenceOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    gyro: Annotated[
+        str, typer.Option(help="Comma-separated gyro noise values, rad/s per record.")
+    ] = "0.003,0.01,0.03,0.1",
+    accel: Annotated[
+        str, typer.Option(help="Comma-separated accelerometer noise values, m/s^2 per record.")
+    ] = "0.03,0.1,0.3,1,3",
+    select: Annotated[
+        str, typer.Option(help="Strategy whose mean ADE over the sequences chooses.")
+    ] = "fixed",
+    model_uri: Annotated[
+        str | None,
+        typer.Option(help="Model for the predicted strategy (default: the registered champion)."),
+    ] = None,
+) -> None:
+    """Choose the filter's IMU noise on validation sequences (flow `tune_kalman`): a grid of
+    gyro x accel values on one ICP chain per sequence; test sequences are refused."""
+    from neucov.errors import ConfigError
+
+    sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
+    try:
+        gyros, accels = [float(v) for v in gyro.split(",")], [float(v) for v in accel.split(",")]
+    except ValueError:
+        raise ConfigError(f"--gyro {gyro!r} / --accel {accel!r}: expected numbers") from None
+    spec = _spec(profile, overrides, dataset)
+    with _prefect():
+        from neucov.flows.evaluate import tune_kalman
+
+        result = tune_kalman(
+            spec=spec,
+            gyro_noise_radps=gyros,
+            accel_noise_mps2=accels,
+            select=select,
+            sequences=sequence,
+            model_uri=model_uri,
+        )
+    _print_markdown(result["markdown"])
+    out.print("use: " + " ".join(f"--set {o}" for o in result["overrides"]))
+    out.print(f"report: {result['report']}")
+
+
 @app.command()
 @handle_errors
 def demo(

@@ -170,3 +170,130 @@ def write_outputs(
     table_path.write_text(evaluation.results_table(results, config_hash) + "\n")
     artifacts.append(table_path)
     return rows, artifacts
+
+
+def tuning_sequences(cfg: NeucovConfig, sequences: list[str] | None) -> list[str]:
+    """The sequences to choose the filter's noise on: those given, or the split's validation
+    sequences; a ConfigError when there are none or when one is in the test split."""
+    from neucov.errors import ConfigError
+
+    chosen = [str(s) for s in (sequences or cfg.split.val_sequences)]
+    if not chosen:
+        raise ConfigError(
+            f"profile {cfg.profile!r} names no validation sequences (split.val_sequences); "
+            "name them with --sequence"
+        )
+    on_test = sorted(set(chosen) & {str(s) for s in cfg.split.test_sequences})
+    if on_test:
+        raise ConfigError(
+            f"sequence(s) {on_test} are in the test split of profile {cfg.profile!r}: the "
+            "filter's noise is chosen on validation sequences only"
+        )
+    return chosen
+
+
+@task(name="tune_imu_noise", task_run_name="kalman noise grid {sequences}")
+def tune_imu_noise_task(
+    spec: RunSpec,
+    sequences: list[str],
+    predictor: Any | None,
+    gyro_noise_radps: list[float],
+    accel_noise_mps2: list[float],
+    select: str,
+) -> evaluation.NoiseTuning:
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
+    prepared = []
+    for sequence in sequences:
+        reader = catalog.open_sequence(dataset, sequence)
+        prepared.append(
+            evaluation.prepare(
+                reader,
+                evaluation.make_localizer(reader, cfg),
+                cfg.kalman,
+                store=catalog.store(),
+                config_hash=cfg.result_hash(),
+                engine_name=engine_name(cfg.icp),
+                predictor=predictor,
+                oxts_root=catalog.entry(dataset).get("oxts_root"),
+                seed=cfg.seed,
+                regime=cfg.perturbation.regime,
+            )
+        )
+    return evaluation.tune_imu_noise(
+        prepared, cfg.kalman, gyro_noise_radps, accel_noise_mps2, select
+    )
+
+
+@flow(name="tune_kalman", log_prints=True, flow_run_name=run_namer("kalman-noise"))
+def tune_kalman(
+    spec: RunSpec = RunSpec(),
+    gyro_noise_radps: list[float] = [0.003, 0.01, 0.03, 0.1],  # noqa: B006 (Prefect parameters)
+    accel_noise_mps2: list[float] = [0.03, 0.1, 0.3, 1.0, 3.0],  # noqa: B006
+    select: str = "fixed",
+    sequences: list[str] | None = None,
+    model_uri: str | None = None,
+) -> dict[str, Any]:
+    """Choose the filter's IMU noise on the validation sequences (default: the split's); a test
+    sequence is refused. Writes the grid under reports/kalman_noise/ and logs it to MLflow;
+    returns the markdown, the chosen values and their overrides."""
+    import json
+
+    logger = get_run_logger()
+    spec = spec.resolved()
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
+    sequences = tuning_sequences(cfg, sequences)
+    predictor = None
+    if "predicted" in cfg.kalman.strategies:
+        predictor = _predictor(model_uri, catalog, dataset, tracking.model_data_key(cfg))
+    result = tune_imu_noise_task(
+        spec, sequences, predictor, list(gyro_noise_radps), list(accel_noise_mps2), select
+    )
+    params = {
+        **evaluation_params(cfg, dataset, model_uri),
+        "tuning.sequences": sequences,
+        "tuning.select": select,
+        "tuning.gyro_noise_radps": list(gyro_noise_radps),
+        "tuning.accel_noise_mps2": list(accel_noise_mps2),
+    }
+    key = evaluation.evaluation_hash(params)
+    reports = catalog.path("reports") / "kalman_noise" / key
+    reports.mkdir(parents=True, exist_ok=True)
+    markdown = result.markdown()
+    (reports / "grid.md").write_text(markdown + "\n")
+    (reports / "grid.json").write_text(
+        json.dumps(
+            {
+                "params": params,
+                "best": {
+                    "gyro_noise_radps": result.best.gyro_noise_radps,
+                    "accel_noise_mps2": result.best.accel_noise_mps2,
+                },
+                "points": [
+                    {
+                        "gyro_noise_radps": p.gyro_noise_radps,
+                        "accel_noise_mps2": p.accel_noise_mps2,
+                        "ade_m": p.ade_m,
+                        "nees_mean": p.nees_mean,
+                    }
+                    for p in result.points
+                ],
+            },
+            indent=1,
+            default=str,
+        )
+    )
+    create_markdown_artifact(markdown=markdown, key="kalman-noise", description="IMU noise grid")
+    logger.info("IMU noise grid %s\n%s", key, markdown)
+    try:
+        tracking.log_tuning_run(
+            catalog, params, result, [reports / "grid.md", reports / "grid.json"], key
+        )
+    except Exception as exc:  # tracking is a report, not a result: the files are written
+        logger.warning("MLflow logging failed: %s: %s", type(exc).__name__, exc)
+    return {
+        "markdown": markdown,
+        "gyro_noise_radps": result.best.gyro_noise_radps,
+        "accel_noise_mps2": result.best.accel_noise_mps2,
+        "overrides": result.overrides(),
+        "report": str(reports / "grid.md"),
+    }

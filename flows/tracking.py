@@ -472,6 +472,28 @@ def log_evaluation_run(
         return active.info.run_id
 
 
+def log_tuning_run(catalog, params: dict[str, Any], tuning, artifacts, key: str) -> str:
+    """An IMU-noise grid (neucov.evaluation.tuning) as a run of the "neucov-kalman" experiment:
+    the parameters, the chosen values, each grid point's mean ADE per strategy as a metric
+    (``grid.<gyro>_<accel>.<strategy>.ade_m``), and the grid's files. Returns the run id."""
+    with run(catalog, KALMAN_EXPERIMENT, f"kalman-noise-{key}", system_metrics=False) as active:
+        items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
+        for start in range(0, len(items), 90):  # log_batch takes at most 100 params
+            mlflow.log_params(dict(items[start : start + 90]))
+        metrics = {
+            "best.gyro_noise_radps": tuning.best.gyro_noise_radps,
+            "best.accel_noise_mps2": tuning.best.accel_noise_mps2,
+        }
+        for p in tuning.points:
+            point = f"{p.gyro_noise_radps:g}_{p.accel_noise_mps2:g}"
+            for name in tuning.strategies:
+                metrics[f"grid.{point}.{name}.ade_m"] = p.mean_ade_m(name)
+        log_metrics(metrics)
+        for path in artifacts:
+            mlflow.log_artifact(str(path))
+        return active.info.run_id
+
+
 # -- training and pre-training runs -------------------------------------------------------------
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from test_evaluation import BrokenPredictor, TablePredictor
@@ -89,3 +91,36 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
     assert [p for p in after if p not in before and "mlflow" not in p.name] == []
     assert tables.version(kf_root) == kf_version
     assert tables.read(kf_root, "kf_results").num_rows == 6
+
+
+def test_tuning_flow_writes_the_grid_and_logs_it(prefect_harness, catalog, tmp_path):
+    import json
+
+    import mlflow
+
+    from neucov.flows.evaluate import tune_kalman
+
+    spec = RunSpec(catalog_file=str(catalog.file), data_root=str(tmp_path / "data"), profile="test")
+    result = tune_kalman(
+        spec=spec, gyro_noise_radps=[0.003, 0.03], accel_noise_mps2=[0.1, 1.0], sequences=["00"]
+    )
+    grid = json.loads(Path(result["report"]).with_suffix(".json").read_text())
+    fixed = {
+        (p["gyro_noise_radps"], p["accel_noise_mps2"]): p["ade_m"]["fixed"]["00"]
+        for p in grid["points"]
+    }
+    best = min(fixed, key=fixed.get)
+    assert (result["gyro_noise_radps"], result["accel_noise_mps2"]) == best
+    assert result["overrides"] == [
+        f"kalman.gyro_noise_radps={best[0]:g}", f"kalman.accel_noise_mps2={best[1]:g}"
+    ]  # fmt: skip
+    assert "chosen by fixed" in result["markdown"]
+
+    client = mlflow.MlflowClient(tracking_uri=catalog.tracking_uri)
+    experiment = client.get_experiment_by_name("neucov-kalman")
+    (run,) = client.search_runs([experiment.experiment_id])
+    assert run.data.metrics["best.accel_noise_mps2"] == best[1]
+    assert run.data.metrics[f"grid.{best[0]:g}_{best[1]:g}.fixed.ade_m"] == pytest.approx(
+        fixed[best]
+    )
+    assert run.data.params["tuning.select"] == "fixed"

@@ -2,8 +2,9 @@
 
 Modules: localizer (ICP of a scan against its prior local map), motion (IMU source and
 extrinsic), strategies (measurement covariances: fixed, predicted, oracle, hessian, censi),
-fusion (the shared ICP chain and the filter runs), sequence (one sequence, metrics), stage (the
-stages in order, the config factory), report (kf_results rows, the paper's Table 3),
+fusion (the shared ICP chain and the filter runs), sequence (one sequence, metrics), tuning (the
+filter's IMU noise chosen on validation sequences), stage (the stages in order, the config
+factory), report (kf_results rows, the paper's Table 3),
 prediction_error (the filter's one-step prediction error: the deployment regime's start
 distribution), trajectory_plots (the figures).
 """
@@ -35,11 +36,14 @@ from neucov.evaluation.report import (
 )
 from neucov.evaluation.sequence import (
     MEASUREMENT_MODES,
+    PreparedSequence,
     SequenceEvaluation,
     StrategyResult,
     evaluate_sequence,
+    filter_sequence,
+    prepare_sequence,
 )
-from neucov.evaluation.stage import evaluate, evaluation_frames, make_localizer
+from neucov.evaluation.stage import evaluate, evaluation_frames, make_localizer, prepare
 from neucov.evaluation.strategies import (
     STRATEGIES,
     CovariancePredictor,
@@ -49,6 +53,7 @@ from neucov.evaluation.strategies import (
     check_positive_definite,
     load_table_covariances,
 )
+from neucov.evaluation.tuning import NoisePoint, NoiseTuning, tune_imu_noise
 
 __all__ = [
     "PredictionError",
@@ -62,6 +67,9 @@ __all__ = [
     "IcpMeasurement",
     "MapLocalizer",
     "MotionInput",
+    "NoisePoint",
+    "NoiseTuning",
+    "PreparedSequence",
     "SequenceEvaluation",
     "StrategyCovariances",
     "StrategyResult",
@@ -70,6 +78,10 @@ __all__ = [
     "check_positive_definite",
     "evaluate",
     "evaluate_sequence",
+    "filter_sequence",
+    "prepare",
+    "prepare_sequence",
+    "tune_imu_noise",
     "evaluation_frames",
     "evaluation_hash",
     "imu_extrinsic",

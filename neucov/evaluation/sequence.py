@@ -23,7 +23,7 @@ where ground truth and the metrics live. All twists are [u; omega].
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import get_args
@@ -160,31 +160,48 @@ def _filter(
     )
 
 
-def evaluate_sequence(
+@dataclass(frozen=True)
+class PreparedSequence:
+    """What every filter run over one sequence shares, computed once by :func:`prepare_sequence`:
+    ground truth, the ICP-only chain and each strategy's measurement covariances (in shared
+    mode, those computed online are already evaluated at the chain's ICP results). Filters with
+    other settings (the IMU noise of neucov.evaluation.tuning) run on it without repeating ICP.
+
+    strategies : the strategies as given; sigmas : per strategy, (F, 6, 6) measurement
+        covariances (NaN where a frame is not measured; in closed loop only the marks of the
+        measured frames), or None when skipped; covariance_at : per strategy, the online closed
+        form at an ICP result, or None.
+    prepare_s : seconds the preparation took.
+    """
+
+    reader: SequenceReader
+    frames: np.ndarray
+    times_s: np.ndarray
+    T_gt: np.ndarray
+    v_init: np.ndarray
+    measured: np.ndarray
+    localizer: MapLocalizer
+    motion: MotionInput
+    chain_poses: np.ndarray
+    shared: np.ndarray
+    strategies: tuple[StrategyCovariances, ...]
+    sigmas: tuple[np.ndarray | None, ...]
+    covariance_at: tuple[Callable[..., np.ndarray] | None, ...]
+    measurement_mode: str
+    prepare_s: float
+
+
+def prepare_sequence(
     reader: SequenceReader,
     frames: Sequence[int],
     localizer: MapLocalizer,
     motion: MotionInput,
     strategies: Sequence[StrategyCovariances],
     settings: KalmanConfig = KalmanConfig(),
-) -> SequenceEvaluation:
-    """ICP only and one filter per strategy over consecutive frames of one sequence.
-
-    Parameters
-    ----------
-    reader : the sequence (ground truth for the initial state, the maps and the metrics).
-    frames : (F,) ascending evaluated frames, F >= 3.
-    localizer : ICP against the prior local maps.
-    motion : IMU records over these frames (neucov.evaluation.motion.motion_input).
-    strategies : covariances per strategy, each (M, 6, 6) for the M frames with a map, in order
-        (neucov.evaluation.strategies.build_strategies with localizer.frames_with_map(frames)).
-    settings : the kalman section: filter settings (the IMU noise model, the initial
-        covariance, the significance level) and the measurement mode.
-
-    Raises
-    ------
-    DataError : no ground truth for a frame, IMU records of other frames, too few frames.
-    """
+) -> PreparedSequence:
+    """Check the inputs, run the ICP-only chain and gather each strategy's covariances
+    (arguments as in :func:`evaluate_sequence`, which is this followed by
+    :func:`filter_sequence`)."""
     t0 = time.perf_counter()
     frames = [int(f) for f in frames]
     if settings.measurement_mode not in MEASUREMENT_MODES:
@@ -215,17 +232,17 @@ def evaluate_sequence(
     idx = np.flatnonzero(measured)
 
     chain = icp_chain(localizer, motion, frames, T_gt[0], v_init, settings.noise.gravity_mps2)
-    shared = chain.measured_poses
-    results = [
-        _metrics("icp_only", chain.poses, None, None, T_gt, settings.alpha, measurements=shared)
-    ]
+    closed_loop = settings.measurement_mode == "closed_loop"
+    sigmas: list[np.ndarray | None] = []
+    online_forms: list[Callable[..., np.ndarray] | None] = []
     for strategy in strategies:
         online = strategy.at_icp_result is not None
+        covariance_at = None
         if strategy.covariances is None and not online:
-            results.append(StrategyResult(strategy.name, skipped=strategy.skipped))
+            sigmas.append(None)
+            online_forms.append(None)
             continue
         sig_velo = np.full((len(frames), 6, 6), np.nan)
-        closed_loop = settings.measurement_mode == "closed_loop"
         if online:
             covariance_at = partial(at_icp_result, strategy, localizer.closed_form, reader.sequence)
             # Closed loop computes them at its own measurements; here they only mark the frames.
@@ -233,7 +250,6 @@ def evaluate_sequence(
                 np.eye(6) if closed_loop else [covariance_at(chain.measurements[k]) for k in idx]
             )
         else:
-            covariance_at = None
             if np.shape(strategy.covariances) != (len(idx), 6, 6):
                 raise DataError(
                     f"strategy {strategy.name!r}, sequence {reader.sequence}: expected "
@@ -241,30 +257,103 @@ def evaluate_sequence(
                     f"got {np.shape(strategy.covariances)}"
                 )
             sig_velo[idx] = strategy.covariances
+        sigmas.append(sig_velo)
+        online_forms.append(covariance_at)
+    return PreparedSequence(
+        reader=reader,
+        frames=np.asarray(frames),
+        times_s=times,
+        T_gt=T_gt,
+        v_init=v_init,
+        measured=measured,
+        localizer=localizer,
+        motion=motion,
+        chain_poses=chain.poses,
+        shared=chain.measured_poses,
+        strategies=tuple(strategies),
+        sigmas=tuple(sigmas),
+        covariance_at=tuple(online_forms),
+        measurement_mode=settings.measurement_mode,
+        prepare_s=time.perf_counter() - t0,
+    )
+
+
+def filter_sequence(
+    prepared: PreparedSequence, settings: KalmanConfig = KalmanConfig()
+) -> SequenceEvaluation:
+    """ICP only and one filter per strategy on a prepared sequence, with these filter settings
+    (its measurement mode must be the one it was prepared in)."""
+    t0 = time.perf_counter()
+    if settings.measurement_mode != prepared.measurement_mode:
+        raise NeucovError(
+            f"sequence {prepared.reader.sequence} was prepared for measurement mode "
+            f"{prepared.measurement_mode!r}, not {settings.measurement_mode!r}"
+        )
+    T_gt, motion, shared = prepared.T_gt, prepared.motion, prepared.shared
+    results = [
+        _metrics(
+            "icp_only", prepared.chain_poses, None, None, T_gt, settings.alpha, measurements=shared
+        )
+    ]
+    for strategy, sig_velo, covariance_at in zip(
+        prepared.strategies, prepared.sigmas, prepared.covariance_at, strict=True
+    ):
+        if sig_velo is None:
+            results.append(StrategyResult(strategy.name, skipped=strategy.skipped))
+            continue
         meas = shared
-        if closed_loop:
+        if settings.measurement_mode == "closed_loop":
             meas, sig_velo = closed_loop_measurements(
-                localizer,
+                prepared.localizer,
                 motion,
-                frames,
+                prepared.frames,
                 sig_velo,
                 T_gt[0],
-                v_init,
+                prepared.v_init,
                 settings.P_init(),
                 settings.noise,
                 covariance_at,
             )
-        results.append(_filter(strategy, meas, sig_velo, motion, T_gt, v_init, settings))
+        results.append(_filter(strategy, meas, sig_velo, motion, T_gt, prepared.v_init, settings))
     return SequenceEvaluation(
-        sequence=reader.sequence,
-        frames=np.asarray(frames),
-        times_s=times,
+        sequence=prepared.reader.sequence,
+        frames=prepared.frames,
+        times_s=prepared.times_s,
         T_gt=T_gt,
-        measured=measured,
+        measured=prepared.measured,
         results=tuple(results),
         imu_source=motion.imu_source,
         extrinsic_source=motion.extrinsic_source,
         level_source=motion.level_source,
         measurement_mode=settings.measurement_mode,
-        seconds=time.perf_counter() - t0,
+        seconds=prepared.prepare_s + time.perf_counter() - t0,
     )
+
+
+def evaluate_sequence(
+    reader: SequenceReader,
+    frames: Sequence[int],
+    localizer: MapLocalizer,
+    motion: MotionInput,
+    strategies: Sequence[StrategyCovariances],
+    settings: KalmanConfig = KalmanConfig(),
+) -> SequenceEvaluation:
+    """ICP only and one filter per strategy over consecutive frames of one sequence.
+
+    Parameters
+    ----------
+    reader : the sequence (ground truth for the initial state, the maps and the metrics).
+    frames : (F,) ascending evaluated frames, F >= 3.
+    localizer : ICP against the prior local maps.
+    motion : IMU records over these frames (neucov.evaluation.motion.motion_input).
+    strategies : covariances per strategy, each (M, 6, 6) for the M frames with a map, in order
+        (neucov.evaluation.strategies.build_strategies with localizer.frames_with_map(frames)).
+    settings : the kalman section: filter settings (the IMU noise model, the initial
+        covariance, the significance level) and the measurement mode.
+
+    Raises
+    ------
+    DataError : no ground truth for a frame, IMU records of other frames, too few frames.
+    """
+    prepared = prepare_sequence(reader, frames, localizer, motion, strategies, settings)
+    return filter_sequence(prepared, settings)

@@ -8,13 +8,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from neucov.config import NeucovConfig
 from neucov.datasets.reader import SequenceReader
 from neucov.errors import DataError
 from neucov.evaluation.localizer import MapLocalizer
 from neucov.evaluation.motion import motion_input
-from neucov.evaluation.sequence import SequenceEvaluation, evaluate_sequence
+from neucov.evaluation.sequence import (
+    PreparedSequence,
+    SequenceEvaluation,
+    filter_sequence,
+    prepare_sequence,
+)
 from neucov.evaluation.strategies import (
     CovariancePredictor,
     build_strategies,
@@ -67,7 +73,7 @@ def evaluation_frames(
     return frames
 
 
-def evaluate(
+def prepare(
     reader: SequenceReader,
     localizer: MapLocalizer,
     settings: KalmanConfig = KalmanConfig(),
@@ -81,8 +87,10 @@ def evaluate(
     oxts_root: str | Path | None = None,
     seed: int = 0,
     regime: str | None = None,
-) -> SequenceEvaluation:
-    """Evaluate one sequence: ICP only and a filter per strategy. Writes nothing.
+) -> PreparedSequence:
+    """Everything the filters of one sequence share (the ICP chain, the strategies'
+    covariances), ready for neucov.evaluation.sequence.filter_sequence; :func:`evaluate` is this
+    followed by the filters. Writes nothing.
 
     Parameters
     ----------
@@ -141,5 +149,21 @@ def evaluate(
         for factor in settings.floor_sensitivity:
             oracle = table_strategy("oracle", table, reader.sequence, measured, floor * factor)
             covariances.append(replace(oracle, name=f"oracle_floor_x{factor:g}"))
-    ev = evaluate_sequence(reader, frames, localizer, motion, covariances, settings)
-    return replace(ev, seed=seed)
+    return prepare_sequence(reader, frames, localizer, motion, covariances, settings)
+
+
+def evaluate(
+    reader: SequenceReader,
+    localizer: MapLocalizer,
+    settings: KalmanConfig = KalmanConfig(),
+    *,
+    seed: int = 0,
+    **inputs: Any,
+) -> SequenceEvaluation:
+    """Evaluate one sequence: ICP only and a filter per strategy. Writes nothing.
+
+    Arguments as in :func:`prepare` (frame_range, strategies, store, config_hash, engine_name,
+    predictor, oxts_root, regime, by keyword).
+    """
+    prepared = prepare(reader, localizer, settings, seed=seed, **inputs)
+    return replace(filter_sequence(prepared, settings), seed=seed)
