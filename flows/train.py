@@ -69,8 +69,9 @@ def train_covariance_model(
     )
     _link_mlflow_run(run.run_id)
     trained = run.trained
+    best = "as initialised" if trained.best_epoch < 0 else f"epoch {trained.best_epoch}"
     print(
-        f"{trained.variant}: best val KL {trained.best_val_kl:.4g} (epoch {trained.best_epoch}), "
+        f"{trained.variant}: best val KL {trained.best_val_kl:.4g} ({best}), "
         f"test KL {trained.test.mean_kl(spec.cfg.train.kl_direction):.4g} "
         f"({spec.cfg.train.kl_direction}); {run.model_uri} version {run.version} "
         f"champion {run.champion}"

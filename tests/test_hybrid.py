@@ -128,3 +128,82 @@ def test_the_closed_form_scale_fitted_on_single_draws_recovers_the_true_scale():
         head.out.weight.zero_()
     L = head(torch.randn(2, 8), C[:2]).double()
     np.testing.assert_allclose((L @ L.mT).detach().numpy(), 7.0 * C[:2].numpy(), rtol=2e-5)
+
+
+def _blend_reference(C, M, scale, weight, axis):
+    """S expm((1 - w) logm(S^-1 c C S^-1) + w logm(S^-1 M S^-1)) S with scipy's logm and expm."""
+    S = np.outer(axis, axis)
+    log_b = (1 - weight) * scipy.linalg.logm(scale * C / S).real
+    log_b += weight * scipy.linalg.logm(M / S).real
+    return scipy.linalg.expm(log_b) * S
+
+
+def test_the_mean_blend_is_the_log_euclidean_interpolation_scipy_computes():
+    from neucov.models.head import scaled_log
+
+    rng = np.random.default_rng(7)
+    C = np.stack([_spd(rng, SCALE) for _ in range(3)])
+    M = _spd(rng, SCALE * 3)
+    axis = torch.as_tensor(SCALE)
+    log_mean = scaled_log(torch.as_tensor(M), axis)
+    for weight in (0.0, 0.3, 1.0):
+        _, factor = closed_form_features(torch.as_tensor(C), axis, np.log(20.0), weight, log_mean)
+        for b in range(3):
+            got = (factor[b] @ factor[b].mT).numpy()
+            np.testing.assert_allclose(
+                got, _blend_reference(C[b], M, 20.0, weight, SCALE), rtol=1e-8, atol=1e-20
+            )
+    # w = 1 is the mean covariance whatever the closed form.
+    np.testing.assert_allclose((factor @ factor.mT).numpy(), np.broadcast_to(M, C.shape), rtol=1e-8)
+
+
+def test_an_untrained_blended_hybrid_predicts_the_blend_and_old_models_the_closed_form():
+    rng = np.random.default_rng(8)
+    C = torch.as_tensor(np.stack([_spd(rng, SCALE) for _ in range(4)]))
+    M = _spd(rng, SCALE * 2)
+    features = torch.randn(4, 8)
+    head = ClosedFormCorrectionHead(8, (16,), axis_scale=torch.as_tensor(SCALE))
+    head.set_mean_blend(12.0, 0.4, torch.as_tensor(M))
+    with torch.no_grad():
+        head.out.weight.zero_()
+    L = head(features, C).double()
+    for b in range(4):
+        np.testing.assert_allclose(
+            (L[b] @ L[b].mT).detach().numpy(),
+            _blend_reference(C[b].numpy(), M, 12.0, 0.4, SCALE),
+            rtol=2e-5,
+        )
+    # A model saved before the blend existed has no prior buffers: it loads and keeps predicting
+    # scale x C through its correction's bias, as it did.
+    old = ClosedFormCorrectionHead(8, (16,), axis_scale=torch.as_tensor(SCALE))
+    old.set_correction_scale(7.0)
+    with torch.no_grad():
+        old.out.weight.zero_()
+    state = {k: v for k, v in old.state_dict().items() if not k.startswith("prior_")}
+    assert len(state) == len(old.state_dict()) - 3
+    fresh = ClosedFormCorrectionHead(8, (16,))
+    fresh.set_mean_blend(3.0, 0.9, torch.as_tensor(M))  # overwritten by the load
+    fresh.load_state_dict(state)
+    L = fresh(features, C).double()
+    np.testing.assert_allclose((L @ L.mT).detach().numpy(), 7.0 * C.numpy(), rtol=2e-5)
+
+
+def test_the_blend_weight_follows_what_the_closed_form_tells():
+    from neucov.learning.loss import fit_mean_blend
+
+    rng = np.random.default_rng(9)
+    axis = torch.as_tensor(SCALE)
+    n = 3000
+    C = np.stack([_spd(rng, SCALE * 10 ** rng.uniform(-1, 1)) for _ in range(n)])
+    # Errors drawn from each scan's own closed form: the blend keeps the closed form.
+    b = np.stack([rng.multivariate_normal(np.zeros(6), c) for c in C])
+    Y = torch.as_tensor(b[:, :, None] * b[:, None, :])
+    weight, _ = fit_mean_blend(Y, torch.as_tensor(C), 1.0, axis, "target_to_prediction")
+    assert weight <= 0.1
+    # Errors from one covariance the closed forms know nothing of: the blend is the mean.
+    M = _spd(rng, SCALE)
+    b = rng.multivariate_normal(np.zeros(6), M, size=n)
+    Y = torch.as_tensor(b[:, :, None] * b[:, None, :])
+    weight, mean = fit_mean_blend(Y, torch.as_tensor(C), 1.0, axis, "target_to_prediction")
+    assert weight >= 0.9
+    np.testing.assert_allclose(mean.numpy(), Y.mean(0).numpy())

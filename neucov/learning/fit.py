@@ -175,6 +175,7 @@ def train_model(
         resume=resume,
         on_epoch=on_epoch,
         checkpoint_extra={"config": cfg.model_dump(mode="json"), **(checkpoint_extra or {})},
+        hybrid_base=cfg.model.hybrid_base,
     )
     _, test_metrics, Y_test = evaluate_split(result.model, data["test"], preparer, settings)
     return TrainedModel(

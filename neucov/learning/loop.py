@@ -6,6 +6,7 @@ the augmentation and the sampling law.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -18,7 +19,12 @@ import torch
 from neucov.learning import checkpoint as ckpt
 from neucov.learning.data import ScanPreparer, SplitData
 from neucov.learning.inference import metrics_of, model_device, predict_cholesky
-from neucov.learning.loss import CovarianceMetrics, covariance_loss, fit_closed_form_scale
+from neucov.learning.loss import (
+    CovarianceMetrics,
+    covariance_loss,
+    fit_closed_form_scale,
+    fit_mean_blend,
+)
 from neucov.learning.progress import StepProgress, eta_s
 from neucov.learning.train_config import TrainConfig
 from neucov.models import covariance_from_cholesky, fit_axis_scale
@@ -43,7 +49,8 @@ class EpochRecord:
 class FitResult:
     """The model holds the best epoch's weights: the lowest validation score (the mean or the
     median KL, TrainConfig.early_stopping, in TrainConfig.kl_direction); ``best_val_kl`` is that
-    epoch's mean KL in the same direction."""
+    epoch's mean KL in the same direction. ``best_epoch`` -1: no epoch beat the model as
+    initialised, whose validation metrics are ``initial_val`` (None for a resumed run)."""
 
     model: torch.nn.Module
     history: list[EpochRecord]
@@ -53,6 +60,7 @@ class FitResult:
     resumed_from_epoch: int
     checkpoint_dir: Path
     extra: dict[str, Any] = field(default_factory=dict)
+    initial_val: CovarianceMetrics | None = None
 
 
 def _loss(model, batch, s: TrainConfig):
@@ -82,18 +90,23 @@ def fit(
     resume: bool = False,
     on_epoch: Callable[[EpochRecord], None] | None = None,
     checkpoint_extra: dict[str, Any] | None = None,
+    hybrid_base: str = "mean_blend",
 ) -> FitResult:
     """Train ``model`` (a CovarianceNet already on its device) and return the best weights.
 
     Before the first epoch the head's per-axis scale is fitted on the training targets
-    (`fit_axis_scale`); it is a buffer, saved with the weights. With ``resume`` and a
-    ``last.pt`` in ``checkpoint_dir`` the run goes on after its last finished epoch.
-    ``checkpoint_extra`` is stored in every checkpoint (configuration, MLflow run id).
+    (`fit_axis_scale`) and a hybrid head's base (``hybrid_base``, `ModelConfig`); they are
+    buffers, saved with the weights. The model as initialised is scored on validation too
+    (best epoch -1 when no epoch beats it), so training never keeps weights worse than its
+    start. With ``resume`` and a ``last.pt`` in ``checkpoint_dir`` the run goes on after its
+    last finished epoch. ``checkpoint_extra`` is stored in every checkpoint (configuration,
+    MLflow run id).
     """
     checkpoint_dir = Path(checkpoint_dir)
     device = model_device(model)
     optimiser = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     history: list[EpochRecord] = []
+    initial_val: CovarianceMetrics | None = None
     # best_score decides (the early_stopping criterion); best_kl is that epoch's mean KL, the
     # number every run reports, so runs stopped on different criteria stay comparable.
     start, best_score, best_kl, best_epoch, bad = 0, float("inf"), float("inf"), -1, 0
@@ -116,8 +129,34 @@ def fit(
         model.head.set_axis_scale(fit_axis_scale(torch.as_tensor(train.Y)))
         if train.C is not None and hasattr(model.head, "set_correction_scale"):
             scale = fit_closed_form_scale(train.Y, train.C, s.kl_direction)
-            model.head.set_correction_scale(scale)
-            log.info("hybrid head starts at %.4g x the closed form (fitted on train)", scale)
+            if hybrid_base == "mean_blend":
+                weight, mean = fit_mean_blend(
+                    train.Y, train.C, scale, model.head.axis_scale, s.kl_direction
+                )
+                model.head.set_mean_blend(scale, weight, mean)
+                log.info(
+                    "hybrid head starts at the blend of %.4g x the closed form with the mean "
+                    "covariance, weight %.2f (fitted on train)",
+                    scale,
+                    weight,
+                )
+            else:
+                model.head.set_correction_scale(scale)
+                log.info("hybrid head starts at %.4g x the closed form (fitted on train)", scale)
+        if len(val):
+            _, initial_val, _ = evaluate_split(model, val, preparer, s)
+            init_score = initial_val.score(s.kl_direction, s.early_stopping)
+            if math.isfinite(init_score):
+                best_score, best_kl = init_score, initial_val.mean_kl(s.kl_direction)
+                ckpt.save_atomic(
+                    {"model": model.state_dict(), "epoch": -1}, checkpoint_dir / ckpt.BEST
+                )
+            log.info(
+                "as initialised: val KL %.4g, median %.4g (%s)",
+                initial_val.mean_kl(s.kl_direction),
+                initial_val.median_kl(s.kl_direction),
+                s.kl_direction,
+            )
     resumed_from = start
     n_samples = s.samples_per_epoch or len(train)
     stopped = bad >= s.patience
@@ -212,6 +251,7 @@ def fit(
         stopped and epoch < s.epochs,
         resumed_from,
         checkpoint_dir,
+        initial_val=initial_val,
     )
 
 

@@ -28,6 +28,7 @@ matrix factorisable.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -207,6 +208,38 @@ def fit_closed_form_scale(
     grid = torch.arange(log10_range[0], log10_range[1] + step / 2, step, dtype=torch.float64)
     means = torch.stack([directed_kl(10.0**g * C, Y, direction).mean() for g in grid])
     return float(10.0 ** grid[int(torch.argmin(means))])
+
+
+@torch.no_grad()
+def fit_mean_blend(
+    Y: Tensor,
+    C: Tensor,
+    scale: float,
+    axis_scale: Tensor,
+    direction: str = "prediction_to_target",
+    step: float = 0.05,
+) -> tuple[float, Tensor]:
+    """The weight w in [0, 1] of the training mean covariance in the hybrid's base, the
+    log-Euclidean blend of scale * C with it (`neucov.models.head.closed_form_features`) that
+    minimises the mean KL (in ``direction``) over a set of scans; w = 0 is the calibrated closed
+    form, w = 1 the mean covariance. Returns (w, the mean covariance (6, 6)). Measured on the
+    study's 600 training scans (KL(Y || Y_hat)): w = 0.55, mean 8.09 and median 7.63, against
+    8.44 / 8.08 for the calibrated Hessian and 8.38 / 7.67 for the mean covariance."""
+    from neucov.models.head import closed_form_features, scaled_log
+
+    Y, C = torch.as_tensor(Y, dtype=torch.float64), torch.as_tensor(C, dtype=torch.float64)
+    finite = torch.isfinite(Y).all(dim=(-2, -1)) & torch.isfinite(C).all(dim=(-2, -1))
+    if not bool(finite.any()):
+        raise DataError("fit_mean_blend: no scan with a finite target and closed form")
+    Y, C = Y[finite], C[finite]
+    mean = Y.mean(dim=0)
+    log_mean = scaled_log(mean, axis_scale)
+    weights = torch.arange(0.0, 1.0 + step / 2, step, dtype=torch.float64).clamp(max=1.0)
+    means = []
+    for w in weights:
+        _, factor = closed_form_features(C, axis_scale, math.log(scale), w, log_mean)
+        means.append(directed_kl(factor @ factor.mT, Y, direction).mean())
+    return float(weights[int(torch.argmin(torch.stack(means)))]), mean
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,10 @@ class ModelConfig(_Section):
     ``closed_form_input`` "hessian" makes the hybrid variant: the head also takes the
     point-to-plane Hessian's covariance at the ICP result and predicts a learned correction of
     it (`neucov.models.head.ClosedFormCorrectionHead`); "none" is the paper's scan-only model.
+    ``hybrid_base``: what the hybrid's correction starts from, fitted on the training split
+    before the first epoch: "closed_form", the closed form times the scale of least mean KL
+    (`fit_closed_form_scale`), or "mean_blend", the log-Euclidean blend of that with the
+    training mean covariance, its weight of least mean KL (`fit_mean_blend`).
     """
 
     backbone: Literal["cylinder3d", "pointnet2"] = "cylinder3d"
@@ -35,6 +39,7 @@ class ModelConfig(_Section):
     scan_voxel_m: float = Field(0.1, ge=0)
     n_points: int = Field(16384, ge=16)
     closed_form_input: Literal["none", "hessian"] = "none"
+    hybrid_base: Literal["closed_form", "mean_blend"] = "mean_blend"
 
 
 class TrainConfig(_Section):

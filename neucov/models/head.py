@@ -151,13 +151,25 @@ LOG_FEATURE_SCALE = 10.0
 CLOSED_FORM_EIG_FLOOR = 1e-12
 
 
-def closed_form_features(closed_form: Tensor, axis_scale: Tensor) -> tuple[Tensor, Tensor]:
+def closed_form_features(
+    closed_form: Tensor,
+    axis_scale: Tensor,
+    log_scale: float | Tensor = 0.0,
+    weight: float | Tensor = 0.0,
+    log_mean: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
     """The hybrid head's view of a closed-form covariance C (B, 6, 6) [m^2, rad^2].
 
     Returns (features (B, 21), factor (B, 6, 6) float64): the lower triangle of log(S^-1 C S^-1)
     (off-diagonals times sqrt 2, so the features' norm is the Frobenius norm of the matrix log:
     eigenvalues and eigenvectors alike) divided by LOG_FEATURE_SCALE, and the Cholesky factor of
-    C. S = diag(axis_scale). Raises DataError when C is not finite.
+    the base the correction starts from. S = diag(axis_scale). The base is C itself, or with
+    ``log_scale`` (log c) and ``weight`` w the log-Euclidean blend of c C with a covariance whose
+    log(S^-1 . S^-1) is ``log_mean`` (the training mean, `mean_blend`):
+
+        S expm((1 - w) log(S^-1 c C S^-1) + w log_mean) S
+
+    Raises DataError when C is not finite.
     """
     C = closed_form.double()
     if C.shape[-2:] != (DIM, DIM):
@@ -170,10 +182,29 @@ def closed_form_features(closed_form: Tensor, axis_scale: Tensor) -> tuple[Tenso
     w = w.clamp_min(CLOSED_FORM_EIG_FLOOR * w[..., -1:].clamp_min(torch.finfo(C.dtype).tiny))
     log_C = V @ torch.diag_embed(torch.log(w)) @ V.mT
     rows, cols = _tril(C.device)
-    weight = torch.where(rows == cols, 1.0, math.sqrt(2.0)).to(C)
-    features = log_C[..., rows, cols] * weight / LOG_FEATURE_SCALE
-    factor = s[:, None] * torch.linalg.cholesky(V @ torch.diag_embed(w) @ V.mT)
+    tri_weight = torch.where(rows == cols, 1.0, math.sqrt(2.0)).to(C)
+    features = log_C[..., rows, cols] * tri_weight / LOG_FEATURE_SCALE
+    if float(weight) == 0.0 and float(log_scale) == 0.0:
+        base = V @ torch.diag_embed(w) @ V.mT
+    else:
+        mean = torch.zeros_like(log_C) if log_mean is None else log_mean.to(C)
+        eye = torch.eye(DIM, dtype=C.dtype, device=C.device)
+        b = torch.as_tensor(weight, dtype=C.dtype, device=C.device)
+        log_base = (1 - b) * (log_C + torch.as_tensor(log_scale).to(C) * eye) + b * mean
+        lw, LV = torch.linalg.eigh(0.5 * (log_base + log_base.mT))
+        base = LV @ torch.diag_embed(torch.exp(lw)) @ LV.mT
+    factor = s[:, None] * torch.linalg.cholesky(0.5 * (base + base.mT))
     return features, factor
+
+
+def scaled_log(Y: Tensor, axis_scale: Tensor) -> Tensor:
+    """log(S^-1 Y S^-1) of a covariance (6, 6) or (B, 6, 6) [m^2, rad^2], eigenvalues floored
+    as `closed_form_features` floors them."""
+    Y = Y.double()
+    s = axis_scale.to(Y)
+    w, V = torch.linalg.eigh(0.5 * (Y + Y.mT) / (s[:, None] * s[None, :]))
+    w = w.clamp_min(CLOSED_FORM_EIG_FLOOR * w[..., -1:].clamp_min(torch.finfo(Y.dtype).tiny))
+    return V @ torch.diag_embed(torch.log(w)) @ V.mT
 
 
 class ClosedFormCorrectionHead(CovarianceHead):
@@ -200,6 +231,29 @@ class ClosedFormCorrectionHead(CovarianceHead):
         diag_floor: float = DEFAULT_DIAG_FLOOR,
     ):
         super().__init__(in_features + N_RAW, hidden, axis_scale, diag_floor)
+        # The base the correction starts from (`set_mean_blend`); zeros: the closed form itself.
+        self.register_buffer("prior_log_scale", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("prior_weight", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("prior_log_mean", torch.zeros(DIM, DIM, dtype=torch.float64))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Models saved before the blend existed have no prior buffers: their base is C.
+        for name in ("prior_log_scale", "prior_weight", "prior_log_mean"):
+            state_dict.setdefault(prefix + name, torch.zeros_like(getattr(self, name)))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def set_mean_blend(self, scale: float, weight: float, mean_covariance: Tensor) -> None:
+        """Start from the log-Euclidean blend of scale * C with the training mean covariance,
+        weight w in [0, 1] (`neucov.learning.loss.fit_mean_blend`); the correction starts at
+        M = I, so an untrained hybrid predicts the blend. Call after `set_axis_scale`."""
+        if not scale > 0 or not 0.0 <= weight <= 1.0:
+            raise ValueError(f"blend needs scale > 0 and 0 <= weight <= 1, got {scale}, {weight}")
+        with torch.no_grad():
+            self.prior_log_scale.fill_(math.log(scale))
+            self.prior_weight.fill_(float(weight))
+            self.prior_log_mean.copy_(scaled_log(torch.as_tensor(mean_covariance), self.axis_scale))
+            identity = cholesky_to_raw(torch.eye(DIM, dtype=torch.float64), torch.ones(DIM))
+            self.out.bias.copy_(identity.to(self.out.bias))
 
     def set_correction_scale(self, scale: float) -> None:
         """Start the correction at M = sqrt(scale) I: an untrained hybrid then predicts
@@ -223,7 +277,13 @@ class ClosedFormCorrectionHead(CovarianceHead):
                 f"closed forms must be ({len(features)}, 6, 6), got {tuple(closed_form.shape)}"
             )
         with torch.no_grad():
-            cf_features, factor = closed_form_features(closed_form, self.axis_scale)
+            cf_features, factor = closed_form_features(
+                closed_form,
+                self.axis_scale,
+                self.prior_log_scale,
+                self.prior_weight,
+                self.prior_log_mean,
+            )
         raw = self.out(self.mlp(torch.cat((features, cf_features.to(features)), dim=1)))
         M = raw_to_cholesky(raw, torch.ones_like(self.axis_scale), self.diag_floor)
         return (factor @ M.double()).to(features.dtype)
