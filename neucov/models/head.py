@@ -177,9 +177,7 @@ def closed_form_features(
     if not bool(torch.isfinite(C).all()):
         raise DataError("a closed-form covariance given to the hybrid head is not finite")
     s = axis_scale.to(C)
-    C_scaled = 0.5 * (C + C.mT) / (s[:, None] * s[None, :])
-    w, V = torch.linalg.eigh(C_scaled)
-    w = w.clamp_min(CLOSED_FORM_EIG_FLOOR * w[..., -1:].clamp_min(torch.finfo(C.dtype).tiny))
+    w, V = _scaled_eigh(C, s)
     log_C = V @ torch.diag_embed(torch.log(w)) @ V.mT
     rows, cols = _tril(C.device)
     tri_weight = torch.where(rows == cols, 1.0, math.sqrt(2.0)).to(C)
@@ -197,30 +195,37 @@ def closed_form_features(
     return features, factor
 
 
+def _scaled_eigh(Y: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigen-decomposition of S^-1 sym(Y) S^-1, the eigenvalues floored at CLOSED_FORM_EIG_FLOOR
+    times the largest (a degenerate direction stays finite under the logarithm)."""
+    w, V = torch.linalg.eigh(0.5 * (Y + Y.mT) / (s[:, None] * s[None, :]))
+    return w.clamp_min(CLOSED_FORM_EIG_FLOOR * w[..., -1:].clamp_min(torch.finfo(Y.dtype).tiny)), V
+
+
 def scaled_log(Y: Tensor, axis_scale: Tensor) -> Tensor:
     """log(S^-1 Y S^-1) of a covariance (6, 6) or (B, 6, 6) [m^2, rad^2], eigenvalues floored
     as `closed_form_features` floors them."""
     Y = Y.double()
-    s = axis_scale.to(Y)
-    w, V = torch.linalg.eigh(0.5 * (Y + Y.mT) / (s[:, None] * s[None, :]))
-    w = w.clamp_min(CLOSED_FORM_EIG_FLOOR * w[..., -1:].clamp_min(torch.finfo(Y.dtype).tiny))
+    w, V = _scaled_eigh(Y, axis_scale.to(Y))
     return V @ torch.diag_embed(torch.log(w)) @ V.mT
 
 
 class ClosedFormCorrectionHead(CovarianceHead):
     """The hybrid head: pooled scan features and a closed-form covariance C in, the covariance
-    as a learned correction of C out.
+    as a learned correction of a base B made from C out.
 
-        L = L_C M,   Y_hat = L_C (M M^T) L_C^T
+        L = L_B M,   Y_hat = L_B (M M^T) L_B^T
 
-    L_C is the Cholesky factor of C (the point-to-plane Hessian's sigma^2 H^-1 at the ICP
-    result), M a lower-triangular factor in C's whitened frame built from the MLP's 21 raw
-    outputs exactly as `raw_to_cholesky` builds L (axis scale one: M M^T is the correction,
-    log-Cholesky parameterised). The MLP sees the scan's features beside the 21 matrix-log
-    features of C (`closed_form_features`), so the correction can depend on the closed form's
-    eigen-structure (a degenerate direction) and on what the scan shows. The last layer starts
-    at M = I: an untrained hybrid predicts the closed form itself. ``axis_scale`` only scales
-    the features (fitted on the training targets as for the scan-only head).
+    B is C (the point-to-plane Hessian's sigma^2 H^-1 at the ICP result), or after
+    `set_mean_blend` its blend with the training mean covariance (`closed_form_features`); L_B
+    its Cholesky factor, M a lower-triangular factor in B's whitened frame built from the MLP's
+    21 raw outputs exactly as `raw_to_cholesky` builds L (axis scale one: M M^T is the
+    correction, log-Cholesky parameterised). The MLP sees the scan's features beside the 21
+    matrix-log features of C (`closed_form_features`), so the correction can depend on the
+    closed form's eigen-structure (a degenerate direction) and on what the scan shows. The last
+    layer starts at M = I (M = sqrt(c) I after `set_correction_scale`): an untrained hybrid
+    predicts its base. ``axis_scale`` only scales the features (fitted on the training targets
+    as for the scan-only head).
     """
 
     def __init__(
