@@ -46,6 +46,26 @@ def _predictor(
     return SequencePredictor(model, lambda seq: catalog.open_sequence(dataset, seq))
 
 
+def _sequence_inputs(
+    spec: RunSpec, sequence: str, predictor: Any | None, seed: int | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """The sequence's reader and the arguments of evaluation.prepare / evaluate after it, from
+    the spec (seed: the configuration's unless given)."""
+    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
+    reader = catalog.open_sequence(dataset, sequence)
+    return reader, {
+        "localizer": evaluation.make_localizer(reader, cfg),
+        "settings": cfg.kalman,
+        "store": catalog.store(),
+        "config_hash": cfg.result_hash(),
+        "engine_name": engine_name(cfg.icp),
+        "predictor": predictor,
+        "oxts_root": catalog.entry(dataset).get("oxts_root"),
+        "seed": cfg.seed if seed is None else seed,
+        "regime": cfg.perturbation.regime,
+    }
+
+
 @task(name="evaluate_sequence", task_run_name="kalman {sequence} seed {seed}")
 def evaluate_sequence_task(
     sequence: str,
@@ -54,22 +74,8 @@ def evaluate_sequence_task(
     predictor: Any | None = None,
     seed: int | None = None,
 ) -> evaluation.SequenceEvaluation:
-    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
-    reader = catalog.open_sequence(dataset, sequence)
-    seed = cfg.seed if seed is None else seed
-    result = evaluation.evaluate(
-        reader,
-        evaluation.make_localizer(reader, cfg),
-        cfg.kalman,
-        frame_range=frame_range,
-        store=catalog.store(),
-        config_hash=cfg.result_hash(),
-        engine_name=engine_name(cfg.icp),
-        predictor=predictor,
-        oxts_root=catalog.entry(dataset).get("oxts_root"),
-        seed=seed,
-        regime=cfg.perturbation.regime,
-    )
+    reader, inputs = _sequence_inputs(spec, sequence, predictor, seed)
+    result = evaluation.evaluate(reader, frame_range=frame_range, **inputs)
     get_run_logger().info(
         "sequence %s: %s", sequence, {r.strategy: round(r.ade_m, 5) for r in result.results}
     )
@@ -201,26 +207,12 @@ def tune_imu_noise_task(
     accel_noise_mps2: list[float],
     select: str,
 ) -> evaluation.NoiseTuning:
-    catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     prepared = []
     for sequence in sequences:
-        reader = catalog.open_sequence(dataset, sequence)
-        prepared.append(
-            evaluation.prepare(
-                reader,
-                evaluation.make_localizer(reader, cfg),
-                cfg.kalman,
-                store=catalog.store(),
-                config_hash=cfg.result_hash(),
-                engine_name=engine_name(cfg.icp),
-                predictor=predictor,
-                oxts_root=catalog.entry(dataset).get("oxts_root"),
-                seed=cfg.seed,
-                regime=cfg.perturbation.regime,
-            )
-        )
+        reader, inputs = _sequence_inputs(spec, sequence, predictor)
+        prepared.append(evaluation.prepare(reader, **inputs))
     return evaluation.tune_imu_noise(
-        prepared, cfg.kalman, gyro_noise_radps, accel_noise_mps2, select
+        prepared, spec.cfg.kalman, gyro_noise_radps, accel_noise_mps2, select
     )
 
 
@@ -237,6 +229,7 @@ def tune_kalman(
     sequence is refused. Writes the grid under reports/kalman_noise/ and logs it to MLflow;
     returns the markdown, the chosen values and their overrides."""
     import json
+    from dataclasses import asdict
 
     logger = get_run_logger()
     spec = spec.resolved()
@@ -268,15 +261,7 @@ def tune_kalman(
                     "gyro_noise_radps": result.best.gyro_noise_radps,
                     "accel_noise_mps2": result.best.accel_noise_mps2,
                 },
-                "points": [
-                    {
-                        "gyro_noise_radps": p.gyro_noise_radps,
-                        "accel_noise_mps2": p.accel_noise_mps2,
-                        "ade_m": p.ade_m,
-                        "nees_mean": p.nees_mean,
-                    }
-                    for p in result.points
-                ],
+                "points": [asdict(p) for p in result.points],
             },
             indent=1,
             default=str,

@@ -444,6 +444,13 @@ def metric_items(rows) -> dict[str, float]:
     return out
 
 
+def _log_flat_params(params: dict[str, Any]) -> None:
+    """Flat parameters, each value cut to MLflow's length limit, in batches it accepts."""
+    items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
+    for start in range(0, len(items), 90):  # log_batch takes at most 100 params
+        mlflow.log_params(dict(items[start : start + 90]))
+
+
 def log_evaluation_run(
     catalog,
     params: dict[str, Any],
@@ -458,9 +465,7 @@ def log_evaluation_run(
     against that model (MLflow's model-linked metrics: they show on the model's page, beside
     its Table 2 row). Returns the run id."""
     with run(catalog, KALMAN_EXPERIMENT, run_name, system_metrics=False) as active:
-        items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
-        for start in range(0, len(items), 90):  # log_batch takes at most 100 params
-            mlflow.log_params(dict(items[start : start + 90]))
+        _log_flat_params(params)
         log_metrics(metric_items(rows))
         predicted = [r for r in rows if r.get("strategy") in MODEL_STRATEGIES]
         if model_uri and predicted:
@@ -477,9 +482,7 @@ def log_tuning_run(catalog, params: dict[str, Any], tuning, artifacts, key: str)
     the parameters, the chosen values, each grid point's mean ADE per strategy as a metric
     (``grid.<gyro>_<accel>.<strategy>.ade_m``), and the grid's files. Returns the run id."""
     with run(catalog, KALMAN_EXPERIMENT, f"kalman-noise-{key}", system_metrics=False) as active:
-        items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
-        for start in range(0, len(items), 90):  # log_batch takes at most 100 params
-            mlflow.log_params(dict(items[start : start + 90]))
+        _log_flat_params(params)
         metrics = {
             "best.gyro_noise_radps": tuning.best.gyro_noise_radps,
             "best.accel_noise_mps2": tuning.best.accel_noise_mps2,
