@@ -89,12 +89,16 @@ def run(
         yield active
 
 
-def log_config(cfg: NeucovConfig, tags: dict[str, str]) -> None:
-    """The full configuration as flattened params, its hash, and config.json as an artifact."""
-    params = flatten(cfg.model_dump(mode="json"))
-    items = sorted(params.items())
+def _log_flat_params(params: dict[str, Any]) -> None:
+    """Flat parameters, each value cut to MLflow's length limit, in batches it accepts."""
+    items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
     for start in range(0, len(items), 90):  # log_batch takes at most 100 params
         mlflow.log_params(dict(items[start : start + 90]))
+
+
+def log_config(cfg: NeucovConfig, tags: dict[str, str]) -> None:
+    """The full configuration as flattened params, its hash, and config.json as an artifact."""
+    _log_flat_params(flatten(cfg.model_dump(mode="json")))
     mlflow.set_tags({"neucov.config_hash": config_hash(cfg), **tags})
     mlflow.log_text(cfg.model_dump_json(indent=2), "config.json")
 
@@ -442,13 +446,6 @@ def metric_items(rows) -> dict[str, float]:
             if value is not None and math.isfinite(value):
                 out[f"runs.{r['strategy']}.{key}"] = float(value)
     return out
-
-
-def _log_flat_params(params: dict[str, Any]) -> None:
-    """Flat parameters, each value cut to MLflow's length limit, in batches it accepts."""
-    items = sorted((k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items())
-    for start in range(0, len(items), 90):  # log_batch takes at most 100 params
-        mlflow.log_params(dict(items[start : start + 90]))
 
 
 def log_evaluation_run(
