@@ -637,7 +637,15 @@ def evaluate_kalman_command(
 @handle_errors
 def tune_kalman_command(
     dataset: DatasetOpt = "sim",
-    sequence: SequenceOpt = None,
+    sequence: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--sequence",
+            "-s",
+            help="Sequence(s) to choose on (any but the test split's); default: the split's "
+            "validation sequences.",
+        ),
+    ] = None,
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
     gyro: Annotated[

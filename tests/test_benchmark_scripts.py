@@ -1,5 +1,6 @@
-"""Every benchmark script still imports what it uses: each answers --help (a renamed library
-function once broke one unnoticed, since no test runs the benchmarks themselves)."""
+"""Every benchmark script (and the study's script of more test sequences) still imports what it
+uses: each answers --help (a renamed library function once broke one unnoticed, since no test
+runs the benchmarks themselves)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,10 @@ from pathlib import Path
 
 import pytest
 
-SCRIPTS = sorted((Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py"))
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted((REPO / "benchmarks").glob("*.py")) + [
+    REPO / "scripts/study_more_test_sequences.py"
+]
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=[s.name for s in SCRIPTS])

@@ -211,6 +211,32 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     np.testing.assert_allclose(Y, expected, rtol=1e-6)
 
 
+def test_the_baselines_come_from_the_training_rows_that_are_named(world):
+    """More held-out sequences for trained models are scored against the baselines of the
+    models' own training rows (another config hash), never fitted on the test rows."""
+    from neucov.errors import DataError
+    from neucov.learning.scoring import evaluate_model
+
+    catalog, cfg = world
+    store, h = catalog.store(), cfg.result_hash()
+
+    def reader_for(sequence):
+        return catalog.open_sequence("sim", sequence)
+
+    with pytest.raises(DataError, match="no training rows for config hash 0123456789abcdef"):
+        evaluate_model(
+            store, reader_for, cfg, {}, write=False, train_config_hash="0123456789abcdef"
+        )
+    ev = evaluate_model(store, reader_for, cfg, {}, write=False, train_config_hash=h)
+    train = np.stack([t.Y for t in load_targets(store, "train", h, "open3d")[0]])
+    test = np.stack([t.Y for t in load_targets(store, "test", h, "open3d")[0]])
+    mean_row = next(r for r in ev.rows if r.method == "mean covariance (train)")
+    # Table 2's KL floors both sides with diag((1 mm)^2, (0.1 mrad)^2) (neucov.learning.loss).
+    floor = np.diag([1e-6] * 3 + [1e-8] * 3)
+    expected = kl_reference(train.mean(axis=0) + floor, test + floor)
+    assert mean_row.kl == pytest.approx(float(np.mean(expected)), rel=1e-6)
+
+
 def test_train_flow_body_calls_the_library(world):
     """The flow's body (without the Prefect engine) trains, logs and registers a model."""
     from neucov.flows.train import train_covariance_model as train_flow

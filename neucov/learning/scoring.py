@@ -268,6 +268,7 @@ def evaluate_model(
     models: Mapping[str, ScanCovarianceModel],
     segments_for: Callable[[str], Mapping[int, str]] | None = None,
     write: bool = True,
+    train_config_hash: str | None = None,
 ) -> Table2:
     """Test-split KL and MAE of the models and baselines; returns rows and markdown.
 
@@ -275,6 +276,10 @@ def evaluate_model(
     loaded model (the edge finds and loads them). ``segments_for(sequence)`` names each frame's
     segment of the drive (the simulator's tunnel, field, ...) for the per-segment breakdown.
     With ``write`` the predictions go to the store's predictions table.
+    ``train_config_hash`` names the rows whose training split gives the mean and the calibrated
+    closed-form baselines (default: cfg's own). Test rows generated under another split plan
+    (more held-out sequences for models already trained) are scored against the baselines of
+    the data those models trained on, never fitted on the test rows.
     """
     from neucov.generation import check_regime
     from neucov.learning import table2
@@ -287,9 +292,10 @@ def evaluate_model(
     test = scans.check(test, skipped)
     if not test:
         raise DataError(f"no test rows for config hash {h}, engine {engine}", path=root)
-    train, _ = load_targets(store, "train", h, engine)
+    h_train = train_config_hash or h
+    train, _ = load_targets(store, "train", h_train, engine)
     if not train:
-        raise DataError(f"no training rows for config hash {h} (mean baseline)", path=root)
+        raise DataError(f"no training rows for config hash {h_train} (mean baseline)", path=root)
     Y_gt = np.stack([t.Y for t in test])
     rows, files = [], []
     for variant, model in models.items():
