@@ -225,9 +225,10 @@ def tune_kalman(
     sequences: list[str] | None = None,
     model_uri: str | None = None,
 ) -> dict[str, Any]:
-    """Choose the filter's IMU noise on the validation sequences (default: the split's); a test
-    sequence is refused. Writes the grid under reports/kalman_noise/ and logs it to MLflow;
-    returns the markdown, the chosen values and their overrides."""
+    """Choose the filter's IMU noise on the sequences given (default: the split's validation
+    sequences; training ones may be named too); a test sequence is refused. Writes the grid
+    under reports/kalman_noise/ and logs it to MLflow; returns the markdown, the chosen values
+    and their overrides."""
     import json
     from dataclasses import asdict
 

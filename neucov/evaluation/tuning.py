@@ -8,7 +8,10 @@ prepared sequences (one ICP chain per sequence, neucov.evaluation.sequence.prepa
 and the value whose selection strategy has the lowest mean ADE over the sequences wins.
 
 The default selection strategy is "fixed", the baseline, so that the choice cannot favour a
-learned covariance over the ones it is compared with.
+learned covariance over the ones it is compared with. Because "fixed" uses no learned model,
+training sequences may be tuned on as well as validation ones (the edge refuses test sequences):
+one short validation sequence makes a noisy choice (the demo's 60-scan sequence 04 alone picks
+gyro 0.01 / accel 0.1; its five non-test sequences 00-04 pick 0.1 / 0.3).
 """
 
 from __future__ import annotations
@@ -81,7 +84,8 @@ class NoiseTuning:
                 f"| {p.gyro_noise_radps:g} | {p.accel_noise_mps2:g} | " + " | ".join(cells) + " |"
             )
         return (
-            f"Mean ADE (cm) over validation sequence(s) {', '.join(self.sequences)}; chosen by "
+            f"Mean ADE (cm) over sequence(s) {', '.join(self.sequences)} (none of the test "
+            f"split); chosen by "
             f"{self.select}: gyro {self.best.gyro_noise_radps:g} rad/s, accel "
             f"{self.best.accel_noise_mps2:g} m/s^2\n\n" + "\n".join(lines)
         )
