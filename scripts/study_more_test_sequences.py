@@ -107,6 +107,11 @@ def main() -> None:
     ap.add_argument("--dataset", default="sim")
     ap.add_argument("--extra", nargs="+", required=True, help="the added test sequences")
     ap.add_argument("--model", action="append", required=True, help="LABEL=MODEL_URI")
+    ap.add_argument(
+        "--table2-bases",
+        nargs="*",
+        help="the bases whose models enter Table 2 (default: all; none: the baselines only)",
+    )
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
@@ -118,7 +123,13 @@ def main() -> None:
     )
     uris = dict(item.split("=", 1) for item in args.model)
     tracking.use_catalog(catalog)
-    models = {label: tracking.load_scan_model(uri) for label, uri in uris.items()}
+    bases = sorted({base_of(label) for label in uris})
+    table2_bases = bases if args.table2_bases is None else args.table2_bases
+    models = {
+        label: tracking.load_scan_model(uri)
+        for label, uri in uris.items()
+        if base_of(label) in table2_bases
+    }
 
     # Table 2: the study's test rows and the extra sequences' test rows, study baselines for both.
     per_scan: dict[str, list] = defaultdict(list)
@@ -137,7 +148,6 @@ def main() -> None:
     sequences = np.array([s for s, _ in keys])
     segments = np.array([g for _, g in keys])
     base_rows = [m for m in kl if m.startswith(BASELINES)]
-    bases = sorted({base_of(label) for label in uris})
     report: dict = {"n_scans": len(keys), "sequences": sorted(set(sequences)), "table2": {}}
     lines = [f"Table 2, median KL(Y||Y_hat) (floored) on {len(keys)} test scans "
              f"of {len(set(sequences))} sequences", ""]  # fmt: skip
@@ -146,8 +156,8 @@ def main() -> None:
     groups.update({f"segment {g}": segments == g for g in sorted(set(segments)) if g})
     for name, mask in groups.items():
         cells = {}
-        for base in bases:
-            labels = [x for x in uris if base_of(x) == base]
+        for base in table2_bases:
+            labels = [x for x in models if base_of(x) == base]
             cells[base] = fmt([np.nanmedian(kl[x][mask]) for x in labels])
         for m in base_rows:
             cells[m] = f"{np.nanmedian(kl[m][mask]):.3f}"
@@ -157,8 +167,8 @@ def main() -> None:
     # Over sequences: each sequence's median, the seeds averaged, against each baseline.
     lines += ["", "Median KL per sequence, model - baseline (seeds averaged), t over sequences:"]
     report["table2_over_sequences"] = {}
-    for base in bases:
-        labels = [x for x in uris if base_of(x) == base]
+    for base in table2_bases:
+        labels = [x for x in models if base_of(x) == base]
         for m in base_rows:
             diffs = []
             for s in sorted(set(sequences)):
