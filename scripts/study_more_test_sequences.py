@@ -19,7 +19,7 @@ are capped with the others' by split.n_test, so some of their frames have no Mon
 (the fixed covariance is then the mean over the rows that exist, and the oracle is skipped).
 Table 2's mean and calibrated closed-form baselines come from the study's own training rows
 (`evaluate_model(train_config_hash=...)`), never from test rows. Table 3 reads the kf_results
-table: for each model, sequence and strategy the latest row of the matching config hash.
+table: for each model, sequence and strategy the latest row.
 Models are labelled BASE-sSEED; intervals over seeds group the labels by BASE.
 """
 
@@ -84,20 +84,27 @@ def table2_per_scan(catalog, cfg, train_hash, models, dataset):
     return per_scan, keys
 
 
-def kalman_ade(catalog, hashes: dict[str, str], uris: dict[str, str]):
-    """{label: {strategy: {sequence: ADE cm}}} from the kf_results table."""
+def kalman_ade(catalog, sequences: list[str], uris: dict[str, str]):
+    """{label: {strategy: {sequence: ADE cm}}} from the kf_results table, the latest row of each
+    (model, sequence, strategy). Only "predicted" rows name a model: the other strategies do not
+    depend on it, so every label shares their latest rows."""
     con = connect({"kf_results": catalog.table_uri("kf_results")})
     rows = con.sql(
-        "SELECT model_uri, sequence, strategy, config_hash, ade_m FROM kf_results "
-        "WHERE seed = 0 QUALIFY row_number() OVER (PARTITION BY model_uri, sequence, strategy, "
-        "config_hash ORDER BY created_at DESC) = 1"
+        "SELECT model_uri, sequence, strategy, ade_m FROM kf_results WHERE seed = 0 "
+        "QUALIFY row_number() OVER (PARTITION BY model_uri, sequence, strategy "
+        "ORDER BY created_at DESC) = 1"
     ).fetchall()
+    shared: dict[str, dict[str, float]] = defaultdict(dict)
+    own: dict[str, dict[str, float]] = defaultdict(dict)
     by_uri = {uri: label for label, uri in uris.items()}
-    out: dict[str, dict[str, dict[str, float]]] = defaultdict(lambda: defaultdict(dict))
-    for uri, sequence, strategy, config_hash, ade_m in rows:
-        if uri in by_uri and strategy in STRATEGIES and hashes.get(sequence) == config_hash:
-            out[by_uri[uri]][strategy][sequence] = 100.0 * ade_m
-    return out
+    for uri, sequence, strategy, ade_m in rows:
+        if strategy not in STRATEGIES or sequence not in sequences:
+            continue
+        if strategy == "predicted" and uri in by_uri:
+            own[by_uri[uri]][sequence] = 100.0 * ade_m
+        elif strategy != "predicted" and uri is None:
+            shared[strategy][sequence] = 100.0 * ade_m
+    return {label: {**shared, "predicted": own[label]} for label in uris}
 
 
 def main() -> None:
@@ -181,9 +188,7 @@ def main() -> None:
             lines.append(f"- {base} - {m}: {fmt(diffs)}, ahead on {ahead}/{len(diffs)}")
 
     # Table 3 from kf_results.
-    hashes = {s: cfg.result_hash() for s in study_test}
-    hashes.update({s: extra_cfg.result_hash() for s in args.extra})
-    ade = kalman_ade(catalog, hashes, uris)
+    ade = kalman_ade(catalog, study_test + list(args.extra), uris)
     report["table3_ade_cm"] = {k: {s: dict(v) for s, v in d.items()} for k, d in ade.items()}
     lines += ["", "Table 3, ADE (cm):"]
     for base in bases:
