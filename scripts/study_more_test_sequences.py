@@ -31,29 +31,17 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
+from neucov.evaluation.report import mean_interval as interval
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
-from neucov.icp.factory import engine_name
 from neucov.learning.scoring import evaluate_model
 from neucov.learning.table2 import frame_segments
-from neucov.learning.trainset import load_targets
 from neucov.sql import connect
 
 STRATEGIES = {"icp_only": "ICP only", "fixed": "fixed", "predicted": "predicted",
               "hessian_icp": "Hessian at the ICP result"}  # fmt: skip
 BASELINES = ("mean covariance (train)", "Hessian at the ICP result x")
-
-
-def interval(values) -> tuple[float, float, float]:
-    """Mean and 95% t-interval; NaN bounds for a single value."""
-    x = np.asarray(values, dtype=float)
-    m = float(x.mean())
-    if len(x) < 2:
-        return m, float("nan"), float("nan")
-    h = float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
-    return m, m - h, m + h
 
 
 def fmt(values, digits: int = 3) -> str:
@@ -67,21 +55,17 @@ def base_of(label: str) -> str:
 
 def table2_per_scan(catalog, cfg, train_hash, models, dataset):
     """{method: (N,) floored KL(Y||Y_hat)}, and the (sequence, segment) of each test scan."""
-    store = catalog.store()
     table = evaluate_model(
-        store,
+        catalog.store(),
         lambda s: catalog.open_sequence(dataset, s),
         cfg,
         models,
         write=False,
         train_config_hash=train_hash,
     )
-    test, _ = load_targets(store, "test", cfg.result_hash(), engine_name(cfg.icp))
-    segments = {s: frame_segments(catalog.path(dataset), s) for s in {t.sequence for t in test}}
-    keys = [(t.sequence, segments[t.sequence].get(t.frame, "")) for t in test]
-    per_scan = {r.method: r.kl_target_per_scan for r in table.rows}
-    assert all(len(v) == len(keys) for v in per_scan.values() if v is not None)
-    return per_scan, keys
+    segments = {s: frame_segments(catalog.path(dataset), s) for s, _ in table.keys}
+    keys = [(s, segments[s].get(f, "")) for s, f in table.keys]
+    return {r.method: r.kl_target_per_scan for r in table.rows}, keys
 
 
 def kalman_ade(catalog, sequences: list[str], uris: dict[str, str]):

@@ -46,12 +46,25 @@ def _rank(strategy: str) -> tuple[int, str]:
     return (names.index(strategy) if strategy in names else len(names), strategy)
 
 
+def mean_interval(values: Sequence[float]) -> tuple[float, float, float]:
+    """(mean, low, high): the mean and its 95% Student-t interval; NaN bounds for one value,
+    all NaN for none."""
+    from scipy import stats
+
+    x = [float(v) for v in values]
+    n = len(x)
+    mean = sum(x) / n if n else math.nan
+    half = math.nan
+    if n > 1:
+        sd = math.sqrt(sum((v - mean) ** 2 for v in x) / (n - 1))
+        half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
 def run_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per strategy, over the runs (sequences x seeds) in `rows` that ran: the number of runs,
     mean ADE and FDE with 95% Student-t intervals, mean NEES and the fraction of runs whose mean
     NEES lies inside its chi-square bounds. Intervals are NaN with a single run."""
-    from scipy import stats
-
     out: dict[str, dict[str, Any]] = {}
     for strategy in sorted({r["strategy"] for r in rows}, key=_rank):
         runs = [r for r in rows if r["strategy"] == strategy and r.get("skipped_reason") is None]
@@ -60,14 +73,7 @@ def run_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
             continue
         entry: dict[str, Any] = {"n_runs": len(runs)}
         for key in ("ade_m", "fde_m", "nees_mean"):
-            x = [float(r[key]) for r in runs if math.isfinite(r[key])]
-            n = len(x)
-            mean = sum(x) / n if n else math.nan
-            half = math.nan
-            if n > 1:
-                sd = math.sqrt(sum((v - mean) ** 2 for v in x) / (n - 1))
-                half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
-            entry[key] = (mean, mean - half, mean + half)
+            entry[key] = mean_interval([float(r[key]) for r in runs if math.isfinite(r[key])])
         inside = [
             r["nees_lower"] <= r["nees_mean"] <= r["nees_upper"]
             for r in runs

@@ -81,12 +81,14 @@ class Table2Row:
 class Table2:
     """Table 2 as rows and markdown; ``n_singular_targets`` counts test targets whose smallest
     eigenvalue is below 1e-12 of their largest (the KL of every method is then set by the
-    loss's jitter, not by the prediction)."""
+    loss's jitter, not by the prediction); ``keys`` are the (sequence, frame) of the scored test
+    scans, in the order of every row's per-scan arrays."""
 
     rows: list[Table2Row]
     markdown: str
     prediction_files: list[Path]
     n_singular_targets: int = 0
+    keys: tuple[tuple[str, int], ...] = ()
 
 
 def row_for(method: str, kind: str, Y_hat: np.ndarray, Y_gt: np.ndarray, **extra) -> Table2Row:
@@ -379,4 +381,4 @@ def evaluate_model(
             f"< {SINGULAR_RATIO:g} x largest); every KL here is taken above the resolution "
             "floor diag((1 mm)^2, (0.1 mrad)^2) of neucov.learning.loss, for every method alike."
         )
-    return Table2(rows, text, files, n_singular)
+    return Table2(rows, text, files, n_singular, tuple(keys))
