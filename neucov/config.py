@@ -14,7 +14,7 @@ import hashlib
 import json
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from neucov.errors import ConfigError
 from neucov.generation.localmap import LocalMapConfig
@@ -80,6 +80,15 @@ class NeucovConfig(_Section):
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
 
+    @model_validator(mode="after")
+    def _a_trial_per_map_draw(self) -> NeucovConfig:
+        if self.local_map.map_draws > self.perturbation.n_trials:
+            raise ValueError(
+                f"local_map.map_draws {self.local_map.map_draws} > perturbation.n_trials "
+                f"{self.perturbation.n_trials}: every map draw needs at least one trial"
+            )
+        return self
+
     def result_hash(self) -> str:
         """16 hex digits over the parameters that change a covariance row (engine excluded: the
         engine is its own column so two engines' rows for the same settings can be compared).
@@ -88,7 +97,10 @@ class NeucovConfig(_Section):
         always come from one split plan."""
         relevant = {
             "seed": self.seed,
-            "local_map": self.local_map.model_dump(mode="json"),
+            # One map draw is how every row was made before the field existed: its hash stays.
+            "local_map": self.local_map.model_dump(
+                mode="json", exclude={"map_draws"} if self.local_map.map_draws == 1 else None
+            ),
             "perturbation": self.perturbation.model_dump(mode="json"),
             "icp": self.icp.model_dump(mode="json", exclude={"engine"}),
             "split": self.split.model_dump(mode="json"),

@@ -312,8 +312,14 @@ def process_frame(
         if builder.scan(frame) is None:
             raise builder.errors[frame]
         stage = "local_map"
-        built = builder.build(frame)
-        problem, lmap, scan_reduced = built.problem, built.local_map, built.problem.scan_points
+        # Draw 0 is the prior map the filter uses: its map, closed forms and first trial are
+        # what a deployed system has; further draws only widen the Monte Carlo over map error.
+        built = [builder.build(frame, draw) for draw in range(lm_cfg.map_draws)]
+        problem, lmap, scan_reduced = (
+            built[0].problem,
+            built[0].local_map,
+            built[0].problem.scan_points,
+        )
         stage = "icp"
         xi_init = perturb.sample_perturbations(
             cfg.seed,
@@ -325,7 +331,7 @@ def process_frame(
         )
         t0 = time.perf_counter()
         mc = montecarlo.run_trials(
-            problem,
+            [b.problem for b in built],
             engine,
             xi_init,
             off_m=pt_cfg.wrong_minimum_m,

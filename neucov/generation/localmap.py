@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Literal, get_args
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from neucov.errors import ConfigError, DataError
 from neucov.icp.engine import IcpProblem
@@ -44,6 +44,14 @@ class LocalMapConfig(_Section):
     trajectory (:func:`mapping_pose`), not from ground truth; generation and the Kalman filter's
     localizer build the same map, so the covariance describes ICP against the map the filter
     uses. 0 (the paper) builds maps from ground truth.
+
+    ``map_draws``: how many realisations of that prior map a scan's trials are spread over
+    (trial i registers against draw i mod map_draws). Draw 0 is the map the filter's localizer
+    builds; draws 1.. are other mapping trajectories of the same noise. With one draw (the
+    default) a scan's Y is mostly one draw b b^T of its error against that one map (the start
+    spread of the deployment regime adds about 1%), which no input of a predictor shows; with
+    several, Y estimates E[b b^T | scan], the covariance the filter meets over a drive. Needs
+    pose noise, and at least one trial per draw.
     """
 
     n_prev: int = Field(20, ge=0)
@@ -55,6 +63,16 @@ class LocalMapConfig(_Section):
     edge_policy: EdgePolicy = "skip"
     pose_noise_m: float = Field(0.0, ge=0)
     pose_noise_deg: float = Field(0.0, ge=0)
+    map_draws: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _draws_need_noise(self) -> LocalMapConfig:
+        if self.map_draws > 1 and self.pose_noise_m == 0 and self.pose_noise_deg == 0:
+            raise ValueError(
+                f"map_draws {self.map_draws} needs pose_noise_m or pose_noise_deg > 0: "
+                "without mapping noise every draw is the same map"
+            )
+        return self
 
     @property
     def n_requested(self) -> int:
@@ -128,11 +146,14 @@ def mapping_pose(
     frame: int,
     sigma_m: float,
     sigma_rad: float,
+    draw: int = 0,
 ) -> np.ndarray:
     """(4, 4) the pose a scan has in a prior map built from a noisy mapping trajectory:
     T_world_velo Exp(n), n ~ N(0, diag(sigma_m^2 x 3, sigma_rad^2 x 3)), [u; omega], drawn from a
-    generator seeded by (seed, sequence, frame), so every map that holds the scan (generation's
-    and the filter's alike) places it the same way. sigma 0 returns the pose itself.
+    generator seeded by (seed, sequence, frame, draw), so every map that holds the scan
+    (generation's and the filter's alike) places it the same way. ``draw`` 0 is the prior map
+    the filter uses; draws 1.. are independent realisations of it (`LocalMapConfig.map_draws`).
+    sigma 0 returns the pose itself.
     """
     T = np.asarray(T_world_velo, dtype=np.float64)
     if sigma_m == 0 and sigma_rad == 0:
@@ -141,7 +162,8 @@ def mapping_pose(
 
     from neucov.lie import se3_exp
 
-    rng = np.random.default_rng([int(seed), zlib.crc32(sequence.encode()), int(frame), 0x6D6170])
+    key = [int(seed), zlib.crc32(sequence.encode()), int(frame), 0x6D6170]
+    rng = np.random.default_rng(key + [int(draw)] if draw else key)
     sigma = np.array([sigma_m] * 3 + [sigma_rad] * 3, dtype=np.float64)
     return T @ se3_exp(rng.standard_normal(6) * sigma)
 
@@ -310,12 +332,13 @@ class ProblemBuilder:
                 self.errors[frame] = exc
         return self.points.get(frame)
 
-    def map_pose(self, frame: int) -> np.ndarray:
-        """(4, 4) T_world_velo of a scan in the prior map (its mapping pose)."""
+    def map_pose(self, frame: int, draw: int = 0) -> np.ndarray:
+        """(4, 4) T_world_velo of a scan in the prior map (its mapping pose) of realisation
+        ``draw`` (0: the filter's map)."""
         lm = self.settings
         return mapping_pose(
             self.reader.pose(frame), self.seed, self.reader.sequence, frame,
-            lm.pose_noise_m, np.deg2rad(lm.pose_noise_deg),
+            lm.pose_noise_m, np.deg2rad(lm.pose_noise_deg), draw,
         )  # fmt: skip
 
     def neighbours(self, frame: int) -> list[int] | None:
@@ -323,8 +346,9 @@ class ProblemBuilder:
         lm = self.settings
         return local_map_frames(frame, self.available, lm.n_prev, lm.n_next, lm.edge_policy)
 
-    def build(self, frame: int) -> ScanProblem:
-        """The reduced scan and its local map (map frame = scan k's LiDAR frame).
+    def build(self, frame: int, draw: int = 0) -> ScanProblem:
+        """The reduced scan and its local map (map frame = scan k's LiDAR frame) in prior-map
+        realisation ``draw`` (0: the map the filter uses).
 
         Raises the reader's error when the reference scan does not read, and DataError naming
         the frame when it has no map or too few points."""
@@ -344,7 +368,7 @@ class ProblemBuilder:
             raise DataError("no readable neighbour scan for the local map", frame=frame)
         if not len(scan):
             raise DataError("the reference scan has no finite point", frame=frame)
-        poses = {f: self.map_pose(f) for f in scans}
+        poses = {f: self.map_pose(f, draw) for f in scans}
         poses[frame] = self.reader.pose(frame)
         lmap = build_local_map(frame, scans, poses, list(scans), lm)
         reduced = voxel_down_sample(scan, lm.scan_voxel_m)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,7 @@ class MonteCarloResult:
 
 
 def run_trials(
-    problem: IcpProblem,
+    problem: IcpProblem | Sequence[IcpProblem],
     engine: IcpEngine,
     xi_init: np.ndarray,
     T_gt: np.ndarray | None = None,
@@ -48,7 +49,10 @@ def run_trials(
 
     Parameters
     ----------
-    problem : scan and map (for a local map, the map frame is the scan's frame).
+    problem : scan and map (for a local map, the map frame is the scan's frame); or K problems,
+        the same scan against K realisations of its prior map (`LocalMapConfig.map_draws`):
+        trial i registers against problem i mod K, so Y marginalises the map's error as well as
+        the start's. One problem is the case K = 1.
     engine : any IcpEngine.
     xi_init : (n, 6) perturbations from :func:`neucov.generation.perturb.sample_perturbations`,
         n >= 2.
@@ -57,18 +61,32 @@ def run_trials(
     """
     T_gt = np.eye(4) if T_gt is None else np.asarray(T_gt, dtype=np.float64)
     xi_init = np.asarray(xi_init, dtype=np.float64)
+    problems = [problem] if isinstance(problem, IcpProblem) else list(problem)
+    if not 1 <= len(problems) <= len(xi_init):
+        raise ValueError(
+            f"run_trials: {len(problems)} map realisations for {len(xi_init)} trials; each "
+            "realisation needs at least one trial"
+        )
     T_init = initial_poses(xi_init, T_gt)
-    start = time.perf_counter()
-    batch = engine.register(problem, T_init)
-    seconds = time.perf_counter() - start
-    xi_err = trial_errors(T_gt, batch.T_map_scan)
-    estimate = estimate_covariance(xi_err, batch.fitness, batch.iterations, off_m, off_deg)
+    n, k = len(xi_init), len(problems)
+    T_hat = np.empty((n, 4, 4))
+    fitness, inlier_rmse, iterations = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+    seconds = 0.0
+    for d, p in enumerate(problems):
+        rows = slice(d, n, k)
+        start = time.perf_counter()
+        batch = engine.register(p, T_init[rows])
+        seconds += time.perf_counter() - start
+        T_hat[rows], fitness[rows] = batch.T_map_scan, batch.fitness
+        inlier_rmse[rows], iterations[rows] = batch.inlier_rmse, batch.iterations
+    xi_err = trial_errors(T_gt, T_hat)
+    estimate = estimate_covariance(xi_err, fitness, iterations, off_m, off_deg)
     return MonteCarloResult(
         xi_init=xi_init,
         xi_err=xi_err,
-        fitness=np.asarray(batch.fitness, dtype=np.float64),
-        inlier_rmse=np.asarray(batch.inlier_rmse, dtype=np.float64),
-        iterations=np.asarray(batch.iterations),
+        fitness=fitness,
+        inlier_rmse=inlier_rmse,
+        iterations=iterations,
         estimate=estimate,
         seconds=seconds,
         engine=engine.name,
