@@ -72,3 +72,16 @@ def test_every_cookbook_query_runs_and_answers(tables_of_both_engines):
     assert len(agreement) == 6
     for _seq, _frame, std_open3d, std_fast in agreement:
         np.testing.assert_allclose(std_fast, std_open3d, rtol=0.05, atol=1e-3)
+    # The bias share, recomputed from the trials table: n/(n-1) mean^2 / Y_ii, Y = sum xi xi^T /
+    # (n-1), is (sum xi_i)^2 / (n sum xi_i^2) for each scan.
+    share = next(r for q, r in results.items() if "bias_share_x" in q)
+    trials = con.sql("SELECT config_hash, engine, frame, xi_err FROM trials").fetchall()
+    per_scan: dict = {}
+    for config_hash, engine, frame, xi in trials:
+        per_scan.setdefault((config_hash, engine, frame), []).append(xi)
+    for config_hash, scans, share_x, share_yaw in share:
+        xs = [np.array(v) for (h, _, _), v in per_scan.items() if h == config_hash]
+        assert scans == len(xs) == 12
+        for axis, value in ((0, share_x), (5, share_yaw)):
+            expected = [x[:, axis].sum() ** 2 / (len(x) * (x[:, axis] ** 2).sum()) for x in xs]
+            assert value == pytest.approx(np.median(expected), rel=1e-9)
