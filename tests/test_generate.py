@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from neucov import tables
-from neucov.config import build_config
+from neucov.config import build_config, deep_update
 from neucov.datasets import KittiOdometryReader
 from neucov.generation import job as generate
 from neucov.sql import connect
@@ -137,6 +137,13 @@ def test_dry_run_counts_what_is_done_and_times_the_rest_from_measured_rows(sim_r
     shards, _ = generate.plan({"00": reader}, cfg, ["00"], {"00": (5, 14)})
     before = generate.dry_run(shards, cfg, roots)
     assert (before.todo, before.done) == (10, {"00": 0}) and "estimate" in before.rate_source
+    # Without rows the estimate counts a map per map draw.
+    draws = build_config(
+        deep_update(TEST_CFG, {"local_map": {"pose_noise_m": 0.01, "map_draws": 3}})
+    )
+    assert generate.dry_run(shards, draws, roots).seconds_per_scan == pytest.approx(
+        before.seconds_per_scan + 2 * 5.0
+    )
     generate.process_shard(reader, shards[0], cfg, roots)
     after = generate.dry_run(shards, cfg, roots)
     assert after.done == {"00": len(shards[0].frames)} and after.todo == 10 - after.done["00"]

@@ -547,8 +547,12 @@ def dry_run(
         which = "this configuration" if same else f"other {engine} configurations, scaled"
         source = f"median of {len(pool)} scans of {which}"
     if per_scan is None:
-        per_scan = n * SECONDS_PER_TRIAL[engine] + 5.0
-        source = f"no rows yet: estimate {SECONDS_PER_TRIAL[engine]} s per trial + 5 s per map"
+        maps = cfg.local_map.map_draws
+        per_scan = n * SECONDS_PER_TRIAL[engine] + 5.0 * maps
+        source = (
+            f"no rows yet: estimate {SECONDS_PER_TRIAL[engine]} s per trial + 5 s per map, "
+            f"{maps} map{'s' if maps > 1 else ''} per scan"
+        )
     gen = cfg.generation
     parallel = 1 if gen.task_runner == "sequential" else gen.max_workers
     return DryRun(list(shards), done, failed, todo, per_scan, source, parallel)
