@@ -12,7 +12,11 @@ setting) give more. On a copy of the study's data root, with the models already 
     neucov evaluate-kalman --profile study --set "$EXTRA" --model-uri MODEL -s 13 ... -s 20 \\
         --strategies fixed,predicted,hessian_icp            # once per model
     .venv/bin/python scripts/study_more_test_sequences.py DATA_ROOT --extra 13 ... 20 \\
-        --model blend-s0=models:/m-... [--model ...] --out results.json
+        --model blend-s0=models:/m-... [--model ...] [--set KEY=VALUE ...] --out results.json
+
+(``--set`` as the CLI's, for a study generated with overrides such as local_map.map_draws=5:
+every command above then takes the same ``--set``.) Table 2 reports the median KL over scans,
+the acceptance's statistic, and the mean, the expected score that a proper score ranks by.
 
 The extra sequences' rows have their own config hash (the split plan is in it); their test rows
 are capped with the others' by split.n_test, so some of their frames have no Monte Carlo row
@@ -32,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.config import deep_update, parse_overrides
 from neucov.evaluation.report import mean_interval as interval
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
@@ -103,14 +108,17 @@ def main() -> None:
         nargs="*",
         help="the bases whose models enter Table 2 (default: all; none: the baselines only)",
     )
+    ap.add_argument("--set", action="append", default=[], help="KEY=VALUE, as the CLI's --set")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
     catalog = Catalog.load(None, args.data_root)
-    cfg = catalog.config(args.profile)
+    overrides = parse_overrides(args.set)
+    cfg = catalog.config(args.profile, overrides)
     study_test = [str(s) for s in cfg.split.test_sequences]
     extra_cfg = catalog.config(
-        args.profile, {"split": {"test_sequences": study_test + list(args.extra)}}
+        args.profile,
+        deep_update(overrides, {"split": {"test_sequences": study_test + list(args.extra)}}),
     )
     uris = dict(item.split("=", 1) for item in args.model)
     tracking.use_catalog(catalog)
@@ -139,37 +147,49 @@ def main() -> None:
     sequences = np.array([s for s, _ in keys])
     segments = np.array([g for _, g in keys])
     base_rows = [m for m in kl if m.startswith(BASELINES)]
-    report: dict = {"n_scans": len(keys), "sequences": sorted(set(sequences)), "table2": {}}
-    lines = [f"Table 2, median KL(Y||Y_hat) (floored) on {len(keys)} test scans "
+    report: dict = {"n_scans": len(keys), "sequences": sorted(set(sequences))}
+    lines = [f"Table 2, KL(Y||Y_hat) (floored) on {len(keys)} test scans "
              f"of {len(set(sequences))} sequences", ""]  # fmt: skip
     groups = {"all": np.ones(len(keys), bool), "study (09-12)": np.isin(sequences, study_test),
               "extra": np.isin(sequences, args.extra)}  # fmt: skip
     groups.update({f"segment {g}": segments == g for g in sorted(set(segments)) if g})
-    for name, mask in groups.items():
-        cells = {}
+    # The median is the acceptance's statistic; the mean is the expected score, which a proper
+    # score ranks by.
+    for stat, reduce in (("median", np.nanmedian), ("mean", np.nanmean)):
+        table = report["table2" if stat == "median" else "table2_mean"] = {}
+        lines += [f"{stat} per group:"]
+        for name, mask in groups.items():
+            cells = {}
+            for base in table2_bases:
+                labels = [x for x in models if base_of(x) == base]
+                cells[base] = fmt([reduce(kl[x][mask]) for x in labels])
+            for m in base_rows:
+                cells[m] = f"{reduce(kl[m][mask]):.3f}"
+            table[name] = {"n": int(mask.sum()), **cells}
+            lines.append(f"- {name} ({int(mask.sum())} scans): " + "; ".join(
+                f"{k} {v}" for k, v in cells.items()))  # fmt: skip
+        # Over sequences: each sequence's statistic, the seeds averaged, against each baseline.
+        lines += [
+            "",
+            f"{stat} KL per sequence, model - baseline (seeds averaged), t over sequences:",
+        ]
+        over = report["table2_over_sequences" + ("" if stat == "median" else "_mean")] = {}
         for base in table2_bases:
             labels = [x for x in models if base_of(x) == base]
-            cells[base] = fmt([np.nanmedian(kl[x][mask]) for x in labels])
-        for m in base_rows:
-            cells[m] = f"{np.nanmedian(kl[m][mask]):.3f}"
-        report["table2"][name] = {"n": int(mask.sum()), **cells}
-        lines.append(f"- {name} ({int(mask.sum())} scans): " + "; ".join(
-            f"{k} {v}" for k, v in cells.items()))  # fmt: skip
-    # Over sequences: each sequence's median, the seeds averaged, against each baseline.
-    lines += ["", "Median KL per sequence, model - baseline (seeds averaged), t over sequences:"]
-    report["table2_over_sequences"] = {}
-    for base in table2_bases:
-        labels = [x for x in models if base_of(x) == base]
-        for m in base_rows:
-            diffs = []
-            for s in sorted(set(sequences)):
-                mask = sequences == s
-                model = np.mean([np.nanmedian(kl[x][mask]) for x in labels])
-                diffs.append(model - np.nanmedian(kl[m][mask]))
-            ahead = int(np.sum(np.array(diffs) < 0))
-            report["table2_over_sequences"][f"{base} - {m}"] = {
-                "interval": interval(diffs), "ahead": ahead, "n": len(diffs)}  # fmt: skip
-            lines.append(f"- {base} - {m}: {fmt(diffs)}, ahead on {ahead}/{len(diffs)}")
+            for m in base_rows:
+                diffs = []
+                for s in sorted(set(sequences)):
+                    mask = sequences == s
+                    model = np.mean([reduce(kl[x][mask]) for x in labels])
+                    diffs.append(model - reduce(kl[m][mask]))
+                ahead = int(np.sum(np.array(diffs) < 0))
+                over[f"{base} - {m}"] = {
+                    "interval": interval(diffs),
+                    "ahead": ahead,
+                    "n": len(diffs),
+                }
+                lines.append(f"- {base} - {m}: {fmt(diffs)}, ahead on {ahead}/{len(diffs)}")
+        lines.append("")
 
     # Table 3 from kf_results.
     ade = kalman_ade(catalog, study_test + list(args.extra), uris)

@@ -48,10 +48,11 @@ class LocalMapConfig(_Section):
     ``map_draws``: how many realisations of that prior map a scan's trials are spread over
     (trial i registers against draw i mod map_draws). Draw 0 is the map the filter's localizer
     builds; draws 1.. are other mapping trajectories of the same noise. With one draw (the
-    default) a scan's Y is mostly one draw b b^T of its error against that one map (the start
-    spread of the deployment regime adds about 1%), which no input of a predictor shows; with
-    several, Y estimates E[b b^T | scan], the covariance the filter meets over a drive. Needs
-    pose noise, and at least one trial per draw.
+    default) a scan's Y in the deployment regime is mostly b b^T, one draw of its error b
+    against that one map (98% of Y's diagonal on average over the study's training scans, the
+    start spread the rest), which no input of a predictor shows; with several, Y estimates
+    E[b b^T | scan], the covariance the filter meets over a drive. Needs pose noise, and at
+    least one trial per draw.
     """
 
     n_prev: int = Field(20, ge=0)
