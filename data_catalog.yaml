@@ -165,14 +165,19 @@ profiles:
                       "12"],
           seed: 0, n_scans: 100, scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024,
           varied_routes: true}
+    # The 50 trials of a scan are spread over five realisations of its prior map (10 each; draw
+    # 0 is the filter's map): with one map, 98% of a target is one draw b b^T of the scan's error
+    # against that map, which no input shows (README, "Targets over five map draws");
+    # `--set local_map.map_draws=1` gives the targets of the study's earlier tables. Map builds
+    # are single-threaded, so two shards run at once, one kernel thread each.
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
-                pose_noise_m: 0.01, pose_noise_deg: 0.05}
+                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5}
     perturbation: {regime: deployment, n_trials: 50, sigma_m: [0.018, 0.013, 0.009],
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
     split: {mode: sequence, seed: 0, n_train: 600, n_val: 80, n_test: 1000,
             val_sequences: ["08"], test_sequences: ["09", "10", "11", "12"]}
-    generation: {shard_size: 25, task_runner: threads, max_workers: 1, icp_threads: 2}
+    generation: {shard_size: 25, task_runner: threads, max_workers: 2, icp_threads: 1}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048, closed_form_input: hessian}
     train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 3.0e-3, patience: 4,
