@@ -67,6 +67,19 @@ def test_noise_reference_halves_from_the_trials_table(tmp_path):
     assert kl_per_scan(a[None], 10 * b[None], floored=False)[0] > 3 * kl_same
 
 
+def test_with_map_draws_the_halves_are_the_even_and_the_odd_draws():
+    # Trial i ran on draw i mod 5: the draws' errors are b_d = d (axis x), so each half's mean
+    # shows which draws it holds.
+    xi = np.zeros((50, 6))
+    xi[:, 0] = np.arange(50) % 5
+    a, b = half_covariances(xi, map_draws=5)
+    np.testing.assert_allclose(a[0, 0], (10 * (0 + 4 + 16)) / 29)  # draws 0, 2, 4: 30 trials
+    np.testing.assert_allclose(b[0, 0], (10 * (1 + 9)) / 19)  # draws 1, 3: 20 trials
+    # One draw: even and odd trials, as before.
+    a1, b1 = half_covariances(xi)
+    np.testing.assert_allclose(a1[0, 0], (xi[0::2, 0] ** 2).sum() / 24)
+
+
 def test_segment_breakdown_is_the_median_per_segment():
     kl = {"m": np.array([1.0, 3.0, 2.0, 10.0, np.nan])}
     text = segment_markdown(kl, ["street", "street", "street", "field", "field"])

@@ -342,7 +342,9 @@ def evaluate_model(
     # does not beat it there has learnt nothing that direction can see.
     rows.append(row_for("zero (the floor alone)", "reference", np.zeros_like(Y_gt), Y_gt))
     keys = [(t.sequence, t.frame) for t in test]
-    Y_even, Y_odd = table2.trial_halves(store.uri("trials"), keys, h, engine)
+    Y_even, Y_odd = table2.trial_halves(
+        store.uri("trials"), keys, h, engine, cfg.local_map.map_draws
+    )
     if np.isfinite(Y_even).all(axis=(1, 2)).any():
         rows.append(row_for("noise reference (MC half vs half)", "reference", Y_even, Y_odd))
     eig = np.linalg.eigvalsh(0.5 * (Y_gt + Y_gt.transpose(0, 2, 1)))
@@ -372,8 +374,9 @@ def evaluate_model(
         "neucov.learning.loss.directed_kl). 'floored' adds diag((1 mm)^2, (0.1 mrad)^2) to "
         "both sides, the loss's own regularisation. The noise reference compares two halves of "
         "each scan's Monte Carlo trials: the disagreement of two equally good estimates (in the "
-        "deployment regime both halves share the scan's error against its map, so it bounds the "
-        "Monte Carlo noise, not what a prediction from the scan can reach)."
+        "deployment regime with one map draw both halves share the scan's error against its "
+        "map, so it bounds the Monte Carlo noise, not what a prediction from the scan can "
+        "reach; with several draws the halves are the even and the odd draws' trials)."
     )
     if n_singular:
         text += (

@@ -51,15 +51,23 @@ def kl_per_scan(
     return out
 
 
-def half_covariances(xi_err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def half_covariances(xi_err: np.ndarray, map_draws: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The paper's uncentred Y of the even and of the odd trials of one scan.
 
-    xi_err : (n, 6) trial errors in trial order, n >= 4. Returns two (6, 6).
+    xi_err : (n, 6) trial errors in trial order, n >= 4. map_draws : the prior-map realisations
+    the trials were spread over (trial i on draw i mod map_draws, `LocalMapConfig.map_draws`);
+    with more than one the halves are the trials of the even and of the odd draws, so the two
+    estimates share no map and their disagreement includes the sampling noise of the draws.
+    Returns two (6, 6).
     """
     xi = np.asarray(xi_err, dtype=np.float64)
     if xi.ndim != 2 or xi.shape[1] != 6 or len(xi) < 4:
         raise ValueError(f"half_covariances: expected (n >= 4, 6) errors, got {xi.shape}")
-    a, b = xi[0::2], xi[1::2]
+    if map_draws > 1:
+        even = (np.arange(len(xi)) % map_draws) % 2 == 0
+        a, b = xi[even], xi[~even]
+    else:
+        a, b = xi[0::2], xi[1::2]
     return a.T @ a / (len(a) - 1), b.T @ b / (len(b) - 1)
 
 
@@ -68,9 +76,10 @@ def trial_halves(
     keys: Sequence[tuple[str, int]],
     config_hash: str | None = None,
     engine: str | None = None,
+    map_draws: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(B, 6, 6) twice: the half-trial covariances of each (sequence, frame) from the trials
-    table; NaN for a scan without (at least 4) stored trials."""
+    table (`half_covariances`); NaN for a scan without (at least 4) stored trials."""
     from neucov.sql import connect
 
     con = connect({"trials": trials_root})
@@ -92,7 +101,7 @@ def trial_halves(
     for i, key in enumerate(keys):
         xi = by_key.get((str(key[0]), int(key[1])))
         if xi is not None and len(xi) >= 4:
-            A[i], B[i] = half_covariances(np.asarray(xi, dtype=np.float64))
+            A[i], B[i] = half_covariances(np.asarray(xi, dtype=np.float64), map_draws)
     return A, B
 
 
