@@ -134,8 +134,33 @@ def test_grid_numpy_build_equals_native_build():
     nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
     a = build_grid(pts, nrm, 1.5, backend="native")
     b = build_grid(pts, nrm, 1.5, backend="numpy")
-    for name in ("origin", "dims", "start", "cand", "dc", "rho"):
+    for name in ("origin", "dims", "blocks", "start", "cand", "dc", "rho", "rho_empty"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_grid_stores_only_blocks_near_the_map_and_stays_exact_between_them():
+    # Two patches 40 m apart: most of the padded box is far from both, and its blocks are not
+    # stored; queries there (and in the stored blocks) must still get the KD-tree's answer.
+    rng = np.random.default_rng(4)
+    patch = rng.uniform(-3, 3, (800, 3)) * [1, 1, 0.3]
+    pts = np.vstack([patch, patch[::2] + [40.0, 25.0, 0.0]])
+    nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+    grids = [build_grid(pts, nrm, 1.0, backend=b) for b in ("native", "numpy")]
+    for name in ("blocks", "start", "cand", "dc", "rho"):
+        np.testing.assert_array_equal(getattr(grids[0], name), getattr(grids[1], name))
+    grid = grids[0]
+    stored = int(np.sum(grid.blocks >= 0))
+    assert 0 < stored < 0.2 * len(grid.blocks)
+    assert len(grid.rho) == 512 * stored and len(grid.start) == 512 * stored + 1
+    h = 0.5 * grid.cell_m * np.sqrt(3.0)
+    rho = np.float32(grid.rho_empty)  # the reach, rounded down to float32
+    assert rho <= 1.0 + h + 0.25 < np.nextafter(rho, np.float32(np.inf))
+    q = np.vstack([rng.uniform([-5, -5, -2], [45, 30, 2], (20000, 3)), patch + 0.3])
+    j, d2 = grid.to_torch("cpu").nearest(torch.as_tensor(q))
+    d_ref, j_ref = cKDTree(pts).query(q)
+    inside = d_ref < 1.0
+    assert inside.sum() > 500 and (~inside).sum() > 10000
+    np.testing.assert_array_equal(j.numpy(), np.where(inside, j_ref, -1))
 
 
 @pytest.mark.parametrize("cell_m, extra_m", [(0.5, 0.25), (0.3, 0.0), (1.0, 0.5)])

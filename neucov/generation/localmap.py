@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal, get_args
 
 import numpy as np
@@ -92,9 +93,7 @@ class LocalMap:
     n_scans_used : len(frames_used).
     edge_policy : "skip" or "partial", how the frames were chosen near a sequence's ends.
     partial : True when fewer frames than requested were available.
-    n_default_normals : map points with fewer than 3 points (themselves included) within the
-        normal radius; Open3D cannot fit a plane there and sets the normal to +z (then flipped
-        towards the sensor), so these normals are arbitrary.
+    normal_radius_m : the normals' search radius.
     """
 
     reference_frame: int
@@ -104,7 +103,20 @@ class LocalMap:
     n_scans_used: int
     edge_policy: str
     partial: bool
-    n_default_normals: int
+    normal_radius_m: float
+
+    @cached_property
+    def n_default_normals(self) -> int:
+        """Map points with fewer than 3 points (themselves included) within the normal radius;
+        Open3D cannot fit a plane there and sets the normal to +z (then flipped towards the
+        sensor), so these normals are arbitrary. Counted on first use (a KD-tree query that a
+        map built only for its trials does not need)."""
+        from scipy.spatial import cKDTree
+
+        n_near = cKDTree(self.points).query_ball_point(
+            self.points, self.normal_radius_m, return_length=True
+        )
+        return int(np.sum(n_near < 3))
 
 
 def _as_points(points: np.ndarray, what: str) -> np.ndarray:
@@ -229,7 +241,6 @@ def build_local_map(
     LocalMap in scan k's frame.
     """
     import open3d as o3d
-    from scipy.spatial import cKDTree
 
     frames = sorted(int(f) for f in frames)
     if k in frames:
@@ -239,17 +250,21 @@ def build_local_map(
     if k not in T_world_velo:
         raise DataError("build_local_map: the reference frame has no pose", frame=k)
     T_velok_world = se3_inv(np.asarray(T_world_velo[k], dtype=np.float64))
-    parts = []
     for j in frames:
         if j not in scans_velo or j not in T_world_velo:
             raise DataError(
                 f"build_local_map: map frame {j} of reference {k} has no scan or pose", frame=j
             )
-        p_j = _as_points(scans_velo[j], f"build_local_map: scan {j}")
+    parts = [_as_points(scans_velo[j], f"build_local_map: scan {j}") for j in frames]
+    merged = np.empty((sum(len(p) for p in parts), 3))
+    at = 0
+    for j, p_j in zip(frames, parts):
         # Compose first, transform once: the points never pass through large world coordinates.
         T_k_j = T_velok_world @ np.asarray(T_world_velo[j], dtype=np.float64)
-        parts.append(p_j @ T_k_j[:3, :3].T + T_k_j[:3, 3])
-    merged = np.concatenate(parts)
+        out = merged[at : at + len(p_j)]
+        np.matmul(p_j, T_k_j[:3, :3].T, out=out)
+        out += T_k_j[:3, 3]
+        at += len(p_j)
     if len(merged) == 0:
         raise DataError(f"build_local_map: the scans of frames {frames} are empty", frame=k)
 
@@ -261,7 +276,6 @@ def build_local_map(
     cloud.orient_normals_towards_camera_location(np.zeros(3))
     points = np.asarray(cloud.points, dtype=np.float64)
     normals = np.asarray(cloud.normals, dtype=np.float64)
-    n_near = cKDTree(points).query_ball_point(points, settings.normal_radius_m, return_length=True)
     return LocalMap(
         reference_frame=int(k),
         points=points,
@@ -270,7 +284,7 @@ def build_local_map(
         n_scans_used=len(frames),
         edge_policy=settings.edge_policy,
         partial=len(frames) < settings.n_requested,
-        n_default_normals=int(np.sum(n_near < 3)),
+        normal_radius_m=settings.normal_radius_m,
     )
 
 

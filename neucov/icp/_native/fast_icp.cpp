@@ -10,6 +10,8 @@
 // |p* - x_c| <= |p* - q| + |q - x_c| <= min(d1_c + h, r) + h, so it is listed; a listed point at
 // |p - x_c| = s is at least s - |q - x_c| away, which lets the scan stop early; a point that is not
 // listed is farther than rho_c - |q - x_c|. Distances are stored rounded down, so bounds stay valid.
+// Only the 8 x 8 x 8 blocks of cells that hold a centre within r + h + extra of a map point are
+// stored (a table gives each block's slot); every cell of another block lists nothing.
 //
 // Reuse: after a search at q with nearest p1 (distance d1), the nearest is unchanged at any q' closer
 // to q than every bisector plane between p1 and another map point p_j: the plane is
@@ -54,6 +56,8 @@ inline int64_t cell_index(int i, int j, int k, const int32_t* dims) {
 struct GridBuild {
     double origin[3];
     int32_t dims[3];
+    std::vector<int32_t> blocks;  // (nblocks,) slot of each 8 x 8 x 8 block, -1: not stored
+    int64_t nstored = 0;          // stored blocks; their cells are slot * 512 + local index
     std::vector<int32_t> start;
     std::vector<int32_t> cand;
     std::vector<float> dc;
@@ -69,16 +73,23 @@ struct NcgGrid {
     double origin[3];
     double cell;
     int32_t dims[3];
-    const int32_t* start;  // (ncells + 1,)
+    const int32_t* blocks; // (nblocks,) slot of each 8 x 8 x 8 block of cells, -1: none stored
+    const int32_t* start;  // (nstored * 512 + 1,) over the stored blocks' cells
     const void* entries;   // (ncand,) {int32 map index, float32 |p - centre| rounded down}
-    const float* rho;      // (ncells,) non-listed points are farther than this from the centre
+    const float* rho;      // (nstored * 512,) non-listed points are farther than this from the centre
+    float rho_empty;       // rho of every cell of a block that is not stored (it lists nothing)
     const double* records; // (M, 8) x, y, z, nx, ny, nz, 0, 0: one 64-byte line per map point
     double lo[3];          // map bounding box
     double hi[3];
 };
 
+// Builds the lists in one pass over the map: every (cell, point) pair whose centre distance is
+// within r + h + extra is recorded once, then bucketed. Only the blocks that hold such a pair
+// get cell records, so the build's memory and time follow the map's surface, not its bounding
+// box (a 250 m x 240 m x 12 m box has 5.7 M cells, of which about 5% are stored).
 void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double extra,
-                     int32_t* dims_out, double* origin_out, int64_t* ncand_out) {
+                     int32_t* dims_out, double* origin_out, int64_t* ncand_out,
+                     int64_t* nstored_out) {
     auto* g = new GridBuild();
     double lo[3] = {kInf, kInf, kInf}, hi[3] = {-kInf, -kInf, -kInf};
     for (int64_t j = 0; j < M; ++j)
@@ -92,12 +103,21 @@ void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double
         const int d = static_cast<int>(std::ceil((hi[a] - lo[a] + 2 * pad) / cell)) + 1;
         g->dims[a] = (d + 7) / 8 * 8;
     }
-    const int64_t ncells = static_cast<int64_t>(g->dims[0]) * g->dims[1] * g->dims[2];
+    const int64_t nblocks =
+        static_cast<int64_t>(g->dims[0] >> 3) * (g->dims[1] >> 3) * (g->dims[2] >> 3);
     const double h = 0.5 * cell * std::sqrt(3.0);
     const double r_max = r + h + extra;
 
-    // Cells whose centre is within r_max of map point j, visited as a callback.
-    auto for_cells_near = [&](int64_t j, auto&& fn) {
+    // Every cell whose centre is within r_max of a map point, with that distance.
+    struct Touch {
+        int64_t cell;  // dense index, then stored index
+        double d;
+        int32_t j;
+    };
+    std::vector<Touch> touch;
+    const double per_point = 4.19 * std::pow(r_max / cell + 1.0, 3);
+    touch.reserve(static_cast<size_t>(std::min<double>(per_point * M, 1e9)));
+    for (int64_t j = 0; j < M; ++j) {
         const double* p = map + 3 * j;
         int lo_i[3], hi_i[3];
         for (int a = 0; a < 3; ++a) {
@@ -115,46 +135,49 @@ void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double
                     const double dz = g->origin[2] + (iz + 0.5) * cell - p[2];
                     const double d2 = dxy + dz * dz;
                     if (d2 > r_max * r_max) continue;
-                    fn(cell_index(ix, iy, iz, g->dims), std::sqrt(d2));
+                    touch.push_back({cell_index(ix, iy, iz, g->dims), std::sqrt(d2),
+                                     static_cast<int32_t>(j)});
                 }
             }
         }
-    };
+    }
+    g->blocks.assign(nblocks, -1);
+    for (const Touch& t : touch) g->blocks[t.cell >> 9] = 0;
+    int64_t nstored = 0;
+    for (int64_t b = 0; b < nblocks; ++b)
+        if (g->blocks[b] == 0) g->blocks[b] = static_cast<int32_t>(nstored++);
+    const int64_t ncells = nstored << 9;
+    for (Touch& t : touch)
+        t.cell = (static_cast<int64_t>(g->blocks[t.cell >> 9]) << 9) | (t.cell & 511);
 
     std::vector<double> limit(ncells, kInf);  // first d1 of each centre, then rho
-    for (int64_t j = 0; j < M; ++j)
-        for_cells_near(j, [&](int64_t c, double d) { limit[c] = std::min(limit[c], d); });
+    for (const Touch& t : touch) limit[t.cell] = std::min(limit[t.cell], t.d);
     g->rho.resize(ncells);
     for (int64_t c = 0; c < ncells; ++c) {
         limit[c] = std::min(limit[c] + 2 * h + extra, r_max);
         g->rho[c] = round_down(limit[c]);
     }
     std::vector<int64_t> count(ncells + 1, 0);
-    for (int64_t j = 0; j < M; ++j)
-        for_cells_near(j, [&](int64_t c, double d) {
-            if (d <= limit[c]) ++count[c + 1];
-        });
+    for (const Touch& t : touch)
+        if (t.d <= limit[t.cell]) ++count[t.cell + 1];
     for (int64_t c = 0; c < ncells; ++c) count[c + 1] += count[c];
     const int64_t ncand = count[ncells];
-    g->start.resize(ncells + 1);
-    if (ncand < std::numeric_limits<int32_t>::max())
-        for (int64_t c = 0; c <= ncells; ++c) g->start[c] = static_cast<int32_t>(count[c]);
-    else {
+    if (ncand >= std::numeric_limits<int32_t>::max()) {
         delete g;
         *ncand_out = -1;
         return nullptr;
     }
+    g->start.assign(count.begin(), count.end());
     g->cand.resize(ncand);
     std::vector<double> dist(ncand);
     std::vector<int64_t> pos(count.begin(), count.end() - 1);
-    for (int64_t j = 0; j < M; ++j)
-        for_cells_near(j, [&](int64_t c, double d) {
-            if (d <= limit[c]) {
-                g->cand[pos[c]] = static_cast<int32_t>(j);
-                dist[pos[c]] = d;
-                ++pos[c];
-            }
-        });
+    for (const Touch& t : touch)
+        if (t.d <= limit[t.cell]) {
+            g->cand[pos[t.cell]] = t.j;
+            dist[pos[t.cell]] = t.d;
+            ++pos[t.cell];
+        }
+    std::vector<Touch>().swap(touch);
     g->dc.resize(ncand);
 #pragma omp parallel
     {
@@ -171,16 +194,20 @@ void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double
             }
         }
     }
+    g->nstored = nstored;
     for (int a = 0; a < 3; ++a) {
         dims_out[a] = g->dims[a];
         origin_out[a] = g->origin[a];
     }
     *ncand_out = ncand;
+    *nstored_out = nstored;
     return g;
 }
 
-void ncg_grid_export(void* handle, int32_t* start, int32_t* cand, float* dc, float* rho) {
+void ncg_grid_export(void* handle, int32_t* blocks, int32_t* start, int32_t* cand, float* dc,
+                     float* rho) {
     auto* g = static_cast<GridBuild*>(handle);
+    std::copy(g->blocks.begin(), g->blocks.end(), blocks);
     std::copy(g->start.begin(), g->start.end(), start);
     std::copy(g->cand.begin(), g->cand.end(), cand);
     std::copy(g->dc.begin(), g->dc.end(), dc);
@@ -197,6 +224,13 @@ struct Entry {
     int32_t idx;
     float dc;
 };
+
+// Index of cell (i, j, k) in the stored cells' arrays, or -1 when its block is not stored.
+inline int64_t stored_cell(const NcgGrid& g, const int* ijk) {
+    const int64_t dense = cell_index(ijk[0], ijk[1], ijk[2], g.dims);
+    const int32_t slot = g.blocks[dense >> 9];
+    return slot < 0 ? -1 : (static_cast<int64_t>(slot) << 9) | (dense & 511);
+}
 
 // Nearest map point of q within r, and how far q may move before the answer can change.
 // Returns the index (or -1 when none is closer than r); *slack receives the reuse bound.
@@ -217,12 +251,17 @@ inline int32_t grid_search(const NcgGrid& g, const double* q, double r, double* 
         }
         idx[a] = static_cast<int>(f);
     }
-    const int64_t c = cell_index(idx[0], idx[1], idx[2], g.dims);
     const Entry* ent = static_cast<const Entry*>(g.entries);
     double cc[3];
     for (int a = 0; a < 3; ++a) cc[a] = g.origin[a] + (idx[a] + 0.5) * g.cell;
     const double dq = std::sqrt((q[0] - cc[0]) * (q[0] - cc[0]) + (q[1] - cc[1]) * (q[1] - cc[1]) +
                                 (q[2] - cc[2]) * (q[2] - cc[2]));
+    const int64_t c = stored_cell(g, idx);
+    if (c < 0) {
+        // A block that is not stored lists nothing: no map point within rho_empty of the centre.
+        *slack = static_cast<double>(g.rho_empty) - dq - r - kSlackEps;
+        return -1;
+    }
     double b1 = kInf, b2 = kInf;  // squared distances of the two nearest listed points
     int32_t j1 = -1;
     double stop = kInf;  // lower bound on the distance of the listed points not examined
@@ -316,7 +355,8 @@ void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, dou
                 id[a] = in ? static_cast<int>(f) : 0;
             }
             if (!in) continue;
-            const int64_t c = cell_index(id[0], id[1], id[2], g.dims);
+            const int64_t c = stored_cell(g, id);
+            if (c < 0) continue;
             if (stage == 0) {
                 __builtin_prefetch(g.start + c);
                 __builtin_prefetch(g.rho + c);
