@@ -148,7 +148,6 @@ def bench_frame(
             "grid_build_s": s_grid,
             "grid_entries": grid.n_candidates,
             "grid_cells": int(np.prod(grid.dims)),
-            "grid_cells_stored": len(grid.rho),
             "icp_s": s_fast,
             "icp_s_without_reuse": s_no_reuse,
             "mean_iterations": float(res.iterations.mean()),

@@ -134,29 +134,27 @@ def test_grid_numpy_build_equals_native_build():
     nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
     a = build_grid(pts, nrm, 1.5, backend="native")
     b = build_grid(pts, nrm, 1.5, backend="numpy")
-    for name in ("origin", "dims", "blocks", "start", "cand", "dc", "rho", "rho_empty"):
+    for name in ("origin", "dims", "start", "cand", "dc", "rho"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
-def test_grid_stores_only_blocks_near_the_map_and_stays_exact_between_them():
-    # Two patches 40 m apart: most of the padded box is far from both, and its blocks are not
-    # stored; queries there (and in the stored blocks) must still get the KD-tree's answer.
+def test_grid_of_a_map_with_empty_blocks_is_exact_and_equals_the_numpy_build():
+    # Two patches 40 m apart: most blocks of the padded box are far from both. The native build
+    # works over the blocks near the map only and fills the others as listing nothing; its
+    # arrays must equal the numpy twin's (built over every cell), and queries anywhere must get
+    # the KD-tree's answer.
     rng = np.random.default_rng(4)
     patch = rng.uniform(-3, 3, (800, 3)) * [1, 1, 0.3]
     pts = np.vstack([patch, patch[::2] + [40.0, 25.0, 0.0]])
     nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
-    grids = [build_grid(pts, nrm, 1.0, backend=b) for b in ("native", "numpy")]
-    for name in ("blocks", "start", "cand", "dc", "rho"):
-        np.testing.assert_array_equal(getattr(grids[0], name), getattr(grids[1], name))
-    grid = grids[0]
-    stored = int(np.sum(grid.blocks >= 0))
-    assert 0 < stored < 0.2 * len(grid.blocks)
-    assert len(grid.rho) == 512 * stored and len(grid.start) == 512 * stored + 1
-    h = 0.5 * grid.cell_m * np.sqrt(3.0)
-    rho = np.float32(grid.rho_empty)  # the reach, rounded down to float32
-    assert rho <= 1.0 + h + 0.25 < np.nextafter(rho, np.float32(np.inf))
+    a = build_grid(pts, nrm, 1.0, backend="native")
+    b = build_grid(pts, nrm, 1.0, backend="numpy")
+    for name in ("origin", "dims", "start", "cand", "dc", "rho"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    empty_cells = np.mean(np.diff(a.start) == 0)
+    assert empty_cells > 0.8
     q = np.vstack([rng.uniform([-5, -5, -2], [45, 30, 2], (20000, 3)), patch + 0.3])
-    j, d2 = grid.to_torch("cpu").nearest(torch.as_tensor(q))
+    j, _ = a.to_torch("cpu").nearest(torch.as_tensor(q))
     d_ref, j_ref = cKDTree(pts).query(q)
     inside = d_ref < 1.0
     assert inside.sum() > 500 and (~inside).sum() > 10000

@@ -9,12 +9,6 @@ stops as soon as that bound passes the best distance found. The answer is the sa
 returns (ties aside), not an approximation. ``extra_m`` widens the lists so that searches also bound
 the second-nearest distance, which the native ICP kernel uses to reuse neighbours exactly.
 
-Cells are grouped in 8 x 8 x 8 blocks, and only the blocks that hold a cell centre within
-r + h + extra_m of a map point are stored: the others list nothing, and their cells' rho is that
-reach. A local map's padded bounding box has millions of cells (5.7 M for a simulated street, 96%
-of them in blocks far from every map point), so the build's time and memory follow the map's
-surface rather than its box.
-
 Frames: everything is in the map frame. Stored distances are float32 rounded down, so every bound
 derived from them stays a valid lower bound.
 """
@@ -42,16 +36,10 @@ class NnGrid:
     cell_m : cell side, metres.
     dims : (3,) int, cells along x, y, z (multiples of 8); flat indices as in ``cell_index``.
     radius_m : correspondence radius the lists were built for.
-    blocks : (nblocks,) int32, the slot of each 8 x 8 x 8 block (block = flat index >> 9) among
-        the stored ones, -1 for a block that lists nothing; ``stored_index`` maps a cell to its
-        index s = slot * 512 + (flat index & 511) in the per-cell arrays.
-    start : (nstored * 512 + 1,) int32, stored cell s lists entries start[s] .. start[s + 1] - 1.
+    start : (ncells + 1,) int32, cell c lists entries start[c] .. start[c + 1] - 1.
     cand : (ncand,) int32, map point index of each entry.
     dc : (ncand,) float32, distance of the entry's point from the cell centre, rounded down.
-    rho : (nstored * 512,) float32, points not listed in a stored cell are farther than this from
-        its centre.
-    rho_empty : the same bound for every cell of a block that is not stored (r + h + extra_m,
-        rounded down).
+    rho : (ncells,) float32, points not listed in a cell are farther than this from its centre.
     map_points, map_normals : (M, 3) float64, C-contiguous.
     """
 
@@ -59,12 +47,10 @@ class NnGrid:
     cell_m: float
     dims: np.ndarray
     radius_m: float
-    blocks: np.ndarray
     start: np.ndarray
     cand: np.ndarray
     dc: np.ndarray
     rho: np.ndarray
-    rho_empty: float
     map_points: np.ndarray
     map_normals: np.ndarray
 
@@ -82,8 +68,7 @@ class NnGrid:
         s.origin[:] = self.origin.tolist()
         s.cell = self.cell_m
         s.dims[:] = [int(d) for d in self.dims]
-        s.blocks, s.start, s.rho = (a.ctypes.data for a in (self.blocks, self.start, self.rho))
-        s.rho_empty = self.rho_empty
+        s.start, s.rho = self.start.ctypes.data, self.rho.ctypes.data
         s.entries = self._entries.ctypes.data
         s.records = self._records.ctypes.data
         s.lo[:] = self.map_points.min(axis=0).tolist()
@@ -120,20 +105,6 @@ def cell_index(ijk, dims):
     i, j, k = ijk[..., 0], ijk[..., 1], ijk[..., 2]
     block = ((i >> 3) * (dims[1] >> 3) + (j >> 3)) * (dims[2] >> 3) + (k >> 3)
     return (block << 9) | ((i & 7) << 6) | ((j & 7) << 3) | (k & 7)
-
-
-def stored_index(flat, blocks):
-    """Index of cells (flat, as ``cell_index`` gives) in a grid's per-cell arrays, and whether
-    each cell's block is stored (an unstored cell's index is meaningless). numpy arrays or torch
-    tensors, as ``cell_index``; the native kernel computes the same index."""
-    slot = blocks[flat >> 9]
-    return (slot << 9) | (flat & 511), slot >= 0
-
-
-def _reach(radius_m: float, cell_m: float, extra_m: float) -> tuple[float, float]:
-    """Half diagonal h of a cell and the lists' reach r + h + extra_m (as the native build)."""
-    h = 0.5 * cell_m * np.sqrt(3.0)
-    return h, radius_m + h + extra_m
 
 
 def _layout(
@@ -193,35 +164,33 @@ def build_grid(
 def _build_native(lib, pts, nrm, radius_m, cell_m, extra_m) -> NnGrid:
     dims = np.zeros(3, dtype=np.int32)
     origin = np.zeros(3, dtype=np.float64)
-    ncand, nstored = ctypes.c_int64(0), ctypes.c_int64(0)
+    ncand = ctypes.c_int64(0)
     handle = lib.ncg_grid_build(
         pts.ctypes.data, len(pts), cell_m, radius_m, extra_m,
-        dims.ctypes.data, origin.ctypes.data, ctypes.byref(ncand), ctypes.byref(nstored),
+        dims.ctypes.data, origin.ctypes.data, ctypes.byref(ncand),
     )  # fmt: skip
     if not handle:
         raise NeucovError(f"build_grid: more than 2^31 list entries (cell {cell_m} m too small?)")
     try:
-        blocks = np.empty(int(np.prod(dims.astype(np.int64) // 8)), dtype=np.int32)
-        start = np.empty(nstored.value * 512 + 1, dtype=np.int32)
+        ncells = int(np.prod(dims.astype(np.int64)))
+        start = np.empty(ncells + 1, dtype=np.int32)
         cand = np.empty(ncand.value, dtype=np.int32)
         dc = np.empty(ncand.value, dtype=np.float32)
-        rho = np.empty(nstored.value * 512, dtype=np.float32)
+        rho = np.empty(ncells, dtype=np.float32)
         lib.ncg_grid_export(
-            handle, *(a.ctypes.data for a in (blocks, start, cand, dc, rho))
+            handle, start.ctypes.data, cand.ctypes.data, dc.ctypes.data, rho.ctypes.data
         )
     finally:
         lib.ncg_grid_free(handle)
-    rho_empty = float(_round_down(np.array([_reach(radius_m, cell_m, extra_m)[1]]))[0])
-    return NnGrid(
-        origin, cell_m, dims.astype(np.int64), radius_m, blocks, start, cand, dc, rho, rho_empty,
-        pts, nrm,
-    )  # fmt: skip
+    return NnGrid(origin, cell_m, dims.astype(np.int64), radius_m, start, cand, dc, rho, pts, nrm)
 
 
 def _build_numpy(pts, nrm, radius_m, cell_m, extra_m, chunk: int = 512) -> NnGrid:
     """Vectorised twin of the native build (same arithmetic, so the same arrays)."""
     origin, dims = _layout(pts, cell_m, radius_m)
-    h, r_max = _reach(radius_m, cell_m, extra_m)
+    ncells = int(np.prod(dims))
+    h = 0.5 * cell_m * np.sqrt(3.0)
+    r_max = radius_m + h + extra_m
     reach = int(np.ceil(r_max / cell_m)) + 1
     ax = np.arange(-reach, reach + 1)
     stencil = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -241,11 +210,6 @@ def _build_numpy(pts, nrm, radius_m, cell_m, extra_m, chunk: int = 512) -> NnGri
     cell = np.concatenate(cells)
     dist = np.concatenate(dists)
     owner = np.concatenate(owners).astype(np.int32)
-    occupied = np.unique(cell >> 9)
-    blocks = np.full(int(np.prod(dims // 8)), -1, dtype=np.int32)
-    blocks[occupied] = np.arange(len(occupied), dtype=np.int32)
-    cell, _ = stored_index(cell, blocks)
-    ncells = len(occupied) * 512
     d1 = np.full(ncells, np.inf)
     np.minimum.at(d1, cell, dist)
     limit = np.minimum(d1 + 2 * h + extra_m, r_max)
@@ -256,8 +220,8 @@ def _build_numpy(pts, nrm, radius_m, cell_m, extra_m, chunk: int = 512) -> NnGri
     start = np.zeros(ncells + 1, dtype=np.int64)
     np.cumsum(np.bincount(cell, minlength=ncells), out=start[1:])
     return NnGrid(
-        origin, cell_m, dims, radius_m, blocks, start.astype(np.int32), owner, _round_down(dist),
-        _round_down(limit), float(_round_down(np.array([r_max]))[0]), pts, nrm,
+        origin, cell_m, dims, radius_m, start.astype(np.int32), owner, _round_down(dist),
+        _round_down(limit), pts, nrm,
     )  # fmt: skip
 
 
@@ -270,7 +234,6 @@ class TorchGrid:
         self.cell_m = grid.cell_m
         self.origin = torch.as_tensor(grid.origin, dtype=torch.float64, device=device)
         self.dims = torch.as_tensor(grid.dims, dtype=torch.int64, device=device)
-        self.blocks = torch.as_tensor(grid.blocks.astype(np.int64), device=device)
         self.start = torch.as_tensor(grid.start.astype(np.int64), device=device)
         self.cand = torch.as_tensor(grid.cand.astype(np.int64), device=device)
         self.dc = torch.as_tensor(grid.dc, dtype=torch.float64, device=device)
@@ -287,9 +250,7 @@ class TorchGrid:
         f = torch.floor((q - self.origin) * (1.0 / self.cell_m))
         inside = ((f >= 0) & (f < self.dims)).all(dim=1)
         fi = torch.where(inside[:, None], f, torch.zeros_like(f)).to(torch.int64)
-        cell, stored = stored_index(cell_index(fi, self.dims), self.blocks)
-        inside &= stored
-        cell = torch.where(inside, cell, torch.zeros_like(cell))
+        cell = cell_index(fi, self.dims)
         centre = self.origin + (fi + 0.5) * self.cell_m
         dq = torch.linalg.vector_norm(q - centre, dim=1)
         lo, hi = self.start[cell], self.start[cell + 1]

@@ -112,11 +112,9 @@ class NcgGrid(ctypes.Structure):
         ("origin", ctypes.c_double * 3),
         ("cell", ctypes.c_double),
         ("dims", ctypes.c_int32 * 3),
-        ("blocks", ctypes.c_void_p),
         ("start", ctypes.c_void_p),
         ("entries", ctypes.c_void_p),
         ("rho", ctypes.c_void_p),
-        ("rho_empty", ctypes.c_float),
         ("records", ctypes.c_void_p),
         ("lo", ctypes.c_double * 3),
         ("hi", ctypes.c_double * 3),
@@ -126,9 +124,9 @@ class NcgGrid(ctypes.Structure):
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, i32, dbl = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
     lib.ncg_grid_build.restype = p
-    lib.ncg_grid_build.argtypes = [p, i64, dbl, dbl, dbl, p, p, p, p]
+    lib.ncg_grid_build.argtypes = [p, i64, dbl, dbl, dbl, p, p, p]
     lib.ncg_grid_export.restype = None
-    lib.ncg_grid_export.argtypes = [p, p, p, p, p, p]
+    lib.ncg_grid_export.argtypes = [p, p, p, p, p]
     lib.ncg_grid_free.restype = None
     lib.ncg_grid_free.argtypes = [p]
     lib.ncg_icp.restype = None

@@ -10,8 +10,6 @@
 // |p* - x_c| <= |p* - q| + |q - x_c| <= min(d1_c + h, r) + h, so it is listed; a listed point at
 // |p - x_c| = s is at least s - |q - x_c| away, which lets the scan stop early; a point that is not
 // listed is farther than rho_c - |q - x_c|. Distances are stored rounded down, so bounds stay valid.
-// Only the 8 x 8 x 8 blocks of cells that hold a centre within r + h + extra of a map point are
-// stored (a table gives each block's slot); every cell of another block lists nothing.
 //
 // Reuse: after a search at q with nearest p1 (distance d1), the nearest is unchanged at any q' closer
 // to q than every bisector plane between p1 and another map point p_j: the plane is
@@ -56,12 +54,13 @@ inline int64_t cell_index(int i, int j, int k, const int32_t* dims) {
 struct GridBuild {
     double origin[3];
     int32_t dims[3];
-    std::vector<int32_t> blocks;  // (nblocks,) slot of each 8 x 8 x 8 block, -1: not stored
-    int64_t nstored = 0;          // stored blocks; their cells are slot * 512 + local index
+    std::vector<int32_t> blocks;  // (nblocks,) slot of each 8 x 8 x 8 block, -1: lists nothing
+    // start, cand, dc, rho over the stored blocks' cells (slot * 512 + index in the block)
     std::vector<int32_t> start;
     std::vector<int32_t> cand;
     std::vector<float> dc;
     std::vector<float> rho;
+    float rho_empty = 0.0f;  // rho of every cell of a block that is not stored
 };
 
 }  // namespace
@@ -73,23 +72,21 @@ struct NcgGrid {
     double origin[3];
     double cell;
     int32_t dims[3];
-    const int32_t* blocks; // (nblocks,) slot of each 8 x 8 x 8 block of cells, -1: none stored
-    const int32_t* start;  // (nstored * 512 + 1,) over the stored blocks' cells
+    const int32_t* start;  // (ncells + 1,)
     const void* entries;   // (ncand,) {int32 map index, float32 |p - centre| rounded down}
-    const float* rho;      // (nstored * 512,) non-listed points are farther than this from the centre
-    float rho_empty;       // rho of every cell of a block that is not stored (it lists nothing)
+    const float* rho;      // (ncells,) non-listed points are farther than this from the centre
     const double* records; // (M, 8) x, y, z, nx, ny, nz, 0, 0: one 64-byte line per map point
     double lo[3];          // map bounding box
     double hi[3];
 };
 
 // Builds the lists in one pass over the map: every (cell, point) pair whose centre distance is
-// within r + h + extra is recorded once, then bucketed. Only the blocks that hold such a pair
-// get cell records, so the build's memory and time follow the map's surface, not its bounding
-// box (a 250 m x 240 m x 12 m box has 5.7 M cells, of which about 5% are stored).
+// within r + h + extra is recorded once, then bucketed. The work is done over the 8 x 8 x 8
+// blocks that hold such a pair only (11% of a simulated street map's padded box, 1,277 of
+// 11,151 blocks), so it follows the map's surface, not its bounding box; the export writes the
+// dense arrays the kernel reads.
 void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double extra,
-                     int32_t* dims_out, double* origin_out, int64_t* ncand_out,
-                     int64_t* nstored_out) {
+                     int32_t* dims_out, double* origin_out, int64_t* ncand_out) {
     auto* g = new GridBuild();
     double lo[3] = {kInf, kInf, kInf}, hi[3] = {-kInf, -kInf, -kInf};
     for (int64_t j = 0; j < M; ++j)
@@ -194,24 +191,38 @@ void* ncg_grid_build(const double* map, int64_t M, double cell, double r, double
             }
         }
     }
-    g->nstored = nstored;
+    g->rho_empty = round_down(r_max);
     for (int a = 0; a < 3; ++a) {
         dims_out[a] = g->dims[a];
         origin_out[a] = g->origin[a];
     }
     *ncand_out = ncand;
-    *nstored_out = nstored;
     return g;
 }
 
-void ncg_grid_export(void* handle, int32_t* blocks, int32_t* start, int32_t* cand, float* dc,
-                     float* rho) {
+// The dense arrays the kernel reads (ncells + 1 and ncells long): a stored block's cells are
+// copied, every cell of another block lists nothing and gets rho_empty.
+void ncg_grid_export(void* handle, int32_t* start, int32_t* cand, float* dc, float* rho) {
     auto* g = static_cast<GridBuild*>(handle);
-    std::copy(g->blocks.begin(), g->blocks.end(), blocks);
-    std::copy(g->start.begin(), g->start.end(), start);
+    const int64_t nblocks = static_cast<int64_t>(g->blocks.size());
+    int32_t at = 0;  // entries listed by the blocks before this one
+    for (int64_t b = 0; b < nblocks; ++b) {
+        const int32_t slot = g->blocks[b];
+        int32_t* st = start + (b << 9);
+        float* rh = rho + (b << 9);
+        if (slot < 0) {
+            std::fill(st, st + 512, at);
+            std::fill(rh, rh + 512, g->rho_empty);
+        } else {
+            const int64_t s = static_cast<int64_t>(slot) << 9;
+            std::copy(g->start.begin() + s, g->start.begin() + s + 512, st);
+            std::copy(g->rho.begin() + s, g->rho.begin() + s + 512, rh);
+            at = g->start[s + 512];
+        }
+    }
+    start[nblocks << 9] = at;
     std::copy(g->cand.begin(), g->cand.end(), cand);
     std::copy(g->dc.begin(), g->dc.end(), dc);
-    std::copy(g->rho.begin(), g->rho.end(), rho);
 }
 
 void ncg_grid_free(void* handle) { delete static_cast<GridBuild*>(handle); }
@@ -224,13 +235,6 @@ struct Entry {
     int32_t idx;
     float dc;
 };
-
-// Index of cell (i, j, k) in the stored cells' arrays, or -1 when its block is not stored.
-inline int64_t stored_cell(const NcgGrid& g, const int* ijk) {
-    const int64_t dense = cell_index(ijk[0], ijk[1], ijk[2], g.dims);
-    const int32_t slot = g.blocks[dense >> 9];
-    return slot < 0 ? -1 : (static_cast<int64_t>(slot) << 9) | (dense & 511);
-}
 
 // Nearest map point of q within r, and how far q may move before the answer can change.
 // Returns the index (or -1 when none is closer than r); *slack receives the reuse bound.
@@ -251,17 +255,12 @@ inline int32_t grid_search(const NcgGrid& g, const double* q, double r, double* 
         }
         idx[a] = static_cast<int>(f);
     }
+    const int64_t c = cell_index(idx[0], idx[1], idx[2], g.dims);
     const Entry* ent = static_cast<const Entry*>(g.entries);
     double cc[3];
     for (int a = 0; a < 3; ++a) cc[a] = g.origin[a] + (idx[a] + 0.5) * g.cell;
     const double dq = std::sqrt((q[0] - cc[0]) * (q[0] - cc[0]) + (q[1] - cc[1]) * (q[1] - cc[1]) +
                                 (q[2] - cc[2]) * (q[2] - cc[2]));
-    const int64_t c = stored_cell(g, idx);
-    if (c < 0) {
-        // A block that is not stored lists nothing: no map point within rho_empty of the centre.
-        *slack = static_cast<double>(g.rho_empty) - dq - r - kSlackEps;
-        return -1;
-    }
     double b1 = kInf, b2 = kInf;  // squared distances of the two nearest listed points
     int32_t j1 = -1;
     double stop = kInf;  // lower bound on the distance of the listed points not examined
@@ -355,8 +354,7 @@ void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, dou
                 id[a] = in ? static_cast<int>(f) : 0;
             }
             if (!in) continue;
-            const int64_t c = stored_cell(g, id);
-            if (c < 0) continue;
+            const int64_t c = cell_index(id[0], id[1], id[2], g.dims);
             if (stage == 0) {
                 __builtin_prefetch(g.start + c);
                 __builtin_prefetch(g.rho + c);
