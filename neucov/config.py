@@ -1,8 +1,9 @@
 """The one configuration tree of neucov (pydantic, extra="forbid").
 
-Profiles live in data_catalog.yaml under ``profiles:``; `load_config(profile, overrides)` builds a
-validated tree from one. Each section is declared once, in the room that uses it, and the library
-takes the section itself (`simulate_sequence(root, sequence, cfg.sim)`, an ICP engine built from
+Profiles live in data_catalog.yaml under ``profiles:``; `flows.catalog.Catalog.config(profile,
+overrides)` reads one and `build_config` here validates it (the library never reads the
+catalog). Each section is declared once, in the room that uses it, and the library takes the
+section itself (`simulate_sequence(root, sequence, cfg.sim)`, an ICP engine built from
 `cfg.icp`, ...); this module composes the sections into `NeucovConfig` and re-exports them.
 `result_hash()` hashes exactly the parameters that change a result, so a covariance row records
 which settings produced it.
