@@ -95,12 +95,14 @@ profiles:
   # regime: trials start from the filter's one-step prediction error (measured on training
   # sequence 00 by the pipeline's regime stage and printed beside these values), scans at 10 Hz,
   # eight simulated sequences held out whole (00-03 train, 04 validation, 05-07 test), a prior
-  # map built from noisy mapping poses (1 cm / 0.05 deg per scan), Table 3 over the three test
-  # sequences. The IMU runs at 100 Hz and every sequence has its own route. The filter's noise
-  # (gyro 0.1 rad/s, accel 0.3 m/s^2 per record) is the best mean ADE of the fixed strategy, which
-  # uses no learned model, over the five non-test sequences 00-04, never a test sequence
-  # (`neucov tune-kalman --profile demo -s 00 -s 01 -s 02 -s 03 -s 04`, 4 x 5 grid: 1.203 cm
-  # against ICP only's 1.481). Validation sequence 04 alone (60 scans) picked 0.01 / 0.1, too
+  # map built from noisy mapping poses (1 cm / 0.05 deg per scan), the 30 trials of a scan spread
+  # over five realisations of that map (6 each, as the study profile), Table 3 over the three
+  # test sequences. The IMU runs at 100 Hz and every sequence has its own route. The filter's
+  # noise (gyro 0.03 rad/s, accel 0.3 m/s^2 per record) is the best mean ADE of the fixed
+  # strategy, which uses no learned model, over the five non-test sequences 00-04, never a test
+  # sequence (`neucov tune-kalman --profile demo -s 00 -s 01 -s 02 -s 03 -s 04`, 4 x 5 grid:
+  # 1.199 cm against ICP only's 1.481; 0.1 / 0.3, the choice with one map draw, scores 1.200
+  # with five). Validation sequence 04 alone (60 scans) picked 0.01 / 0.1, too
   # noisy a choice: it left the filter overconfident on the test sequences (fixed NEES 13.7). At
   # the sensor's own noise the filter is overconfident (NEES 160) because ICP's errors against a
   # prior map are correlated from scan to scan (lag-1 correlation 0.5-0.8 on 04).
@@ -109,7 +111,7 @@ profiles:
     sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], seed: 0, n_scans: 60,
           scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
-                pose_noise_m: 0.01, pose_noise_deg: 0.05}
+                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5}
     perturbation: {regime: deployment, n_trials: 30, sigma_m: [0.018, 0.013, 0.009],
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
@@ -128,7 +130,7 @@ profiles:
             sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
             kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}
     kalman: {strategies: [fixed, predicted, oracle, hessian, hessian_icp, censi_icp],
-             gyro_noise_radps: 0.1,
+             gyro_noise_radps: 0.03,
              accel_noise_mps2: 0.3, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # The same data in the paper's regime (1 m / 5 deg starts, wrong minima included): its Table 2
