@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import logging
+import threading
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
@@ -274,16 +275,40 @@ def scan_fingerprint(reader: SequenceReader, frame: int) -> str:
 _FINGERPRINTS: dict[tuple[str, int, int], str] = {}
 
 
+_blas_lock = threading.Lock()
+_blas_users = 0
+_blas_limits = None
+
+
+@contextlib.contextmanager
 def one_blas_thread():
     """BLAS on one thread while a frame is processed: its matrix products are (N, 3) x (3, 3)
     transforms, which a threaded OpenBLAS runs up to 8x slower when the ICP kernel's OpenMP
     threads (or other workers) hold the cores (BENCHMARKS.md). The Monte Carlo covariance is
     unchanged bit for bit; the closed forms' J^T J products, whose inner dimension a threaded
     BLAS splits across threads, change in the last bit (<= 1e-15 relative) and no longer depend
-    on the machine's core count."""
+    on the machine's core count.
+
+    BLAS limits are per process, so the limit is shared: it is set when the first frame of the
+    process enters and restored when the last one leaves. (Each frame setting and restoring its
+    own let one shard thread's finished frame hand BLAS its threads back while another thread's
+    frame was computing its closed forms: 1 of 1080 study scans had its Hessian at the ICP result
+    differ in the last bit between two runs of the same code.)"""
+    global _blas_users, _blas_limits
     from threadpoolctl import threadpool_limits
 
-    return threadpool_limits(limits=1, user_api="blas")
+    with _blas_lock:
+        if _blas_users == 0:
+            _blas_limits = threadpool_limits(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limits.restore_original_limits()
+                _blas_limits = None
 
 
 def icp_result_pose(xi_err: np.ndarray) -> np.ndarray:

@@ -258,7 +258,7 @@ def build_local_map(
     parts = [_as_points(scans_velo[j], f"build_local_map: scan {j}") for j in frames]
     merged = np.empty((sum(len(p) for p in parts), 3))
     at = 0
-    for j, p_j in zip(frames, parts):
+    for j, p_j in zip(frames, parts, strict=True):
         # Compose first, transform once: the points never pass through large world coordinates.
         T_k_j = T_velok_world @ np.asarray(T_world_velo[j], dtype=np.float64)
         out = merged[at : at + len(p_j)]
