@@ -293,7 +293,10 @@ def one_blas_thread():
     process enters and restored when the last one leaves. (Each frame setting and restoring its
     own let one shard thread's finished frame hand BLAS its threads back while another thread's
     frame was computing its closed forms: 1 of 1080 study scans had its Hessian at the ICP result
-    differ in the last bit between two runs of the same code.)"""
+    differ in the last bit between two runs of the same code.) With the threads task runner the
+    last frame out is often not the first one in, and OpenBLAS does not always honour a count
+    set back from another thread, so BLAS may stay at one thread after overlapping frames, as it
+    did under the per-frame limit."""
     global _blas_users, _blas_limits
     from threadpoolctl import threadpool_limits
 
