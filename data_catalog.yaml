@@ -119,8 +119,10 @@ profiles:
     # sequences' frames, the test sequences have every frame (the oracle needs each one).
     split: {mode: sequence, seed: 0, n_train: 160, n_val: 40, n_test: 1000,
             val_sequences: ["04"], test_sequences: ["05", "06", "07"]}
-    # One shard at a time, the fast engine's kernel on both cores.
-    generation: {shard_size: 20, task_runner: threads, max_workers: 1, icp_threads: 2}
+    # Two shards at once, one kernel thread each: the five map builds of a scan are
+    # single-threaded (sequences 05 and 06, 120 scans: 110 / 103 s against 136 / 128 s for one
+    # shard on two kernel threads, rows bit-identical).
+    generation: {shard_size: 20, task_runner: threads, max_workers: 2, icp_threads: 1}
     # The filter's "predicted" is the hybrid (the scan and the Hessian at the ICP result); the
     # paper's scan-only Cylinder3D is trained beside it for Table 2.
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
