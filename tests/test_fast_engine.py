@@ -235,6 +235,9 @@ def test_corridor_axis_stays_where_it_started_as_in_open3d():
 
 
 def test_reuse_rule_changes_nothing(street):
+    # Without reuse every search is a quick one (the nearest point only, no bound); with it, the
+    # points that move more than 0.1 m between passes search quickly and keep the cheaper bound,
+    # the others search fully: starts 0.5 m / 4 deg away exercise all three.
     params = IcpConfig(max_correspondence_m=1.5)
     T0 = initial_poses(8, seed=8, sigma_m=0.5, sigma_deg=4.0)
     with_reuse = FastEngine(params, device="native", reuse=True)

@@ -12,7 +12,9 @@ the exact uniform grid of neucov.icp.nn_grid instead of a KD-tree (same neighbou
 What all trials share (the grid, the map arrays, the scan) is built once per problem. Backends:
 - "native": a C++/OpenMP kernel, one trial per thread, with the exact neighbour-reuse rule (a point
   that moved less than its distance to every bisector plane between its nearest map point and
-  the others keeps its neighbour, across a thread's trials too), memory O(threads x scan points).
+  the others keeps its neighbour, across a thread's trials too; a point that moved more than
+  0.1 m since its last search searches for the nearest point only, with a cheaper bound),
+  memory O(threads x scan points).
 - torch ("cuda", "cpu", any torch device): trials batched into tensors, chunked so that at most
   ``max_batch_queries`` point queries are live at once.
 ``device="auto"`` takes CUDA when torch sees a GPU, else "native", else torch on the CPU (logged).

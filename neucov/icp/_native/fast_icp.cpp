@@ -19,6 +19,12 @@
 // with |q' - q| < L - r. A thread's buffers stay valid from one trial to the next, so a trial's
 // first pass reuses what the thread's previous trials searched. Reuse changes nothing in the
 // result, only the work.
+//
+// Quick searches: a point that moved more than kQuickMove since its last search (the early
+// passes of a trial that starts metres away) will most likely move past any bound again, so its
+// search stops as soon as the nearest point is certain instead of the second nearest, and skips
+// the bisector planes; its bound is then half the gap to the nearest of the other points,
+// examined or not. The nearest point, and so the result, is the same either way.
 
 #include <algorithm>
 #include <cmath>
@@ -36,6 +42,7 @@ namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kSlackEps = 1e-9;  // metres kept off every reuse bound against rounding
+constexpr double kQuickMove = 0.1;  // metres moved since the last search that make the next quick
 
 float round_down(double v) {
     float f = static_cast<float>(v);
@@ -237,8 +244,10 @@ struct Entry {
 };
 
 // Nearest map point of q within r, and how far q may move before the answer can change.
-// Returns the index (or -1 when none is closer than r); *slack receives the reuse bound.
-inline int32_t grid_search(const NcgGrid& g, const double* q, double r, double* slack) {
+// Returns the index (or -1 when none is closer than r); *slack receives the reuse bound, the
+// cheaper one when `quick`.
+inline int32_t grid_search(const NcgGrid& g, const double* q, double r, bool quick,
+                           double* slack) {
     int idx[3];
     const double inv = 1.0 / g.cell;
     for (int a = 0; a < 3; ++a) {
@@ -267,7 +276,7 @@ inline int32_t grid_search(const NcgGrid& g, const double* q, double r, double* 
     const int32_t s = g.start[c], e = g.start[c + 1];
     for (int32_t k = s; k < e; ++k) {
         const double lb = static_cast<double>(ent[k].dc) - dq;
-        if (lb > 0.0 && lb * lb > b2) {
+        if (lb > 0.0 && lb * lb > (quick ? b1 : b2)) {
             stop = lb;
             break;
         }
@@ -288,6 +297,10 @@ inline int32_t grid_search(const NcgGrid& g, const double* q, double r, double* 
     if (j1 >= 0 && b1 < r * r) {
         // Points not examined (listed beyond `stop`, or not listed): half the distance gap.
         const double unexamined = std::min(stop, outside);
+        if (quick) {  // every other point is at least min(unexamined, sqrt(b2)) away
+            *slack = 0.5 * (std::min(unexamined, std::sqrt(b2)) - d1) - kSlackEps;
+            return j1;
+        }
         double sl = 0.5 * (unexamined - d1);
         // Points examined: the distance from q to their bisector plane with p1 (in cache now).
         const double* p1 = g.records + 8 * j1;
@@ -368,16 +381,18 @@ void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, dou
             q[a] = T[4 * a] * s[0] + T[4 * a + 1] * s[1] + T[4 * a + 2] * s[2] + T[4 * a + 3];
         double* anc = &buf.anchor[3 * i];
         int32_t j;
-        bool hit = false;
-        if (reuse && !first && buf.slack[i] > 0.0) {
+        bool hit = false, quick = !reuse;  // without reuse no bound is needed
+        if (reuse && !first) {
             const double dx = q[0] - anc[0], dy = q[1] - anc[1], dz = q[2] - anc[2];
-            hit = dx * dx + dy * dy + dz * dz < buf.slack[i] * buf.slack[i];
+            const double moved2 = dx * dx + dy * dy + dz * dz;
+            hit = buf.slack[i] > 0.0 && moved2 < buf.slack[i] * buf.slack[i];
+            quick = moved2 > kQuickMove * kQuickMove;
         }
         if (hit) {
             j = buf.nn[i];
         } else {
             double sl;
-            j = grid_search(g, q, r, &sl);
+            j = grid_search(g, q, r, quick, &sl);
             ++searches;
             anc[0] = q[0];
             anc[1] = q[1];
