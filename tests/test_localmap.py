@@ -262,3 +262,33 @@ def test_builder_memory_is_one_window_and_each_scan_is_read_once(sim_root: Path)
     assert sorted(reads) == frames
     np.testing.assert_array_equal(builder.build(frames[0]).problem.scan_points, first)
     assert reads.count(frames[0]) == 2
+
+
+def test_map_draws_of_a_frame_share_one_reduction_of_its_scan(sim_root: Path, monkeypatch):
+    # Every map draw of a frame registers the same reduced scan, so it is reduced once per frame;
+    # the maps differ, and the reduction equals a fresh builder's.
+    from neucov.generation import ProblemBuilder, localmap
+    from neucov.generation.localmap import LocalMapConfig
+
+    settings = LocalMapConfig(
+        n_prev=3, n_next=2, scan_voxel_m=0.5, edge_policy="partial", pose_noise_m=0.01,
+        map_draws=3,
+    )  # fmt: skip
+    reader = KittiOdometryReader(sim_root, "00")
+    calls: list[int] = []
+    reduce = localmap.voxel_down_sample
+    monkeypatch.setattr(
+        localmap, "voxel_down_sample", lambda p, v: calls.append(len(p)) or reduce(p, v)
+    )
+    builder = ProblemBuilder(reader, settings, seed=0)
+    frame = reader.frames[5]
+    draws = [builder.build(frame, d).problem for d in range(3)]
+    assert len(calls) == 1
+    for p in draws[1:]:
+        np.testing.assert_array_equal(p.scan_points, draws[0].scan_points)
+        assert not np.array_equal(p.map_points, draws[0].map_points)
+    builder.build(reader.frames[6])
+    assert len(calls) == 2
+    fresh = ProblemBuilder(reader, settings, seed=0).build(frame, 2).problem
+    np.testing.assert_array_equal(fresh.scan_points, draws[0].scan_points)
+    np.testing.assert_array_equal(fresh.map_points, draws[2].map_points)

@@ -335,6 +335,7 @@ class ProblemBuilder:
         self.points: dict[int, np.ndarray] = {}
         self.paths: dict[int, object] = {}  # where each scan came from, for error messages
         self.errors: dict[int, Exception] = {}
+        self._reduced: tuple[int, np.ndarray] | None = None  # the last frame's reduced scan
 
     def scan(self, frame: int) -> np.ndarray | None:
         """(N, 3) the scan's points, LiDAR frame; None when it does not read."""
@@ -386,7 +387,10 @@ class ProblemBuilder:
         poses = {f: self.map_pose(f, draw) for f in scans}
         poses[frame] = self.reader.pose(frame)
         lmap = build_local_map(frame, scans, poses, list(scans), lm)
-        reduced = voxel_down_sample(scan, lm.scan_voxel_m)
+        # The reduced scan is the same for every map draw of the frame: reduced once.
+        if self._reduced is None or self._reduced[0] != frame:
+            self._reduced = (frame, voxel_down_sample(scan, lm.scan_voxel_m))
+        reduced = self._reduced[1]
         if len(reduced) < MIN_SCAN_POINTS:
             raise DataError(
                 f"reference scan has {len(reduced)} points after the {lm.scan_voxel_m} m voxel "
