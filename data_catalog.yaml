@@ -188,12 +188,13 @@ profiles:
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
             sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
             kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}
-    # The filter's IMU noise chosen on validation sequence 08 by the fixed strategy's ADE
-    # (`neucov tune-kalman --profile study`: 4 x 5 grid, 1.54 cm against 2.14 with the demo's
-    # 0.01 / 0.1, ICP only 1.69).
+    # The filter's IMU noise, chosen as the demo's is: the best mean ADE of the fixed strategy
+    # (no learned model) over the nine non-test sequences 00-08 (`neucov tune-kalman --profile
+    # study -s 00 ... -s 08`, 4 x 5 grid, five map draws: 1.338 cm, ICP only 1.508). Validation
+    # sequence 08 alone had picked 0.1 / 1 (1.349 cm over 00-08).
     kalman: {strategies: [fixed, predicted, oracle, hessian, hessian_icp, censi_icp],
              gyro_noise_radps: 0.1,
-             accel_noise_mps2: 1.0, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
+             accel_noise_mps2: 0.3, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # Tiny runs for the test suite.
   test:
