@@ -22,7 +22,6 @@ import argparse
 import ctypes
 import json
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -46,10 +45,10 @@ def compile_variant(spec: str, out_dir: Path) -> tuple[str, ctypes.CDLL]:
     if compiler is None:
         raise SystemExit("no C++ compiler on PATH")
     lib_path = out_dir / f"{name}.so"
-    cmd = [compiler, *build.FLAGS, *defines.split(), path, "-o", str(lib_path)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
+    try:
+        build.compile_kernel(compiler, Path(path), lib_path, defines.split())
+    except build.NativeBuildError as exc:
+        raise SystemExit(str(exc)) from exc
     lib = ctypes.CDLL(str(lib_path))
     build._declare(lib)
     return name, lib

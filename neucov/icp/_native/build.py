@@ -19,6 +19,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
 
@@ -60,6 +61,17 @@ def installed_library() -> Path | None:
     return built[0]
 
 
+def compile_kernel(compiler: str, source: Path, out: Path, extra_flags: Sequence[str] = ()) -> None:
+    """Compile a kernel source with the package's flags (and `extra_flags`, e.g. -D) into `out`.
+
+    Raises NativeBuildError with the compiler's message when it fails."""
+    cmd = [compiler, *FLAGS, *extra_flags, str(source), "-o", str(out)]
+    log.info("compiling the fast ICP kernel: %s", " ".join(cmd))
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise NativeBuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
+
+
 @lru_cache(maxsize=1)
 def load() -> ctypes.CDLL:
     """The kernel: the install-time build when current, else the cached first-use build,
@@ -89,12 +101,11 @@ def load() -> ctypes.CDLL:
         # Build under a temporary name and rename, so concurrent processes never load half a file.
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib_path.parent)
         os.close(fd)
-        cmd = [compiler, *FLAGS, str(SOURCE), "-o", tmp]
-        log.info("compiling the fast ICP kernel: %s", " ".join(cmd))
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
+        try:
+            compile_kernel(compiler, SOURCE, Path(tmp))
+        except NativeBuildError:
             Path(tmp).unlink(missing_ok=True)
-            raise NativeBuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
+            raise
         os.replace(tmp, lib_path)
     try:
         lib = ctypes.CDLL(str(lib_path))
