@@ -267,6 +267,23 @@ def test_a_thread_reuses_the_searches_of_its_previous_trials(street):
     assert both.last_stats["searches"] - searches_one < 0.1 * n_points
 
 
+def test_a_trial_that_ends_where_the_previous_one_did_finds_its_neighbours_certified(street):
+    # The same far start twice on one thread: the second trial's early passes overwrite the
+    # buffers its predecessor left, but on arriving where that one converged it finds the
+    # predecessor's last searches kept aside, so it searches about half as often (without that
+    # second set of buffers 97% as often, measured), and ends where a fresh engine does.
+    params = IcpConfig(max_correspondence_m=1.5)
+    T0 = initial_poses(1, seed=9, sigma_m=0.3, sigma_deg=2.0)
+    one = FastEngine(params, device="native", n_threads=1)
+    first = one.register(street, T0)
+    twice = FastEngine(params, device="native", n_threads=1)
+    both = twice.register(street, np.concatenate([T0, T0]))
+    np.testing.assert_array_equal(both.T_map_scan, np.concatenate([first.T_map_scan] * 2))
+    np.testing.assert_array_equal(both.iterations, np.concatenate([first.iterations] * 2))
+    searches_first = one.last_stats["searches"]
+    assert twice.last_stats["searches"] - searches_first < 0.75 * searches_first
+
+
 def test_grid_cache_follows_the_problem_not_its_id():
     # A shard reuses one engine for many scans and frees each problem before making the next, so
     # a new problem can get the freed one's id(). A cache keyed on id() would then pair the new

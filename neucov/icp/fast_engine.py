@@ -12,7 +12,8 @@ the exact uniform grid of neucov.icp.nn_grid instead of a KD-tree (same neighbou
 What all trials share (the grid, the map arrays, the scan) is built once per problem. Backends:
 - "native": a C++/OpenMP kernel, one trial per thread, with the exact neighbour-reuse rule (a point
   that moved less than its distance to every bisector plane between its nearest map point and
-  the others keeps its neighbour, across a thread's trials too; a point that moved more than
+  the others keeps its neighbour, across a thread's trials too, and the previous trial's last
+  searches certify where it converged, where most trials end; a point that moved more than
   0.1 m since its last search searches for the nearest point only, with a cheaper bound),
   memory O(threads x scan points).
 - torch ("cuda", "cpu", any torch device): trials batched into tensors, chunked so that at most

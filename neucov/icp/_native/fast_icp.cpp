@@ -17,8 +17,11 @@
 // (L - d1) / 2 for the others (L: a lower bound on their distance, since |p_j - p1| <= d_j + d1).
 // With no neighbour inside r and a lower bound L on the nearest distance, there is none at any q'
 // with |q' - q| < L - r. A thread's buffers stay valid from one trial to the next, so a trial's
-// first pass reuses what the thread's previous trials searched. Reuse changes nothing in the
-// result, only the work.
+// first pass reuses what the thread's previous trials searched. A second set, the buffers as the
+// previous trial left them (its last searches, made where it converged), is tried when a point's
+// own bound fails: most trials end in the same minimum, so a trial that arrives there finds its
+// neighbours certified instead of searching again (deployment regime: half the searches). Reuse
+// changes nothing in the result, only the work.
 //
 // Quick searches: a point that moved more than kQuickMove since its last search (the early
 // passes of a trial that starts metres away) will most likely move past any bound again, so its
@@ -336,7 +339,8 @@ struct TrialBuffers {
 };
 
 void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, double r, bool reuse,
-              bool first, TrialBuffers& buf, PassResult& out, int64_t& searches) {
+              bool first, TrialBuffers& buf, const TrialBuffers* basin, PassResult& out,
+              int64_t& searches) {
     // Accumulators in locals, written to `out` once: through the struct the compiler must
     // assume they alias the map and scan arrays and reload/store them for every point.
     double A[21] = {0.0};
@@ -387,6 +391,19 @@ void icp_pass(const NcgGrid& g, const double* S, int64_t N, const double* T, dou
             const double moved2 = dx * dx + dy * dy + dz * dz;
             hit = buf.slack[i] > 0.0 && moved2 < buf.slack[i] * buf.slack[i];
             quick = moved2 > kQuickMove * kQuickMove;
+            if (!hit && basin != nullptr) {  // certified by the previous trial's last search
+                const double* ban = &basin->anchor[3 * i];
+                const double bx = q[0] - ban[0], by = q[1] - ban[1], bz = q[2] - ban[2];
+                const double bs = basin->slack[i];
+                if (bs > 0.0 && bx * bx + by * by + bz * bz < bs * bs) {
+                    hit = true;
+                    anc[0] = ban[0];
+                    anc[1] = ban[1];
+                    anc[2] = ban[2];
+                    buf.slack[i] = bs;
+                    buf.nn[i] = basin->nn[i];
+                }
+            }
         }
         if (hit) {
             j = buf.nn[i];
@@ -543,7 +560,8 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
 #pragma omp parallel num_threads(n_threads) reduction(+ : passes, searches)
     {
         TrialBuffers buf;
-        bool fresh = true;  // no search has filled this thread's buffers yet
+        TrialBuffers basin;  // the buffers as the thread's previous trial left them
+        bool fresh = true;   // no search has filled this thread's buffers yet
         buf.anchor.resize(3 * N);
         buf.slack.resize(N);
         buf.nn.resize(N);
@@ -552,7 +570,14 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
             double T[16];
             std::copy(T_init + 16 * t, T_init + 16 * t + 16, T);
             PassResult pr;
-            icp_pass(*grid, S, N, T, r, reuse != 0, fresh, buf, pr, searches);
+            if (reuse && !fresh) {
+                if (basin.nn.empty())
+                    basin = buf;
+                else
+                    std::swap(buf, basin);  // this trial searches into the older buffers
+            }
+            const TrialBuffers* bp = basin.nn.empty() ? nullptr : &basin;
+            icp_pass(*grid, S, N, T, r, reuse != 0, fresh, buf, bp, pr, searches);
             fresh = false;
             ++passes;
             auto fit = [&](const PassResult& p) { return N ? double(p.count) / double(N) : 0.0; };
@@ -564,7 +589,7 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
                 pass_update(pr, T);
                 it = i + 1;
                 const double f0 = fit(pr), e0 = rms(pr);
-                icp_pass(*grid, S, N, T, r, reuse != 0, false, buf, pr, searches);
+                icp_pass(*grid, S, N, T, r, reuse != 0, false, buf, bp, pr, searches);
                 ++passes;
                 if (std::abs(f0 - fit(pr)) < rel_fit && std::abs(e0 - rms(pr)) < rel_rmse) break;
             }
