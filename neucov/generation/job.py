@@ -578,8 +578,9 @@ def dry_run(
         maps = cfg.local_map.map_draws
         per_scan = n * SECONDS_PER_TRIAL[engine] + 5.0 * maps
         source = (
-            f"no rows yet: estimate {SECONDS_PER_TRIAL[engine]} s per trial + 5 s per map, "
-            f"{maps} map{'s' if maps > 1 else ''} per scan"
+            f"no rows yet: estimate for paper-size KITTI scans, {SECONDS_PER_TRIAL[engine]} s per "
+            f"trial + 5 s per map, {maps} map{'s' if maps > 1 else ''} per scan; smaller scans "
+            "take less, and the shards' logged times are measured"
         )
     gen = cfg.generation
     parallel = 1 if gen.task_runner == "sequential" else gen.max_workers
