@@ -1,6 +1,6 @@
-"""Trained study models on more held-out sequences: Table 2 and Table 3 over every test sequence,
-with intervals over training seeds and over sequences. The README's "More test sequences"
-numbers come from this script.
+"""Trained study (or demo) models on more held-out sequences: Table 2 and Table 3 over every test
+sequence, with intervals over training seeds and over sequences. The README's "More test
+sequences" numbers, and the demo's "eight more held-out drives", come from this script.
 
 The study (`neucov demo --profile study`) holds out four test sequences (09-12); intervals over
 four sequences are wide. More simulated sequences (never used for training, validation or any
@@ -13,6 +13,9 @@ setting) give more. On a copy of the study's data root, with the models already 
         --strategies fixed,predicted,hessian_icp            # once per model
     .venv/bin/python scripts/study_more_test_sequences.py DATA_ROOT --extra 13 ... 20 \\
         --model blend-s0=models:/m-... [--model ...] [--set KEY=VALUE ...] --out results.json
+
+The demo the same way (``--profile demo`` everywhere, its test sequences 05-07 in EXTRA, its
+hybrid's URI from the `model_uri` of its Table 3 rows in kf_results).
 
 (``--set`` as the CLI's, for a study generated with overrides such as local_map.map_draws=5:
 every command above then takes the same ``--set``.) Table 2 reports the median KL over scans,
@@ -150,7 +153,8 @@ def main() -> None:
     report: dict = {"n_scans": len(keys), "sequences": sorted(set(sequences))}
     lines = [f"Table 2, KL(Y||Y_hat) (floored) on {len(keys)} test scans "
              f"of {len(set(sequences))} sequences", ""]  # fmt: skip
-    groups = {"all": np.ones(len(keys), bool), "study (09-12)": np.isin(sequences, study_test),
+    groups = {"all": np.ones(len(keys), bool),
+              f"profile's test ({', '.join(study_test)})": np.isin(sequences, study_test),
               "extra": np.isin(sequences, args.extra)}  # fmt: skip
     groups.update({f"segment {g}": segments == g for g in sorted(set(segments)) if g})
     # The median is the acceptance's statistic; the mean is the expected score, which a proper
