@@ -94,11 +94,12 @@ profiles:
   # Small enough that the whole pipeline runs in minutes on a 2-core machine. The deployment
   # regime: trials start from the filter's one-step prediction error (measured on training
   # sequence 00 by the pipeline's regime stage and printed beside these values), scans at 10 Hz,
-  # eight simulated sequences held out whole (00-03 train, 04 validation, 05-07 test), a prior
+  # sixteen simulated sequences held out whole (00-03 train, 04 validation, 05-15 test), a prior
   # map built from noisy mapping poses (1 cm / 0.05 deg per scan), the 30 trials of a scan spread
-  # over five realisations of that map (6 each, as the study profile), Table 3 over the three
-  # test sequences. The IMU runs at 100 Hz and every sequence has its own route. The filter's
-  # noise (gyro 0.03 rad/s, accel 0.3 m/s^2 per record) is the best mean ADE of the fixed
+  # over five realisations of that map (6 each, as the study profile), Table 3 over the eleven
+  # test sequences (three, 05-07, until 2026-12-17: too few to order two strategies 1% apart;
+  # README, "Why eleven test drives"). The IMU runs at 100 Hz and every sequence has its own
+  # route. The filter's noise (gyro 0.03 rad/s, accel 0.3 m/s^2 per record) is the best mean ADE of the fixed
   # strategy, which uses no learned model, over the five non-test sequences 00-04, never a test
   # sequence (`neucov tune-kalman --profile demo -s 00 -s 01 -s 02 -s 03 -s 04`, 4 x 5 grid:
   # 1.199 cm against ICP only's 1.481; 0.1 / 0.3, the choice with one map draw, scores 1.200
@@ -108,7 +109,9 @@ profiles:
   # prior map are correlated from scan to scan (lag-1 correlation 0.5-0.8 on 04).
   demo:
     seed: 0
-    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], seed: 0, n_scans: 60,
+    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11",
+                      "12", "13", "14", "15"],
+          seed: 0, n_scans: 60,
           scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
                 pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5}
@@ -118,7 +121,8 @@ profiles:
     # Whole sequences held out; the training split is a seeded subset of the four training
     # sequences' frames, the test sequences have every frame (the oracle needs each one).
     split: {mode: sequence, seed: 0, n_train: 160, n_val: 40, n_test: 1000,
-            val_sequences: ["04"], test_sequences: ["05", "06", "07"]}
+            val_sequences: ["04"],
+            test_sequences: ["05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15"]}
     # Two shards at once, one kernel thread each: the five map builds of a scan are
     # single-threaded (sequences 05 and 06, 120 scans: 110 / 103 s against 136 / 128 s for one
     # shard on two kernel threads, rows bit-identical).

@@ -14,8 +14,9 @@ setting) give more. On a copy of the study's data root, with the models already 
     .venv/bin/python scripts/study_more_test_sequences.py DATA_ROOT --extra 13 ... 20 \\
         --model blend-s0=models:/m-... [--model ...] [--set KEY=VALUE ...] --out results.json
 
-The demo the same way (``--profile demo`` everywhere, its test sequences 05-07 in EXTRA, its
-hybrid's URI from the `model_uri` of its Table 3 rows in kf_results).
+The demo the same way (``--profile demo`` everywhere, its own test sequences in EXTRA, its
+hybrid's URI from the `model_uri` of its Table 3 rows in kf_results). The twelfth session's run
+had 05-07 held out by the demo and 08-15 simulated as extras; the demo now holds out 05-15 itself.
 
 (``--set`` as the CLI's, for a study generated with overrides such as local_map.map_draws=5:
 every command above then takes the same ``--set``.) Table 2 reports the median KL over scans,
