@@ -107,8 +107,16 @@ def agreement(Ta, Tb):
 
 
 def bench_frame(
-    root: Path, k: int, n: int, n_proc: int, params: IcpConfig, sigma: np.ndarray = SIGMA
+    root: Path,
+    k: int,
+    n: int,
+    n_proc: int,
+    params: IcpConfig,
+    sigma: np.ndarray = SIGMA,
+    fast_params: IcpConfig | None = None,
 ) -> dict:
+    """Open3D with `params` against the fast engine with `fast_params` (default the same)."""
+    fast_params = fast_params or params
     t = time.perf_counter()
     problem = kitti_problem(root, k)
     t_problem = time.perf_counter() - t
@@ -116,7 +124,7 @@ def bench_frame(
     ref_a, s_ref = run_reference(problem, T0a, params, n_proc)
     ref_b, _ = run_reference(problem, T0b, params, n_proc)
 
-    fast = FastEngine(params, device="native", n_threads=n_proc)
+    fast = FastEngine(fast_params, device="native", n_threads=n_proc)
     t = time.perf_counter()
     fast.grid(problem)
     s_grid = time.perf_counter() - t
@@ -124,7 +132,7 @@ def bench_frame(
     res = fast.register(problem, T0a)
     s_fast = time.perf_counter() - t
     stats = dict(fast.last_stats)
-    no_reuse = FastEngine(params, device="native", n_threads=n_proc, reuse=False)
+    no_reuse = FastEngine(fast_params, device="native", n_threads=n_proc, reuse=False)
     no_reuse.grid(problem)
     t = time.perf_counter()
     no_reuse.register(problem, T0a)
@@ -137,6 +145,7 @@ def bench_frame(
         "scan_points": len(problem.scan_points),
         "map_points": len(problem.map_points),
         "n_trials": n,
+        "coarse_stride": fast_params.coarse_stride,
         "problem_build_s": t_problem,
         "reference_trials_per_s": n / s_ref,
         "fast_trials_per_s": n / (s_grid + s_fast),
@@ -154,6 +163,7 @@ def bench_frame(
             "point_visits": stats["point_visits"],
             "searches": stats["searches"],
             "reuse_fraction": stats["reuse_fraction"],
+            "coarse_restarts": stats["coarse_restarts"],
             "ns_per_point_visit_per_core": s_fast * n_proc / stats["point_visits"] * 1e9,
         },
     }
@@ -168,13 +178,17 @@ def main() -> None:
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--output", type=Path)
     ap.add_argument("--regime", choices=sorted(REGIME_SIGMA), default="paper")
+    ap.add_argument(
+        "--coarse-stride", type=int, default=0, help="the fast engine's icp.coarse_stride (0: off)"
+    )
     args = ap.parse_args()
     params = IcpConfig()
+    fast_params = IcpConfig(engine="fast", coarse_stride=args.coarse_stride)
     sigma = REGIME_SIGMA[args.regime]
     print(f"regime {args.regime}: start sigmas {np.round(sigma, 5).tolist()} (m, rad)")
     rows = []
     for k in args.frames:
-        row = bench_frame(args.kitti_root, k, args.n_trials, args.cores, params, sigma)
+        row = bench_frame(args.kitti_root, k, args.n_trials, args.cores, params, sigma, fast_params)
         rows.append(row)
         p = row["profile"]
         print(
@@ -188,6 +202,7 @@ def main() -> None:
             f"  profile: grid {p['grid_build_s']:.2f} s ({p['grid_entries']} entries), ICP "
             f"{p['icp_s']:.2f} s ({p['icp_s_without_reuse']:.2f} s without reuse), "
             f"{p['mean_iterations']:.1f} it/trial, reuse {p['reuse_fraction']:.2f}, "
+            f"{p['coarse_restarts']} coarse restarts, "
             f"{p['ns_per_point_visit_per_core']:.0f} ns per point visit per core"
         )
     total = {
@@ -201,7 +216,8 @@ def main() -> None:
     total["speedup"] = total["fast_trials_per_s"] / total["reference_trials_per_s"]
     print(f"overall: x{total['speedup']:.1f}")
     if args.output:
-        out = {"regime": args.regime, "frames": rows, "overall": total}
+        out = {"regime": args.regime, "coarse_stride": args.coarse_stride, "frames": rows,
+               "overall": total}  # fmt: skip
         args.output.write_text(json.dumps(out, indent=2))
 
 

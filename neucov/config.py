@@ -103,7 +103,11 @@ class NeucovConfig(_Section):
                 mode="json", exclude={"map_draws"} if self.local_map.map_draws == 1 else None
             ),
             "perturbation": self.perturbation.model_dump(mode="json"),
-            "icp": self.icp.model_dump(mode="json", exclude={"engine"}),
+            # Rows made before coarse_stride existed ran without it: their hash stays.
+            "icp": self.icp.model_dump(
+                mode="json",
+                exclude={"engine", "coarse_stride"} if self.icp.coarse_stride == 0 else {"engine"},
+            ),
             "split": self.split.model_dump(mode="json"),
         }
         return stable_hash(relevant)

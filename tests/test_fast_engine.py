@@ -284,6 +284,47 @@ def test_a_trial_that_ends_where_the_previous_one_did_finds_its_neighbours_certi
     assert twice.last_stats["searches"] - searches_first < 0.75 * searches_first
 
 
+def test_coarse_phase_ends_where_open3d_does_with_fewer_point_visits(street):
+    fast = IcpConfig(engine="fast", max_correspondence_m=1.5)
+    coarse = IcpConfig(engine="fast", max_correspondence_m=1.5, coarse_stride=4)
+    T0 = initial_poses(32, seed=21, sigma_m=0.4, sigma_deg=3.0)
+    T_ref, fit_ref = open3d_icp(street, T0, fast)
+    exact = FastEngine(fast, device="native")
+    exact.register(street, T0)
+    engine = FastEngine(coarse, device="native")
+    res = engine.register(street, T0)
+    assert agreement(T_ref, res.T_map_scan) >= 0.99
+    np.testing.assert_allclose(res.fitness, fit_ref, atol=2.0 / len(street.scan_points))
+    # Searches are the kernel's cost (a reused neighbour is a few multiply-adds): 47% measured.
+    assert engine.last_stats["searches"] < 0.6 * exact.last_stats["searches"]
+    moved, _ = pose_gaps(T0, res.T_map_scan)
+    assert np.median(moved) > 0.1
+
+
+def test_coarse_phase_reruns_the_trials_open3d_stops_at_its_cap(street):
+    # At 3 iterations most trials are still moving when Open3D stops them: the coarse phase
+    # must give those back as Open3D's own loop from the start, not its further-converged pose.
+    capped = IcpConfig(engine="fast", max_correspondence_m=1.5, max_iterations=3)
+    T0 = initial_poses(24, seed=22, sigma_m=1.0, sigma_deg=5.0)
+    T_ref, _ = open3d_icp(street, T0, capped)
+    engine = FastEngine(capped.model_copy(update={"coarse_stride": 4}), device="native")
+    res = engine.register(street, T0)
+    assert agreement(T_ref, res.T_map_scan) >= 0.99
+    assert engine.last_stats["coarse_restarts"] >= len(T0) // 2
+    converged = FastEngine(capped.model_copy(update={"max_iterations": 30}), device="native")
+    far = converged.register(street, T0).T_map_scan
+    assert agreement(T_ref, far) < 0.5  # the cap matters here, so the test can fail
+
+
+def test_coarse_phase_is_refused_where_it_cannot_run():
+    with pytest.raises(ValueError, match="engine is 'open3d'"):
+        IcpConfig(coarse_stride=8)
+    with pytest.raises(ValueError, match="whole scan"):
+        IcpConfig(engine="fast", coarse_stride=1)
+    with pytest.raises(NeucovError, match="needs the native kernel"):
+        FastEngine(IcpConfig(engine="fast", coarse_stride=8), device="cpu")
+
+
 def test_grid_cache_follows_the_problem_not_its_id():
     # A shard reuses one engine for many scans and frees each problem before making the next, so
     # a new problem can get the freed one's id(). A cache keyed on id() would then pair the new
@@ -362,3 +403,13 @@ def test_kitti_trials_match_open3d(kitti_root):
     res = FastEngine(params, device="native").register(problem, T0)
     assert agreement(T_ref, res.T_map_scan) >= 0.99
     np.testing.assert_allclose(res.fitness, fit_ref, atol=5.0 / len(problem.scan_points))
+
+
+@pytest.mark.kitti
+def test_kitti_coarse_phase_matches_open3d(kitti_root):
+    problem = _kitti_problem(kitti_root, 25)
+    params = IcpConfig(engine="fast", coarse_stride=8)
+    T0 = initial_poses(16, seed=26, sigma_m=1.0, sigma_deg=5.0)  # the paper's perturbations
+    T_ref, _ = open3d_icp(problem, T0, params)
+    res = FastEngine(params, device="native").register(problem, T0)
+    assert agreement(T_ref, res.T_map_scan) >= 0.99

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from neucov.sections import _Section
 
@@ -24,7 +24,13 @@ class IcpConfig(_Section):
     ``max_correspondence_m``: a scan point pairs with its nearest map point only within this
     distance. ``max_iterations``: iteration limit (Open3D ICPConvergenceCriteria.max_iteration).
     ``relative_fitness``, ``relative_rmse``: stop when both change by less than these between
-    iterations.
+    iterations. ``coarse_stride``: 0 (the default) runs every trial as Open3D's loop; k >= 2 lets
+    the fast engine's native kernel first iterate on every k-th scan point until an update moves
+    less than 5 mm and 0.0002 rad, then run Open3D's loop from there, and run a trial again from
+    its start as Open3D's loop when that does not converge within max_iterations (the trials
+    Open3D stops at its cap while still moving). Faster in the paper regime's metre-scale starts;
+    no longer bit-identical to Open3D, so BENCHMARKS.md measures its agreement ("A coarse phase").
+    It changes results, so it is in the config hash when it is not 0.
 
     The paper does not give the maximum correspondence distance. 1 m (the map voxel size) is
     used: at 2 m, scan points on surfaces the map lacks pair with wrong map points and bias the
@@ -38,6 +44,18 @@ class IcpConfig(_Section):
     max_iterations: int = Field(30, ge=1)
     relative_fitness: float = Field(1e-6, ge=0)
     relative_rmse: float = Field(1e-6, ge=0)
+    coarse_stride: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _coarse_needs_fast(self) -> IcpConfig:
+        if self.coarse_stride == 1:
+            raise ValueError("coarse_stride 1 is the whole scan: use 0 (off) or k >= 2")
+        if self.coarse_stride and self.engine != "fast":
+            raise ValueError(
+                f"coarse_stride={self.coarse_stride} runs only in the fast engine's native "
+                f"kernel, and engine is {self.engine!r}: set icp.engine=fast or coarse_stride=0"
+            )
+        return self
 
 
 @dataclass(frozen=True)

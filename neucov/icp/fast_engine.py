@@ -69,6 +69,11 @@ class FastEngine:
         self.n_threads = n_threads or os.cpu_count() or 1
         self.cell_m, self.extra_m, self.reuse = cell_m, extra_m, reuse
         self.backend = self._resolve(device)
+        if params.coarse_stride and self.backend != "native":
+            raise NeucovError(
+                f"FastEngine: icp.coarse_stride={params.coarse_stride} needs the native kernel, "
+                f"and this engine runs on {self.backend!r}; set icp.coarse_stride=0"
+            )
         on_gpu = self.backend != "native" and torch.device(self.backend).type == "cuda"
         self.max_batch_queries = max_batch_queries or (40_000_000 if on_gpu else 2_000_000)
         self._cache: tuple[weakref.ref, NnGrid, TorchGrid | None] | None = None
@@ -157,11 +162,11 @@ class FastEngine:
         T = np.empty_like(T0)
         fitness, rmse = np.empty(n), np.empty(n)
         iters = np.empty(n, dtype=np.int32)
-        stats = np.zeros(3, dtype=np.int64)
+        stats = np.zeros(4, dtype=np.int64)
         lib.ncg_icp(
             grid.native_struct, S.ctypes.data, len(S), T0.ctypes.data, n,
             p.max_correspondence_m, p.max_iterations, p.relative_fitness, p.relative_rmse,
-            int(self.reuse), self.n_threads,
+            int(self.reuse), self.n_threads, p.coarse_stride,
             T.ctypes.data, fitness.ctypes.data, rmse.ctypes.data, iters.ctypes.data,
             stats.ctypes.data,
         )  # fmt: skip
@@ -170,6 +175,7 @@ class FastEngine:
             "searches": int(stats[1]),
             "point_visits": int(stats[2]),
             "reuse_fraction": 1.0 - stats[1] / max(int(stats[2]), 1),
+            "coarse_restarts": int(stats[3]),
         }
         return IcpBatchResult(T, fitness, rmse, iters.astype(np.int64))
 

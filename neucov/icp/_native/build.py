@@ -153,6 +153,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         dbl,
         i32,
         i32,
+        i32,
         p,
         p,
         p,

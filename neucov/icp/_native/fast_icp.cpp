@@ -28,6 +28,14 @@
 // search stops as soon as the nearest point is certain instead of the second nearest, and skips
 // the bisector planes; its bound is then half the gap to the nearest of the other points,
 // examined or not. The nearest point, and so the result, is the same either way.
+//
+// Coarse phase (coarse_stride k >= 2; off at 0, and then every trial is Open3D's loop exactly):
+// a trial first iterates on every k-th point of the (spatially ordered) scan until an update
+// moves it less than kCoarseExitM and kCoarseExitRad, then runs Open3D's loop from there, which
+// ends at the same minimum in a few passes. A trial whose coarse phase does not settle within
+// max_it updates, or whose loop then reaches max_it, is one that Open3D stops at its iteration
+// cap while still moving; it is run again as Open3D's loop from its start, so that it ends where
+// Open3D's does. Not bit-identical to Open3D's loop: the tolerance is the benchmark's.
 
 #include <algorithm>
 #include <cmath>
@@ -46,6 +54,8 @@ namespace {
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kSlackEps = 1e-9;  // metres kept off every reuse bound against rounding
 constexpr double kQuickMove = 0.1;  // metres moved since the last search that make the next quick
+constexpr double kCoarseExitM = 0.005;     // a coarse update smaller than this (m) ...
+constexpr double kCoarseExitRad = 0.0002;  // ... and this (rad) ends the coarse phase
 
 float round_down(double v) {
     float f = static_cast<float>(v);
@@ -544,54 +554,109 @@ void pass_update(const PassResult& pr, double* T) {
     std::copy(out, out + 16, T);
 }
 
+// The pose change between two transforms: translation (m) and rotation angle (rad).
+void pose_step(const double* Ta, const double* Tb, double& dt, double& dr) {
+    const double dx = Ta[3] - Tb[3], dy = Ta[7] - Tb[7], dz = Ta[11] - Tb[11];
+    dt = std::sqrt(dx * dx + dy * dy + dz * dz);
+    double tr = 0.0;  // trace of Ra^T Rb
+    for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) tr += Ta[4 * a + b] * Tb[4 * a + b];
+    dr = std::acos(std::max(-1.0, std::min(1.0, 0.5 * (tr - 1.0))));
+}
+
 }  // namespace
 
 extern "C" {
 
-// n trials of point-to-plane ICP, each exactly Open3D's RegistrationICP loop.
-// T_init, T_out: (n, 4, 4) row-major. stats: [passes, searches, point visits].
+// n trials of point-to-plane ICP, each exactly Open3D's RegistrationICP loop (with
+// coarse_stride >= 2, after a coarse phase; see the top of this file).
+// T_init, T_out: (n, 4, 4) row-major. stats: [passes, searches, point visits, coarse restarts].
 void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_init, int64_t n,
              double r, int max_it, double rel_fit, double rel_rmse, int reuse, int n_threads,
-             double* T_out, double* fitness, double* rmse, int32_t* iterations, int64_t* stats) {
-    int64_t passes = 0, searches = 0;
+             int coarse_stride, double* T_out, double* fitness, double* rmse, int32_t* iterations,
+             int64_t* stats) {
+    int64_t passes = 0, searches = 0, coarse_passes = 0, restarts = 0;
+    std::vector<double> Sc;  // every coarse_stride-th scan point
+    if (coarse_stride >= 2)
+        for (int64_t i = 0; i < N; i += coarse_stride) Sc.insert(Sc.end(), S + 3 * i, S + 3 * i + 3);
+    const int64_t Nc = int64_t(Sc.size() / 3);
 #ifdef _OPENMP
     if (n_threads <= 0) n_threads = omp_get_max_threads();
 #endif
-#pragma omp parallel num_threads(n_threads) reduction(+ : passes, searches)
+#pragma omp parallel num_threads(n_threads) reduction(+ : passes, searches, coarse_passes, restarts)
     {
         TrialBuffers buf;
         TrialBuffers basin;  // the buffers as the thread's previous trial left them
+        TrialBuffers cbuf;   // the coarse phase's own
         bool fresh = true;   // no search has filled this thread's buffers yet
+        bool cfresh = true;
         buf.anchor.resize(3 * N);
         buf.slack.resize(N);
         buf.nn.resize(N);
+        cbuf.anchor.resize(3 * Nc);
+        cbuf.slack.resize(Nc);
+        cbuf.nn.resize(Nc);
+        auto fit = [&](const PassResult& p) { return N ? double(p.count) / double(N) : 0.0; };
+        auto rms = [](const PassResult& p) {
+            return p.count ? std::sqrt(p.err2 / double(p.count)) : 0.0;
+        };
 #pragma omp for schedule(dynamic, 1)
         for (int64_t t = 0; t < n; ++t) {
             double T[16];
             std::copy(T_init + 16 * t, T_init + 16 * t + 16, T);
             PassResult pr;
-            if (reuse && !fresh) {
-                if (basin.nn.empty())
-                    basin = buf;
-                else
-                    std::swap(buf, basin);  // this trial searches into the older buffers
-            }
-            const TrialBuffers* bp = basin.nn.empty() ? nullptr : &basin;
-            icp_pass(*grid, S, N, T, r, reuse != 0, fresh, buf, bp, pr, searches);
-            fresh = false;
-            ++passes;
-            auto fit = [&](const PassResult& p) { return N ? double(p.count) / double(N) : 0.0; };
-            auto rms = [](const PassResult& p) {
-                return p.count ? std::sqrt(p.err2 / double(p.count)) : 0.0;
-            };
             int it = 0;
-            for (int i = 0; i < max_it; ++i) {
-                pass_update(pr, T);
-                it = i + 1;
-                const double f0 = fit(pr), e0 = rms(pr);
-                icp_pass(*grid, S, N, T, r, reuse != 0, false, buf, bp, pr, searches);
+            // Open3D's loop from T, at most max_it updates; true if it converged.
+            auto open3d_loop = [&]() {
+                if (reuse && !fresh) {
+                    if (basin.nn.empty())
+                        basin = buf;
+                    else
+                        std::swap(buf, basin);  // this trial searches into the older buffers
+                }
+                const TrialBuffers* bp = basin.nn.empty() ? nullptr : &basin;
+                icp_pass(*grid, S, N, T, r, reuse != 0, fresh, buf, bp, pr, searches);
+                fresh = false;
                 ++passes;
-                if (std::abs(f0 - fit(pr)) < rel_fit && std::abs(e0 - rms(pr)) < rel_rmse) break;
+                it = 0;
+                for (int i = 0; i < max_it; ++i) {
+                    pass_update(pr, T);
+                    it = i + 1;
+                    const double f0 = fit(pr), e0 = rms(pr);
+                    icp_pass(*grid, S, N, T, r, reuse != 0, false, buf, bp, pr, searches);
+                    ++passes;
+                    if (std::abs(f0 - fit(pr)) < rel_fit && std::abs(e0 - rms(pr)) < rel_rmse)
+                        return true;
+                }
+                return false;
+            };
+            bool settled = Nc == 0;
+            if (Nc > 0) {
+                PassResult pc;
+                icp_pass(*grid, Sc.data(), Nc, T, r, reuse != 0, cfresh, cbuf, nullptr, pc,
+                         searches);
+                cfresh = false;
+                ++coarse_passes;
+                for (int i = 0; i < max_it && !settled; ++i) {
+                    double Tp[16];
+                    std::copy(T, T + 16, Tp);
+                    pass_update(pc, T);
+                    double dt, dr;
+                    pose_step(Tp, T, dt, dr);
+                    settled = dt < kCoarseExitM && dr < kCoarseExitRad;
+                    if (!settled) {
+                        icp_pass(*grid, Sc.data(), Nc, T, r, reuse != 0, false, cbuf, nullptr, pc,
+                                 searches);
+                        ++coarse_passes;
+                    }
+                }
+            }
+            if (!settled || (!open3d_loop() && Nc > 0)) {
+                // Open3D stops this trial at its cap while it still moves: its own loop, from
+                // the start.
+                if (Nc > 0) ++restarts;
+                std::copy(T_init + 16 * t, T_init + 16 * t + 16, T);
+                open3d_loop();
             }
             std::copy(T, T + 16, T_out + 16 * t);
             fitness[t] = fit(pr);
@@ -601,7 +666,8 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
     }
     stats[0] = passes;
     stats[1] = searches;
-    stats[2] = passes * N;
+    stats[2] = passes * N + coarse_passes * Nc;
+    stats[3] = restarts;
 }
 
 }  // extern "C"
