@@ -6,7 +6,8 @@ in one run, so the numbers compare:
 
 - open3d engine, P processes x 1 Open3D thread (frames spread over the processes);
 - fast engine, 1 process x T threads (the trials of a scan spread over the threads);
-- fast engine, P processes x 1 thread.
+- fast engine, P processes x 1 thread;
+- any of the fast ones with the kernel's coarse phase (a fourth field, icp.coarse_stride).
 
     python benchmarks/bench_generation.py --kitti-root ../shared/kitti --frames 24 25 \
         --n-trials 1000 --output generation.json
@@ -35,7 +36,7 @@ from neucov.icp.factory import make_engine
 PAPER_LOCAL_MAP = {"n_prev": 20, "n_next": 10, "map_voxel_m": 1.0, "scan_voxel_m": 0.1}
 
 
-def _cfg(engine: str, n_trials: int, threads: int, regime: str):
+def _cfg(engine: str, n_trials: int, threads: int, regime: str, coarse_stride: int = 0):
     sigma = REGIME_SIGMA[regime]
     return build_config(
         {
@@ -46,18 +47,18 @@ def _cfg(engine: str, n_trials: int, threads: int, regime: str):
                 "sigma_deg": [float(v) for v in np.rad2deg(sigma[3:])],
                 "n_trials": n_trials,
             },
-            "icp": {"engine": engine},
+            "icp": {"engine": engine, "coarse_stride": coarse_stride},
             "generation": {"icp_threads": threads},
         }
     )
 
 
 def _worker(args) -> list[dict]:
-    root, frames, engine, n_trials, threads, regime = args
+    root, frames, engine, n_trials, threads, regime, coarse = args
     from neucov.datasets import KittiOdometryReader
     from neucov.generation import job as generate
 
-    cfg = _cfg(engine, n_trials, threads, regime)
+    cfg = _cfg(engine, n_trials, threads, regime, coarse)
     reader = KittiOdometryReader(Path(root), "00")
     builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
     eng = make_engine(cfg.icp, cfg.generation.icp_threads)
@@ -89,6 +90,7 @@ def run_setting(
     threads: int,
     n_trials: int,
     regime: str = "paper",
+    coarse: int = 0,
 ) -> dict:
     chunks = [frames[i::processes] for i in range(processes) if frames[i::processes]]
     t0 = time.perf_counter()
@@ -98,7 +100,7 @@ def run_setting(
         scans = [
             s
             for part in pool.map(
-                _worker, [(root, c, engine, n_trials, threads, regime) for c in chunks]
+                _worker, [(root, c, engine, n_trials, threads, regime, coarse) for c in chunks]
             )
             for s in part
         ]
@@ -109,6 +111,7 @@ def run_setting(
         "threads": threads,
         "n_trials": n_trials,
         "regime": regime,
+        "coarse_stride": coarse,
         "scans": len(frames),
         "wall_s": wall,
         "scans_per_hour": 3600 * len(frames) / wall,
@@ -129,7 +132,7 @@ def main() -> None:
         "--settings",
         nargs="+",
         default=["open3d:P:1", "fast:1:T", "fast:P:1"],
-        help="engine:processes:threads, P/T = --cores",
+        help="engine:processes:threads[:coarse_stride], P/T = --cores",
     )
     ap.add_argument(
         "--regimes",
@@ -143,13 +146,17 @@ def main() -> None:
     results = []
     for regime in args.regimes:
         for spec in args.settings:
-            engine, p, t = spec.split(":")
+            engine, p, t, *rest = spec.split(":")
+            coarse = int(rest[0]) if rest else 0
             p = args.cores if p == "P" else int(p)
             t = args.cores if t == "T" else int(t)
-            res = run_setting(args.kitti_root, args.frames, engine, p, t, args.n_trials, regime)
+            res = run_setting(
+                args.kitti_root, args.frames, engine, p, t, args.n_trials, regime, coarse
+            )
             results.append(res)
             print(
-                f"{regime:10s} {engine:7s} {p} proc x {t} thr: {res['scans']} scans in "
+                f"{regime:10s} {engine:7s} {p} proc x {t} thr, coarse {coarse}: "
+                f"{res['scans']} scans in "
                 f"{res['wall_s']:.1f} s "
                 f"-> {res['scans_per_hour']:.1f} scans/h at n={args.n_trials}, peak RSS "
                 f"{res['peak_rss_mib']:.0f} MiB per process",
