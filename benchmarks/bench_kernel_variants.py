@@ -1,6 +1,7 @@
 """Variants of the native ICP kernel side by side on real KITTI frames, from the same starts.
 
-Each variant is a copy of neucov/icp/_native/fast_icp.cpp (same C ABI), compiled here with the
+Each variant is a copy of neucov/icp/_native/fast_icp.cpp (same C ABI: kernels older than the
+coarse phase's `coarse_stride` argument, 2026-12-18, no longer fit), compiled here with the
 package's own flags (plus any -D given after a colon), then run on the same problems (the
 paper-size local maps of bench_icp_engines.kitti_problem) and the same starts, the variants
 alternating within each frame and repetition, so that drifts of the machine fall on all of them

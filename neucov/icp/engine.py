@@ -30,7 +30,8 @@ class IcpConfig(_Section):
     its start as Open3D's loop when that does not converge within max_iterations (the trials
     Open3D stops at its cap while still moving). Faster in the paper regime's metre-scale starts;
     no longer bit-identical to Open3D, so BENCHMARKS.md measures its agreement ("A coarse phase").
-    It changes results, so it is in the config hash when it is not 0.
+    It changes results, so it is in the config hash when it is not 0; a trial's iteration count
+    is then that of its last Open3D loop, not of the coarse phase.
 
     The paper does not give the maximum correspondence distance. 1 m (the map voxel size) is
     used: at 2 m, scan points on surfaces the map lacks pair with wrong map points and bias the
