@@ -580,6 +580,7 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
     if (coarse_stride >= 2)
         for (int64_t i = 0; i < N; i += coarse_stride) Sc.insert(Sc.end(), S + 3 * i, S + 3 * i + 3);
     const int64_t Nc = int64_t(Sc.size() / 3);
+    const bool coarse = Nc > 0;
 #ifdef _OPENMP
     if (n_threads <= 0) n_threads = omp_get_max_threads();
 #endif
@@ -630,8 +631,8 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
                 }
                 return false;
             };
-            bool settled = Nc == 0;
-            if (Nc > 0) {
+            bool settled = !coarse;
+            if (coarse) {
                 PassResult pc;
                 icp_pass(*grid, Sc.data(), Nc, T, r, reuse != 0, cfresh, cbuf, nullptr, pc,
                          searches);
@@ -651,10 +652,10 @@ void ncg_icp(const NcgGrid* grid, const double* S, int64_t N, const double* T_in
                     }
                 }
             }
-            if (!settled || (!open3d_loop() && Nc > 0)) {
+            if (!settled || (!open3d_loop() && coarse)) {
                 // Open3D stops this trial at its cap while it still moves: its own loop, from
                 // the start.
-                if (Nc > 0) ++restarts;
+                ++restarts;
                 std::copy(T_init + 16 * t, T_init + 16 * t + 16, T);
                 open3d_loop();
             }
