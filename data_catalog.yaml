@@ -91,27 +91,23 @@ profiles:
     train: {epochs: 30, batch_size: 8, lr: 1.0e-3, alpha: 0.1, beta: 0.9, huber_delta: 1.0,
             patience: 5, augment: true, max_translation_m: 2.0, max_yaw_deg: 180.0,
             pretrain_epochs: 10}
-  # Small enough that the whole pipeline runs in minutes on a 2-core machine. The deployment
-  # regime: trials start from the filter's one-step prediction error (measured on training
-  # sequence 00 by the pipeline's regime stage and printed beside these values), scans at 10 Hz,
-  # sixteen simulated sequences held out whole (00-03 train, 04 validation, 05-15 test), a prior
-  # map built from noisy mapping poses (1 cm / 0.05 deg per scan), the 30 trials of a scan spread
-  # over five realisations of that map (6 each, as the study profile), Table 3 over the eleven
-  # test sequences (three, 05-07, until 2026-12-17: too few to order two strategies 1% apart;
-  # README, "Why eleven test drives"). The IMU runs at 100 Hz and every sequence has its own
-  # route. The filter's noise (gyro 0.03 rad/s, accel 0.3 m/s^2 per record) is the best mean ADE of the fixed
-  # strategy, which uses no learned model, over the five non-test sequences 00-04, never a test
-  # sequence (`neucov tune-kalman --profile demo -s 00 -s 01 -s 02 -s 03 -s 04`, 4 x 5 grid:
-  # 1.199 cm against ICP only's 1.481; 0.1 / 0.3, the choice with one map draw, scores 1.200
-  # with five). Validation sequence 04 alone (60 scans) picked 0.01 / 0.1, too
-  # noisy a choice: it left the filter overconfident on the test sequences (fixed NEES 13.7). At
-  # the sensor's own noise the filter is overconfident (NEES 160) because ICP's errors against a
-  # prior map are correlated from scan to scan (lag-1 correlation 0.5-0.8 on 04).
+  # Small enough that the whole pipeline runs in about ten minutes on a 2-core machine. The
+  # deployment regime: trials start from the filter's one-step prediction error (measured on
+  # training sequence 00 by the pipeline's regime stage and printed beside these values), scans at
+  # 10 Hz, a prior map built from noisy mapping poses (1 cm / 0.05 deg per scan), the 30 trials of
+  # a scan spread over five realisations of that map (6 each). Drives are held out whole: 00-03
+  # train, 04 validation, and six pre-registered test drives p00-p05 (the first six of the study's
+  # twenty), fixed in this file before any run of them and never chosen after seeing a result.
+  # The IMU runs at 100 Hz and every drive has its own route. The filter's noise (gyro
+  # 0.03 rad/s, accel 0.3 m/s^2 per record) is the best mean ADE of the fixed strategy, which uses
+  # no learned model, over the non-test drives 00-04 (`neucov tune-kalman --profile demo -s 00 -s
+  # 01 -s 02 -s 03 -s 04`, 4 x 5 grid). At the sensor's own noise the filter is overconfident,
+  # because ICP's errors against a prior map are correlated from scan to scan (lag-1 correlation
+  # 0.5-0.8 on 04).
   demo:
     seed: 0
-    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11",
-                      "12", "13", "14", "15"],
-          seed: 0, n_scans: 60,
+    sim: {sequences: ["00", "01", "02", "03", "04", "p00", "p01", "p02", "p03", "p04", "p05"],
+          seed: 0, n_scans: 40,
           scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
                 pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5}
@@ -122,7 +118,7 @@ profiles:
     # sequences' frames, the test sequences have every frame (the oracle needs each one).
     split: {mode: sequence, seed: 0, n_train: 160, n_val: 40, n_test: 1000,
             val_sequences: ["04"],
-            test_sequences: ["05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15"]}
+            test_sequences: ["p00", "p01", "p02", "p03", "p04", "p05"]}
     # Two shards at once, one kernel thread each: the five map builds of a scan are
     # single-threaded (sequences 05 and 06, 120 scans: 110 / 103 s against 136 / 128 s for one
     # shard on two kernel threads, rows bit-identical).
@@ -161,16 +157,17 @@ profiles:
              gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
-  # The demo at study size (`neucov demo --profile study`, under an hour on 2 cores): thirteen
-  # simulated sequences of 100 scans, each its own route (00-07 train, 08 validation, 09-12
-  # test), 50 deployment-regime trials per scan, the hybrid and the scan-only Cylinder3D trained
-  # twelve times longer (12 epochs of 200 samples) on 600 training scans. The regime's sigmas
-  # are the demo's (measured on its training sequence 00); the filter's noise is chosen on this
-  # profile's own validation sequence (below).
+  # The demo at study size (`neucov demo --profile study`): drives of 100 scans, each its own
+  # route (00-07 train, 08 validation), twenty pre-registered test drives p00-p19, fixed in this
+  # file before any run of them and never chosen after seeing a result; 50 deployment-regime
+  # trials per scan, the hybrid and the scan-only Cylinder3D trained on 600 training scans. The
+  # regime's sigmas are the demo's (measured on its training sequence 00); the filter's noise is
+  # chosen on the non-test drives (below).
   study:
     seed: 0
-    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11",
-                      "12"],
+    sim: {sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08",
+                      "p00", "p01", "p02", "p03", "p04", "p05", "p06", "p07", "p08", "p09",
+                      "p10", "p11", "p12", "p13", "p14", "p15", "p16", "p17", "p18", "p19"],
           seed: 0, n_scans: 100, scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024,
           varied_routes: true}
     # The 50 trials of a scan are spread over five realisations of its prior map (10 each; draw
@@ -184,7 +181,9 @@ profiles:
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
     split: {mode: sequence, seed: 0, n_train: 600, n_val: 80, n_test: 1000,
-            val_sequences: ["08"], test_sequences: ["09", "10", "11", "12"]}
+            val_sequences: ["08"],
+            test_sequences: ["p00", "p01", "p02", "p03", "p04", "p05", "p06", "p07", "p08", "p09",
+                             "p10", "p11", "p12", "p13", "p14", "p15", "p16", "p17", "p18", "p19"]}
     generation: {shard_size: 25, task_runner: threads, max_workers: 2, icp_threads: 1}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048, closed_form_input: hessian}
