@@ -1,4 +1,4 @@
-"""The README's SQL cookbook runs, as printed, on tables the project generated itself."""
+"""The SQL cookbook (docs/sql.md) runs, as printed, on tables the project generated itself."""
 
 import re
 from pathlib import Path
@@ -11,11 +11,11 @@ from neucov.datasets import KittiOdometryReader
 from neucov.generation import job as generate
 from neucov.sql import connect
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+COOKBOOK = Path(__file__).resolve().parents[1] / "docs" / "sql.md"
 
 
 def cookbook() -> list[str]:
-    blocks = re.findall(r"```sql\n(.*?)```", README.read_text(), flags=re.S)
+    blocks = re.findall(r"```sql\n(.*?)```", COOKBOOK.read_text(), flags=re.S)
     statements = [s.strip() for block in blocks for s in block.split(";")]
     return [
         s for s in statements if s and not all(line.startswith("--") for line in s.splitlines())
@@ -50,7 +50,7 @@ def tables_of_both_engines(sim_root, tmp_path_factory):
 @pytest.mark.slow
 def test_every_cookbook_query_runs_and_answers(tables_of_both_engines):
     queries = cookbook()
-    assert len(queries) >= 4
+    assert len(queries) >= 6
     con = connect(tables_of_both_engines)
     results = {q: con.sql(q).fetchall() for q in queries}
     most_uncertain = next(r for q, r in results.items() if "sigma_x_m" in q)
