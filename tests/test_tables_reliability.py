@@ -113,7 +113,7 @@ def _kill_loop(sim_root, root, n_kills: int, seed: int, env=None) -> list[float]
             proc.wait()
         moments.append(moment)
     # The re-run. Under heavy load a worker has, rarely, died of SIGABRT on its own (3 of about
-    # 120 runs here; cause not found, see the README): one more re-run is what a user would do,
+    # 120 runs here; cause not found, see docs/tables.md): one more re-run is what a user would do,
     # and the tables must be whole after it.
     for _attempt in range(2):
         final = subprocess.run(
@@ -226,7 +226,7 @@ def test_a_damaged_data_file_is_named_and_other_tables_still_query(sim_root, tmp
 def test_readers_outside_neucov_get_sequence_as_a_string(sim_root, tmp_path):
     _run(sim_root, tmp_path, "10:11", 2)
     root = str(tmp_path / "covariances")
-    # The one-liners the README gives.
+    # The one-liners docs/tables.md gives.
     import duckdb
     import polars as pl
     from deltalake import DeltaTable
