@@ -690,6 +690,29 @@ def tune_kalman_command(
 
 @app.command()
 @handle_errors
+def report(
+    dataset: DatasetOpt = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    output: Annotated[
+        Path | None,
+        typer.Option(help="Folder to write into (default: ${data_root}/reports/report)."),
+    ] = None,
+    kf_hash: Annotated[
+        str | None,
+        typer.Option(help="Kalman evaluation to report (default: the newest on these data)."),
+    ] = None,
+) -> None:
+    """The results report from the tables: report.md, report.json and the figures."""
+    from neucov.flows.report import build_report
+
+    result = build_report(_catalog(), _config(profile, overrides), dataset, output, kf_hash)
+    for path in result.files:
+        out.print(str(path))
+
+
+@app.command()
+@handle_errors
 def demo(
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,

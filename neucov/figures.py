@@ -1,12 +1,90 @@
-"""Writing a figure: one place for what every plot of the stages does when it saves.
+"""What every plot of the stages shares: how a figure is made and saved, and how a strategy looks.
 
-The folder is created, the PNG is written beside its final name and moved there, so a reader
-(the MLflow artifact logger, a browser refreshing the reports folder) never sees half a file.
+A figure is a matplotlib.figure.Figure on the Agg canvas (no global backend, no window). It is
+written beside its final name and moved there, so a reader (the MLflow artifact logger, a browser
+refreshing the reports folder) never sees half a file.
+
+:data:`STRATEGY_STYLES` gives each Kalman covariance strategy one (colour, line style) that every
+plot uses, so a strategy looks the same in every figure of a report: a family shares a colour
+(fixed-covariance variants orange, learned blue, oracles green, closed forms purple and brown)
+and its members differ by line style. :func:`strategy_styles` extends it to names it does not
+know (the floor-sensitivity rows ``oracle_floor_x<f>``, new strategies) without a repeat.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
+
+#: (colour, line style) of each strategy; no two the same.
+STRATEGY_STYLES: dict[str, tuple[str, str]] = {
+    "icp_only": ("tab:red", "-"),
+    "fixed": ("tab:orange", "-"),
+    "fixed_test_mean": ("tab:orange", ":"),
+    "fixed_predicted": ("tab:orange", "--"),
+    "untrained": ("tab:gray", "-."),
+    "predicted": ("tab:blue", "-"),
+    "predicted_uncalibrated": ("tab:blue", "--"),
+    "oracle_own_map": ("tab:green", ":"),
+    "oracle_other_draws": ("tab:green", "-"),
+    "hessian": ("tab:purple", ":"),
+    "censi": ("tab:brown", ":"),
+    "hessian_icp": ("tab:purple", "-"),
+    "censi_icp": ("tab:brown", "-"),
+}
+#: Older tables' name of oracle_own_map.
+ALIASES = {"oracle": "oracle_own_map"}
+#: The Monte Carlo covariance (the dataset's ground truth) and the ground-truth path.
+REFERENCE_STYLE = ("black", "-")
+_EXTRA_COLOURS = ("tab:olive", "tab:cyan", "tab:pink", "black", "tab:gray")
+_LINE_STYLES = ("-", "--", ":", "-.")
+
+
+def canonical(strategy: str) -> str:
+    """The strategy's current name (``oracle`` -> ``oracle_own_map``)."""
+    return ALIASES.get(strategy, strategy)
+
+
+def strategy_styles(strategies: Iterable[str]) -> dict[str, tuple[str, str]]:
+    """(colour, line style) for each name: its entry in :data:`STRATEGY_STYLES` (through
+    :data:`ALIASES`), else the next combination no known strategy uses, in sorted order of the
+    unknown names, so the styles of one call are all different."""
+    names = list(dict.fromkeys(strategies))
+    out = {s: STRATEGY_STYLES[canonical(s)] for s in names if canonical(s) in STRATEGY_STYLES}
+    used = set(STRATEGY_STYLES.values())
+    free = ((c, ls) for c in _EXTRA_COLOURS for ls in _LINE_STYLES if (c, ls) not in used)
+    for s in sorted(s for s in names if s not in out):
+        out[s] = next(free, ("black", (0, (1, 4))))
+    return {s: out[s] for s in names}
+
+
+def strategy_style(strategy: str) -> tuple[str, str]:
+    """(colour, line style) of one strategy (an unknown one gets the first free combination;
+    use :func:`strategy_styles` to style several unknown names at once)."""
+    return strategy_styles([strategy])[strategy]
+
+
+def new_figure(width_in: float = 8.0, height_in: float = 6.0):
+    """A Figure with constrained layout on the Agg canvas (nothing global, nothing to close)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def legend_outside(ax, where: str = "right", **kwargs) -> None:
+    """The axes' legend outside the data area, so no line hides under it: to the ``right``, or
+    ``below`` the axes in two columns (long labels, wide plots)."""
+    handles, labels = ax.get_legend_handles_labels()
+    if not handles:
+        return
+    if where == "below":
+        place = {"loc": "upper center", "bbox_to_anchor": (0.5, -0.14), "ncols": 2}
+    else:
+        place = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0)}
+    ax.legend(handles, labels, borderaxespad=0.0, fontsize="small", **place, **kwargs)
 
 
 def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:

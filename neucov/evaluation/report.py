@@ -17,10 +17,15 @@ from neucov.evaluation.sequence import SequenceEvaluation
 
 LABELS = {
     "icp_only": "ICP only",
-    "fixed": "Fixed covariance (sequence mean)",
+    "fixed": "Fixed covariance (training split's mean)",
+    "fixed_test_mean": "Fixed covariance (the test drive's own mean, a reference)",
     "fixed_predicted": "Fixed covariance (mean of the predicted)",
+    "untrained": "Untrained model (the starting point)",
     "predicted": "Predicted covariance",
+    "predicted_uncalibrated": "Predicted covariance, uncalibrated",
     "oracle": "Oracle (Monte Carlo) covariance",
+    "oracle_own_map": "Oracle, own map (Monte Carlo with the filter's map draw)",
+    "oracle_other_draws": "Oracle, other map draws (the honest ceiling)",
     "hessian": "Hessian (closed form at ground truth)",
     "censi": "Censi (closed form at ground truth)",
     "hessian_icp": "Hessian (closed form at the ICP result)",
@@ -41,9 +46,19 @@ def label(strategy: str) -> str:
     return LABELS.get(strategy, strategy)
 
 
-def _rank(strategy: str) -> tuple[int, str]:
+def _rank(strategy: str) -> tuple[int, float, str]:
+    """Sort key: the order of LABELS (floor-sensitivity rows after the oracles, by factor),
+    unknown names last, by name."""
     names = list(LABELS)
-    return (names.index(strategy) if strategy in names else len(names), strategy)
+    if strategy in names:
+        return (names.index(strategy), 0.0, strategy)
+    if strategy.startswith("oracle_floor_x"):
+        try:
+            factor = float(strategy[len("oracle_floor_x") :])
+        except ValueError:
+            factor = math.inf
+        return (names.index("oracle_other_draws"), factor, strategy)
+    return (len(names), 0.0, strategy)
 
 
 def mean_interval(values: Sequence[float]) -> tuple[float, float, float]:

@@ -11,28 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.evaluation.report import LABELS, label
+from neucov.evaluation.report import label
 from neucov.evaluation.sequence import SequenceEvaluation
-from neucov.figures import save_figure
+from neucov.figures import legend_outside, new_figure, save_figure, strategy_styles
 from neucov.kalman.metrics import covariance_ellipse
 
-_COLOURS = {
-    "icp_only": "tab:red",
-    "fixed": "tab:orange",
-    "predicted": "tab:blue",
-    "oracle": "tab:green",
-    "hessian": "tab:purple",
-    "censi": "tab:brown",
-}
+#: Per-frame positions and errors written beside the plots (the data they are drawn from).
+FRAMES_SUFFIX = "frames.parquet"
 
 
 def _figure(width_in: float = 8.0, height_in: float = 6.0):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+    return new_figure(width_in, height_in)
 
 
 def _save(fig, path: str | Path) -> Path:
@@ -54,17 +43,21 @@ def plot_trajectories(
     fig = _figure()
     ax = fig.add_subplot()
     gt = evaluation.T_gt[:, :3, 3]
+    ran = _ran(evaluation, strategies)
+    styles = strategy_styles(r.strategy for r in ran)
     ax.plot(gt[:, 0], gt[:, 1], "k-", lw=2.5, alpha=0.4, label="ground truth")
-    for r in _ran(evaluation, strategies):
+    for r in ran:
         p = r.poses[:, :3, 3]
-        ax.plot(
-            p[:, 0], p[:, 1], "-", lw=1, color=_COLOURS.get(r.strategy), label=label(r.strategy)
-        )
+        colour, style = styles[r.strategy]
+        ax.plot(p[:, 0], p[:, 1], ls=style, lw=1, color=colour, label=label(r.strategy))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"sequence {evaluation.sequence}: trajectories (top view)")
-    ax.legend(fontsize="small")
+    ax.set_title(
+        f"sequence {evaluation.sequence}: trajectories (top view; the errors are in "
+        "the position-error plot)"
+    )
+    legend_outside(ax)
     return _save(fig, path)
 
 
@@ -72,19 +65,23 @@ def plot_position_errors(
     evaluation: SequenceEvaluation, path: str | Path, strategies: Sequence[str] | None = None
 ) -> Path:
     """Position error |p_est - p_gt| (metres) of each strategy over time (seconds)."""
-    fig = _figure(9.0, 4.5)
+    fig = _figure(10.0, 4.5)
     ax = fig.add_subplot()
     t = evaluation.times_s - evaluation.times_s[0]
     gt = evaluation.T_gt[:, :3, 3]
-    for r in _ran(evaluation, strategies):
+    ran = _ran(evaluation, strategies)
+    styles = strategy_styles(r.strategy for r in ran)
+    for r in ran:
         # Floored at 1 micrometre so the log axis can show an exact estimate.
         err = np.maximum(np.linalg.norm(r.poses[:, :3, 3] - gt, axis=1), 1e-6)
-        ax.plot(t, err, "-", lw=1.2, color=_COLOURS.get(r.strategy), label=label(r.strategy))
+        colour, style = styles[r.strategy]
+        ax.plot(t, err, ls=style, lw=1.2, color=colour, label=label(r.strategy))
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position error (m)")
     ax.set_yscale("log")
+    ax.grid(True, which="major", alpha=0.3)
     ax.set_title(f"sequence {evaluation.sequence}: position error per strategy")
-    ax.legend(fontsize="small")
+    legend_outside(ax)
     return _save(fig, path)
 
 
@@ -127,28 +124,72 @@ def plot_covariance_ellipses(
             (n_sigma * np.sqrt(np.linalg.eigvalsh(C_xy[k]).max()) for k in ok), default=1.0
         )
         scale = 0.02 * extent / largest if largest > 0 else 1.0
+    colour, style = strategy_styles([strategy])[strategy]
     fig = _figure()
     ax = fig.add_subplot()
     ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1, alpha=0.5, label="ground truth")
     for k in ok:
         e = gt[k, :2] + scale * covariance_ellipse(C_xy[k], n_sigma)
-        ax.plot(e[:, 0], e[:, 1], "-", lw=0.8, color=_COLOURS.get(strategy, "tab:blue"))
+        ax.plot(e[:, 0], e[:, 1], ls=style, lw=0.8, color=colour)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(
-        f"sequence {evaluation.sequence}: {LABELS.get(strategy, strategy)}, "
+        f"sequence {evaluation.sequence}: {label(strategy)},\n"
         f"{n_sigma:g}-sigma x-y ellipses, magnified x{scale:.3g}"
     )
     return _save(fig, path)
 
 
+def frame_errors(evaluation: SequenceEvaluation) -> list[dict]:
+    """Rows (one per frame and strategy that ran, plus ``ground_truth``): sequence, seed,
+    frame, time_s (from the first frame), the world position x_m, y_m, z_m and the position
+    error error_m (metres; 0 for the ground truth)."""
+    t = evaluation.times_s - evaluation.times_s[0]
+    gt = evaluation.T_gt[:, :3, 3]
+    tracks = [("ground_truth", gt)] + [
+        (r.strategy, r.poses[:, :3, 3]) for r in _ran(evaluation, None)
+    ]
+    return [
+        {
+            "sequence": evaluation.sequence,
+            "seed": int(evaluation.seed),
+            "strategy": name,
+            "frame": int(f),
+            "time_s": float(t[k]),
+            "x_m": float(p[k, 0]),
+            "y_m": float(p[k, 1]),
+            "z_m": float(p[k, 2]),
+            "error_m": float(np.linalg.norm(p[k] - gt[k])),
+        }
+        for name, p in tracks
+        for k, f in enumerate(evaluation.frames)
+    ]
+
+
+def write_frame_errors(evaluation: SequenceEvaluation, path: str | Path) -> Path:
+    """:func:`frame_errors` as a Parquet file (written beside its name, then moved there)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(pa.Table.from_pylist(frame_errors(evaluation)), tmp)
+    tmp.replace(path)
+    return path
+
+
 def plot_evaluation(
     evaluation: SequenceEvaluation, folder: str | Path, stem: str | None = None
 ) -> list[Path]:
-    """All plots of one sequence into `folder`: trajectories, errors, ellipses per strategy."""
+    """All plots of one sequence into `folder`: trajectories, errors, ellipses per strategy;
+    returns the plots. The per-frame positions and errors they are drawn from are written
+    beside them too (``<stem>-frames.parquet``, :func:`write_frame_errors`), the input of the
+    report's error-over-time figure (neucov.evaluation.report_figures)."""
     folder = Path(folder)
     stem = stem or f"kf-{evaluation.sequence}"
+    write_frame_errors(evaluation, folder / f"{stem}-{FRAMES_SUFFIX}")
     paths = [
         plot_trajectories(evaluation, folder / f"{stem}-trajectories.png"),
         plot_position_errors(evaluation, folder / f"{stem}-position-error.png"),

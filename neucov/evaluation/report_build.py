@@ -1,0 +1,402 @@
+"""`write_report`: the results report (report.md, report.json, figures) generated from the tables.
+
+Every number is read from the tables (covariances, predictions, kf_results, configs, trials), each
+at the version it had when the report started (the versions are in the header), and computed by
+neucov.evaluation.report_tables; the figures come from neucov.evaluation.report_figures. Nothing
+is typed in: running the report again on the same table versions gives the same numbers.
+
+The header says what produced the numbers: profile, the covariances' config hash, the Kalman
+evaluation's config hash and the models, the code's git commit (the package version outside a
+checkout), the date (UTC), the machine (processor, cores, memory) and the table versions.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import os
+import platform
+import subprocess
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from neucov import tables as tbl
+from neucov.errors import DataError
+from neucov.evaluation import report_figures, report_tables
+from neucov.evaluation.report import label
+from neucov.store import CovarianceStore
+
+#: The tables a report reads.
+TABLES = ("covariances", "predictions", "kf_results", "configs", "trials")
+
+
+@dataclass(frozen=True)
+class ReportSources:
+    """Where a report's numbers come from.
+
+    config_hash, engine : the covariance rows (Table 2's targets and baselines, the figures).
+    tables : table name -> root (a local folder or URL), at least those of :data:`TABLES`.
+    kf_config_hash : the Kalman evaluation to report (default: the newest one made on
+        config_hash's covariances, else the newest one).
+    kl_direction : the direction the calibrated closed-form baselines are fitted in
+        (the train section's kl_direction).
+    map_draws : the prior-map draws of the trials (the noise reference's halves).
+    reader_for : sequence -> dataset reader (poses and scans of the map figure).
+    segments_for : sequence -> {frame: segment} (the per-segment breakdown; {} for none).
+    frames_root : the Kalman plots' folder (reports/kalman), holding per evaluation hash the
+        per-frame errors written with its plots (neucov.evaluation.trajectory_plots).
+    model_info : model URI -> what the tracking store knows of it (its run id and metrics:
+        the header's mlflow_runs); {} for nothing.
+    """
+
+    profile: str
+    config_hash: str
+    engine: str
+    tables: Mapping[str, str]
+    kf_config_hash: str | None = None
+    kl_direction: str = "target_to_prediction"
+    map_draws: int = 1
+    reader_for: Callable[[str], Any] | None = None
+    segments_for: Callable[[str], Mapping[int, str]] | None = None
+    frames_root: Path | None = None
+    model_info: Callable[[str], Mapping[str, Any]] | None = None
+
+
+@dataclass(frozen=True)
+class Report:
+    markdown: str
+    data: dict[str, Any]
+    files: list[Path]
+
+
+# -- header -----------------------------------------------------------------------------------
+
+
+def code_version() -> dict[str, Any]:
+    """{"commit", "source", "dirty"}: the git commit of the checkout the package is imported
+    from (dirty: tracked files changed), else the package version (source "package")."""
+    import neucov
+
+    here = Path(neucov.__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=here, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        return {"commit": commit, "source": "git", "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": f"neucov {neucov.__version__}", "source": "package", "dirty": False}
+
+
+def machine() -> dict[str, Any]:
+    """Processor name, logical cores, memory (GiB) and platform of this machine."""
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        memory = math.nan
+    return {
+        "processor": name,
+        "cores": os.cpu_count(),
+        "memory_gib": round(memory, 1),
+        "platform": platform.platform(),
+    }
+
+
+def table_versions(roots: Mapping[str, str]) -> dict[str, int | None]:
+    """Each table's current Delta version (None: no table yet)."""
+    return {name: tbl.version(roots[name]) for name in TABLES if name in roots}
+
+
+def _config_summary(con, config_hash: str) -> dict[str, Any]:
+    row = con.execute(
+        "SELECT profile, config FROM configs WHERE config_hash = ?", [config_hash]
+    ).fetchone()
+    if row is None:
+        return {}
+    cfg = json.loads(row[1])
+    p, lm = cfg.get("perturbation", {}), cfg.get("local_map", {})
+    return {
+        "profile": row[0],
+        "regime": p.get("regime"),
+        "n_trials": p.get("n_trials"),
+        "sigma_m": p.get("sigma_m"),
+        "sigma_deg": p.get("sigma_deg"),
+        "map_draws": lm.get("map_draws"),
+        "split_mode": cfg.get("split", {}).get("mode"),
+    }
+
+
+# -- choosing the Kalman evaluation -----------------------------------------------------------
+
+
+def choose_kf_hash(
+    rows: Sequence[Mapping[str, Any]], history: Sequence[Mapping[str, Any]], config_hash: str
+) -> tuple[str | None, str]:
+    """(evaluation hash, why): the newest kf_results evaluation whose commits say it ran on
+    ``config_hash``'s covariances, else the newest evaluation; (None, why) without rows."""
+    if not rows:
+        return None, "the kf_results table has no rows"
+    newest: dict[str, Any] = {}
+    for r in rows:
+        h = r["config_hash"]
+        newest[h] = max(newest.get(h, r["created_at"]), r["created_at"])
+    on_ours = set()
+    for commit in history:
+        try:
+            params = json.loads(commit.get("params") or "{}")
+        except (TypeError, ValueError):
+            continue
+        if isinstance(params, dict) and params.get("covariance_config_hash") == config_hash:
+            on_ours.add(commit.get("config_hash"))
+    candidates = [h for h in newest if h in on_ours]
+    if candidates:
+        return max(candidates, key=newest.__getitem__), f"newest on covariances {config_hash}"
+    return max(newest, key=newest.__getitem__), (
+        f"newest evaluation (none records covariances {config_hash})"
+    )
+
+
+# -- Table 2 inputs ---------------------------------------------------------------------------
+
+
+def _model_label(name: str | None, uri: str, names: Sequence[str | None]) -> str:
+    from neucov.learning.scoring import LABELS
+
+    text = LABELS.get(name or "", name or uri)
+    return f"{text} ({uri})" if list(names).count(name) > 1 or not name else text
+
+
+def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
+    """(keys, Y_gt, predictions, baselines, segments, models) of the test scans; see
+    report_tables.table2_rows. Raises DataError without test rows."""
+    from neucov.learning import table2
+    from neucov.learning.loss import fit_closed_form_scale
+    from neucov.learning.scoring import CLOSED_FORM_ROWS
+
+    h, engine = sources.config_hash, sources.engine
+    test = [r for r in store.rows(h, engine, split="test") if np.isfinite(r.Y).all()]
+    train = [r for r in store.rows(h, engine, split="train") if np.isfinite(r.Y).all()]
+    if not test:
+        raise DataError(
+            f"no test rows for config hash {h}, engine {engine}", store.uri("covariances")
+        )
+    keys = [(r.sequence, r.frame) for r in test]
+    index = {k: i for i, k in enumerate(keys)}
+    Y_gt = np.stack([r.Y for r in test])
+    by_model: dict[str, tuple[str | None, np.ndarray]] = {}
+    for seq, frame, cov, uri, name in con.execute(
+        "SELECT sequence, frame, cov, model_uri, model_name FROM predictions ORDER BY model_uri"
+    ).fetchall():
+        i = index.get((str(seq), int(frame)))
+        if i is None:
+            continue
+        Y = by_model.setdefault(uri, (name, np.full_like(Y_gt, np.nan)))[1]
+        Y[i] = np.asarray(cov, dtype=np.float64).reshape(6, 6)
+    names = [n for n, _ in by_model.values()]
+    predictions = {_model_label(n, uri, names): Y for uri, (n, Y) in by_model.items()}
+    models = [{"model_uri": uri, "model_name": n} for uri, (n, _) in by_model.items()]
+    baselines: dict[str, tuple[str, np.ndarray, np.ndarray | None]] = {}
+    if train:
+        mean = np.stack([r.Y for r in train]).mean(axis=0)
+        baselines["mean covariance (train)"] = ("baseline", np.broadcast_to(mean, Y_gt.shape), None)
+    for text, kind, column in CLOSED_FORM_ROWS:
+        C = np.stack([r.closed_form(column) for r in test])
+        if np.isfinite(C).all(axis=(1, 2)).any():
+            baselines[text] = (kind, C, None)
+        C_train = np.stack([r.closed_form(column) for r in train]) if train else None
+        if kind == "baseline" and C_train is not None and np.isfinite(C_train).all():
+            import torch
+
+            Y_train = torch.as_tensor(np.stack([r.Y for r in train]))
+            s = fit_closed_form_scale(Y_train, torch.as_tensor(C_train), sources.kl_direction)
+            baselines[f"{text} x {s:.3g} (scale fitted on train)"] = ("baseline", s * C, None)
+    Y_even, Y_odd = table2.trial_halves(
+        store.uri("trials"), keys, h, engine, sources.map_draws
+    ) if "trials" in store.tables else (None, None)  # fmt: skip
+    if Y_even is not None and np.isfinite(Y_even).all(axis=(1, 2)).any():
+        baselines["noise reference (MC half vs half)"] = ("reference", Y_even, Y_odd)
+    segments = None
+    if sources.segments_for is not None:
+        by_seq = {s: sources.segments_for(s) for s in sorted({k[0] for k in keys})}
+        segments = [by_seq[s].get(f) for s, f in keys]
+    return keys, Y_gt, predictions, baselines, segments, models
+
+
+# -- the report -------------------------------------------------------------------------------
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (dt.datetime, dt.date)):
+        return value.isoformat()
+    if isinstance(value, Path):
+        return str(value)
+    return str(value)
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN: non-finite floats become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def write_report(sources: ReportSources, out_dir: str | Path) -> Report:
+    """Write report.md, report.json and the figures into ``out_dir``; returns what it wrote."""
+    from neucov.sql import connect
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    roots = {n: str(r) for n, r in sources.tables.items() if n in TABLES}
+    versions = table_versions(roots)
+    pinned = {n: v for n, v in versions.items() if v is not None}
+    con = connect(roots, pinned)
+    store = CovarianceStore(roots, versions.get("covariances"))
+    try:
+        kf_all = con.execute("SELECT * FROM kf_results").to_arrow_table().to_pylist()
+        kf_hash, why = (
+            (sources.kf_config_hash, "given")
+            if sources.kf_config_hash
+            else choose_kf_hash(kf_all, tbl.history(roots["kf_results"]) if kf_all else [],
+                                sources.config_hash)
+        )  # fmt: skip
+        kf = [r for r in kf_all if r["config_hash"] == kf_hash]
+        keys, Y_gt, predictions, baselines, segments, models = table2_inputs(store, con, sources)
+        config = _config_summary(con, sources.config_hash)
+    finally:
+        con.close()
+    t2 = report_tables.table2_rows(Y_gt, predictions, baselines, segments)
+    t3 = report_tables.table3(kf)
+    header = {
+        "profile": sources.profile,
+        "covariance_config_hash": sources.config_hash,
+        "engine": sources.engine,
+        "kalman_config_hash": kf_hash,
+        "kalman_config_chosen": why,
+        "models": models,
+        "code": code_version(),
+        "date_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "machine": machine(),
+        "tables": {n: {"root": roots[n], "version": versions[n]} for n in versions},
+        "config": config,
+        "mlflow_runs": [
+            dict(info)
+            for info in (
+                sources.model_info(m["model_uri"]) if sources.model_info else {} for m in models
+            )
+            if info
+        ],
+    }
+    figures = report_figures.write_figures(
+        out_dir, store, sources, keys, Y_gt, predictions, t3, kf_hash
+    )
+    data = {
+        "header": header,
+        "table2": {"test_scans": [list(k) for k in keys], "rows": t2},
+        "table3": t3,
+        "figures": {k: (str(v.name) if isinstance(v, Path) else v) for k, v in figures.items()},
+    }
+    text = markdown(data)
+    (out_dir / "report.md").write_text(text)
+    (out_dir / "report.json").write_text(
+        json.dumps(_finite(data), indent=1, default=_json_default) + "\n"
+    )
+    files = [out_dir / "report.md", out_dir / "report.json"]
+    files += [v for v in figures.values() if isinstance(v, Path)]
+    return Report(text, data, files)
+
+
+def header_markdown(h: Mapping[str, Any]) -> str:
+    code, m = h["code"], h["machine"]
+    commit = code["commit"] + (" (with uncommitted changes)" if code.get("dirty") else "")
+    versions = ", ".join(
+        f"{n} v{t['version']}" if t["version"] is not None else f"{n} (none)"
+        for n, t in h["tables"].items()
+    )
+    lines = [
+        f"- profile `{h['profile']}`; covariances config hash `{h['covariance_config_hash']}` "
+        f"(engine {h['engine']})",
+        f"- Kalman evaluation config hash `{h['kalman_config_hash']}` "
+        f"({h['kalman_config_chosen']})",
+        f"- code: {'commit' if code['source'] == 'git' else 'package'} `{commit}`",
+        f"- date (UTC): {h['date_utc']}",
+        f"- machine: {m['processor']}, {m['cores']} cores, {m['memory_gib']} GiB memory",
+        f"- tables read: {versions}",
+    ]
+    c = h.get("config") or {}
+    if c:
+        lines.append(
+            f"- covariances: regime `{c.get('regime')}`, {c.get('n_trials')} trials per scan from "
+            f"sigma {c.get('sigma_m')} m / {c.get('sigma_deg')} deg, {c.get('map_draws')} map "
+            f"draw(s), split mode `{c.get('split_mode')}`"
+        )
+    for model in h.get("models", []):
+        lines.append(f"- model `{model['model_name']}`: {model['model_uri']}")
+    for run in h.get("mlflow_runs", []):
+        lines.append(
+            "- MLflow run " + ", ".join(f"{k} {v}" for k, v in run.items() if v is not None)
+        )
+    return "\n".join(lines)
+
+
+def markdown(data: Mapping[str, Any]) -> str:
+    """report.md: header, Table 2, Table 3, figures."""
+    t3, figures = data["table3"], data["figures"]
+    drives = ", ".join(f"{s} seed {k}" for s, k in t3["drives"]) or "none"
+    parts = [
+        "# neucov results",
+        "",
+        header_markdown(data["header"]),
+        "",
+        "## Table 2: covariance prediction on the test scans",
+        "",
+        f"{len(data['table2']['test_scans'])} test scans. KL(Y‖Ŷ) = KL(N(0, Y) ‖ N(0, Ŷ)) with Y "
+        "the Monte Carlo covariance, Ŷ the method's; KL(Ŷ‖Y) is the paper's direction. Both "
+        "floored with diag((1 mm)², (0.1 mrad)²) on each side (neucov.learning.loss). The "
+        "noise reference is KL between the two halves of each scan's trials.",
+        "",
+        report_tables.table2_markdown(data["table2"]["rows"]),
+        "",
+        "## Table 3: Kalman filter per measurement covariance",
+        "",
+        f"Drives: {drives}. Means over the drives with 95% Student-t intervals; NEES is the "
+        "6-D pose NEES averaged over a drive's frames, inside its 95% chi-square bounds or not. "
+        "Paired differences are per drive against the fixed covariance (negative: better), "
+        "and the gap share is (ADE_fixed - ADE) / (ADE_fixed - ADE_oracle_other_draws).",
+        "",
+        report_tables.table3_markdown(t3) if t3["strategies"] else "No Kalman results.",
+        "",
+        "## Figures",
+        "",
+    ]
+    for key, value in figures.items():
+        if key.endswith("_note"):
+            continue
+        note = figures.get(f"{key}_note", "")
+        parts += [f"![{key}]({value})", "", note, ""] if note else [f"![{key}]({value})", ""]
+    return "\n".join(parts).rstrip() + "\n"
+
+
+__all__ = ["Report", "ReportSources", "choose_kf_hash", "code_version", "label", "write_report"]
