@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from neucov import tables as tbl
-from neucov.errors import DataError
 from neucov.evaluation import report_figures, report_tables
 from neucov.evaluation.report import label
 from neucov.store import CovarianceStore
@@ -185,7 +184,8 @@ def _model_label(name: str | None, uri: str, names: Sequence[str | None]) -> str
 
 def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
     """(keys, Y_gt, predictions, baselines, segments, models) of the test scans; see
-    report_tables.table2_rows. Raises DataError without test rows."""
+    report_tables.table2_rows. No test rows: no keys, an empty (0, 6, 6) Y_gt and nothing to
+    score (the report says so)."""
     from neucov.learning import table2
     from neucov.learning.loss import fit_closed_form_scale
     from neucov.learning.scoring import CLOSED_FORM_ROWS
@@ -194,9 +194,7 @@ def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
     test = [r for r in store.rows(h, engine, split="test") if np.isfinite(r.Y).all()]
     train = [r for r in store.rows(h, engine, split="train") if np.isfinite(r.Y).all()]
     if not test:
-        raise DataError(
-            f"no test rows for config hash {h}, engine {engine}", store.uri("covariances")
-        )
+        return [], np.zeros((0, 6, 6)), {}, {}, None, []
     keys = [(r.sequence, r.frame) for r in test]
     index = {k: i for i, k in enumerate(keys)}
     Y_gt = np.stack([r.Y for r in test])
@@ -215,7 +213,11 @@ def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
     baselines: dict[str, tuple[str, np.ndarray, np.ndarray | None]] = {}
     if train:
         mean = np.stack([r.Y for r in train]).mean(axis=0)
-        baselines["mean covariance (train)"] = ("baseline", np.broadcast_to(mean, Y_gt.shape), None)
+        baselines["mean covariance (train)"] = (
+            "baseline",
+            np.broadcast_to(mean, Y_gt.shape).copy(),
+            None,
+        )
     for text, kind, column in CLOSED_FORM_ROWS:
         C = np.stack([r.closed_form(column) for r in test])
         if np.isfinite(C).all(axis=(1, 2)).any():
@@ -275,7 +277,7 @@ def write_report(sources: ReportSources, out_dir: str | Path) -> Report:
     con = connect(roots, pinned)
     store = CovarianceStore(roots, versions.get("covariances"))
     try:
-        kf_all = con.execute("SELECT * FROM kf_results").to_arrow_table().to_pylist()
+        kf_all = con.sql("SELECT * FROM kf_results").to_arrow_table().to_pylist()
         kf_hash, why = (
             (sources.kf_config_hash, "given")
             if sources.kf_config_hash
@@ -377,7 +379,9 @@ def markdown(data: Mapping[str, Any]) -> str:
         "floored with diag((1 mm)², (0.1 mrad)²) on each side (neucov.learning.loss). The "
         "noise reference is KL between the two halves of each scan's trials.",
         "",
-        report_tables.table2_markdown(data["table2"]["rows"]),
+        report_tables.table2_markdown(data["table2"]["rows"])
+        if data["table2"]["rows"]
+        else f"No test rows for config hash {data['header']['covariance_config_hash']}.",
         "",
         "## Table 3: Kalman filter per measurement covariance",
         "",
@@ -393,6 +397,9 @@ def markdown(data: Mapping[str, Any]) -> str:
     ]
     for key, value in figures.items():
         if key.endswith("_note"):
+            name = key[: -len("_note")]
+            if name not in figures:
+                parts += [f"- {name}: not drawn, {value}", ""]
             continue
         note = figures.get(f"{key}_note", "")
         parts += [f"![{key}]({value})", "", note, ""] if note else [f"![{key}]({value})", ""]

@@ -253,6 +253,18 @@ def write_figures(
     if seq is None:
         return {"covariance_along_drive_note": "no test scans"}
     rows = store.rows(sources.config_hash, sources.engine, sequence=seq)
+    if not rows:
+        out["covariance_along_drive_note"] = f"no covariance rows on sequence {seq}"
+        rows = None
+    if rows is not None:
+        out.update(_covariance_figures(out_dir, sources, rows, seq, keys, Y_gt, model))
+    if t3["strategies"] or kf_hash:
+        out.update(_kalman_figures(out_dir, sources, t3, kf_hash, seq, seed))
+    return out
+
+
+def _covariance_figures(out_dir, sources, rows, seq, keys, Y_gt, model) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     frames = np.array([r.frame for r in rows])
     Y = np.stack([r.Y for r in rows])
     test = np.array([r.split == "test" for r in rows])
@@ -288,6 +300,11 @@ def write_figures(
         out["ellipses_on_map_note"] = f"{N_SIGMA:g}-sigma x-y ellipses magnified x{factor:g}" + (
             "" if model else "; no model in the predictions table: Monte Carlo only"
         )
+    return out
+
+
+def _kalman_figures(out_dir, sources, t3, kf_hash, seq, seed) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     series = frame_series(sources.frames_root, kf_hash, seq, seed)
     if series:
         out["error_over_time"] = plot_error_over_time(
