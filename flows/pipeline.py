@@ -16,6 +16,7 @@ from prefect.artifacts import create_markdown_artifact
 from neucov.flows.catalog import Catalog
 from neucov.flows.evaluate import evaluate_kalman
 from neucov.flows.generate import generate_covariances
+from neucov.flows.report import build_report
 from neucov.flows.spec import RunSpec, run_namer
 from neucov.flows.train import evaluate_covariance_model, train_covariance_model
 
@@ -126,7 +127,7 @@ def neucov_pipeline(
     sequences = [sequence] if sequence else list(cfg.sim.sequences)
     stages: dict[str, float] = {}
     compared = [m for m in cfg.train.compare_closed_form_inputs if m != cfg.model.closed_form_input]
-    n_stages = 5 + (cfg.perturbation.regime == "deployment") + len(compared)
+    n_stages = 6 + (cfg.perturbation.regime == "deployment") + len(compared)
 
     def stage(name: str, fn, *args, **kwargs):
         print(f"[neucov] stage {len(stages) + 1}/{n_stages}: {name}")
@@ -169,6 +170,8 @@ def neucov_pipeline(
         sequences=kalman_sequences,
         model_uri=trained["model_uri"],
     )
+    kf_hash = kf_rows[0]["config_hash"] if kf_rows else None
+    stage("report (Tables 2 and 3, figures)", build_report, catalog, cfg, dataset, None, kf_hash)
     summary = pipeline_summary(
         catalog, generated, trained, models, kf_rows, stages, cfg, held, kalman_sequences, regime
     )
@@ -266,5 +269,6 @@ def pipeline_summary(
             '- failures: `neucov sql "SELECT * FROM failures"`; Kalman results: '
             '`neucov sql "SELECT strategy, ade_m, fde_m, nees_mean, nis_mean FROM kf_results"`',
             f"- plots: {reports}/ (trajectories, errors, ellipses) and the MLflow artifacts",
+            f"- the report from the tables: {reports}/report/report.md (`neucov report`)",
         ]
     )

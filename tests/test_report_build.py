@@ -306,3 +306,41 @@ def test_every_strategy_has_its_own_colour_and_line_style():
     assert strategy_styles(["oracle"])["oracle"] == STRATEGY_STYLES["oracle_own_map"]
     # The same name keeps its style whatever else is drawn beside it.
     assert strategy_styles(["predicted", "new_a"])["predicted"] == styles["predicted"]
+
+
+def test_the_report_command_writes_the_folder_from_the_catalogs_tables(tmp_path, monkeypatch):
+    """`neucov report -p test`: the catalog's tables, the profile's hash, the default folder."""
+    from typer.testing import CliRunner
+
+    from neucov.flows.catalog import Catalog
+    from neucov.flows.cli import app
+
+    monkeypatch.delenv("NEUCOV_TABLES_ROOT", raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    catalog_file = Path(__file__).resolve().parents[1] / "data_catalog.yaml"
+    catalog = Catalog.load(catalog_file, tmp_path)
+    h = catalog.config("test").result_hash()
+    rng = np.random.default_rng(3)
+    rows = [{**_cov_row(f, "test" if f % 2 else "train", _spd(rng)), "config_hash": h}
+            for f in range(6)]  # fmt: skip
+    tables.write(catalog.table_uri("covariances"), "covariances",
+                 tables.to_table("covariances", rows, "00"))  # fmt: skip
+    for seq in ("00", "01"):
+        kf = [_kf_row("fixed", 0.02, 0.03, nees=6.0), _kf_row("icp_only", 0.03, 0.04)]
+        tables.write(catalog.table_uri("kf_results"), "kf_results",
+                     tables.to_table("kf_results", kf, seq),
+                     {"config_hash": KF_HASH,
+                      "params": json.dumps({"covariance_config_hash": h})})  # fmt: skip
+    result = CliRunner().invoke(
+        app, ["--catalog", str(catalog_file), "--data-root", str(tmp_path), "report", "-p", "test"]
+    )
+    assert result.exit_code == 0, result.output
+    folder = tmp_path / "reports" / "report"
+    data = json.loads((folder / "report.json").read_text())
+    assert data["header"]["covariance_config_hash"] == h
+    assert data["header"]["kalman_config_hash"] == KF_HASH
+    assert data["table3"]["strategies"]["fixed"]["n_drives"] == 2
+    assert (folder / "covariance_along_drive.png").is_file()
+    # No simulated sequence on disk: the map figure says why instead of failing the report.
+    text = (folder / "report.md").read_text()
+    assert "ellipses_on_map: not drawn, sequence 00 does not read" in text

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from neucov.errors import NeucovError
 from neucov.evaluation.report import label
 from neucov.figures import (
     REFERENCE_STYLE,
@@ -281,10 +282,15 @@ def _covariance_figures(out_dir, sources, rows, seq, keys, Y_gt, model) -> dict[
         frames, Y, test, out_dir / "covariance_along_drive.png",
         f"sequence {seq}: Monte Carlo covariance along the drive", pred,
     )  # fmt: skip
-    reader = sources.reader_for(seq) if sources.reader_for is not None else None
+    reader, why = None, "no dataset reader: poses unknown"
+    if sources.reader_for is not None:
+        try:
+            reader = sources.reader_for(seq)
+        except NeucovError as exc:  # the tables outlive the dataset: draw what they hold
+            why = f"sequence {seq} does not read: {exc}"
     mine = [i for i, k in enumerate(keys) if k[0] == seq]
     if reader is None:
-        out["ellipses_on_map_note"] = "no dataset reader: poses unknown"
+        out["ellipses_on_map_note"] = why
     elif len(mine) < 2:
         out["ellipses_on_map_note"] = f"fewer than 2 test scans on sequence {seq}"
     else:
