@@ -64,6 +64,16 @@ def strategy_style(strategy: str) -> tuple[str, str]:
     return strategy_styles([strategy])[strategy]
 
 
+def nice_factor(x: float) -> float:
+    """The largest of 1, 2, 5 x 10^k not above x: a magnification a reader can quote."""
+    import math
+
+    if not math.isfinite(x) or x <= 0:
+        return 1.0
+    k = math.floor(math.log10(x))
+    return max(m * 10.0**k for m in (1, 2, 5) if m * 10.0**k <= x)
+
+
 def new_figure(width_in: float = 8.0, height_in: float = 6.0):
     """A Figure with constrained layout on the Agg canvas (nothing global, nothing to close)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg

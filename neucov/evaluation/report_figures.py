@@ -27,6 +27,7 @@ from neucov.figures import (
     canonical,
     legend_outside,
     new_figure,
+    nice_factor,
     save_figure,
     strategy_styles,
 )
@@ -44,14 +45,6 @@ def _save(fig, path: Path) -> Path:
 
 def _sigma3(Y: np.ndarray, axis: int, scale: float) -> np.ndarray:
     return N_SIGMA * np.sqrt(np.clip(Y[..., axis, axis], 0.0, None)) * scale
-
-
-def nice_factor(x: float) -> float:
-    """The largest of 1, 2, 5 x 10^k not above x (a magnification a reader can quote)."""
-    if not math.isfinite(x) or x <= 0:
-        return 1.0
-    k = math.floor(math.log10(x))
-    return max(m * 10.0**k for m in (1, 2, 5) if m * 10.0**k <= x)
 
 
 def plot_covariance_along_drive(

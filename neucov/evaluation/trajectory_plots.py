@@ -13,7 +13,7 @@ import numpy as np
 
 from neucov.evaluation.report import label
 from neucov.evaluation.sequence import SequenceEvaluation
-from neucov.figures import legend_outside, new_figure, save_figure, strategy_styles
+from neucov.figures import legend_outside, new_figure, nice_factor, save_figure, strategy_styles
 from neucov.kalman.metrics import covariance_ellipse
 
 #: Per-frame positions and errors written beside the plots (the data they are drawn from).
@@ -36,35 +36,56 @@ def _ran(evaluation: SequenceEvaluation, strategies: Sequence[str] | None):
     ]
 
 
+def track_errors_m(evaluation: SequenceEvaluation, poses: np.ndarray) -> np.ndarray:
+    """(F, 2) along-track and cross-track (left positive) position errors, metres: the world
+    error p_est - p_gt in the ground-truth LiDAR frame (x forward, y left)."""
+    R = evaluation.T_gt[:, :3, :3]
+    d = poses[:, :3, 3] - evaluation.T_gt[:, :3, 3]
+    return np.einsum("fji,fj->fi", R, d)[:, :2]
+
+
 def plot_trajectories(
     evaluation: SequenceEvaluation, path: str | Path, strategies: Sequence[str] | None = None
 ) -> Path:
-    """Top view (world x-y, metres) of the ground truth and each strategy's trajectory."""
-    fig = _figure()
-    ax = fig.add_subplot()
-    gt = evaluation.T_gt[:, :3, 3]
+    """Each strategy's trajectory as its deviation from the ground truth over time: along-track
+    and cross-track error (cm), with the drive's top view beside them for orientation.
+    Trajectories overlaid on a map of the drive would differ by less than a line width."""
+    fig = _figure(12.0, 6.0)
+    grid = fig.add_gridspec(2, 2, width_ratios=(3, 1))
+    ax_a = fig.add_subplot(grid[0, 0])
+    ax_c = fig.add_subplot(grid[1, 0], sharex=ax_a)
+    ax_map = fig.add_subplot(grid[:, 1])
+    t = evaluation.times_s - evaluation.times_s[0]
     ran = _ran(evaluation, strategies)
     styles = strategy_styles(r.strategy for r in ran)
-    ax.plot(gt[:, 0], gt[:, 1], "k-", lw=2.5, alpha=0.4, label="ground truth")
     for r in ran:
-        p = r.poses[:, :3, 3]
+        e = 100.0 * track_errors_m(evaluation, r.poses)
         colour, style = styles[r.strategy]
-        ax.plot(p[:, 0], p[:, 1], ls=style, lw=1, color=colour, label=label(r.strategy))
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(
-        f"sequence {evaluation.sequence}: trajectories (top view; the errors are in "
-        "the position-error plot)"
-    )
-    legend_outside(ax)
+        ax_a.plot(t, e[:, 0], ls=style, lw=1.1, color=colour, label=label(r.strategy))
+        ax_c.plot(t, e[:, 1], ls=style, lw=1.1, color=colour)
+    for ax, name in ((ax_a, "along-track"), (ax_c, "cross-track (left +)")):
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_ylabel(f"{name} error (cm)")
+        ax.grid(True, alpha=0.3)
+    ax_c.set_xlabel("time (s)")
+    ax_a.set_title(f"sequence {evaluation.sequence}: deviation from the ground truth")
+    gt = evaluation.T_gt[:, :3, 3]
+    ax_map.plot(gt[:, 0], gt[:, 1], "k-", lw=1.5)
+    ax_map.plot(gt[0, 0], gt[0, 1], "ko", ms=5, label="start")
+    ax_map.set_aspect("equal", adjustable="datalim")
+    ax_map.set_xlabel("x (m)")
+    ax_map.set_ylabel("y (m)")
+    ax_map.set_title("the drive (top view)")
+    handles, labels = ax_a.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=3, fontsize="small")
     return _save(fig, path)
 
 
 def plot_position_errors(
     evaluation: SequenceEvaluation, path: str | Path, strategies: Sequence[str] | None = None
 ) -> Path:
-    """Position error |p_est - p_gt| (metres) of each strategy over time (seconds)."""
+    """Position error |p_est - p_gt| (centimetres, log scale) of each strategy over time
+    (seconds)."""
     fig = _figure(10.0, 4.5)
     ax = fig.add_subplot()
     t = evaluation.times_s - evaluation.times_s[0]
@@ -75,11 +96,16 @@ def plot_position_errors(
         # Floored at 1 micrometre so the log axis can show an exact estimate.
         err = np.maximum(np.linalg.norm(r.poses[:, :3, 3] - gt, axis=1), 1e-6)
         colour, style = styles[r.strategy]
-        ax.plot(t, err, ls=style, lw=1.2, color=colour, label=label(r.strategy))
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("position error (m)")
+        ax.plot(t, 100.0 * err, ls=style, lw=1.2, color=colour, label=label(r.strategy))
+    from matplotlib.ticker import FormatStrFormatter
+
     ax.set_yscale("log")
-    ax.grid(True, which="major", alpha=0.3)
+    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+    ax.tick_params(axis="y", which="minor", labelsize="x-small")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position error (cm, log scale)")
+    ax.grid(True, which="both", alpha=0.25)
     ax.set_title(f"sequence {evaluation.sequence}: position error per strategy")
     legend_outside(ax)
     return _save(fig, path)
@@ -103,7 +129,7 @@ def plot_covariance_ellipses(
     strategy: str,
     n_sigma: float = 2.0,
     scale: float | None = None,
-    every: int = 1,
+    every: int | None = None,
 ) -> Path:
     """x-y n-sigma ellipses of a strategy's measurement covariances along the path (top view).
 
@@ -112,31 +138,33 @@ def plot_covariance_ellipses(
     strategy : whose measurement covariances to draw.
     n_sigma : ellipse size in standard deviations.
     scale : magnification of the ellipses (they are centimetres on a path of hundreds of
-        metres); default: the largest ellipse's semi-axis becomes 2% of the path's extent.
-    every : draw every n-th frame.
+        metres); default: a round factor (1, 2 or 5 x 10^k) that makes the 90th percentile of
+        the semi-axes about 45% of the spacing of the drawn frames, so neighbours rarely touch.
+    every : draw every n-th frame (default: about 40 ellipses along the drive).
     """
     C_xy = world_xy_covariances(evaluation, strategy)
     gt = evaluation.T_gt[:, :3, 3]
-    ok = np.flatnonzero(np.isfinite(C_xy).all(axis=(1, 2)))[::every]
+    ok = np.flatnonzero(np.isfinite(C_xy).all(axis=(1, 2)))
+    ok = ok[:: every or max(1, len(ok) // 40)]
     if scale is None:
-        extent = float(np.ptp(gt[:, :2], axis=0).max()) or 1.0
-        largest = max(
-            (n_sigma * np.sqrt(np.linalg.eigvalsh(C_xy[k]).max()) for k in ok), default=1.0
-        )
-        scale = 0.02 * extent / largest if largest > 0 else 1.0
-    colour, style = strategy_styles([strategy])[strategy]
+        semi = [n_sigma * np.sqrt(max(np.linalg.eigvalsh(C_xy[k]).max(), 0.0)) for k in ok]
+        gaps = np.linalg.norm(np.diff(gt[ok, :2], axis=0), axis=1)
+        spacing = float(np.median(gaps)) if len(gaps) else 1.0
+        typical = float(np.percentile(semi, 90)) if semi else 0.0
+        scale = nice_factor(0.45 * spacing / typical) if typical > 0 else 1.0
+    colour = strategy_styles([strategy])[strategy][0]
     fig = _figure()
     ax = fig.add_subplot()
     ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1, alpha=0.5, label="ground truth")
     for k in ok:
         e = gt[k, :2] + scale * covariance_ellipse(C_xy[k], n_sigma)
-        ax.plot(e[:, 0], e[:, 1], ls=style, lw=0.8, color=colour)
+        ax.plot(e[:, 0], e[:, 1], "-", lw=1.0, color=colour)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(
         f"sequence {evaluation.sequence}: {label(strategy)},\n"
-        f"{n_sigma:g}-sigma x-y ellipses, magnified x{scale:.3g}"
+        f"{n_sigma:g}-sigma x-y ellipses, magnified x{scale:g}"
     )
     return _save(fig, path)
 

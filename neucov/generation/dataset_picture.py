@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.figures import save_figure
+from neucov.figures import legend_outside, new_figure, save_figure
 from neucov.sql import AXES, connect
 
 UNITS = ("cm", "cm", "cm", "deg", "deg", "deg")
+_AXIS_COLOURS = ("tab:blue", "tab:orange", "tab:green")  # x / roll, y / pitch, z / yaw
 _SCALE = np.array([100.0, 100.0, 100.0, *(3 * [180.0 / np.pi])])  # m -> cm, rad -> deg
 
 
@@ -67,22 +68,20 @@ def read_sequences(covariances_root: Path, config_hash: str | None = None) -> li
 
 
 def _plot(p: SequencePicture, path: Path) -> Path:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = new_figure(10.0, 6.5)
     ax_t, ax_r, ax_f = fig.subplots(3, 1, sharex=True)
-    for i in range(3):
-        ax_t.semilogy(p.frames, p.sigma[:, i], label=AXES[i])
-        ax_r.semilogy(p.frames, p.sigma[:, 3 + i], label=AXES[3 + i])
+    for i, colour in enumerate(_AXIS_COLOURS):
+        ax_t.semilogy(p.frames, p.sigma[:, i], color=colour, label=AXES[i])
+        ax_r.semilogy(p.frames, p.sigma[:, 3 + i], color=colour, label=AXES[3 + i])
     ax_t.set_ylabel("sigma [cm]")
     ax_r.set_ylabel("sigma [deg]")
-    ax_f.plot(p.frames, p.frac_off, color="tab:red")
-    ax_f.set_ylabel("wrong-minimum fraction")
+    ax_f.plot(p.frames, p.frac_off, color="tab:red", label="wrong minimum")
+    ax_f.set_ylabel("wrong-minimum\nfraction")
+    ax_f.set_ylim(0.0, max(0.05, 1.1 * float(np.nanmax(p.frac_off, initial=0.0))))
     ax_f.set_xlabel("frame")
-    ax_t.legend(loc="upper right", ncols=3)
-    ax_r.legend(loc="upper right", ncols=3)
+    for ax in (ax_t, ax_r, ax_f):
+        ax.grid(True, which="major", alpha=0.3)
+        legend_outside(ax)
     ax_t.set_title(f"sequence {p.sequence}: ICP error standard deviation along the drive")
     return save_figure(fig, path, dpi=110)
 
