@@ -344,3 +344,32 @@ def test_the_report_command_writes_the_folder_from_the_catalogs_tables(tmp_path,
     # No simulated sequence on disk: the map figure says why instead of failing the report.
     text = (folder / "report.md").read_text()
     assert "ellipses_on_map: not drawn, sequence 00 does not read" in text
+
+
+def test_the_kalman_plots_write_the_per_frame_errors_the_report_reads(tmp_path):
+    """plot_evaluation leaves each strategy's per-frame error beside its plots; read back by the
+    report, it is |p_est - p_gt| of the poses (numpy), under the canonical names."""
+    from neucov.evaluation.report_figures import frame_series
+    from neucov.evaluation.sequence import SequenceEvaluation, StrategyResult
+    from neucov.evaluation.trajectory_plots import plot_evaluation
+
+    F = 12
+    rng = np.random.default_rng(5)
+    T_gt = np.tile(np.eye(4), (F, 1, 1))
+    T_gt[:, 0, 3] = np.arange(F) * 1.5
+    results = []
+    for name in ("icp_only", "oracle"):
+        poses = T_gt.copy()
+        poses[:, :3, 3] += rng.normal(scale=0.02, size=(F, 3))
+        C = np.tile(np.diag([1e-4] * 3 + [1e-6] * 3), (F, 1, 1))
+        results.append(StrategyResult(name, poses, None, C, None, 0.0, 0.0))
+    ev = SequenceEvaluation("07", np.arange(F), np.arange(F) * 0.1, T_gt, np.ones(F, bool),
+                            tuple(results), "sim", "sim", "shared", 0.0, seed=2)  # fmt: skip
+    plot_evaluation(ev, tmp_path / "kalman" / "h1" / "seed2")
+    series = frame_series(tmp_path / "kalman", "h1", "07", 2)
+    assert list(series) == ["icp_only", "oracle_own_map"]
+    for (t, err), r in zip(series.values(), results, strict=True):
+        np.testing.assert_allclose(t, np.arange(F) * 0.1)
+        want = np.linalg.norm(r.poses[:, :3, 3] - T_gt[:, :3, 3], axis=1)
+        np.testing.assert_allclose(err, want)
+    assert frame_series(tmp_path / "kalman", "h1", "07", 0) == {}  # another seed's drive

@@ -178,9 +178,12 @@ def plot_ade_by_strategy(t3: Mapping[str, Any], path: Path) -> Path:
         bars = ax.errorbar(mean, i, xerr=err, fmt="o", color=colour, capsize=4)
         if bars[2]:
             bars[2][0].set_linestyle(style)
+    if "fixed" in t3["strategies"]:
+        ref = t3["strategies"]["fixed"]["ade_m"]["mean"] * _CM
+        ax.axvline(ref, color="0.5", lw=0.8, ls="--", zorder=0)
     ax.set_yticks(range(len(entries)), [e["label"] for _, e in entries])
     ax.invert_yaxis()
-    ax.set_xlabel("ADE over the drives (cm), mean and 95% t-interval")
+    ax.set_xlabel("ADE over the drives (cm), mean and 95% t-interval (dashed: fixed)")
     ax.grid(True, axis="x", alpha=0.3)
     ax.set_title(f"Table 3: ADE per strategy ({len(t3['drives'])} drives)")
     return _save(fig, path)
