@@ -18,8 +18,12 @@ from neucov.flows.catalog import Catalog
 
 log = logging.getLogger("neucov.report")
 
-#: Metrics of a model's MLflow run carried into the report's header.
-RUN_METRICS = ("best_val_kl", "test_kl", "val_kl", "val_kl_median", "test_kl_median")
+#: Metrics of a model's MLflow run carried into the report's header (neucov.flows.tracking
+#: logs them when it trains the model).
+RUN_METRICS = (
+    "best_val_kl", "best_epoch", "test_kl", "test_kl_median", "test_kl_target",
+    "test_kl_target_median",
+)  # fmt: skip
 
 
 def model_run(catalog: Catalog, model_uri: str) -> dict[str, Any]:
