@@ -191,7 +191,7 @@ def test_table2_kl_equals_torch_distributions(report_tables, tmp_path):
     rows = {r["method"]: r for r in json.loads((tmp_path / "out" / "report.json").read_text())[
         "table2"]["rows"]}  # fmt: skip
     Y = dict(truth["test"])
-    model = rows["Cylinder3D"]
+    model = rows["cylinder3d"]
     kl = {k: _kl(Y[k], P) for k, P in truth["pred"]}  # KL(Y || Y_hat)
     assert model["n_scans"] == len(kl) == len(Y) - 1 and model["n_invalid"] == 1
     assert model["kl_target_median"] == pytest.approx(np.median(list(kl.values())), rel=1e-6)

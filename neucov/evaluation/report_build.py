@@ -176,19 +176,17 @@ def choose_kf_hash(
 
 
 def _model_label(name: str | None, uri: str, names: Sequence[str | None]) -> str:
-    from neucov.learning.scoring import LABELS
-
-    text = LABELS.get(name or "", name or uri)
-    return f"{text} ({uri})" if list(names).count(name) > 1 or not name else text
+    """The model's name in the predictions table, with its URI when the name is not unique."""
+    if name and list(names).count(name) == 1:
+        return name
+    return f"{name or 'model'} ({uri})"
 
 
 def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
     """(keys, Y_gt, predictions, baselines, segments, models) of the test scans; see
     report_tables.table2_rows. No test rows: no keys, an empty (0, 6, 6) Y_gt and nothing to
     score (the report says so)."""
-    from neucov.learning import table2
-    from neucov.learning.loss import fit_closed_form_scale
-    from neucov.learning.scoring import CLOSED_FORM_ROWS
+    from neucov.learning import CLOSED_FORM_ROWS, fit_closed_form_scale, trial_halves
 
     h, engine = sources.config_hash, sources.engine
     test = [r for r in store.rows(h, engine, split="test") if np.isfinite(r.Y).all()]
@@ -229,7 +227,7 @@ def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
             Y_train = torch.as_tensor(np.stack([r.Y for r in train]))
             s = fit_closed_form_scale(Y_train, torch.as_tensor(C_train), sources.kl_direction)
             baselines[f"{text} x {s:.3g} (scale fitted on train)"] = ("baseline", s * C, None)
-    Y_even, Y_odd = table2.trial_halves(
+    Y_even, Y_odd = trial_halves(
         store.uri("trials"), keys, h, engine, sources.map_draws
     ) if "trials" in store.tables else (None, None)  # fmt: skip
     if Y_even is not None and np.isfinite(Y_even).all(axis=(1, 2)).any():

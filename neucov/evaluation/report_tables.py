@@ -160,7 +160,7 @@ def table2_rows(
     segments : each scan's segment of the drive (None: unlabelled), for the per-segment
         median and mean of KL(Y||Y_hat).
     """
-    from neucov.learning.scoring import row_for
+    from neucov.learning import row_for
 
     methods = [(name, "model", Y, None) for name, Y in predictions.items()]
     methods += [(name, kind, Y, target) for name, (kind, Y, target) in baselines.items()]

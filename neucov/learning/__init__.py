@@ -34,6 +34,11 @@ _EXPORTS = {
     "Table2": "neucov.learning.scoring",
     "Table2Row": "neucov.learning.scoring",
     "evaluate_model": "neucov.learning.scoring",
+    # What a report of Table 2 scores with (neucov.evaluation.report_build).
+    "CLOSED_FORM_ROWS": "neucov.learning.scoring",
+    "row_for": "neucov.learning.scoring",
+    "trial_halves": "neucov.learning.table2",
+    "fit_closed_form_scale": "neucov.learning.loss",
 }
 __all__ = sorted(_EXPORTS)
 
