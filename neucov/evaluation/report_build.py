@@ -89,11 +89,14 @@ def code_version() -> dict[str, Any]:
         ).stdout.strip()
 
     try:
-        commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
-        return {"commit": commit, "source": "git", "dirty": dirty}
+        # The package must be this checkout's own neucov/, not an install inside another repo.
+        if (Path(git("rev-parse", "--show-toplevel")) / "neucov").resolve() == here:
+            commit = git("rev-parse", "HEAD")
+            dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+            return {"commit": commit, "source": "git", "dirty": dirty}
     except (OSError, subprocess.SubprocessError):
-        return {"commit": f"neucov {neucov.__version__}", "source": "package", "dirty": False}
+        pass
+    return {"commit": f"neucov {neucov.__version__}", "source": "package", "dirty": False}
 
 
 def machine() -> dict[str, Any]:
