@@ -29,6 +29,7 @@ HASH = "c0ffee0000000001"
 KF_HASH = "kf00000000000001"
 NOW = dt.datetime(2026, 12, 1, tzinfo=dt.UTC)
 NAN = math.nan
+ReportTables = ("covariances", "predictions", "kf_results", "configs", "trials")
 
 
 def _spd(rng, scale_m=0.02, scale_rad=0.002) -> np.ndarray:
@@ -113,9 +114,6 @@ def report_tables(tmp_path):
          "created_at": NOW}]))  # fmt: skip
     truth["kf"] = pd.DataFrame(kf)
     return roots, truth
-
-
-ReportTables = ("covariances", "predictions", "kf_results", "configs", "trials")
 
 
 def _sources(roots, **kw) -> ReportSources:

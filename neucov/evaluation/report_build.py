@@ -12,6 +12,7 @@ checkout), the date (UTC), the machine (processor, cores, memory) and the table 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import math
@@ -266,8 +267,28 @@ def _finite(value: Any) -> Any:
     return value
 
 
+@contextlib.contextmanager
+def _one_torch_thread():
+    """Table 2 factorises thousands of 6x6 matrices one at a time: a thread pool only adds its
+    synchronisation (measured on a loaded 2-core machine: 1.8 ms per Cholesky with 2 threads,
+    1.4 us with 1)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def write_report(sources: ReportSources, out_dir: str | Path) -> Report:
     """Write report.md, report.json and the figures into ``out_dir``; returns what it wrote."""
+    with _one_torch_thread():
+        return _write_report(sources, out_dir)
+
+
+def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
     from neucov.sql import connect
 
     out_dir = Path(out_dir)
