@@ -230,7 +230,10 @@ def table2_inputs(store: CovarianceStore, con, sources: ReportSources):
 
             Y_train = torch.as_tensor(np.stack([r.Y for r in train]))
             s = fit_closed_form_scale(Y_train, torch.as_tensor(C_train), sources.kl_direction)
-            baselines[f"{text} x {s:.3g} (scale fitted on train)"] = ("baseline", s * C, None)
+            fitted = "KL(Y‖Ŷ)" if sources.kl_direction == "target_to_prediction" else "KL(Ŷ‖Y)"
+            baselines[f"{text} x {s:.3g} (scale fitted on train, {fitted})"] = (
+                "baseline", s * C, None,
+            )  # fmt: skip
     Y_even, Y_odd = trial_halves(
         store.uri("trials"), keys, h, engine, sources.map_draws
     ) if "trials" in store.tables else (None, None)  # fmt: skip
