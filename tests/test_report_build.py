@@ -37,12 +37,13 @@ def _spd(rng, scale_m=0.02, scale_rad=0.002) -> np.ndarray:
     return A @ A.T + np.diag([scale_m**2] * 3 + [scale_rad**2] * 3) * 0.1
 
 
-def _cov_row(frame, split, Y, hessian=None):
+def _cov_row(frame, split, Y, hessian=None, hessian_icp=None):
     nan36 = np.full(36, NAN)
     return {
         "frame": frame, "split": split, "n_trials": 8, "cov": Y, "mean": np.zeros(6),
         "cov_centered": Y, "cov_hessian": nan36 if hessian is None else hessian,
-        "cov_censi": nan36, "cov_hessian_icp": nan36, "cov_censi_icp": nan36,
+        "cov_censi": nan36, "cov_hessian_icp": nan36 if hessian_icp is None else hessian_icp,
+        "cov_censi_icp": nan36,
         "regime": "paper", "cov_converged": Y, "n_converged": 8, "p_wrong_minimum": 0.0,
         "n_scan_points": 100, "n_map_points": 100, "n_map_scans": 6, "edge_policy": "partial",
         "partial_map": False, "frac_off": 0.0, "mean_fitness": 1.0, "mean_inlier_rmse": 0.01,
@@ -75,7 +76,7 @@ def report_tables(tmp_path):
         for frame in range(10):
             Y = _spd(rng)
             split = "test" if frame % 2 else "train"
-            rows.append(_cov_row(frame, split, Y, hessian=2.0 * Y))
+            rows.append(_cov_row(frame, split, Y, hessian=2.0 * Y, hessian_icp=3.0 * Y))
             if split == "test":
                 truth["test"].append(((seq, frame), Y))
                 if (seq, frame) != ("01", 9):  # one test scan without a prediction
@@ -209,6 +210,13 @@ def test_table2_kl_equals_torch_distributions(report_tables, tmp_path):
         np.mean([_kl(y, 2 * y) for y in Y.values()]), rel=1e-6
     )
     assert hess["kl_target_mean"] < 0.5 * (3 - 6 + 6 * math.log(2)) + 1e-9
+    # A closed form of 3 Y calibrated on the training rows: the fitted scale undoes the 3 (up to
+    # the floor, 0.25% of these variances) and the KL all but vanishes.
+    (calibrated,) = [
+        r for r in rows.values() if r["method"].startswith("Hessian at the ICP result x")
+    ]
+    scale = float(calibrated["method"].split(" x ")[1].split()[0])
+    assert scale == pytest.approx(1 / 3, rel=0.02) and calibrated["kl_target_mean"] < 0.01
 
 
 def test_header_carries_the_config_hashes_the_commit_and_the_versions(report_tables, tmp_path):
