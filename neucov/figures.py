@@ -84,6 +84,16 @@ def new_figure(width_in: float = 8.0, height_in: float = 6.0):
     return fig
 
 
+def plain_log_ticks(axis) -> None:
+    """Label a log axis (ax.yaxis, ax.xaxis) with plain numbers (0.3, 1, 20), minor ticks too,
+    small, instead of powers like 3 x 10^-1."""
+    from matplotlib.ticker import FormatStrFormatter
+
+    axis.set_major_formatter(FormatStrFormatter("%g"))
+    axis.set_minor_formatter(FormatStrFormatter("%g"))
+    axis.set_tick_params(which="minor", labelsize="x-small")
+
+
 def legend_outside(ax, where: str = "right", **kwargs) -> None:
     """The axes' legend outside the data area, so no line hides under it: to the ``right``, or
     ``below`` the axes in two columns (long labels, wide plots)."""

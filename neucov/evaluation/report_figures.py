@@ -4,7 +4,8 @@ beside its plots). Every strategy has the colour and line style of neucov.figure
 - covariance_along_drive.png: the Monte Carlo 3-sigma of x, y (cm) and yaw (deg) per frame of
   one drive, with a model's prediction on the test frames;
 - ellipses_on_map.png: predicted and Monte Carlo 3-sigma x-y ellipses at the test scan positions
-  over a top view of the drive (scans in the world frame), magnified by a stated factor;
+  (every k-th when there are more than MAX_ELLIPSES) over a top view of the drive (scans in the
+  world frame), magnified by a stated factor;
 - error_over_time.png: each strategy's position error per frame of one drive;
 - ade_by_strategy.png: each strategy's mean ADE over the drives with its 95% interval.
 
@@ -28,12 +29,15 @@ from neucov.figures import (
     legend_outside,
     new_figure,
     nice_factor,
+    plain_log_ticks,
     save_figure,
     strategy_styles,
 )
 from neucov.kalman.metrics import covariance_ellipse
 
 N_SIGMA = 3.0
+#: At most about this many scan positions get ellipses on the map (every k-th test scan).
+MAX_ELLIPSES = 40
 _CM, _DEG = 100.0, 180.0 / math.pi
 _AXES = (("x", 0, _CM, "tab:blue"), ("y", 1, _CM, "tab:orange"), ("yaw", 5, _DEG, "tab:green"))
 DPI = 110
@@ -71,14 +75,20 @@ def plot_covariance_along_drive(
             ok = np.isfinite(predicted[1][:, axis, axis])
             ax.semilogy(frames[ok], _sigma3(predicted[1][ok], axis, scale), "o", mfc="none",
                         color=colour, label=f"{name}, {predicted[0]}")  # fmt: skip
+    shade = test.any() and not test.all()
     for ax in (ax_t, ax_r):
-        for f in frames[test]:
+        plain_log_ticks(ax.yaxis)
+        for f in frames[test] if shade else ():
             ax.axvspan(f - 0.5, f + 0.5, color="0.85", lw=0, zorder=0)
         ax.grid(True, which="major", alpha=0.3)
         legend_outside(ax)
     ax_t.set_ylabel("3 sigma (cm)")
     ax_r.set_ylabel("3 sigma (deg)")
-    ax_r.set_xlabel("frame (grey: test frames)")
+    ax_r.set_xlabel(
+        "frame (grey: test frames)"
+        if shade
+        else f"frame ({'all' if test.all() else 'no'} test frames)"
+    )
     ax_t.set_title(title)
     return _save(fig, path)
 
@@ -101,14 +111,14 @@ def plot_ellipses_on_map(
 ) -> tuple[Path, float]:
     """3-sigma x-y ellipses of the Monte Carlo (and predicted) covariances at the scan
     positions, over the map points (M, 2) and the drive's path (P, 2); returns the path and the
-    magnification (the largest Monte Carlo semi-axis becomes about 40% of the median spacing of
-    the positions)."""
+    magnification (the 90th percentile of the Monte Carlo semi-axes becomes about 40% of the
+    median spacing of the positions)."""
     centres = T_world_velo[:, :2, 3]
     C_mc = world_xy(T_world_velo, Y_mc)
     C_pred = None if predicted is None else world_xy(T_world_velo, predicted[1])
-    largest = max(
-        float(N_SIGMA * np.sqrt(np.max(np.linalg.eigvalsh(C)))) for C in C_mc
-    )  # fmt: skip
+    # The 90th percentile, not the largest: one wide scan must not shrink all the others.
+    semi = [float(N_SIGMA * np.sqrt(max(np.linalg.eigvalsh(C).max(), 0.0))) for C in C_mc]
+    largest = float(np.percentile(semi, 90))
     gaps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
     spacing = float(np.median(gaps)) if len(gaps) else 1.0
     factor = nice_factor(0.4 * spacing / largest) if largest > 0 else 1.0
@@ -128,7 +138,7 @@ def plot_ellipses_on_map(
             e = c + factor * covariance_ellipse(C_pred[k], N_SIGMA)
             ax.plot(e[:, 0], e[:, 1], color=pc, ls="--", lw=1.2,
                     label=predicted[0] if k == 0 else None)  # fmt: skip
-    ax.plot(centres[:, 0], centres[:, 1], "k+", ms=5, label="test scan positions")
+    ax.plot(centres[:, 0], centres[:, 1], "k+", ms=3, label="test scan positions")
     pad = 0.15 * max(float(np.ptp(centres, axis=0).max()), spacing, 1.0)
     ax.set_xlim(centres[:, 0].min() - pad, centres[:, 0].max() + pad)
     ax.set_ylim(centres[:, 1].min() - pad, centres[:, 1].max() + pad)
@@ -152,11 +162,7 @@ def plot_error_over_time(
         # Floored at 1 micrometre so the log axis can show an exact estimate.
         ax.semilogy(t, np.maximum(err, 1e-6) * _CM, color=colour, ls=style, lw=1.3,
                     label=label(s))  # fmt: skip
-    from matplotlib.ticker import FormatStrFormatter
-
-    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
-    ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
-    ax.tick_params(axis="y", which="minor", labelsize="x-small")
+    plain_log_ticks(ax.yaxis)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position error (cm, log scale)")
     ax.grid(True, which="both", alpha=0.25)
@@ -290,6 +296,7 @@ def _covariance_figures(out_dir, sources, rows, seq, keys, Y_gt, model) -> dict[
     elif len(mine) < 2:
         out["ellipses_on_map_note"] = f"fewer than 2 test scans on sequence {seq}"
     else:
+        mine = mine[:: max(1, len(mine) // MAX_ELLIPSES)]
         test_frames = [keys[i][1] for i in mine]
         T = np.stack([reader.pose(f) for f in test_frames])
         path_xy = np.stack([reader.pose(f)[:2, 3] for f in frames])

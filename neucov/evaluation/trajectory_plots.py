@@ -13,7 +13,14 @@ import numpy as np
 
 from neucov.evaluation.report import label
 from neucov.evaluation.sequence import SequenceEvaluation
-from neucov.figures import legend_outside, new_figure, nice_factor, save_figure, strategy_styles
+from neucov.figures import (
+    legend_outside,
+    new_figure,
+    nice_factor,
+    plain_log_ticks,
+    save_figure,
+    strategy_styles,
+)
 from neucov.kalman.metrics import covariance_ellipse
 
 #: Per-frame positions and errors written beside the plots (the data they are drawn from).
@@ -97,12 +104,8 @@ def plot_position_errors(
         err = np.maximum(np.linalg.norm(r.poses[:, :3, 3] - gt, axis=1), 1e-6)
         colour, style = styles[r.strategy]
         ax.plot(t, 100.0 * err, ls=style, lw=1.2, color=colour, label=label(r.strategy))
-    from matplotlib.ticker import FormatStrFormatter
-
     ax.set_yscale("log")
-    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
-    ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
-    ax.tick_params(axis="y", which="minor", labelsize="x-small")
+    plain_log_ticks(ax.yaxis)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position error (cm, log scale)")
     ax.grid(True, which="both", alpha=0.25)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neucov.figures import legend_outside, new_figure, save_figure
+from neucov.figures import legend_outside, new_figure, plain_log_ticks, save_figure
 from neucov.sql import AXES, connect
 
 UNITS = ("cm", "cm", "cm", "deg", "deg", "deg")
@@ -79,6 +79,8 @@ def _plot(p: SequencePicture, path: Path) -> Path:
     ax_f.set_ylabel("wrong-minimum\nfraction")
     ax_f.set_ylim(0.0, max(0.05, 1.1 * float(np.nanmax(p.frac_off, initial=0.0))))
     ax_f.set_xlabel("frame")
+    plain_log_ticks(ax_t.yaxis)
+    plain_log_ticks(ax_r.yaxis)
     for ax in (ax_t, ax_r, ax_f):
         ax.grid(True, which="major", alpha=0.3)
         legend_outside(ax)
