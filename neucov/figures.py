@@ -84,13 +84,14 @@ def new_figure(width_in: float = 8.0, height_in: float = 6.0):
     return fig
 
 
-def plain_log_ticks(axis) -> None:
-    """Label a log axis (ax.yaxis, ax.xaxis) with plain numbers (0.3, 1, 20), minor ticks too,
-    small, instead of powers like 3 x 10^-1."""
-    from matplotlib.ticker import FormatStrFormatter
+def plain_log_ticks(axis, minor: bool = True) -> None:
+    """Label a log axis (ax.yaxis, ax.xaxis) with plain numbers (0.3, 1, 20) instead of powers
+    like 3 x 10^-1; the minor ticks too, small, unless ``minor`` is False (an axis over many
+    decades, whose minor labels would run into each other)."""
+    from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
     axis.set_major_formatter(FormatStrFormatter("%g"))
-    axis.set_minor_formatter(FormatStrFormatter("%g"))
+    axis.set_minor_formatter(FormatStrFormatter("%g") if minor else NullFormatter())
     axis.set_tick_params(which="minor", labelsize="x-small")
 
 

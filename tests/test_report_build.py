@@ -187,14 +187,18 @@ def test_table2_kl_equals_torch_distributions(report_tables, tmp_path):
     roots, truth = report_tables
     segments = {f: ("tunnel" if f < 5 else "field") for f in range(10)}
     write_report(_sources(roots, segments_for=lambda seq: segments), tmp_path / "out")
-    rows = {r["method"]: r for r in json.loads((tmp_path / "out" / "report.json").read_text())[
-        "table2"]["rows"]}  # fmt: skip
+    t2 = json.loads((tmp_path / "out" / "report.json").read_text())["table2"]
+    rows = {r["method"]: r for r in t2["rows"]}
     Y = dict(truth["test"])
     model = rows["cylinder3d"]
     kl = {k: _kl(Y[k], P) for k, P in truth["pred"]}  # KL(Y || Y_hat)
     assert model["n_scans"] == len(kl) == len(Y) - 1 and model["n_invalid"] == 1
     assert model["kl_target_median"] == pytest.approx(np.median(list(kl.values())), rel=1e-6)
     assert model["kl_target_mean"] == pytest.approx(np.mean(list(kl.values())), rel=1e-6)
+    per_scan = dict(zip(map(tuple, t2["test_scans"]), model["kl_target_per_scan"], strict=True))
+    assert per_scan[("01", 9)] is None  # no prediction: null, not a number
+    for k, v in kl.items():
+        assert per_scan[k] == pytest.approx(v, rel=1e-6)
     paper = [_kl(P, Y[k]) for k, P in truth["pred"]]  # KL(Y_hat || Y), the paper's
     assert model["kl_mean"] == pytest.approx(np.mean(paper), rel=1e-6)
     for name in ("tunnel", "field"):
@@ -289,7 +293,8 @@ def test_figures_have_their_names_and_read_the_per_frame_errors(report_tables, t
     sources = _sources(roots, reader_for=lambda seq: _Reader(), frames_root=frames_root)
     rep = write_report(sources, tmp_path / "out")
     names = {p.name for p in rep.files}
-    for name in ("covariance_along_drive.png", "ellipses_on_map.png", "error_over_time.png"):
+    for name in ("covariance_along_drive.png", "ellipses_on_map.png", "error_over_time.png",
+                 "ade_by_strategy.png", "kl_by_method.png"):  # fmt: skip
         assert name in names and (tmp_path / "out" / name).read_bytes()[:4] == b"\x89PNG"
         assert f"]({name})" in rep.markdown
     assert "magnified x" in rep.markdown

@@ -339,6 +339,8 @@ def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
     figures = report_figures.write_figures(
         out_dir, store, sources, keys, Y_gt, predictions, t3, kf_hash
     )
+    if t2:
+        figures["kl_by_method"] = report_figures.plot_kl_by_method(t2, out_dir / "kl_by_method.png")
     data = {
         "header": header,
         "table2": {"test_scans": [list(k) for k in keys], "rows": t2},

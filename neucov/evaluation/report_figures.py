@@ -7,7 +7,9 @@ beside its plots). Every strategy has the colour and line style of neucov.figure
   (every k-th when there are more than MAX_ELLIPSES) over a top view of the drive (scans in the
   world frame), magnified by a stated factor;
 - error_over_time.png: each strategy's position error per frame of one drive;
-- ade_by_strategy.png: each strategy's mean ADE over the drives with its 95% interval.
+- ade_by_strategy.png: each strategy's mean ADE over the drives with its 95% interval;
+- kl_by_method.png: the spread of KL(Y||Y_hat) over the test scans per Table 2 method (a mean
+  is set by a few scans; the boxes show how).
 
 A figure that lacks its data is not drawn; its note in the returned mapping says why.
 """
@@ -38,6 +40,7 @@ from neucov.kalman.metrics import covariance_ellipse
 N_SIGMA = 3.0
 #: At most about this many scan positions get ellipses on the map (every k-th test scan).
 MAX_ELLIPSES = 40
+KL_FLOOR = 1e-3
 _CM, _DEG = 100.0, 180.0 / math.pi
 _AXES = (("x", 0, _CM, "tab:blue"), ("y", 1, _CM, "tab:orange"), ("yaw", 5, _DEG, "tab:green"))
 DPI = 110
@@ -192,6 +195,28 @@ def plot_ade_by_strategy(t3: Mapping[str, Any], path: Path) -> Path:
     ax.set_xlabel("ADE over the drives (cm), mean and 95% t-interval (dashed: fixed)")
     ax.grid(True, axis="x", alpha=0.3)
     ax.set_title(f"Table 3: ADE per strategy ({len(t3['drives'])} drives)")
+    return _save(fig, path)
+
+
+def plot_kl_by_method(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
+    """Box plot (log scale) of each Table 2 method's per-scan KL(Y||Y_hat): box the quartiles,
+    whiskers the 5th and 95th percentiles, the line the median, the triangle the mean."""
+    data = [(r["method"], np.asarray(r["kl_target_per_scan"], dtype=np.float64)) for r in rows]
+    # A KL below 1e-3 is agreement; drawn at 1e-3 so the axis is not stretched by the zeros.
+    data = [(m, np.maximum(v[np.isfinite(v)], KL_FLOOR)) for m, v in data]
+    data = [(m, v) for m, v in data if len(v)]
+    fig = new_figure(10.0, 0.42 * len(data) + 1.6)
+    ax = fig.add_subplot()
+    ax.boxplot([v for _, v in data], orientation="horizontal", whis=(5, 95), showmeans=True,
+               showfliers=False, tick_labels=[m for m, _ in data])  # fmt: skip
+    ax.set_xscale("log")
+    plain_log_ticks(ax.xaxis, minor=False)
+    ax.invert_yaxis()
+    ax.grid(True, axis="x", which="major", alpha=0.3)
+    ax.set_xlabel(
+        f"KL(Y‖Ŷ) per test scan (log scale, below {KL_FLOOR:g} drawn at it; triangle: mean)"
+    )
+    ax.set_title("Table 2: KL over the test scans per method")
     return _save(fig, path)
 
 

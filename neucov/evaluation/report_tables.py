@@ -190,6 +190,8 @@ def table2_rows(
                 "kl_mean": r.kl,
                 "mae": r.mae,
                 "per_segment": per_segment,
+                # In the order of the report's test_scans; NaN where the method has none.
+                "kl_target_per_scan": [float(v) for v in r.kl_target_per_scan],
             }
         )
     return out
