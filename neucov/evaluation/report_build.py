@@ -16,9 +16,6 @@ import contextlib
 import datetime as dt
 import json
 import math
-import os
-import platform
-import subprocess
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,11 +25,16 @@ import numpy as np
 
 from neucov import tables as tbl
 from neucov.evaluation import report_figures, report_tables
-from neucov.evaluation.report import label
+from neucov.evaluation.report_header import (
+    TABLES,
+    choose_kf_hash,
+    code_version,
+    config_summary,
+    header_markdown,
+    machine,
+    table_versions,
+)
 from neucov.store import CovarianceStore
-
-#: The tables a report reads.
-TABLES = ("covariances", "predictions", "kf_results", "configs", "trials")
 
 
 @dataclass(frozen=True)
@@ -72,108 +74,6 @@ class Report:
     markdown: str
     data: dict[str, Any]
     files: list[Path]
-
-
-# -- header -----------------------------------------------------------------------------------
-
-
-def code_version() -> dict[str, Any]:
-    """{"commit", "source", "dirty"}: the git commit of the checkout the package is imported
-    from (dirty: tracked files changed), else the package version (source "package")."""
-    import neucov
-
-    here = Path(neucov.__file__).resolve().parent
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", *args], cwd=here, capture_output=True, text=True, timeout=10, check=True
-        ).stdout.strip()
-
-    try:
-        # The package must be this checkout's own neucov/, not an install inside another repo.
-        if (Path(git("rev-parse", "--show-toplevel")) / "neucov").resolve() == here:
-            commit = git("rev-parse", "HEAD")
-            dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
-            return {"commit": commit, "source": "git", "dirty": dirty}
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return {"commit": f"neucov {neucov.__version__}", "source": "package", "dirty": False}
-
-
-def machine() -> dict[str, Any]:
-    """Processor name, logical cores, memory (GiB) and platform of this machine."""
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    except (ValueError, OSError, AttributeError):
-        memory = math.nan
-    return {
-        "processor": name,
-        "cores": os.cpu_count(),
-        "memory_gib": round(memory, 1),
-        "platform": platform.platform(),
-    }
-
-
-def table_versions(roots: Mapping[str, str]) -> dict[str, int | None]:
-    """Each table's current Delta version (None: no table yet)."""
-    return {name: tbl.version(roots[name]) for name in TABLES if name in roots}
-
-
-def _config_summary(con, config_hash: str) -> dict[str, Any]:
-    row = con.execute(
-        "SELECT profile, config FROM configs WHERE config_hash = ?", [config_hash]
-    ).fetchone()
-    if row is None:
-        return {}
-    cfg = json.loads(row[1])
-    p, lm = cfg.get("perturbation", {}), cfg.get("local_map", {})
-    return {
-        "profile": row[0],
-        "regime": p.get("regime"),
-        "n_trials": p.get("n_trials"),
-        "sigma_m": p.get("sigma_m"),
-        "sigma_deg": p.get("sigma_deg"),
-        "map_draws": lm.get("map_draws"),
-        "split_mode": cfg.get("split", {}).get("mode"),
-    }
-
-
-# -- choosing the Kalman evaluation -----------------------------------------------------------
-
-
-def choose_kf_hash(
-    rows: Sequence[Mapping[str, Any]], history: Sequence[Mapping[str, Any]], config_hash: str
-) -> tuple[str | None, str]:
-    """(evaluation hash, why): the newest kf_results evaluation whose commits say it ran on
-    ``config_hash``'s covariances, else the newest evaluation; (None, why) without rows."""
-    if not rows:
-        return None, "the kf_results table has no rows"
-    newest: dict[str, Any] = {}
-    for r in rows:
-        h = r["config_hash"]
-        newest[h] = max(newest.get(h, r["created_at"]), r["created_at"])
-    on_ours = set()
-    for commit in history:
-        try:
-            params = json.loads(commit.get("params") or "{}")
-        except (TypeError, ValueError):
-            continue
-        if isinstance(params, dict) and params.get("covariance_config_hash") == config_hash:
-            on_ours.add(commit.get("config_hash"))
-    candidates = [h for h in newest if h in on_ours]
-    if candidates:
-        return max(candidates, key=newest.__getitem__), f"newest on covariances {config_hash}"
-    return max(newest, key=newest.__getitem__), (
-        f"newest evaluation (none records covariances {config_hash})"
-    )
 
 
 # -- Table 2 inputs ---------------------------------------------------------------------------
@@ -311,7 +211,7 @@ def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
         )  # fmt: skip
         kf = [r for r in kf_all if r["config_hash"] == kf_hash]
         keys, Y_gt, predictions, baselines, segments, models = table2_inputs(store, con, sources)
-        config = _config_summary(con, sources.config_hash)
+        config = config_summary(con, sources.config_hash)
     finally:
         con.close()
     t2 = report_tables.table2_rows(Y_gt, predictions, baselines, segments)
@@ -357,39 +257,6 @@ def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
     return Report(text, data, files)
 
 
-def header_markdown(h: Mapping[str, Any]) -> str:
-    code, m = h["code"], h["machine"]
-    commit = code["commit"] + (" (with uncommitted changes)" if code.get("dirty") else "")
-    versions = ", ".join(
-        f"{n} v{t['version']}" if t["version"] is not None else f"{n} (none)"
-        for n, t in h["tables"].items()
-    )
-    lines = [
-        f"- profile `{h['profile']}`; covariances config hash `{h['covariance_config_hash']}` "
-        f"(engine {h['engine']})",
-        f"- Kalman evaluation config hash `{h['kalman_config_hash']}` "
-        f"({h['kalman_config_chosen']})",
-        f"- code: {'commit' if code['source'] == 'git' else 'package'} `{commit}`",
-        f"- date (UTC): {h['date_utc']}",
-        f"- machine: {m['processor']}, {m['cores']} cores, {m['memory_gib']} GiB memory",
-        f"- tables read: {versions}",
-    ]
-    c = h.get("config") or {}
-    if c:
-        lines.append(
-            f"- covariances: regime `{c.get('regime')}`, {c.get('n_trials')} trials per scan from "
-            f"sigma {c.get('sigma_m')} m / {c.get('sigma_deg')} deg, {c.get('map_draws')} map "
-            f"draw(s), split mode `{c.get('split_mode')}`"
-        )
-    for model in h.get("models", []):
-        lines.append(f"- model `{model['model_name']}`: {model['model_uri']}")
-    for run in h.get("mlflow_runs", []):
-        lines.append(
-            "- MLflow run " + ", ".join(f"{k} {v}" for k, v in run.items() if v is not None)
-        )
-    return "\n".join(lines)
-
-
 def markdown(data: Mapping[str, Any]) -> str:
     """report.md: header, Table 2, Table 3, figures."""
     t3, figures = data["table3"], data["figures"]
@@ -433,4 +300,4 @@ def markdown(data: Mapping[str, Any]) -> str:
     return "\n".join(parts).rstrip() + "\n"
 
 
-__all__ = ["Report", "ReportSources", "choose_kf_hash", "code_version", "label", "write_report"]
+__all__ = ["Report", "ReportSources", "write_report"]
