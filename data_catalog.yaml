@@ -76,6 +76,14 @@ datasets:
     work_pool: neucov-pool
     description: Prefect API (empty = a temporary local server per run) and the work pool.
 
+# `neucov sql`: a query stops after timeout_s seconds; DuckDB may use memory_limit (a share of the
+# machine's memory, or a size such as 4GiB) and spills what does not fit to temp_directory
+# (created when it first spills). Each is also an option of the command.
+sql:
+  timeout_s: 300
+  memory_limit: 25%
+  temp_directory: ${data_root}/sql_spill
+
 profiles:
   # Every value the paper gives (../shared/DESIGN.md).
   paper:

@@ -76,6 +76,9 @@ def _interpolate(value: Any, variables: dict[str, str]) -> Any:
 class Catalog:
     """Named datasets and parameter profiles read from a data_catalog.yaml."""
 
+    data_root: str | None = None
+    sql_settings: dict[str, Any] = {}
+
     def __init__(self, path: Path, entries: dict[str, CatalogEntry], profiles: dict[str, Any]):
         self.file = path
         self.entries = entries
@@ -122,7 +125,11 @@ class Catalog:
         profiles = raw.get("profiles") or {}
         if not isinstance(profiles, dict):
             raise ConfigError(f"{path}: `profiles` must be a mapping of names to parameters")
-        return cls(path, entries, profiles)
+        catalog = cls(path, entries, profiles)
+        catalog.data_root = data_root_s
+        # `neucov sql`'s limits (neucov.sql.SqlLimits: timeout_s, memory_limit, temp_directory).
+        catalog.sql_settings = _interpolate(dict(raw.get("sql") or {}), variables)
+        return catalog
 
     # -- datasets ---------------------------------------------------------------------------
 

@@ -66,7 +66,9 @@ def handle_errors(fn):
         try:
             return fn(*args, **kwargs)
         except NeucovError as exc:
-            console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True)
+            from rich.markup import escape
+
+            console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, markup=True)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -264,11 +266,18 @@ def info(
         from neucov import tables
         from neucov.sql import connection_errors, open_read_only, table_summary
 
-        con = open_read_only(catalog.tables())
+        root = catalog.table_uri(name)
+        if not tables.exists(root):
+            out.print(f"{name}: no table at {root} yet (absent: 0 rows)", markup=False)
+            return
+        con = open_read_only({name: root})
         if name in connection_errors(con):
-            raise DataError(connection_errors(con)[name])
-        result = table_summary(con, name, catalog.table_uri(name))
-        _print_arrow(result, title=f"{name} (version {tables.version(catalog.table_uri(name))})")
+            raise DataError(f"table {name} cannot be read: {connection_errors(con)[name]}")
+        try:
+            result = table_summary(con, name, root)
+        finally:
+            con.close()
+        _print_arrow(result, title=f"{name} (version {tables.version(root)})")
         if name == "covariances" and dataset:
             from neucov.generation import job as gen
 
@@ -716,15 +725,25 @@ def demo(
 # -- sql --------------------------------------------------------------------------------------
 
 
-def _print_arrow(table, title: str | None = None, max_rows: int = 200) -> None:
+def _print_arrow(
+    table, title: str | None = None, max_rows: int = 200, caption: str | None = None
+) -> None:
+    """A table on the terminal. Every cell, header and title is printed literally (Text
+    objects: a value such as 'a[i]b' or '[/x]' is not Rich markup)."""
     from rich.table import Table
+    from rich.text import Text
 
-    view = Table(*table.column_names, title=title)
+    view = Table(
+        title=None if title is None else Text(title),
+        caption=None if caption is None else Text(caption),
+    )
+    for column in table.column_names:
+        view.add_column(Text(column))
     for row in table.slice(0, max_rows).to_pylist():
-        view.add_row(*(_fmt(v) for v in row.values()))
+        view.add_row(*(Text(_fmt(v)) for v in row.values()))
     out.print(view)
     if table.num_rows > max_rows:
-        out.print(f"... {table.num_rows - max_rows} more rows (use --format csv)")
+        out.print(f"... {table.num_rows - max_rows} more rows (use --format csv)", markup=False)
 
 
 LIST_HEAD = 4  # a list longer than this shows its first values, an ellipsis, the last and its size
@@ -753,7 +772,9 @@ def _print_markdown(text: str) -> None:
 @app.command("sql")
 @handle_errors
 def sql_command(
-    query: Annotated[str, typer.Argument(help="One DuckDB SELECT over the table views.")],
+    query: Annotated[
+        str | None, typer.Argument(help="One DuckDB SELECT over the table views.")
+    ] = None,
     fmt: Annotated[
         str, typer.Option("--format", "-f", help="table, csv, json or parquet.")
     ] = "table",
@@ -765,54 +786,171 @@ def sql_command(
             help="Read a table as it was at a version: TABLE=V, or V for covariances.",
         ),
     ] = None,
+    as_of: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--as-of",
+            help="Read a table as it was at a moment (its newest version committed then): "
+            "TABLE=2026-12-20T10:00:00 (UTC unless a zone is given), or the moment alone for "
+            "covariances.",
+        ),
+    ] = None,
+    config_hash: Annotated[
+        str,
+        typer.Option(
+            "--config-hash",
+            help="Rows of covariances, trials, failures and configs to show: 'latest' (the "
+            "newest config hash of each sequence), a config hash, or 'all'.",
+        ),
+    ] = "latest",
+    history: Annotated[
+        str | None,
+        typer.Option("--history", help="List a table's versions (time, operation, rows) instead."),
+    ] = None,
+    timeout_s: Annotated[
+        float | None,
+        typer.Option(
+            "--timeout-s", help="Stop the query after this many seconds (catalog sql: timeout_s)."
+        ),
+    ] = None,
+    memory_limit: Annotated[
+        str | None,
+        typer.Option(
+            "--memory-limit",
+            help="DuckDB's memory limit: 25% of this machine's, or 4GiB (catalog sql: "
+            "memory_limit).",
+        ),
+    ] = None,
 ) -> None:
     """Query covariances, trials, failures, predictions and kf_results with SQL (DuckDB).
 
     Read-only: one SELECT statement; anything else (COPY, CREATE, INSERT, ATTACH, INSTALL, SET,
-    a second statement) is refused before it runs, and the connection reads only the tables."""
+    a second statement) is refused before it runs, and the query reads no file (the tables'
+    folders and logs included) other than through the table views. The views of covariances,
+    trials, failures and configs show the latest config hash of each sequence unless
+    --config-hash says otherwise; the line on stderr says which."""
     import duckdb
 
+    from neucov import table_versions as tv
     from neucov import tables
     from neucov.errors import ConfigError, DataError
-    from neucov.sql import check_read_only, connection_errors, open_read_only
+    from neucov.sql import (
+        SqlLimits,
+        check_read_only,
+        connection_errors,
+        open_read_only,
+        run,
+        shown_config_hashes,
+    )
 
     if fmt not in ("table", "csv", "json", "parquet"):
         raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
     if fmt == "parquet" and output is None:
         raise ConfigError("--format parquet needs --output FILE")
-    statement = check_read_only(query)
-    roots = _catalog().tables()
-    versions = _parse_versions(table_version or [], roots)
-    con = open_read_only(roots, versions)
-    for name, why in connection_errors(con).items():
-        console.print(f"[yellow]warning:[/] table {name} left empty: {why}", highlight=False)
-    try:
-        table = con.sql(statement).to_arrow_table()
-    except duckdb.Error as exc:
-        damaged = {n: tables.damaged_files(r) for n, r in roots.items()}
-        damaged = {n: f for n, f in damaged.items() if f}
-        if damaged:
-            raise DataError(
-                f"damaged data file(s): {damaged}; the query failed with: {exc}"
-            ) from None
-        raise ConfigError(f"SQL error: {exc}") from None
+    catalog = _catalog()
+    roots = catalog.tables()
+    if history is not None:
+        if query is not None:
+            raise ConfigError("--history TABLE lists versions; give it without a query")
+        if history not in roots:
+            raise ConfigError(f"--history {history!r}: expected one of {sorted(roots)}")
+        if not tables.exists(roots[history]):
+            raise ConfigError(f"--history {history}: no table at {roots[history]} yet")
+        result = tv.history_table(roots[history])
+        statement = None
+    else:
+        if query is None:
+            raise ConfigError("give one SELECT statement, or --history TABLE")
+        statement = check_read_only(query)
+    if output is not None:
+        _check_output(output, roots)
+    if statement is not None:
+        versions = _parse_versions(table_version or [], roots)
+        for name, version in _parse_as_of(as_of or [], roots).items():
+            if name in versions:
+                raise ConfigError(f"{name}: give --table-version or --as-of, not both")
+            versions[name] = version
+        limits = SqlLimits.from_settings(catalog.sql_settings, str(catalog.file))
+        limits = SqlLimits(
+            timeout_s=limits.timeout_s if timeout_s is None else timeout_s,
+            memory_limit=limits.memory_limit if memory_limit is None else memory_limit,
+            temp_directory=limits.temp_directory,
+        )
+        limits.check("--timeout-s/--memory-limit")
+        con = open_read_only(
+            roots,
+            versions,
+            config_hash=None if config_hash == "all" else config_hash,
+            limits=limits,
+        )
+        # Said after the query succeeded: a failed one prints its one error line only.
+        notes = [
+            f"warning: table {name} cannot be read; queries that read it fail: {why}"
+            for name, why in connection_errors(con).items()
+        ]
+        seen = [shown_config_hashes(con).describe()]
+        seen += [f"{n} at version {v}" for n, v in sorted(versions.items())]
+        absent = [n for n, r in roots.items() if not tables.exists(r)]
+        if absent:
+            seen.append(f"not written yet (empty): {', '.join(absent)}")
+        notes.append("note: " + "; ".join(seen))
+        try:
+            result = run(con, statement, limits.timeout_s)
+        except duckdb.Error as exc:
+            damaged = {n: tables.damaged_files(r) for n, r in roots.items()}
+            damaged = {n: f for n, f in damaged.items() if f}
+            if damaged:
+                raise DataError(
+                    f"damaged data file(s): {damaged}; the query failed with: {exc}"
+                ) from None
+            raise ConfigError(f"SQL error: {exc}") from None
+        finally:
+            # Closed here, while Arrow's threads are alive (see neucov.tables: atexit).
+            con.close()
+        for line in notes:
+            console.print(line, markup=False, highlight=False)
     if fmt == "table":
-        _print_arrow(table)
+        _print_arrow(result, title=f"{history} history" if history else None)
         return
     if fmt == "parquet":
         import pyarrow.parquet as pq
 
-        pq.write_table(table, output)
+        pq.write_table(result, output)
         return
-    text = _render_text(table, fmt)
+    text = _render_text(result, fmt)
     if output:
         output.write_text(text)
     else:
         sys.stdout.write(text)
 
 
-def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
+def _check_output(output: Path, roots: dict) -> None:
+    """Refuse an --output inside a table's folder (a file there can break the table) or in a
+    folder that does not exist."""
+    from neucov import tables
     from neucov.errors import ConfigError
+
+    target = output.expanduser().resolve()
+    for name, root in roots.items():
+        if tables.is_remote(root):
+            continue
+        folder = Path(tables.location(root))
+        if target == folder or folder in target.parents:
+            raise ConfigError(
+                f"--output {output}: inside table {name}'s folder {folder}; a file there can "
+                "break the table. Write it elsewhere"
+            )
+    if not target.parent.is_dir():
+        raise ConfigError(f"--output {output}: folder {target.parent} does not exist")
+    if target.is_dir():
+        raise ConfigError(f"--output {output}: is a folder; give a file name")
+
+
+def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
+    """--table-version TABLE=V (V alone: covariances), each checked against the versions the
+    table has (an error lists them)."""
+    from neucov import table_versions as tv
+    from neucov.errors import ConfigError, DataError
 
     versions = {}
     for item in items:
@@ -823,7 +961,32 @@ def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
                 f"--table-version {item!r}: expected TABLE=VERSION with TABLE one of "
                 f"{sorted(roots)}, or a version number for covariances"
             )
-        versions[name] = int(value)
+        try:
+            versions[name] = tv.check_version(roots[name], int(value))
+        except DataError as exc:
+            raise ConfigError(f"--table-version {item}: table {name} at {exc}") from None
+    return versions
+
+
+def _parse_as_of(items: list[str], roots: dict) -> dict[str, int]:
+    """--as-of TABLE=MOMENT (MOMENT alone: covariances) as the version each table had then."""
+    from neucov import table_versions as tv
+    from neucov.errors import ConfigError, DataError
+
+    versions = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            name, value = "covariances", item
+        if name not in roots:
+            raise ConfigError(
+                f"--as-of {item!r}: expected TABLE=TIMESTAMP with TABLE one of {sorted(roots)}, "
+                "or a timestamp for covariances"
+            )
+        try:
+            versions[name] = tv.version_as_of(roots[name], tv.parse_timestamp(value))
+        except DataError as exc:
+            raise ConfigError(f"--as-of {item}: table {name} at {exc}") from None
     return versions
 
 

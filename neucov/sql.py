@@ -16,22 +16,36 @@ Macros (indices are 0-based, axes in the paper's order x, y, z, roll, pitch, yaw
     cov_std_axes(c)     the 6 standard deviations
     cov_matrix(c)       the 6x6 matrix as a list of 6 rows
 
+Config hashes: covariances, trials, failures and configs rows carry the hash of the
+configuration that produced them, and a sequence generated twice holds two. ``config_hash=LATEST``
+restricts those views to the newest hash of each sequence (the hash of its newest covariances or
+failures row), a hash to that hash, None (``ALL``) shows every row; ``shown_config_hashes(con)``
+says what the views show.
+
+A table whose log or data cannot be read is a view that raises (``table NAME cannot be read:
+...``) when a query reads it, never an empty result; ``connection_errors(con)`` names them.
+
 User SQL (`neucov sql`) goes through `open_read_only`: `check_read_only` refuses anything but a
-single SELECT before DuckDB runs it, and `lock_down` then confines the connection to the table
-roots (no other files, no extensions, configuration locked). The statement check is what refuses
-`COPY ... TO` a file inside a table root, which the file-system lock alone would allow.
+single SELECT before DuckDB runs it; `lock_down` then takes every file away from the connection
+(the views read the tables through Arrow, so DuckDB itself needs none: the tables' ``_delta_log``
+and data files, and any other file, are unreadable by a query), forbids extensions and locks the
+configuration; `SqlLimits` give it a memory limit, a spill folder and a timeout (`run`).
 """
 
 from __future__ import annotations
 
+import os
+import re
+import threading
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
 import pyarrow as pa
 
 from neucov import tables as tbl
-from neucov.errors import ConfigError, DataError
+from neucov.errors import ConfigError, DataError, NeucovError
 from neucov.tables import ARRAY_COLUMNS
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -51,27 +65,90 @@ MACROS = [
 ]
 
 
+#: ``config_hash=`` values: every row, or the newest hash of each sequence.
+ALL = "all"
+LATEST = "latest"
+
+#: Tables whose config_hash is the generation's result hash (restricted together).
+HASHED_TABLES = ("covariances", "trials", "failures", "configs")
+#: Tables whose rows carry a created_at that dates a sequence's runs.
+_DATED = ("covariances", "failures")
+
+
+@dataclass(frozen=True)
+class ShownConfigHashes:
+    """What the hashed views (HASHED_TABLES) of a connection show.
+
+    mode: ALL, LATEST or the hash asked for; by_sequence: the hash shown per sequence (empty for
+    ALL); present: every hash the covariances, failures and configs tables hold."""
+
+    mode: str
+    by_sequence: dict[str, str] = field(default_factory=dict)
+    present: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        """One line for the user: which hash(es) the views show."""
+        if self.mode == ALL:
+            return "views show the rows of every config hash (--config-hash all)"
+        hashes = sorted(set(self.by_sequence.values()))
+        if not hashes:
+            return "views show no rows: the tables hold no config hash yet"
+        views = ", ".join(HASHED_TABLES)
+        if self.mode == LATEST:
+            per = "; ".join(
+                f"{h} (sequences {', '.join(s for s, x in self.by_sequence.items() if x == h)})"
+                for h in hashes
+            )
+            others = len(self.present) - len(hashes)
+            tail = (
+                f"; {others} older hash(es) hidden, --config-hash all shows them" if others else ""
+            )
+            return f"{views} show the latest config hash of each sequence: {per}{tail}"
+        return f"{views} show config hash {self.mode} only"
+
+
 def connect(
-    tables: Mapping[str, str | Path], versions: Mapping[str, int] | None = None
+    tables: Mapping[str, str | Path],
+    versions: Mapping[str, int] | None = None,
+    *,
+    config_hash: str | None = None,
 ) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB connection with a view per table and the macros above.
 
     Each view reads its Delta table through an Arrow dataset (no DuckDB extension needed, local
     folders and object stores alike), at the version `versions` names for it, else the newest.
     A table that does not exist yet is an empty view with the right columns. A table that cannot
-    be opened becomes an empty view too, and its error is kept in ``connection_errors(con)`` so
-    one damaged table never blocks the others.
+    be opened (damaged log, missing version) is a view that raises ``table NAME cannot be read:
+    WHY`` when a query reads it; ``connection_errors(con)`` keeps why, so one damaged table never
+    blocks queries over the others and never reads as empty.
+
+    config_hash: None or ALL (every row), LATEST (the newest hash of each sequence) or a hash;
+    see ``shown_config_hashes(con)``. A hash no table holds is a ConfigError listing those held.
     """
     con = duckdb.connect(":memory:")
     for sql in MACROS:
         con.execute(sql)
     errors: dict[str, str] = {}
+    sources = {}
     for name, root in tables.items():
         try:
-            source = tbl.dataset(root, name, (versions or {}).get(name))
+            sources[name] = tbl.dataset(root, name, (versions or {}).get(name))
         except DataError as exc:
             errors[name] = str(exc)
-            source = tbl.empty_dataset(name)
+            sources[name] = tbl.empty_dataset(name)
+        con.register(f"_src_{name}", sources[name])
+    shown = _choose_hashes(con, tables, sources, errors, config_hash or ALL)
+    if shown.mode != ALL:
+        con.register(
+            "_shown_config_hashes",
+            pa.table(
+                {
+                    "sequence": pa.array(list(shown.by_sequence), pa.string()),
+                    "config_hash": pa.array(list(shown.by_sequence.values()), pa.string()),
+                }
+            ),
+        )
+    for name, source in sources.items():
         # A table written before a release added an array column lacks it: the view shows it
         # as NULL, so every query sees the same columns whatever release wrote the table.
         present = set(source.schema.names)
@@ -81,18 +158,111 @@ def connect(
             f", NULL::DOUBLE[{n}] AS {c}" for c, n in arrays.items() if c not in present
         )
         replace = f" REPLACE ({casts})" if casts else ""
-        con.register(f"_src_{name}", source)
-        con.execute(f"CREATE VIEW {name} AS SELECT *{replace}{added} FROM _src_{name}")
-    _ERRORS[id(con)] = errors
+        body = f"SELECT *{replace}{added} FROM _src_{name}{_hash_filter(name, shown, present)}"
+        if name in errors:
+            # One row whose evaluation raises: any query that reads the view fails, naming why.
+            why = _quote(f"table {name} cannot be read: {errors[name]}")
+            first = source.schema.names[0]
+            body += (
+                f" UNION ALL BY NAME SELECT NULL AS {first} FROM range(1)"
+                f" WHERE error({why}) IS NULL"
+            )
+        con.execute(f"CREATE VIEW {name} AS {body}")
+    _META[id(con)] = (errors, shown)
     return con
 
 
-_ERRORS: dict[int, dict[str, str]] = {}
+def _quote(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _hash_filter(name: str, shown: ShownConfigHashes, columns: set[str]) -> str:
+    if shown.mode == ALL or name not in HASHED_TABLES or "config_hash" not in columns:
+        return ""
+    hashes = set(shown.by_sequence.values())
+    if len(hashes) <= 1:
+        # One hash for every sequence (the usual case): a plain filter the scan can push down.
+        return f" WHERE config_hash = {_quote(next(iter(hashes)) if hashes else '')}"
+    if "sequence" not in columns:
+        return " WHERE config_hash IN (SELECT config_hash FROM _shown_config_hashes)"
+    return " SEMI JOIN _shown_config_hashes USING (sequence, config_hash)"
+
+
+def _choose_hashes(con, tables, sources, errors, mode: str) -> ShownConfigHashes:
+    if mode == ALL:
+        return ShownConfigHashes(ALL)
+    readable = [n for n in (*_DATED, "configs") if n in sources and n not in errors]
+    try:
+        return _chosen(con, sources, errors, mode, readable)
+    except duckdb.Error as exc:  # a damaged data file: name the table and the file
+        name = next((n for n in readable if f"_src_{n}'" in str(exc)), readable[0])
+        raise DataError(
+            f"table {name} cannot be read: {tbl.describe_read_error(tables[name], exc)}"
+        ) from None
+
+
+def _chosen(con, sources, errors, mode, readable) -> ShownConfigHashes:
+    parts = [f"SELECT DISTINCT config_hash FROM _src_{n}" for n in readable]
+    present = tuple(
+        sorted(
+            h
+            for (h,) in (con.sql(" UNION ".join(parts)).fetchall() if parts else [])
+            if h is not None
+        )
+    )
+    if mode == LATEST:
+        dated = [
+            f"SELECT sequence, config_hash, created_at FROM _src_{n}"
+            for n in _DATED
+            if n in sources and n not in errors
+        ]
+        rows = (
+            con.sql(
+                "SELECT sequence, arg_max(config_hash, created_at) FROM ("
+                + " UNION ALL ".join(dated)
+                + ") WHERE config_hash IS NOT NULL GROUP BY sequence ORDER BY sequence"
+            ).fetchall()
+            if dated
+            else []
+        )
+        return ShownConfigHashes(LATEST, dict(rows), present)
+    if mode not in present:
+        raise ConfigError(
+            f"--config-hash {mode!r}: no covariances, failures or configs row has it; the tables "
+            f"hold {', '.join(present) if present else 'no config hash yet'} (or use "
+            f"'{LATEST}' or '{ALL}')"
+        )
+    sequences = set()
+    for n in _DATED:
+        if n in sources and n not in errors:
+            sequences |= {
+                s
+                for (s,) in con.execute(
+                    f"SELECT DISTINCT sequence FROM _src_{n} WHERE config_hash = ?", [mode]
+                ).fetchall()
+            }
+    return ShownConfigHashes(mode, {s: mode for s in sorted(sequences)}, present)
+
+
+_META: dict[int, tuple[dict[str, str], ShownConfigHashes]] = {}
 
 
 def connection_errors(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
     """Tables that could not be opened when `con` was made, with why."""
-    return dict(_ERRORS.get(id(con), {}))
+    return dict(_META.get(id(con), ({}, None))[0])
+
+
+def shown_config_hashes(con: duckdb.DuckDBPyConnection) -> ShownConfigHashes:
+    """Which config hash(es) the hashed views of `con` show."""
+    return _META.get(id(con), ({}, ShownConfigHashes(ALL)))[1]
+
+
+def unreadable_table(con: duckdb.DuckDBPyConnection, exc: BaseException) -> str | None:
+    """The name of the damaged table whose view raised `exc`, else None."""
+    for name in connection_errors(con):
+        if f"table {name} cannot be read:" in str(exc):
+            return name
+    return None
 
 
 def check_read_only(sql: str) -> str:
@@ -125,12 +295,14 @@ def check_read_only(sql: str) -> str:
     return statements[0].query
 
 
-def lock_down(con: duckdb.DuckDBPyConnection, allowed_dirs) -> duckdb.DuckDBPyConnection:
-    """Confine `con` to reading the folders `allowed_dirs`: no other file, no network, no
-    extension install or autoload, configuration locked so a later SET cannot undo it.
+def lock_down(con: duckdb.DuckDBPyConnection, allowed_dirs=()) -> duckdb.DuckDBPyConnection:
+    """Confine `con` to reading the folders `allowed_dirs` (none by default: the views read
+    their tables through Arrow, so a query needs no file at all, and the tables' ``_delta_log``
+    and data files stay out of reach): no network, no extension install or autoload,
+    configuration locked so a later SET cannot undo it. DuckDB's own spill files (its
+    temp_directory) are still written.
 
-    Call it after the views are created (they are resolved at query time inside the allowed
-    folders, so they keep working).
+    Call it after the views are created and the limits set (`apply_limits`).
     """
     dirs = [str(Path(d).resolve()).rstrip("/") + "/" for d in allowed_dirs]
     con.execute("SET allowed_directories = ?", [dirs])
@@ -145,18 +317,159 @@ def lock_down(con: duckdb.DuckDBPyConnection, allowed_dirs) -> duckdb.DuckDBPyCo
     return con
 
 
+#: The defaults of the catalog's ``sql:`` section.
+DEFAULT_TIMEOUT_S = 300.0
+DEFAULT_MEMORY_LIMIT = "25%"
+
+
+@dataclass(frozen=True)
+class SqlLimits:
+    """What one user query may use. timeout_s: wall-clock seconds (None: no limit);
+    memory_limit: DuckDB's (``25%`` of this machine's memory, or ``4GiB``, ``512MB``);
+    temp_directory: where DuckDB spills what does not fit (a folder it creates when it first
+    spills; None: DuckDB's default, ``.tmp`` of the working directory)."""
+
+    timeout_s: float | None = DEFAULT_TIMEOUT_S
+    memory_limit: str = DEFAULT_MEMORY_LIMIT
+    temp_directory: str | None = None
+
+    @classmethod
+    def from_settings(cls, settings: Mapping | None, source: str = "catalog") -> SqlLimits:
+        """From a mapping with keys timeout_s, memory_limit, temp_directory (the catalog's
+        ``sql:`` section); ConfigError naming `source` for an unknown key or a bad value."""
+        settings = dict(settings or {})
+        unknown = set(settings) - {"timeout_s", "memory_limit", "temp_directory"}
+        if unknown:
+            raise ConfigError(
+                f"{source}: sql: unknown key(s) {sorted(unknown)}; expected timeout_s, "
+                "memory_limit, temp_directory"
+            )
+        limits = cls(
+            timeout_s=settings.get("timeout_s", DEFAULT_TIMEOUT_S),
+            memory_limit=str(settings.get("memory_limit", DEFAULT_MEMORY_LIMIT)),
+            temp_directory=settings.get("temp_directory"),
+        )
+        limits.check(source)
+        return limits
+
+    def check(self, source: str = "sql limits") -> None:
+        if self.timeout_s is not None and not (
+            isinstance(self.timeout_s, int | float) and self.timeout_s > 0
+        ):
+            raise ConfigError(f"{source}: timeout_s {self.timeout_s!r}: expected seconds > 0")
+        memory_limit_setting(self.memory_limit)
+
+
+def total_memory_bytes() -> int:
+    """This machine's memory, or its cgroup's limit when lower (a container's)."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            value = Path(path).read_text().strip()
+        except OSError:
+            continue
+        if value.isdigit():
+            total = min(total, int(value))
+    return total
+
+
+def memory_limit_setting(spec: str) -> str:
+    """DuckDB's memory_limit for `spec`: a percentage of `total_memory_bytes()` becomes MiB;
+    a size (``4GiB``, ``512MB``) stays as it is. ConfigError for anything else."""
+    text = str(spec).strip()
+    if text.endswith("%"):
+        try:
+            share = float(text[:-1]) / 100
+        except ValueError:
+            share = -1.0
+        if not 0 < share <= 1:
+            raise ConfigError(f"memory limit {spec!r}: expected a percentage in (0%, 100%]")
+        return f"{max(64, int(total_memory_bytes() * share / 2**20))}MiB"
+    if not re.fullmatch(r"\d+(\.\d+)?\s*[KMGT]i?B", text, flags=re.IGNORECASE):
+        raise ConfigError(f"memory limit {spec!r}: expected a size such as 4GiB or 512MB, or 25%")
+    return text
+
+
+def apply_limits(con: duckdb.DuckDBPyConnection, limits: SqlLimits) -> duckdb.DuckDBPyConnection:
+    """Set `con`'s memory limit and spill folder (before `lock_down`)."""
+    con.execute("SET memory_limit = ?", [memory_limit_setting(limits.memory_limit)])
+    if limits.temp_directory:
+        folder = str(limits.temp_directory)
+        if tbl.is_remote(folder):  # DuckDB spills to a local disk only
+            import tempfile
+
+            folder = str(Path(tempfile.gettempdir()) / f"neucov-sql-spill-{os.getuid()}")
+        con.execute("SET temp_directory = ?", [folder])
+    return con
+
+
+class SqlTimeoutError(NeucovError):
+    """A query ran past its time limit and was stopped."""
+
+
+class SqlMemoryError(NeucovError):
+    """A query needed more memory than its limit (after spilling what it could)."""
+
+
+def run(con: duckdb.DuckDBPyConnection, sql: str, timeout_s: float | None = None) -> pa.Table:
+    """Run one statement and return its rows; past `timeout_s` seconds DuckDB is interrupted
+    (DuckDB has no statement timeout) and SqlTimeoutError says so. An error from a damaged
+    table's view becomes a DataError naming the table."""
+    fired = threading.Event()
+
+    def stop() -> None:
+        fired.set()
+        con.interrupt()
+
+    timer = threading.Timer(timeout_s, stop) if timeout_s else None
+    if timer is not None:
+        timer.daemon = True
+        timer.start()
+    try:
+        return con.sql(sql).to_arrow_table()
+    except duckdb.InterruptException:
+        if fired.is_set():
+            raise SqlTimeoutError(
+                f"the query ran past its time limit of {timeout_s:g} s and was stopped "
+                "(raise it with --timeout-s, or the catalog's sql: timeout_s)"
+            ) from None
+        raise
+    except duckdb.OutOfMemoryException as exc:
+        limit = con.sql("SELECT current_setting('memory_limit')").fetchone()[0]
+        raise SqlMemoryError(
+            f"the query needs more memory than its limit of {limit} "
+            f"(raise it with --memory-limit, or the catalog's sql: memory_limit): "
+            f"{str(exc).splitlines()[0]}"
+        ) from None
+    except duckdb.Error as exc:
+        name = unreadable_table(con, exc)
+        if name is not None:
+            raise DataError(
+                f"table {name} cannot be read: {connection_errors(con)[name]}"
+            ) from None
+        raise
+    finally:
+        if timer is not None:
+            timer.cancel()
+
+
 def open_read_only(
-    tables: Mapping[str, str | Path], versions: Mapping[str, int] | None = None
+    tables: Mapping[str, str | Path],
+    versions: Mapping[str, int] | None = None,
+    *,
+    config_hash: str | None = None,
+    limits: SqlLimits | None = None,
 ) -> duckdb.DuckDBPyConnection:
-    """`connect(tables, versions)` locked down to the local table roots: the connection for user
-    SQL (tables on object storage are read through their Arrow datasets, not by DuckDB)."""
-    local = [r for r in tables.values() if not tbl.is_remote(r)]
-    return lock_down(connect(tables, versions), local)
+    """`connect(tables, versions, config_hash=...)` with `limits` applied (memory, spill
+    folder) and locked down (`lock_down`): the connection for user SQL."""
+    con = connect(tables, versions, config_hash=config_hash)
+    apply_limits(con, limits or SqlLimits())
+    return lock_down(con)
 
 
-def query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
+def query(con: duckdb.DuckDBPyConnection, sql: str, timeout_s: float | None = None) -> pa.Table:
     """Run one read-only statement (see `check_read_only`) and return its rows."""
-    return con.sql(check_read_only(sql)).to_arrow_table()
+    return run(con, check_read_only(sql), timeout_s)
 
 
 def table_summary(con, name: str, root: str | Path):

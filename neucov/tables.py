@@ -30,6 +30,7 @@ import logging
 import os
 import platform
 import random
+import re
 import shutil
 import socket
 import subprocess
@@ -282,15 +283,34 @@ def _require_atomic_commits(root: str | Path) -> None:
 
 
 def exists(root: str | Path) -> bool:
-    """Whether a Delta table is at root."""
+    """Whether a Delta table is at root. Creates nothing: a local root without a ``_delta_log``
+    folder is no table (deltalake would create the folder it is asked about)."""
     from deltalake import DeltaTable
 
-    _migrate_legacy(root)
+    if not is_remote(root) and not (Path(location(root)) / "_delta_log").is_dir():
+        _migrate_legacy(root)
+        if not (Path(location(root)) / "_delta_log").is_dir():
+            return False
     return DeltaTable.is_deltatable(location(root), storage_options=storage_options(root))
 
 
+def error_text(exc: BaseException) -> str:
+    """``Type: message`` of a deltalake (Rust) error without the backtrace its message carries
+    when RUST_BACKTRACE is set (lines ``   0: <unknown>`` ...)."""
+    lines = []
+    for line in str(exc).splitlines():
+        if re.match(r"\s*\d+: ", line) or line.strip().lower().startswith("stack backtrace"):
+            break
+        lines.append(line.rstrip())
+    text = " ".join(line.strip() for line in lines if line.strip())
+    return f"{type(exc).__name__}: {text}"
+
+
 def open_table(root: str | Path, version: int | None = None):
-    """The DeltaTable at root (at `version` when given), or None when there is none yet."""
+    """The DeltaTable at root (at `version` when given), or None when there is none yet.
+
+    A version the table does not have is a DataError listing the versions it has; a table whose
+    log cannot be read is a DataError naming the cause."""
     from deltalake import DeltaTable
 
     if not exists(root):
@@ -299,11 +319,17 @@ def open_table(root: str | Path, version: int | None = None):
         return None
     try:
         dt = DeltaTable(location(root), storage_options=storage_options(root))
-        if version is not None:
+    except Exception as exc:  # deltalake raises several types for a bad log
+        raise DataError(f"cannot open the table: {error_text(exc)}", path=root) from exc
+    if version is not None:
+        from neucov.table_versions import check_version
+
+        check_version(root, int(version))
+        try:
             dt.load_as_version(int(version))
-        return dt
-    except Exception as exc:  # deltalake raises several types for a bad log or version
-        raise DataError(f"cannot open the table: {type(exc).__name__}: {exc}", path=root) from exc
+        except Exception as exc:
+            raise DataError(f"cannot read version {version}: {error_text(exc)}", path=root) from exc
+    return dt
 
 
 def version(root: str | Path) -> int | None:

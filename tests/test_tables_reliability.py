@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import duckdb
 import numpy as np
 import pytest
 
@@ -219,7 +220,9 @@ def test_a_damaged_data_file_is_named_and_other_tables_still_query(sim_root, tmp
     (bad_log / "00000000000000000000.json").write_text("{not json")
     con = connect(gen_worker.roots(str(tmp_path)))
     assert "failures" in connection_errors(con)
-    assert con.sql("SELECT count(*) FROM failures").fetchall() == [(0,)]
+    # Reading the damaged table fails, naming it; it never reads as empty.
+    with pytest.raises(duckdb.Error, match="table failures cannot be read: .*Json"):
+        con.sql("SELECT count(*) FROM failures").fetchall()
     assert con.sql("SELECT count(*) FROM trials").fetchall() == [(24,)]
 
 
