@@ -10,24 +10,18 @@ moto 5.2.5 kept all 9. Some S3-compatible servers behave like that old moto.
 
 So before its first write to a bucket, a process creates a probe object twice with the header
 and refuses the store (:class:`neucov.tables.TableWriteError`) when the second PUT succeeds. The
-request is signed here (AWS Signature Version 4, checked against botocore's signer in the tests)
-so that the check needs no SDK beside deltalake.
+requests go through botocore's S3 client (the ``s3`` extra: ``pip install 'neucov[s3]'``), with
+the credentials and endpoint deltalake is given.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import hashlib
-import hmac
 import logging
 import os
 import socket
 import threading
-import urllib.error
 import urllib.parse
-import urllib.request
 import uuid
-from collections.abc import Mapping
 
 log = logging.getLogger(__name__)
 
@@ -77,8 +71,9 @@ def require_atomic_commits(root: object) -> None:
     """Raise StoreNotAtomicError when the S3 store at root ignores ``If-None-Match: *`` on PUT.
 
     Checked once per process and (endpoint, bucket). Without credentials in the environment the
-    request cannot be signed here; the check is then skipped with a warning (deltalake may still
-    find credentials of its own, an instance role for instance).
+    check is skipped with a warning (deltalake may still find credentials of its own, an instance
+    role for instance). Without botocore (the ``s3`` extra) the store is refused: its commits
+    could not be checked.
     """
     if not is_s3(root):
         return
@@ -107,28 +102,30 @@ def require_atomic_commits(root: object) -> None:
             )
             if p
         )
-        url = object_url(opts, bucket, probe)
-        first = _signed(opts, "PUT", url, b"neucov probe", {"If-None-Match": "*"})
+        client = s3_client(opts)
+        where = f"s3://{bucket}/{probe}" + (f" at {endpoint}" if endpoint else "")
+        first = _put_if_absent(client, bucket, probe)
         try:
             if first != 200:
                 raise StoreNotAtomicError(
-                    f"cannot check the object store at {root}: creating the probe object {url} "
-                    f"answered HTTP {first}"
+                    f"cannot check the object store at {root}: creating the probe object "
+                    f"{where} answered HTTP {first}"
                 )
-            second = _signed(opts, "PUT", url, b"neucov probe", {"If-None-Match": "*"})
+            second = _put_if_absent(client, bucket, probe)
         finally:
             if first == 200:
                 try:
-                    _signed(opts, "DELETE", url, b"", {})
-                except OSError as exc:  # a probe left behind is 12 bytes; the write goes on
-                    log.warning("could not delete the probe object %s: %s", url, exc)
+                    client.delete_object(Bucket=bucket, Key=probe)
+                except Exception as exc:  # a probe left behind is 12 bytes; the write goes on
+                    log.warning("could not delete the probe object %s: %s", where, exc)
         if second not in (409, 412):
             raise StoreNotAtomicError(
-                f"the object store at {root} ignores conditional writes: a second PUT of {url} "
-                f"with 'If-None-Match: *' answered HTTP {second} instead of 412, so two writers "
-                "committing the same table version at once would silently lose one commit's "
-                "rows. Use a store that honours S3 conditional writes (AWS S3, MinIO, Cloudflare "
-                "R2, Google Cloud Storage's S3 API) or a single writer on a local table root"
+                f"the object store at {root} ignores conditional writes: a second PUT of "
+                f"{where} with 'If-None-Match: *' answered HTTP {second} instead of 412, so two "
+                "writers committing the same table version at once would silently lose one "
+                "commit's rows. Use a store that honours S3 conditional writes (AWS S3, MinIO, "
+                "Cloudflare R2, Google Cloud Storage's S3 API) or a single writer on a local "
+                "table root"
             )
         _checked.add(key)
 
@@ -139,94 +136,49 @@ def split_s3(uri: str) -> tuple[str, str]:
     return parsed.netloc, parsed.path.strip("/")
 
 
-def object_url(opts: Mapping[str, str], bucket: str, key: str) -> str:
-    """The URL of an object, addressed as deltalake addresses it: path style at a custom
-    endpoint (unless AWS_VIRTUAL_HOSTED_STYLE_REQUEST is true), virtual-hosted at AWS."""
-    quoted = urllib.parse.quote(key, safe="/-_.~")
-    endpoint = opts.get("AWS_ENDPOINT_URL", "").rstrip("/")
-    virtual = opts.get("AWS_VIRTUAL_HOSTED_STYLE_REQUEST", "").lower() == "true"
-    if not endpoint:
-        return f"https://{bucket}.s3.{opts.get('AWS_REGION', 'us-east-1')}.amazonaws.com/{quoted}"
-    if virtual:
-        scheme, rest = endpoint.split("://", 1)
-        return f"{scheme}://{bucket}.{rest}/{quoted}"
-    return f"{endpoint}/{bucket}/{quoted}"
-
-
-def _signed(
-    opts: Mapping[str, str], method: str, url: str, body: bytes, headers: Mapping[str, str]
-) -> int:
-    """Send one signed request; its HTTP status (OSError when the store cannot be reached)."""
-    signed = sign_v4(
-        method,
-        url,
-        headers,
-        body,
-        access_key=opts["AWS_ACCESS_KEY_ID"],
-        secret_key=opts["AWS_SECRET_ACCESS_KEY"],
-        region=opts.get("AWS_REGION", "us-east-1"),
-        session_token=opts.get("AWS_SESSION_TOKEN"),
-    )
-    request = urllib.request.Request(url, data=body or None, method=method, headers=signed)
+def s3_client(opts: dict[str, str]):
+    """A botocore S3 client for the options deltalake gets (:func:`storage_options`): the same
+    credentials, region and endpoint, addressed as deltalake addresses the store (path style at
+    a custom endpoint unless AWS_VIRTUAL_HOSTED_STYLE_REQUEST is true, virtual-hosted at AWS).
+    No retries: a probe answer is the store's, not a retry's. Checksums only where S3 requires
+    them (S3-compatible servers reject the newer default ones)."""
     try:
-        with urllib.request.urlopen(request, timeout=30) as response:
-            return int(response.status)
-    except urllib.error.HTTPError as exc:
-        return int(exc.code)
+        import botocore.session
+        from botocore.config import Config
+    except ImportError:
+        raise StoreNotAtomicError(
+            "checking that an S3 store commits atomically needs botocore: pip install 'neucov[s3]'"
+        ) from None
+    endpoint = opts.get("AWS_ENDPOINT_URL") or None
+    virtual = opts.get("AWS_VIRTUAL_HOSTED_STYLE_REQUEST", "").lower() == "true"
+    config = Config(
+        s3={"addressing_style": "virtual" if virtual or not endpoint else "path"},
+        retries={"total_max_attempts": 1},
+        connect_timeout=10,
+        read_timeout=30,
+        request_checksum_calculation="when_required",
+        response_checksum_validation="when_required",
+    )
+    return botocore.session.Session().create_client(
+        "s3",
+        region_name=opts.get("AWS_REGION", "us-east-1"),
+        endpoint_url=endpoint,
+        aws_access_key_id=opts["AWS_ACCESS_KEY_ID"],
+        aws_secret_access_key=opts["AWS_SECRET_ACCESS_KEY"],
+        aws_session_token=opts.get("AWS_SESSION_TOKEN") or None,
+        config=config,
+    )
 
 
-def sign_v4(
-    method: str,
-    url: str,
-    headers: Mapping[str, str],
-    body: bytes,
-    *,
-    access_key: str,
-    secret_key: str,
-    region: str,
-    session_token: str | None = None,
-    now: dt.datetime | None = None,
-    service: str = "s3",
-) -> dict[str, str]:
-    """The request's headers with AWS Signature Version 4 added (Authorization, X-Amz-Date,
-    X-Amz-Content-SHA256, and X-Amz-Security-Token with a session token). Every header given
-    is signed."""
-    now = (now or dt.datetime.now(dt.UTC)).astimezone(dt.UTC)
-    amz_date = now.strftime("%Y%m%dT%H%M%SZ")
-    day = amz_date[:8]
-    parsed = urllib.parse.urlsplit(url)
-    out = dict(headers)
-    out["X-Amz-Date"] = amz_date
-    out["X-Amz-Content-SHA256"] = hashlib.sha256(body).hexdigest()
-    if session_token:
-        out["X-Amz-Security-Token"] = session_token
-    canonical = {k.lower(): " ".join(str(v).split()) for k, v in out.items()}
-    canonical["host"] = parsed.netloc
-    names = sorted(canonical)
-    query = "&".join(
-        f"{urllib.parse.quote(k, safe='-_.~')}={urllib.parse.quote(v, safe='-_.~')}"
-        for k, v in sorted(urllib.parse.parse_qsl(parsed.query, keep_blank_values=True))
-    )
-    request = "\n".join(
-        [
-            method,
-            urllib.parse.quote(parsed.path or "/", safe="/-_.~%"),
-            query,
-            "".join(f"{n}:{canonical[n]}\n" for n in names),
-            ";".join(names),
-            out["X-Amz-Content-SHA256"],
-        ]
-    )
-    scope = f"{day}/{region}/{service}/aws4_request"
-    to_sign = "\n".join(
-        ["AWS4-HMAC-SHA256", amz_date, scope, hashlib.sha256(request.encode()).hexdigest()]
-    )
-    key = ("AWS4" + secret_key).encode()
-    for part in (day, region, service, "aws4_request"):
-        key = hmac.new(key, part.encode(), hashlib.sha256).digest()
-    signature = hmac.new(key, to_sign.encode(), hashlib.sha256).hexdigest()
-    out["Authorization"] = (
-        f"AWS4-HMAC-SHA256 Credential={access_key}/{scope}, "
-        f"SignedHeaders={';'.join(names)}, Signature={signature}"
-    )
-    return out
+def _put_if_absent(client, bucket: str, key: str) -> int:
+    """PUT a 12-byte object with ``If-None-Match: *``: the HTTP status the store answered
+    (OSError when it cannot be reached)."""
+    from botocore.exceptions import BotoCoreError, ClientError
+
+    try:
+        response = client.put_object(Bucket=bucket, Key=key, Body=b"neucov probe", IfNoneMatch="*")
+    except ClientError as exc:
+        return int(exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode") or 0)
+    except BotoCoreError as exc:  # connection refused, timeout, bad endpoint
+        raise OSError(f"cannot reach the object store for s3://{bucket}: {exc}") from exc
+    return int(response["ResponseMetadata"]["HTTPStatusCode"])

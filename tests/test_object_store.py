@@ -1,12 +1,13 @@
-"""The check that an S3 store keeps concurrent Delta commits apart: the request signer against
-botocore's, and the check itself against a store that ignores conditional writes (a loopback
-HTTP server that answers every PUT with 200, as moto 5.0.0 did). The check against a store that
-honours them (moto's server) is in test_object_storage.py."""
+"""The check that an S3 store keeps concurrent Delta commits apart: the addresses its requests
+go to (as deltalake addresses the store), and the check itself against a store that ignores
+conditional writes (a loopback HTTP server that answers every PUT with 200, as moto 5.0.0 did).
+The check against a store that honours them (moto's server) is in test_object_storage.py."""
 
 from __future__ import annotations
 
 import datetime as dt
 import http.server
+import sys
 import threading
 
 import pyarrow as pa
@@ -14,68 +15,51 @@ import pytest
 
 from neucov import object_store, tables
 
-CREDS = {"access_key": "AKIDEXAMPLE", "secret_key": "wJalrXUtnFEMI/K7MDENG+bPxRfiCYEXAMPLEKEY"}
 
+def _sent_url(opts: dict[str, str], key: str = "p/_x/k") -> str:
+    """The URL the probe's PUT goes to, caught before it is sent."""
+    from botocore.awsrequest import AWSResponse
 
-@pytest.mark.parametrize(
-    ("method", "url", "headers", "body", "token"),
-    [
-        (
-            "PUT",
-            "http://127.0.0.1:9000/bkt/tables/_neucov_probe/h-1-ab",
-            {"If-None-Match": "*"},
-            b"neucov probe",
-            None,
-        ),
-        (
-            "PUT",
-            "https://bkt.s3.eu-west-1.amazonaws.com/a%20b/c~d.json",
-            {"If-None-Match": "*"},
-            b"{}",
-            "FwoGZXIvYXdzEXAMPLETOKEN",
-        ),
-        ("DELETE", "https://s3.eu-west-1.amazonaws.com/bkt/x/y", {}, b"", None),
-        ("GET", "https://bkt.s3.eu-west-1.amazonaws.com/?list-type=2&prefix=a%2Fb", {}, b"", None),
-    ],
-)
-def test_signature_is_botocores(method, url, headers, body, token):
-    """Our SigV4 against an independent implementation, for the same request at the same time."""
-    botocore = pytest.importorskip("botocore")
-    from botocore.auth import S3SigV4Auth
-    from botocore.awsrequest import AWSRequest
-    from botocore.credentials import Credentials
+    class _Raw:
+        def stream(self):
+            return iter([b""])
 
-    del botocore
-    region = "eu-west-1" if "eu-west-1" in url else "us-east-1"
-    ref = AWSRequest(method=method, url=url, data=body, headers=dict(headers))
-    ref.context["payload_signing_enabled"] = True
-    S3SigV4Auth(
-        Credentials(CREDS["access_key"], CREDS["secret_key"], token), "s3", region
-    ).add_auth(ref)
-    when = dt.datetime.strptime(ref.headers["X-Amz-Date"], "%Y%m%dT%H%M%SZ").replace(tzinfo=dt.UTC)
-    ours = object_store.sign_v4(
-        method, url, headers, body, region=region, session_token=token, now=when, **CREDS
+    client = object_store.s3_client(
+        {"AWS_ACCESS_KEY_ID": "AKIDEXAMPLE", "AWS_SECRET_ACCESS_KEY": "secret", **opts}
     )
-    assert ours["Authorization"] == ref.headers["Authorization"]
-    assert ours["X-Amz-Content-SHA256"] == ref.headers["X-Amz-Content-SHA256"]
+    sent = []
+
+    def catch(request, **_):
+        sent.append((request.url, dict(request.headers)))
+        return AWSResponse(request.url, 200, {}, _Raw())
+
+    client.meta.events.register("before-send.s3.PutObject", catch)
+    client.put_object(Bucket="bkt", Key=key, Body=b"neucov probe", IfNoneMatch="*")
+    ((url, headers),) = sent
+    text = {k: v.decode() if isinstance(v, bytes) else v for k, v in headers.items()}
+    assert text["If-None-Match"] == "*"
+    assert text["Authorization"].startswith("AWS4-HMAC-SHA256 Credential=AKIDEXAMPLE/")
+    return url
 
 
-def test_object_urls_are_addressed_as_deltalake_addresses_them():
+def test_requests_are_addressed_as_deltalake_addresses_the_store():
+    assert _sent_url({"AWS_ENDPOINT_URL": "http://h:9000"}) == "http://h:9000/bkt/p/_x/k"
     assert (
-        object_store.object_url({"AWS_ENDPOINT_URL": "http://h:9000/"}, "b", "p/_x/k")
-        == "http://h:9000/b/p/_x/k"
+        _sent_url({"AWS_ENDPOINT_URL": "https://h", "AWS_VIRTUAL_HOSTED_STYLE_REQUEST": "true"})
+        == "https://bkt.h/p/_x/k"
     )
     assert (
-        object_store.object_url(
-            {"AWS_ENDPOINT_URL": "https://h", "AWS_VIRTUAL_HOSTED_STYLE_REQUEST": "true"}, "b", "k"
-        )
-        == "https://b.h/k"
-    )
-    assert (
-        object_store.object_url({"AWS_REGION": "eu-west-1"}, "b", "a b")
-        == "https://b.s3.eu-west-1.amazonaws.com/a%20b"
+        _sent_url({"AWS_REGION": "eu-west-1"}, "a b")
+        == "https://bkt.s3.eu-west-1.amazonaws.com/a%20b"
     )
     assert object_store.split_s3("s3://bkt/some/prefix/") == ("bkt", "some/prefix")
+
+
+def test_without_botocore_an_s3_store_is_refused_naming_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "botocore", None)
+    monkeypatch.setitem(sys.modules, "botocore.session", None)
+    with pytest.raises(object_store.StoreNotAtomicError, match=r"neucov\[s3\]"):
+        object_store.s3_client({"AWS_ACCESS_KEY_ID": "a", "AWS_SECRET_ACCESS_KEY": "b"})
 
 
 class _Store(http.server.BaseHTTPRequestHandler):
