@@ -435,7 +435,7 @@ def run(con: duckdb.DuckDBPyConnection, sql: str, timeout_s: float | None = None
             ) from None
         raise
     except duckdb.OutOfMemoryException as exc:
-        limit = con.sql("SELECT current_setting('memory_limit')").fetchone()[0]
+        limit = con.execute("SELECT current_setting('memory_limit')").fetchall()[0][0]
         raise SqlMemoryError(
             f"the query needs more memory than its limit of {limit} "
             f"(raise it with --memory-limit, or the catalog's sql: memory_limit): "
