@@ -102,7 +102,7 @@ def test_memory_limit_and_spill_folder_are_set(data_root, tmp_path):
     value, unit = limit.split()
     scale = {"MiB": 2**20, "GiB": 2**30}[unit]
     assert float(value) * scale == pytest.approx(
-        total_memory_bytes() / 4, abs=0.06 * scale
+        total_memory_bytes() / 4, abs=0.1 * scale
     )  # shown to 0.1
     assert Path(folder) == tmp_path / "spill" and not (tmp_path / "spill").exists()
     con = open_read_only(roots, limits=SqlLimits(memory_limit="1GiB"))
