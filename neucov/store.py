@@ -87,7 +87,10 @@ class CovarianceStore:
     ) -> list[CovarianceRow]:
         """The rows of ``config_hash`` and ``engine`` (optionally one split or one sequence),
         ordered by sequence and frame, the newest row per (sequence, frame)."""
-        from neucov.sql import connect
+        import duckdb
+
+        from neucov import tables as tbl
+        from neucov.sql import connect, connection_errors
 
         if split is not None and split not in SPLITS:
             raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
@@ -95,6 +98,9 @@ class CovarianceStore:
         versions = None if self.version is None else {"covariances": int(self.version)}
         con = connect({"covariances": root}, versions)
         try:
+            if "covariances" in connection_errors(con):
+                why = connection_errors(con)["covariances"]
+                raise DataError(f"the covariances table cannot be read: {why}")
             columns = {c[0] for c in con.sql("DESCRIBE covariances").fetchall()}
             if "split" not in columns:
                 raise DataError(
@@ -111,13 +117,20 @@ class CovarianceStore:
             # Array columns a table lacks are NULL in the view already (neucov.sql.connect).
             regime = "regime" if "regime" in columns else "NULL AS regime"
             forms = ", ".join(f"cov_{m}" for m in CLOSED_FORMS)
-            rows = con.execute(
-                f"SELECT sequence, frame, split, cov, {regime}, {forms} FROM covariances "
-                f"WHERE {' AND '.join(where)} QUALIFY row_number() OVER "
-                "(PARTITION BY sequence, frame ORDER BY created_at DESC) = 1 "
-                "ORDER BY sequence, frame",
-                params,
-            ).fetchall()
+            try:
+                rows = con.execute(
+                    f"SELECT sequence, frame, split, cov, {regime}, {forms} FROM covariances "
+                    f"WHERE {' AND '.join(where)} QUALIFY row_number() OVER "
+                    "(PARTITION BY sequence, frame ORDER BY created_at DESC) = 1 "
+                    "ORDER BY sequence, frame",
+                    params,
+                ).fetchall()
+            except duckdb.Error as exc:
+                # A damaged table: its view raises; say so in neucov's terms, never as no rows.
+                why = connection_errors(con).get("covariances")
+                if why is None:
+                    raise DataError(tbl.describe_read_error(root, exc), path=root) from exc
+                raise DataError(f"the covariances table cannot be read: {why}") from None
         finally:
             con.close()
         return [

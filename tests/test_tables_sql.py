@@ -111,3 +111,17 @@ def test_a_table_written_before_the_closed_forms_at_the_icp_result_still_reads(t
     rows = CovarianceStore({"covariances": str(root)}).rows("h1", "open3d")
     assert np.isnan(rows[0].Y_hessian_icp).all()
     np.testing.assert_allclose(rows[1].Y_hessian_icp, C)
+
+
+def test_the_store_refuses_a_damaged_table_instead_of_returning_no_rows(tmp_path):
+    from neucov.store import CovarianceStore
+
+    root = tmp_path / "covariances"
+    tables.write(
+        root, "covariances", tables.to_table("covariances", [_cov_row(1, np.eye(6))], "00")
+    )
+    store = CovarianceStore({"covariances": str(root)})
+    assert len(store.rows("h1", "open3d")) == 1
+    (root / "_delta_log" / "00000000000000000001.json").write_text("{not json")
+    with pytest.raises(DataError, match="covariances table cannot be read: .*Json"):
+        store.rows("h1", "open3d")
