@@ -910,6 +910,11 @@ def sql_command(
         for line in notes:
             console.print(line, markup=False, highlight=False)
     if fmt == "table":
+        if history:  # commit times to the second, so the table fits a terminal
+            import pyarrow as pa
+
+            when = [t.strftime("%Y-%m-%dT%H:%M:%SZ") for t in result["timestamp"].to_pylist()]
+            result = result.set_column(1, "timestamp", pa.array(when, pa.string()))
         _print_arrow(result, title=f"{history} history" if history else None)
         return
     if fmt == "parquet":

@@ -21,10 +21,10 @@ HISTORY_SCHEMA = pa.schema(
         ("version", pa.int64()),
         ("timestamp", pa.timestamp("ms", tz="UTC")),
         ("operation", pa.string()),
-        ("rows_added", pa.int64()),
-        ("rows_updated", pa.int64()),
-        ("rows_deleted", pa.int64()),
-        ("rows_total", pa.int64()),
+        ("added", pa.int64()),
+        ("updated", pa.int64()),
+        ("deleted", pa.int64()),
+        ("total_rows", pa.int64()),
         ("config_hash", pa.string()),
     ]
 )
@@ -149,10 +149,10 @@ def history_table(root: str | Path) -> pa.Table:
                 "version": v,
                 "timestamp": _commit_time(h),
                 "operation": h.get("operation"),
-                "rows_added": _metric(metrics, _ADDED),
-                "rows_updated": _metric(metrics, _UPDATED),
-                "rows_deleted": _metric(metrics, _DELETED),
-                "rows_total": total,
+                "added": _metric(metrics, _ADDED),
+                "updated": _metric(metrics, _UPDATED),
+                "deleted": _metric(metrics, _DELETED),
+                "total_rows": total,
                 "config_hash": h.get("config_hash"),
             }
         )

@@ -105,9 +105,9 @@ def test_history_rows_match_deltalakes_history(two_runs):
         assert dt.datetime.fromisoformat(row["timestamp"]) == when
         # The total at each version, counted by reading the table as it was.
         total = DeltaTable(str(root), version=h["version"]).to_pyarrow_table().num_rows
-        assert row["rows_total"] == total
+        assert row["total_rows"] == total
     # What each commit added: nothing at creation, then the rows of each run.
-    assert [r["rows_added"] for r in rows] == [0, 3, 2, 2]
+    assert [r["added"] for r in rows] == [0, 3, 2, 2]
     assert [r["config_hash"] for r in rows] == [None, "h1", "h1", "h2"]
     table = _sql(two_runs, "--history", "covariances")
     assert table.exit_code == 0 and "MERGE" in table.stdout
