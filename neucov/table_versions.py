@@ -114,45 +114,67 @@ def _metric(metrics: dict[str, Any], names: tuple[str, ...]) -> int | None:
     return None
 
 
+#: Operations that never change the row count (their commits carry no row metrics).
+_SAME_ROWS = frozenset(
+    {"UPDATE", "OPTIMIZE", "VACUUM START", "VACUUM END", "SET TBLPROPERTIES", "ADD COLUMN",
+     "ADD CONSTRAINT", "DROP CONSTRAINT", "ADD FEATURE", "UPDATE TABLE METADATA",
+     "UPDATE FIELD METADATA", "CREATE TABLE"}
+)  # fmt: skip
+
+
+def _row_change(h: dict[str, Any]) -> int | None:
+    """Rows a commit added minus rows it deleted, from its operation metrics; None when they do
+    not say (an operation this does not know, an overwrite)."""
+    metrics = h.get("operationMetrics") or {}
+    operation = str(h.get("operation", ""))
+    mode = str((h.get("operationParameters") or {}).get("mode", "")).lower()
+    added, deleted = _metric(metrics, _ADDED), _metric(metrics, _DELETED)
+    if operation == "WRITE" and mode == "overwrite":
+        return None
+    if added is not None or deleted is not None:
+        return (added or 0) - (deleted or 0)
+    return 0 if operation in _SAME_ROWS else None
+
+
 def history_table(root: str | Path) -> pa.Table:
     """One row per version, oldest first: when it was committed (UTC), the operation, the rows
     it added, updated and deleted (from the commit's operation metrics; null where the commit
-    has none) and the table's row count at that version (from the data files' statistics in the
-    log; null where a file has none), and the config hash the writer recorded."""
-    from deltalake import DeltaTable
+    has none), the table's row count at that version and the config hash the writer recorded.
 
+    The count of the newest version is the sum of its data files' record counts (Delta's file
+    statistics); earlier counts step back from it through each commit's added minus deleted
+    rows. Where a commit's metrics do not say (or, from version 0, the steps do not come back
+    to an empty table) the earlier counts are null rather than guessed."""
     from neucov import tables
 
     commits = _commits(root)
+    current = None
+    if commits:
+        counts = pa.table(tables.open_table(root).get_add_actions(flatten=True))
+        column = (
+            counts.column("num_records") if counts.num_rows else pa.chunked_array([], pa.int64())
+        )
+        current = None if column.null_count else int(sum(column.to_pylist()))
+    totals: list[int | None] = [None] * len(commits)
+    total = current
+    for i in range(len(commits) - 1, -1, -1):
+        totals[i] = total
+        change = _row_change(commits[i])
+        total = None if total is None or change is None else total - change
+    if commits and int(commits[0]["version"]) == 0 and total not in (0, None):
+        totals = [None] * (len(commits) - 1) + [current]
     rows = []
-    table = None
-    for h in commits:
-        v = int(h["version"])
+    for h, total_rows in zip(commits, totals, strict=True):
         metrics = h.get("operationMetrics") or {}
-        total = None
-        try:
-            if table is None:
-                table = DeltaTable(
-                    tables.location(root),
-                    version=v,
-                    storage_options=tables.storage_options(root),
-                )
-            else:
-                table.load_as_version(v)
-            counts = pa.table(table.get_add_actions(flatten=True)).column("num_records")
-            if counts.null_count == 0:
-                total = int(sum(counts.to_pylist()))
-        except Exception:  # a version whose log entries are gone (log cleanup): total unknown
-            table = None
         rows.append(
             {
-                "version": v,
+                "version": int(h["version"]),
                 "timestamp": _commit_time(h),
                 "operation": h.get("operation"),
                 "added": _metric(metrics, _ADDED),
                 "updated": _metric(metrics, _UPDATED),
                 "deleted": _metric(metrics, _DELETED),
-                "total_rows": total,
+                "total_rows": total_rows,
                 "config_hash": h.get("config_hash"),
             }
         )
