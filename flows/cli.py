@@ -829,19 +829,8 @@ def sql_command(
     folders and logs included) other than through the table views. The views of covariances,
     trials, failures and configs show the latest config hash of each sequence unless
     --config-hash says otherwise; the line on stderr says which."""
-    import duckdb
-
-    from neucov import table_versions as tv
-    from neucov import tables
-    from neucov.errors import ConfigError, DataError
-    from neucov.sql import (
-        SqlLimits,
-        check_read_only,
-        connection_errors,
-        open_read_only,
-        run,
-        shown_config_hashes,
-    )
+    from neucov.errors import ConfigError
+    from neucov.sql import SqlLimits, check_read_only
 
     if fmt not in ("table", "csv", "json", "parquet"):
         raise ConfigError(f"--format {fmt!r}: expected table, csv, json or parquet")
@@ -852,61 +841,27 @@ def sql_command(
     if history is not None:
         if query is not None:
             raise ConfigError("--history TABLE lists versions; give it without a query")
-        if history not in roots:
-            raise ConfigError(f"--history {history!r}: expected one of {sorted(roots)}")
-        if not tables.exists(roots[history]):
-            raise ConfigError(f"--history {history}: no table at {roots[history]} yet")
-        result = tv.history_table(roots[history])
-        statement = None
+        result = _table_history(history, roots)
+    elif query is None:
+        raise ConfigError("give one SELECT statement, or --history TABLE")
     else:
-        if query is None:
-            raise ConfigError("give one SELECT statement, or --history TABLE")
         statement = check_read_only(query)
     if output is not None:
         _check_output(output, roots)
-    if statement is not None:
+    if history is None:
         versions = _parse_versions(table_version or [], roots)
         for name, version in _parse_as_of(as_of or [], roots).items():
             if name in versions:
                 raise ConfigError(f"{name}: give --table-version or --as-of, not both")
             versions[name] = version
-        limits = SqlLimits.from_settings(catalog.sql_settings, str(catalog.file))
+        defaults = SqlLimits.from_settings(catalog.sql_settings, str(catalog.file))
         limits = SqlLimits(
-            timeout_s=limits.timeout_s if timeout_s is None else timeout_s,
-            memory_limit=limits.memory_limit if memory_limit is None else memory_limit,
-            temp_directory=limits.temp_directory,
+            timeout_s=defaults.timeout_s if timeout_s is None else timeout_s,
+            memory_limit=defaults.memory_limit if memory_limit is None else memory_limit,
+            temp_directory=defaults.temp_directory,
         )
         limits.check("--timeout-s/--memory-limit")
-        con = open_read_only(
-            roots,
-            versions,
-            config_hash=None if config_hash == "all" else config_hash,
-            limits=limits,
-        )
-        # Said after the query succeeded: a failed one prints its one error line only.
-        notes = [
-            f"warning: table {name} cannot be read; queries that read it fail: {why}"
-            for name, why in connection_errors(con).items()
-        ]
-        seen = [shown_config_hashes(con).describe()]
-        seen += [f"{n} at version {v}" for n, v in sorted(versions.items())]
-        absent = [n for n, r in roots.items() if not tables.exists(r)]
-        if absent:
-            seen.append(f"not written yet (empty): {', '.join(absent)}")
-        notes.append("note: " + "; ".join(seen))
-        try:
-            result = run(con, statement, limits.timeout_s)
-        except duckdb.Error as exc:
-            damaged = {n: tables.damaged_files(r) for n, r in roots.items()}
-            damaged = {n: f for n, f in damaged.items() if f}
-            if damaged:
-                raise DataError(
-                    f"damaged data file(s): {damaged}; the query failed with: {exc}"
-                ) from None
-            raise ConfigError(f"SQL error: {exc}") from None
-        finally:
-            # Closed here, while Arrow's threads are alive (see neucov.tables: atexit).
-            con.close()
+        result, notes = _run_query(statement, roots, versions, config_hash, limits)
         for line in notes:
             console.print(line, markup=False, highlight=False)
     if fmt == "table":
@@ -927,6 +882,56 @@ def sql_command(
         output.write_text(text)
     else:
         sys.stdout.write(text)
+
+
+def _table_history(name: str, roots: dict):
+    """`neucov.table_versions.history_table` of a catalog table, or a ConfigError."""
+    from neucov import table_versions, tables
+    from neucov.errors import ConfigError
+
+    if name not in roots:
+        raise ConfigError(f"--history {name!r}: expected one of {sorted(roots)}")
+    if not tables.exists(roots[name]):
+        raise ConfigError(f"--history {name}: no table at {roots[name]} yet")
+    return table_versions.history_table(roots[name])
+
+
+def _run_query(statement: str, roots: dict, versions: dict, config_hash: str, limits):
+    """The rows of `statement` over the locked, limited views, and the lines to print on
+    stderr once it succeeded (which config hashes and versions the views show, which tables are
+    unreadable or not written yet): a failed query prints its one error line only."""
+    import duckdb
+
+    from neucov import tables
+    from neucov.errors import ConfigError, DataError
+    from neucov.sql import connection_errors, open_read_only, run, shown_config_hashes
+
+    con = open_read_only(
+        roots, versions, config_hash=None if config_hash == "all" else config_hash, limits=limits
+    )
+    notes = [
+        f"warning: table {name} cannot be read; queries that read it fail: {why}"
+        for name, why in connection_errors(con).items()
+    ]
+    seen = [shown_config_hashes(con).describe()]
+    seen += [f"{n} at version {v}" for n, v in sorted(versions.items())]
+    absent = [n for n, r in roots.items() if not tables.exists(r)]
+    if absent:
+        seen.append(f"not written yet (empty): {', '.join(absent)}")
+    notes.append("note: " + "; ".join(seen))
+    try:
+        return run(con, statement, limits.timeout_s), notes
+    except duckdb.Error as exc:
+        damaged = {n: tables.damaged_files(r) for n, r in roots.items()}
+        damaged = {n: f for n, f in damaged.items() if f}
+        if damaged:
+            raise DataError(
+                f"damaged data file(s): {damaged}; the query failed with: {exc}"
+            ) from None
+        raise ConfigError(f"SQL error: {exc}") from None
+    finally:
+        # Closed here, while Arrow's threads are alive (see neucov.tables: atexit).
+        con.close()
 
 
 def _check_output(output: Path, roots: dict) -> None:
