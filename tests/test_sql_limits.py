@@ -199,3 +199,38 @@ def test_a_data_root_without_tables_gets_no_folders(tmp_path):
     history = runner.invoke(app, [*invoke, "sql", "--history", "covariances"])
     assert history.exit_code == 2 and "no table" in history.output
     assert _tree(root) == []
+
+
+def test_a_query_past_the_memory_limit_spills_into_the_folder_given(tmp_path):
+    """With 48 MiB, a DISTINCT over 2 million 64-character strings (about 200 MB) spills: its
+    files appear in the folder while it runs (the lock-down leaves DuckDB its own spill files),
+    and the folder is gone when the connection closes."""
+    import threading
+
+    spill = tmp_path / "sql_spill"
+    con = open_read_only({}, limits=SqlLimits(memory_limit="48MiB", temp_directory=str(spill)))
+    seen: set[str] = set()
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            if spill.is_dir():
+                seen.update(p.name for p in spill.iterdir())
+            time.sleep(0.01)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        result = run(
+            con,
+            "SELECT count(*) AS n FROM (SELECT DISTINCT md5(i::VARCHAR) || md5((i + 1)::VARCHAR)"
+            " FROM range(2000000) t(i))",
+            timeout_s=120,
+        )
+    finally:
+        done.set()
+        watcher.join()
+    assert result["n"].to_pylist() == [2000000]
+    assert any(name.endswith(".tmp") for name in seen), seen
+    con.close()
+    assert not spill.exists()
