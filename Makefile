@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 .PHONY: setup demo test test-floors lint bench clean
 
 setup:
-	@VENV=$(VENV) ./scripts/setup.sh dev,dask,ray,auth
+	@VENV=$(VENV) ./scripts/setup.sh dev,dask,ray,auth,s3
 
 demo: setup
 	$(BIN)/neucov demo
@@ -17,7 +17,7 @@ test: setup
 # The suite at the dependency floors: every direct dependency at the oldest release pyproject.toml
 # allows (uv's lowest-direct resolution), in its own environment .venv-floors.
 test-floors:
-	@VENV=.venv-floors NEUCOV_RESOLUTION=lowest-direct ./scripts/setup.sh dev,dask,ray,auth
+	@VENV=.venv-floors NEUCOV_RESOLUTION=lowest-direct ./scripts/setup.sh dev,dask,ray,auth,s3
 	.venv-floors/bin/python -m pytest -q $(PYTEST_ARGS)
 
 lint: setup
