@@ -64,6 +64,11 @@ class GenerationConfig(_Section):
     # scan per core, so the default covers 16-scan shards with room to spare. Enforced by
     # Prefect for the process and Ray runners only (a worker thread cannot be interrupted).
     shard_timeout_s: float = Field(4 * 3600.0, gt=0)
+    # One frame still running after this becomes a failures row (stage, FrameTimeoutError, seconds)
+    # and the shard goes on: a scan on a stalled mount or a pathological ICP problem does not
+    # hold the run. Every runner. None: automatic, 120 s + 2 s per trial and map draw
+    # (neucov.generation.deadline: five times the slowest measured Open3D trial).
+    frame_timeout_s: float | None = Field(None, gt=0)
 
 
 class NeucovConfig(_Section):

@@ -37,3 +37,15 @@ class MissingScanError(DataError):
 
 class ConfigError(NeucovError):
     """An invalid configuration value or an unknown catalog entry."""
+
+
+class FrameTimeoutError(NeucovError):
+    """A frame that ran past its time limit (generation.frame_timeout_s); it becomes a failures
+    row with its stage and the seconds, and the other frames go on."""
+
+    def __init__(self, message: str, frame: int, stage: str, seconds: float):
+        self.frame = frame
+        self.stage = stage
+        self.seconds = seconds
+        self.neucov_stage = stage
+        super().__init__(message)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from neucov.datasets.oxts import OxtsRecords, read_oxts, read_sequence_oxts
-from neucov.datasets.reader import Calib, ImuRecords, Labels, Scan
+from neucov.datasets.reader import Calib, ImuRecords, Labels, Scan, check_sequence_name
 from neucov.errors import DataError, MissingScanError
 
 logger = logging.getLogger(__name__)
@@ -24,6 +24,48 @@ _BIN_RECORD_BYTES = 16  # float32 x, y, z, reflectance
 _LABEL_RECORD_BYTES = 4  # uint32
 # A record stamped at a frame's time belongs to that frame despite float round-off in the times.
 _FRAME_TIME_TOL_S = 1e-6
+
+
+#: Largest |coordinate| a scan point may have, metres, in the LiDAR frame. Automotive LiDARs
+#: see up to a few hundred metres (the HDL-64E 120 m); a point 10 km away is a corrupt record
+#: (a 1e30 or a byte-shifted float), and one such point in a local map makes Open3D's KD-tree
+#: and voxel grid fail for every frame of its window.
+MAX_ABS_COORD_M = 1e4
+
+
+def _file_kind(path: Path) -> str | None:
+    """None for a regular file, else what it is ("missing", "a FIFO", "a directory", ...),
+    found with stat: never opened, so a FIFO cannot block the reader."""
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return "missing"
+    except OSError as exc:
+        return f"unreadable ({exc.strerror})"
+    if stat.S_ISREG(mode):
+        return None
+    for test, kind in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def _require_file(path: Path, what: str, frame: int | None = None) -> None:
+    kind = _file_kind(path)
+    if kind == "missing":
+        raise DataError(f"{what} is missing", path, frame)
+    if kind is not None:
+        raise DataError(
+            f"{what} is {kind}, not a regular file; refused without reading it", path, frame
+        )
 
 
 def _as_4x4(values: np.ndarray) -> np.ndarray:
@@ -40,10 +82,9 @@ def read_calib(path: str | Path) -> Calib:
     DataError : the file is missing, has no Tr line, or a line does not hold 12 numbers.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError("calib.txt is missing", path)
+    _require_file(path, "calib.txt")
     matrices: dict[str, np.ndarray] = {}
-    for line_no, line in enumerate(path.read_text().splitlines(), 1):
+    for line_no, line in enumerate(_read_text(path).splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -72,23 +113,31 @@ def read_calib(path: str | Path) -> Calib:
     return Calib(T_cam0_velo=T_cam0_velo, P=P)
 
 
+#: How far a pose's rotation may be from orthonormal (max |R R^T - I| and |det R - 1|). KITTI's
+#: ground truth is written with 7 significant digits: its worst pose over sequences 00-10 is
+#: 2.7e-7 off, so 1e-6 passes every real pose and refuses a scaled or sheared one.
+RIGID_TOL = 1e-6
+
+
 def read_poses(path: str | Path) -> np.ndarray:
-    """Parse a KITTI poses file into (F, 4, 4) T_world_cam0 (12 floats per line, 3x4 row-major).
+    """Parse a KITTI poses file into (F, 4, 4) T_world_cam0 (12 floats per line, 3x4 row-major;
+    16 floats, a full 4x4 row-major matrix, are read too).
 
     Raises
     ------
-    DataError : the file is missing, a line does not hold 12 numbers (line number and count
-        given), or a value is not a number.
+    DataError : the file is missing or not a regular file, a line does not hold 12 numbers (line
+        number and count given), a value is not a number or not finite, or a pose is not rigid
+        (rotation not orthonormal within RIGID_TOL, det R not +1, last row not 0 0 0 1): the
+        message names the line and the frame.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError("poses file is missing", path)
-    rows = []
-    for line_no, line in enumerate(path.read_text().splitlines(), 1):
+    _require_file(path, "poses file")
+    rows, line_nos = [], []
+    for line_no, line in enumerate(_read_text(path).splitlines(), 1):
         fields = line.split()
         if not fields:
             continue
-        if len(fields) != 12:
+        if len(fields) not in (12, 16):
             raise DataError(f"line {line_no} has {len(fields)} columns, expected 12", path)
         try:
             values = [float(v) for v in fields]
@@ -101,25 +150,61 @@ def read_poses(path: str | Path) -> np.ndarray:
                 path,
                 frame=len(rows),
             )
+        if len(fields) == 16:
+            if values[12:] != [0.0, 0.0, 0.0, 1.0]:
+                raise DataError(
+                    f"line {line_no}: the last row of the pose is {values[12:]}, not [0, 0, 0, 1]",
+                    path,
+                    frame=len(rows),
+                )
+            values = values[:12]
         rows.append(values)
+        line_nos.append(line_no)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+    _check_rigid(T, path, line_nos)
     return T
+
+
+def _check_rigid(T: np.ndarray, path: Path, line_nos: list[int]) -> None:
+    """DataError naming the first line whose pose is not a rotation and a translation."""
+    if not len(T):
+        return
+    R = T[:, :3, :3]
+    ortho_err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((ortho_err > RIGID_TOL) | (np.abs(det - 1.0) > RIGID_TOL))
+    if bad.size:
+        i = int(bad[0])
+        raise DataError(
+            f"line {line_nos[i]}: the pose is not rigid (max |R R^T - I| = {ortho_err[i]:.3g}, "
+            f"det R = {det[i]:.6g}; tolerance {RIGID_TOL:g}); {bad.size} such pose(s) in the "
+            "file (a scaled, sheared or mirrored pose would move every point wrongly)",
+            path,
+            frame=i,
+        )
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text()
+    except UnicodeDecodeError as exc:
+        raise DataError(f"not a text file ({exc.reason} at byte {exc.start})", path) from None
 
 
 def read_times(path: str | Path) -> np.ndarray:
     """Parse ``times.txt`` into (F,) seconds."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError("times.txt is missing", path)
+    _require_file(path, "times.txt")
     try:
-        return np.array([float(s) for s in path.read_text().split()], dtype=np.float64)
+        return np.array([float(s) for s in _read_text(path).split()], dtype=np.float64)
     except ValueError as exc:
         raise DataError(f"non-numeric time: {exc}", path) from exc
 
 
 def _read_xyzr(path: Path, frame: int) -> np.ndarray:
-    """(N, 4) float32 x, y, z, reflectance of one .bin file."""
+    """(N, 4) float32 x, y, z, reflectance of one .bin file (a regular file: checked first)."""
+    _require_file(path, "the scan file", frame)
     size = path.stat().st_size
     if size % _BIN_RECORD_BYTES:
         raise DataError(
@@ -153,7 +238,7 @@ class KittiOdometryReader:
         self, root: str | Path, sequence: str | int, *, oxts_root: str | Path | None = None
     ):
         self.root = Path(root)
-        self.sequence = f"{sequence:02d}" if isinstance(sequence, int) else str(sequence)
+        self.sequence = check_sequence_name(sequence)
         self.oxts_root = None if oxts_root is None else Path(oxts_root)
         self.sequence_dir = self.root / "sequences" / self.sequence
         self.poses_path = self.root / "poses" / f"{self.sequence}.txt"
@@ -246,38 +331,73 @@ class KittiOdometryReader:
         return frame in self._scan_frames
 
     def _finite_xyzr(self, frame: int) -> tuple[np.ndarray, np.ndarray, Path]:
-        """Raw (N, 4) float32 records and the (N,) mask of fully finite ones."""
+        """Raw (N, 4) float32 records and the (N,) mask of the usable ones: finite, and every
+        coordinate within MAX_ABS_COORD_M. Warns with the file, frame and counts of the others;
+        DataError when none is left."""
         self._check_frame(frame)
         path = self.scan_path(frame)
-        if frame not in self._scan_frames or not path.is_file():
+        if frame not in self._scan_frames or _file_kind(path) == "missing":
             raise MissingScanError(f"frame has a pose but no scan file {path.name}", path, frame)
         xyzr = _read_xyzr(path, frame)
-        return xyzr, np.isfinite(xyzr).all(axis=1), path
-
-    def scan(self, frame: int) -> Scan:
-        """Read one scan; points with a NaN or inf coordinate or reflectance are dropped.
-
-        Returns
-        -------
-        Scan with points_velo (N, 3) float64 metres in the LiDAR frame and reflectance (N,).
-        """
-        xyzr, finite, path = self._finite_xyzr(frame)
+        finite = np.isfinite(xyzr).all(axis=1)
+        with np.errstate(invalid="ignore"):
+            in_range = (np.abs(xyzr[:, :3]) <= MAX_ABS_COORD_M).all(axis=1)
+        keep = finite & in_range
         if not finite.any():
             raise DataError(
                 f"the scan holds no point with finite coordinates ({len(finite)} records)",
                 path,
                 frame,
             )
-        n_dropped = int(len(finite) - finite.sum())
-        if n_dropped:
-            logger.warning("%s: frame %d: dropped %d non-finite points", path, frame, n_dropped)
-            xyzr = xyzr[finite]
+        if not keep.any():
+            raise DataError(
+                f"every point of the scan ({len(keep)} records) has a coordinate beyond "
+                f"{MAX_ABS_COORD_M:g} m (max |x| {np.abs(xyzr[finite, :3]).max():.3g} m)",
+                path,
+                frame,
+            )
+        n_nonfinite = int((~finite).sum())
+        n_far = int((finite & ~in_range).sum())
+        if n_nonfinite or n_far:
+            # Dropped, not refused: a few corrupt records in a scan of 100,000 points leave the
+            # scan usable, as KITTI's own readers treat them; the warning says how many.
+            logger.warning(
+                "%s: frame %d: dropped %d non-finite point(s) and %d beyond %g m of %d",
+                path,
+                frame,
+                n_nonfinite,
+                n_far,
+                MAX_ABS_COORD_M,
+                len(keep),
+            )
+        return xyzr, keep, path
+
+    def scan(self, frame: int) -> Scan:
+        """Read one scan; points with a NaN or inf coordinate or reflectance, or a coordinate
+        beyond MAX_ABS_COORD_M, are dropped (with a warning naming the file, frame and counts).
+
+        Returns
+        -------
+        Scan with points_velo (N, 3) float64 metres in the LiDAR frame and reflectance (N,).
+
+        Raises
+        ------
+        MissingScanError : the frame has no scan file.
+        DataError : the scan path is not a regular file (a FIFO, a device, a directory: refused
+            without opening it), its size is not whole records, or no point is usable.
+        """
+        xyzr, keep, path = self._finite_xyzr(frame)
+        n_nonfinite = int((~np.isfinite(xyzr).all(axis=1)).sum())
+        n_far = int(len(keep) - keep.sum()) - n_nonfinite
+        if n_nonfinite or n_far:
+            xyzr = xyzr[keep]
         xyzr = xyzr.astype(np.float64)
         return Scan(
             frame=frame,
             points_velo=np.ascontiguousarray(xyzr[:, :3]),
             reflectance=np.ascontiguousarray(xyzr[:, 3]),
-            n_dropped_nonfinite=n_dropped,
+            n_dropped_nonfinite=n_nonfinite,
+            n_dropped_out_of_range=n_far,
             path=path,
         )
 
@@ -285,7 +405,7 @@ class KittiOdometryReader:
         """SemanticKITTI labels aligned with ``scan(frame).points_velo``, or None without labels/.
 
         The label file holds one uint32 per point of the .bin file (semantic id in the low 16 bits,
-        instance in the high 16); labels of dropped non-finite points are dropped too.
+        instance in the high 16); labels of dropped points (non-finite, out of range) are dropped.
 
         Raises
         ------
@@ -299,6 +419,7 @@ class KittiOdometryReader:
             raise DataError(
                 "the sequence has labels/ but no label file for this frame", path, frame
             )
+        _require_file(path, "the label file", frame)
         size = path.stat().st_size
         if size % _LABEL_RECORD_BYTES:
             raise DataError(f"size {size} bytes is not a multiple of 4 (uint32)", path, frame)

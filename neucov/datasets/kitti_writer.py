@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from neucov.datasets.oxts import OXTS_DESCRIPTIONS, OXTS_FIELDS
+from neucov.datasets.reader import check_sequence_name
 
 KITTI_TR_SEQ00 = np.array(
     [
@@ -78,7 +79,7 @@ def _sequence_dir(root: str | Path, sequence: str | int) -> Path:
 
 
 def _sequence_name(sequence: str | int) -> str:
-    return f"{sequence:02d}" if isinstance(sequence, int) else str(sequence)
+    return check_sequence_name(sequence)
 
 
 def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> None:

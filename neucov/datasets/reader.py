@@ -6,12 +6,32 @@ relative to the first LiDAR frame of the sequence (KITTI convention after conver
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from neucov.errors import ConfigError
+
+#: What a sequence name may hold: it becomes a folder (sequences/NAME) and a file (poses/NAME.txt)
+#: under the dataset root, so no path separator, no "..", nothing a shell or URL would mangle.
+SEQUENCE_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def check_sequence_name(sequence: str | int) -> str:
+    """The sequence name as a string ("00" for 0), or ConfigError for a name that is not a plain
+    name (``[A-Za-z0-9_-]{1,64}``): a path such as ``/abs/path`` or ``../../x`` would read or
+    write outside the dataset."""
+    name = f"{sequence:02d}" if isinstance(sequence, int) else str(sequence)
+    if not SEQUENCE_NAME.fullmatch(name):
+        raise ConfigError(
+            f"sequence name {name!r}: expected letters, digits, '_' or '-' (1-64 characters), "
+            "e.g. 00; a sequence is a name inside the dataset, not a path"
+        )
+    return name
 
 
 @dataclass(frozen=True)
@@ -33,12 +53,15 @@ class Scan:
     points_velo : (N, 3) float64, metres, LiDAR frame.
     reflectance : (N,) float64 in [0, 1].
     n_dropped_nonfinite : points dropped because a coordinate or the reflectance was NaN or inf.
+    n_dropped_out_of_range : finite points dropped because a coordinate was beyond the reader's
+        bound (neucov.datasets.kitti.MAX_ABS_COORD_M for KITTI files).
     """
 
     frame: int
     points_velo: np.ndarray
     reflectance: np.ndarray
     n_dropped_nonfinite: int = 0
+    n_dropped_out_of_range: int = 0
     path: Path | None = None
 
     def __len__(self) -> int:

@@ -28,6 +28,7 @@ from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.datasets.reader import SequenceReader
 from neucov.errors import ConfigError, DataError, NeucovError
+from neucov.generation.deadline import call_with_timeout, frame_timeout_s
 from neucov.generation.localmap import ProblemBuilder
 from neucov.icp.engine import IcpEngine
 from neucov.icp.factory import engine_name, make_engine
@@ -252,6 +253,7 @@ def inputs_hash(reader: SequenceReader, frame: int, available: Sequence[int], cf
 def scan_fingerprint(reader: SequenceReader, frame: int) -> str:
     """A content hash of one scan's file (cached on the reader by path, size and mtime)."""
     import hashlib
+    import stat
 
     path_of = getattr(reader, "scan_path", None)
     if path_of is None:  # a reader without files: hash the points it returns
@@ -265,6 +267,8 @@ def scan_fingerprint(reader: SequenceReader, frame: int) -> str:
         st = path.stat()
     except OSError:
         return "missing"
+    if not stat.S_ISREG(st.st_mode):  # a FIFO would block read_bytes for ever
+        return "not-a-file"
     key = (str(path), st.st_size, st.st_mtime_ns)
     cache = _FINGERPRINTS
     if key not in cache:
@@ -673,7 +677,9 @@ def process_shard(
     for frame, split in todo:
         try:
             with one_blas_thread():
-                row, trials = process_frame(frame, builder, cfg, engine)
+                row, trials = call_with_timeout(
+                    process_frame, frame_timeout_s(cfg), frame, builder, cfg, engine
+                )
             row["split"] = split
             buf.rows["covariances"].append(row)
             buf.rows["trials"].extend(trials)
