@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from neucov.sections import _Section
+
+#: The most rays per simulated scan (n_beams * n_azimuth): 16 times the HDL-64E's 64 x 2000.
+#: The ray cast holds a few hundred bytes per ray, so this keeps one scan under about 1 GB.
+MAX_RAYS_PER_SCAN = 2_048_000
+#: The longest drive, metres (n_scans * speed_mps / scan_rate_hz): the world is laid out along
+#: it; KITTI's longest odometry sequence is about 5 km.
+MAX_DRIVE_M = 50_000.0
 
 
 class SimConfig(_Section):
@@ -21,21 +28,49 @@ class SimConfig(_Section):
     """
 
     sequences: tuple[str, ...] = ("00",)
-    seed: int = 0
-    n_scans: int = Field(100, ge=2)
+    seed: int = Field(0, ge=0)
+    # Bounds keep a typo (an extra zero or three) a clear error instead of a MemoryError.
+    n_scans: int = Field(100, ge=2, le=100_000)
     # KITTI's 10 Hz; a lower rate covers more road with fewer scans (the tests' long drives).
-    scan_rate_hz: float = Field(10.0, gt=0)
-    speed_mps: float = Field(8.0, gt=0)
+    scan_rate_hz: float = Field(10.0, gt=0, le=1000)
+    speed_mps: float = Field(8.0, gt=0, le=100)
     varied_routes: bool = False
-    imu_rate_hz: float = Field(100.0, gt=0)
-    n_beams: int = Field(64, ge=1)
-    n_azimuth: int = Field(2000, ge=8)
+    imu_rate_hz: float = Field(100.0, gt=0, le=10_000)
+    n_beams: int = Field(64, ge=1, le=1024)
+    n_azimuth: int = Field(2000, ge=8, le=100_000)
     range_noise_m: float = Field(0.02, ge=0)
     dropout: float = Field(0.05, ge=0, lt=1)
     imu_accel_noise_mps2: float = Field(0.05, ge=0)
     imu_gyro_noise_radps: float = Field(0.002, ge=0)
     imu_accel_bias_mps2: float = Field(0.02, ge=0)
     imu_gyro_bias_radps: float = Field(0.0005, ge=0)
+
+    @field_validator("sequences")
+    @classmethod
+    def _names(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        from neucov.datasets.reader import check_sequence_name
+        from neucov.errors import ConfigError
+
+        try:
+            return tuple(check_sequence_name(v) for v in value)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+
+    @model_validator(mode="after")
+    def _bounded(self) -> SimConfig:
+        rays = self.n_beams * self.n_azimuth
+        if rays > MAX_RAYS_PER_SCAN:
+            raise ValueError(
+                f"sim.n_beams x sim.n_azimuth = {rays:,} rays per scan; at most "
+                f"{MAX_RAYS_PER_SCAN:,} (the ray cast of one scan is held in memory)"
+            )
+        drive_m = self.n_scans * self.speed_mps / self.scan_rate_hz
+        if drive_m > MAX_DRIVE_M:
+            raise ValueError(
+                f"a drive of {drive_m:,.0f} m (n_scans x speed_mps / scan_rate_hz); at most "
+                f"{MAX_DRIVE_M:,.0f} m (the world is built along it)"
+            )
+        return self
 
     def parameters(self) -> dict[str, float | int]:
         """What a simulated sequence records in its sim_info.json (every field but the
