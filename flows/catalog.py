@@ -114,6 +114,7 @@ class Catalog:
                 )
             if kind == "parquet_table":
                 kind = "delta_table"
+            _check_entry_types(path, name, spec)
             for key in ("path", "artifact_location", "oxts_root"):
                 if spec.get(key) and not _is_url(spec[key]):
                     p = Path(spec[key]).expanduser()
@@ -122,6 +123,12 @@ class Catalog:
         profiles = raw.get("profiles") or {}
         if not isinstance(profiles, dict):
             raise ConfigError(f"{path}: `profiles` must be a mapping of names to parameters")
+        for name, values in profiles.items():
+            if not isinstance(values, dict):
+                raise ConfigError(
+                    f"{path}: profile {name!r} is {values!r} ({type(values).__name__}); a profile "
+                    f"is a mapping of sections, e.g. `{name}: {{perturbation: {{n_trials: 50}}}}`"
+                )
         return cls(path, entries, profiles)
 
     # -- datasets ---------------------------------------------------------------------------
@@ -183,6 +190,9 @@ class Catalog:
                 f"{self.file}: dataset {name!r}: no sequence under {root / 'sequences'} "
                 "(expected sequences/XX/velodyne/*.bin and poses/XX.txt)"
             )
+        from neucov.datasets.reader import check_sequence_name
+
+        wanted = [check_sequence_name(s) for s in wanted] if wanted else wanted
         missing = [s for s in wanted or [] if s not in available]
         if missing:
             raise ConfigError(
@@ -201,7 +211,9 @@ class Catalog:
     def open_sequence(self, name: str, sequence: str):
         """A SequenceReader for one sequence of a kitti_odometry dataset."""
         from neucov.datasets import open_sequence
+        from neucov.datasets.reader import check_sequence_name
 
+        sequence = check_sequence_name(sequence)
         entry = self.entry(name)
         if entry.type != "kitti_odometry":
             raise ConfigError(f"dataset {name!r} is a {entry.type}, not a sequence dataset")
@@ -239,16 +251,61 @@ def _is_url(value: object) -> bool:
     return "://" in str(value)
 
 
+#: Keys of a dataset entry whose value must be a string (paths, URIs, names) or a list.
+_STRING_KEYS = (
+    "path",
+    "uri",
+    "artifact_location",
+    "oxts_root",
+    "reader",
+    "name",
+    "alias",
+    "api_url",
+    "work_pool",
+    "description",
+)
+_LIST_KEYS = ("sequences", "partitioning")
+
+
+def _check_entry_types(path: Path, name: str, spec: dict[str, Any]) -> None:
+    """ConfigError naming the file, dataset and key for a value of the wrong type (a number
+    where a path goes, a string where a list goes)."""
+    for key in _STRING_KEYS:
+        value = spec.get(key)
+        if value is not None and not isinstance(value, str):
+            raise ConfigError(
+                f"{path}: dataset {name!r}: {key} is {value!r} ({type(value).__name__}), "
+                "expected a string"
+            )
+    for key in _LIST_KEYS:
+        value = spec.get(key)
+        if value is not None and not (
+            isinstance(value, list) and all(isinstance(v, (str, int)) for v in value)
+        ):
+            raise ConfigError(
+                f"{path}: dataset {name!r}: {key} is {value!r}, expected a list of names, "
+                'e.g. ["00", "01"]'
+            )
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     """The catalog's YAML as a mapping; syntax errors name the file, line and column."""
     try:
-        raw = yaml.safe_load(path.read_text())
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not a text file ({exc.reason} at byte {exc.start}); a catalog is YAML"
+        ) from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the catalog ({exc.strerror})") from None
+    try:
+        raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
-        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        hint = " (YAML does not allow tabs for indentation)" if "\t" in path.read_text() else ""
-        raise ConfigError(f"{path}:{where}: invalid YAML: {problem}{hint}") from None
+        where = f" line {mark.line + 1}, column {mark.column + 1}:" if mark else ""
+        problem = " ".join((getattr(exc, "problem", None) or str(exc)).split())
+        hint = " (YAML does not allow tabs for indentation)" if "\t" in text else ""
+        raise ConfigError(f"{path}:{where or ''} invalid YAML: {problem}{hint}") from None
     if raw is None:
         return {}
     if not isinstance(raw, dict):
