@@ -131,39 +131,65 @@ def watch_parent_from_env() -> bool:
 # -- the tracking server ------------------------------------------------------------------------
 
 
+def _probe(url: str, timeout_s: float) -> tuple[int | None, str]:
+    """(HTTP status or None, what happened) of one GET."""
+    try:
+        with urllib.request.urlopen(url, timeout=timeout_s) as resp:
+            return resp.status, f"HTTP {resp.status}"
+    except urllib.error.HTTPError as exc:
+        return exc.code, f"HTTP {exc.code}"
+    except (OSError, ValueError) as exc:
+        reason = getattr(exc, "reason", exc)
+        timed_out = isinstance(reason, TimeoutError) or isinstance(exc, TimeoutError)
+        return None, (
+            f"no answer within {timeout_s:.0f} s"
+            if timed_out
+            else f"{type(reason).__name__}: {reason}"
+        )
+
+
 def check_tracking_server(uri: str, timeout_s: float = 5.0, attempts: int = 2) -> None:
-    """For an http(s) tracking URI: GET /health, `attempts` times with `timeout_s` each; a
-    ConfigError naming the URI and what happened when it does not answer 200 (a local SQLite
-    store needs no check). At most attempts * timeout_s + 1 s."""
+    """For an http(s) tracking URI: GET /health, then one API call (the Default experiment by
+    name), `attempts` times with `timeout_s` each; a ConfigError naming the URI and what happened
+    when the server does not answer, or answers /health but fails API calls (HTTP 5xx: a server
+    whose backend store is down). A local SQLite store needs no check. At most
+    2 * attempts * timeout_s + 1 s."""
     from neucov.errors import ConfigError
 
     if not uri.startswith(("http://", "https://")):
         return
-    url = uri.rstrip("/") + "/health"
+    base = uri.rstrip("/")
     problem = ""
     for attempt in range(attempts):
-        try:
-            with urllib.request.urlopen(url, timeout=timeout_s) as resp:
-                if resp.status == 200:
-                    return
-                problem = f"HTTP {resp.status}"
-        except urllib.error.HTTPError as exc:
-            problem = f"HTTP {exc.code}"
-            if exc.code in (401, 403):  # up, but asks for credentials: MLflow will send them
+        status, problem = _probe(base + "/health", timeout_s)
+        if status in (401, 403):  # up, but asks for credentials: MLflow will send them
+            return
+        if status == 200:
+            # 4xx (404: no Default experiment) is the API answering; 5xx is the API failing.
+            api = f"{base}/api/2.0/mlflow/experiments/get-by-name?experiment_name=Default"
+            status, problem = _probe(api, timeout_s)
+            if status is not None and status < 500:
                 return
-        except (OSError, ValueError) as exc:
-            reason = getattr(exc, "reason", exc)
-            problem = (
-                f"no answer within {timeout_s:.0f} s"
-                if isinstance(reason, TimeoutError) or isinstance(exc, TimeoutError)
-                else f"{type(reason).__name__}: {reason}"
-            )
+            problem = f"/health answers but the API does not ({problem} from {api})"
         if attempt + 1 < attempts:
             time.sleep(1.0)
     raise ConfigError(
         f"MLflow tracking server {uri} is not reachable ({problem}); start it, or set "
         "MLFLOW_TRACKING_URI to a running server or to sqlite:///PATH for a local store"
     )
+
+
+def check_prefect_api(api_url: str, timeout_s: float = 5.0) -> None:
+    """GET {api_url}/health once; a ConfigError naming the URL when the server does not answer
+    (a dead PREFECT_API_URL would otherwise fail deep inside the first flow run)."""
+    from neucov.errors import ConfigError
+
+    status, problem = _probe(api_url.rstrip("/") + "/health", timeout_s)
+    if status not in (200, 401, 403):  # 401/403: up, and the client sends the credentials
+        raise ConfigError(
+            f"PREFECT_API_URL {api_url} does not answer ({problem}); start the server "
+            "(`prefect server start`), or unset PREFECT_API_URL for a temporary one per command"
+        )
 
 
 # -- one temporary Prefect server per command ---------------------------------------------------
@@ -261,6 +287,7 @@ def temporary_server() -> Iterator[str]:
     with this process (NEUCOV_PARENT_PID)."""
     os.environ[PARENT_ENV] = str(os.getpid())
     if os.environ.get("PREFECT_API_URL"):
+        check_prefect_api(os.environ["PREFECT_API_URL"])
         yield os.environ["PREFECT_API_URL"]
         return
     log_path = Path(tempfile.gettempdir()) / f"neucov-prefect-server-{os.getpid()}.log"
