@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape as rich_escape
 
 from neucov.errors import NeucovError
 from neucov.flows.spec import RunSpec
@@ -46,6 +47,130 @@ SetOpt = Annotated[
 ]
 
 
+ModelUriOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--model-uri",
+        help="MLflow model URI (models:/NAME/VERSION, models:/NAME@ALIAS, runs:/ID/PATH) for the "
+        "predicted strategy; default: the registered champion.",
+    ),
+]
+ModelUrisOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--model-uri",
+        help="Model to evaluate, repeatable; NAME=URI names its row (default: the trained "
+        "variants).",
+    ),
+]
+TableVersionOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--table-version",
+        help="Read a table as it was at a version: TABLE=V (V alone: covariances).",
+    ),
+]
+
+_URI_SHAPES = {
+    "models:/": r"models:/[^/@\s]+(/[^/\s]+|@[^/@\s]+)?",
+    "runs:/": r"runs:/[^/\s]+/\S+",
+}
+_URI_SCHEMES = ("file:", "mlflow-artifacts:", "s3://", "gs://", "http://", "https://", "dbfs:/")
+
+
+def _model_uri(value: str, option: str = "--model-uri") -> str:
+    """`value` when it has the shape of an MLflow model URI (or is an existing path), else a
+    ConfigError naming the option: checked before any server starts."""
+    import re
+
+    from neucov.errors import ConfigError
+
+    for prefix, shape in _URI_SHAPES.items():
+        if value.startswith(prefix):
+            if re.fullmatch(shape, value):
+                return value
+            raise ConfigError(
+                f"{option} {value!r}: expected {prefix}NAME/VERSION or {prefix}NAME@ALIAS"
+                if prefix == "models:/"
+                else f"{option} {value!r}: expected runs:/RUN_ID/PATH"
+            )
+    if value.startswith(_URI_SCHEMES) or Path(value).exists():
+        return value
+    raise ConfigError(
+        f"{option} {value!r}: not a model URI (models:/NAME/VERSION, models:/NAME@ALIAS, "
+        "runs:/RUN_ID/PATH) nor an existing path"
+    )
+
+
+def _named_model_uris(items: list[str] | None) -> dict[str, str] | None:
+    """--model-uri values, each URI or NAME=URI, as {name: uri} (a URI alone is its own name)."""
+    import re
+
+    from neucov.errors import ConfigError
+
+    if not items:
+        return None
+    uris: dict[str, str] = {}
+    for item in items:
+        name, sep, uri = item.partition("=")
+        if not sep or ":" in name or "/" in name:  # no NAME= part: the URI names itself
+            name, uri = item, item
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name) and name != uri:
+            raise ConfigError(f"--model-uri {item!r}: NAME must be letters, digits, '_.-'")
+        if name in uris:
+            raise ConfigError(f"--model-uri {item!r}: the name {name!r} is given twice")
+        uris[name] = _model_uri(uri)
+    return uris
+
+
+def _numbers(option: str, text: str, kind: type = int, minimum: float | None = None) -> list:
+    """Comma-separated numbers of an option, parsed before any server starts."""
+    from neucov.errors import ConfigError
+
+    try:
+        values = [kind(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(
+            f"{option} {text!r}: expected comma-separated {kind.__name__}s, e.g. "
+            + ("20,40,80" if kind is int else "0.01,0.1")
+        ) from None
+    import math
+
+    bad = [v for v in values if not math.isfinite(v) or (minimum is not None and v < minimum)]
+    if bad:
+        raise ConfigError(f"{option} {text!r}: {bad[0]} is out of range (at least {minimum})")
+    return values
+
+
+def _strategies(text: str | None, option: str = "--strategies") -> list[str] | None:
+    """Kalman strategy names, each one the filter knows (did you mean ...), or None."""
+    import difflib
+    from typing import get_args
+
+    from neucov.errors import ConfigError
+    from neucov.kalman.kalman_config import Strategy
+
+    if text is None:
+        return None
+    known = list(get_args(Strategy))
+    names = [v.strip() for v in text.split(",")]
+    for name in names:
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=1)
+            hint = f"did you mean {close[0]}? " if close else ""
+            raise ConfigError(
+                f"{option} {text!r}: unknown strategy {name!r}; {hint}known: {', '.join(known)}"
+            )
+    return names
+
+
+def _sequence_names(sequences: list[str] | None) -> list[str] | None:
+    """Sequence names as the library checks them (a name, never a path), or None."""
+    from neucov.datasets.reader import check_sequence_name
+
+    return [check_sequence_name(s) for s in sequences] if sequences else None
+
+
 def _catalog():
     from neucov.flows.catalog import Catalog
 
@@ -63,13 +188,39 @@ def handle_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        import click
+
         try:
             return fn(*args, **kwargs)
         except NeucovError as exc:
-            console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True)
+            _error(str(exc))
             raise typer.Exit(2) from None
+        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+            raise
+        except MemoryError:
+            _error("out of memory: lower the sizes of the run (--set ...) or free memory")
+            raise typer.Exit(1) from None
+        except Exception as exc:  # a bug, not a user error: one line here, the trace in a file
+            _error(f"unexpected {type(exc).__name__}: {exc} (traceback: {_save_traceback()})")
+            raise typer.Exit(1) from None
 
     return wrapper
+
+
+def _error(message: str) -> None:
+    # One line: newlines of a multi-line message are joined (greppable, one per error).
+    text = " ".join(message.split("\n"))
+    console.print(f"[bold red]error:[/] {rich_escape(text)}", highlight=False, markup=True)
+
+
+def _save_traceback() -> str:
+    import tempfile
+    import traceback
+
+    fd, path = tempfile.mkstemp(prefix="neucov-traceback-", suffix=".txt")
+    with open(fd, "w") as f:
+        f.write(traceback.format_exc())
+    return path
 
 
 def _version_callback(value: bool) -> None:
@@ -183,7 +334,12 @@ def doctor() -> None:
 @app.command()
 @handle_errors
 def simulate(
-    sequence: Annotated[str, typer.Option(help="Sequence name to write.")] = "00",
+    sequence: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--sequence", "-s", help="Sequence name(s) to write, repeatable; default: 00."
+        ),
+    ] = None,
     dataset: Annotated[str, typer.Option(help="Catalog dataset to write into.")] = "sim",
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
@@ -193,20 +349,22 @@ def simulate(
 
     from neucov.sim import simulate_sequence
 
+    sequences = _sequence_names(sequence) or ["00"]
     cfg = _config(profile, overrides)
     root = _catalog().path(dataset)
-    with Progress(console=console) as progress:
-        task = progress.add_task(f"simulating sequence {sequence}", total=cfg.sim.n_scans)
+    for seq in sequences:
+        with Progress(console=console) as progress:
+            task = progress.add_task(f"simulating sequence {seq}", total=cfg.sim.n_scans)
 
-        def tick(done: int, total: int) -> None:
-            progress.update(task, completed=done, total=total)
+            def tick(done: int, total: int, task=task, progress=progress) -> None:
+                progress.update(task, completed=done, total=total)
 
-        result = simulate_sequence(root, sequence, cfg.sim, progress=tick)
-    segs = ", ".join(f"{k}: {len(v)}" for k, v in result.segments.items())
-    out.print(
-        f"wrote {result.n_scans} scans to {root}/sequences/{sequence} "
-        f"in {result.seconds:.1f} s ({segs})"
-    )
+            result = simulate_sequence(root, seq, cfg.sim, progress=tick)
+        segs = ", ".join(f"{k}: {len(v)}" for k, v in result.segments.items())
+        out.print(
+            f"wrote {result.n_scans} scans to {root}/sequences/{seq} "
+            f"in {result.seconds:.1f} s ({segs})"
+        )
 
 
 # -- info -------------------------------------------------------------------------------------
@@ -216,7 +374,10 @@ def simulate(
 @handle_errors
 def info(
     name: Annotated[str | None, typer.Argument(help="A catalog dataset or table name.")] = None,
-    sequence: Annotated[str | None, typer.Option(help="Sequence of a sequence dataset.")] = None,
+    sequence: Annotated[
+        list[str] | None,
+        typer.Option("--sequence", "-s", help="Sequence(s) of a sequence dataset, repeatable."),
+    ] = None,
     dataset: Annotated[
         str | None,
         typer.Option(
@@ -233,16 +394,18 @@ def info(
 
     catalog = _catalog()
     if name is None:
-        table = Table("name", "type", "location", "description", title=str(catalog.file))
+        table = Table("name", "type", "location", title=str(catalog.file))
+        # Wrapped at word boundaries, never cut: the description is the entry's documentation.
+        table.add_column("description", overflow="fold", ratio=1, min_width=30)
         for entry in catalog.entries.values():
             loc = entry.get("path") or entry.get("uri") or entry.get("name") or ""
-            table.add_row(entry.name, entry.type, str(loc), entry.description[:70])
+            table.add_row(entry.name, entry.type, str(loc), " ".join(entry.description.split()))
         out.print(table)
         out.print(f"profiles: {', '.join(catalog.profiles)}")
         return
     entry = catalog.entry(name)
     if entry.type == "kitti_odometry":
-        sequences = catalog.require_sequences(name, [sequence] if sequence else None)
+        sequences = catalog.require_sequences(name, _sequence_names(sequence))
         table = Table("sequence", "poses", "scans", "labels", "imu", "duration s", title=name)
         for seq in sequences:
             reader = catalog.open_sequence(name, seq)
@@ -284,7 +447,8 @@ def info(
 # -- generate ---------------------------------------------------------------------------------
 
 SequenceOpt = Annotated[
-    list[str] | None, typer.Option("--sequence", "-s", help="Sequence(s); default: all.")
+    list[str] | None,
+    typer.Option("--sequence", "-s", help="Sequence(s), repeatable: -s 00 -s 01; default: all."),
 ]
 FramesOpt = Annotated[
     str | None, typer.Option("--frames", help="Inclusive frame range FIRST:LAST (one sequence).")
@@ -427,6 +591,7 @@ def schedule_generate(
     from neucov.errors import ConfigError
     from neucov.flows.deployments import serve_deployments
 
+    sequence = _sequence_names(sequence)
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
             "scheduling needs a running Prefect server: start `prefect server start` and set "
@@ -512,19 +677,21 @@ def train(
     run_name: Annotated[str | None, typer.Option(help="MLflow run name.")] = None,
     resume: Annotated[bool, typer.Option(help="Resume from the last checkpoint.")] = True,
     table_version: Annotated[
-        int | None,
+        list[str] | None,
         typer.Option(
             "--table-version",
-            help="Train on the covariances table as it was at this version (default: newest).",
+            help="Train on the covariances table as it was at a version: covariances=V (V "
+            "alone: covariances; default: newest).",
         ),
     ] = None,
 ) -> None:
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
 
+    versions = _parse_versions(table_version or [], {"covariances": None})
     if init_from:
-        overrides = [*(overrides or []), f"train.init_from={init_from}"]
-    if table_version is not None:
-        overrides = [*(overrides or []), f"train.table_version={table_version}"]
+        overrides = [*(overrides or []), f"train.init_from={_model_uri(init_from, '--init-from')}"]
+    if "covariances" in versions:
+        overrides = [*(overrides or []), f"train.table_version={versions['covariances']}"]
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import train_covariance_model
@@ -550,15 +717,13 @@ def learning_curve_command(
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds, one run each.")] = "0",
 ) -> None:
     """Test KL against the number of training scans (flow `learning_curve`), in MLflow."""
+    size_list = _numbers("--sizes", sizes, int, minimum=1) if sizes else None
+    seed_list = _numbers("--seeds", seeds, int, minimum=0)
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import learning_curve_flow
 
-        result = learning_curve_flow(
-            spec=spec,
-            sizes=[int(v) for v in sizes.split(",")] if sizes else None,
-            seeds=[int(v) for v in seeds.split(",")],
-        )
+        result = learning_curve_flow(spec=spec, sizes=size_list, seeds=seed_list)
     out.print(result["markdown"])
     out.print(f"plot: {result['plot']}")
 
@@ -569,20 +734,10 @@ def evaluate_model_command(
     dataset: DatasetOpt = "sim",
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
-    model: Annotated[
-        list[str] | None,
-        typer.Option(help="NAME=MODEL_URI to evaluate (default: the trained variants)."),
-    ] = None,
+    model_uri: ModelUrisOpt = None,
 ) -> None:
     """KL and MAE on the test split (the paper's Table 2) next to the baselines."""
-    from neucov.errors import ConfigError
-
-    uris = None
-    if model:
-        try:
-            uris = dict(m.split("=", 1) for m in model)
-        except ValueError:
-            raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
+    uris = _named_model_uris(model_uri)
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import evaluate_covariance_model
@@ -599,10 +754,7 @@ def evaluate_kalman_command(
     frames: FramesOpt = None,
     profile: ProfileOpt = "demo",
     overrides: SetOpt = None,
-    model_uri: Annotated[
-        str | None,
-        typer.Option(help="Model for the predicted strategy (default: the registered champion)."),
-    ] = None,
+    model_uri: ModelUriOpt = None,
     strategies: Annotated[
         str | None,
         typer.Option(
@@ -614,6 +766,8 @@ def evaluate_kalman_command(
     """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""
     from neucov.evaluation import table_markdown
 
+    strategy_list = _strategies(strategies)
+    model_uri = _model_uri(model_uri) if model_uri else None
     sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
     ranges = _frame_ranges(sequence, frames)
     spec = _spec(profile, overrides, dataset)
@@ -625,7 +779,7 @@ def evaluate_kalman_command(
             sequences=sequence,
             frame_ranges=ranges,
             model_uri=model_uri,
-            strategies=strategies.split(",") if strategies else None,
+            strategies=strategy_list,
         )
     _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
@@ -642,8 +796,8 @@ def tune_kalman_command(
         typer.Option(
             "--sequence",
             "-s",
-            help="Sequence(s) to choose on (any but the test split's); default: the split's "
-            "validation sequences.",
+            help="Sequence(s) to choose on, repeatable (any but the test split's); default: the "
+            "split's validation sequences.",
         ),
     ] = None,
     profile: ProfileOpt = "demo",
@@ -657,20 +811,15 @@ def tune_kalman_command(
     select: Annotated[
         str, typer.Option(help="Strategy whose mean ADE over the sequences chooses.")
     ] = "fixed",
-    model_uri: Annotated[
-        str | None,
-        typer.Option(help="Model for the predicted strategy (default: the registered champion)."),
-    ] = None,
+    model_uri: ModelUriOpt = None,
 ) -> None:
     """Choose the filter's IMU noise on validation sequences (flow `tune_kalman`): a grid of
     gyro x accel values on one ICP chain per sequence; test sequences are refused."""
-    from neucov.errors import ConfigError
-
+    gyros = _numbers("--gyro", gyro, float, minimum=0.0)
+    accels = _numbers("--accel", accel, float, minimum=0.0)
+    _strategies(select, "--select")
+    model_uri = _model_uri(model_uri) if model_uri else None
     sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
-    try:
-        gyros, accels = [float(v) for v in gyro.split(",")], [float(v) for v in accel.split(",")]
-    except ValueError:
-        raise ConfigError(f"--gyro {gyro!r} / --accel {accel!r}: expected numbers") from None
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.evaluate import tune_kalman
