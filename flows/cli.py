@@ -845,13 +845,16 @@ def demo(
     sequence: Annotated[
         str | None,
         typer.Option(
-            help="One sequence to simulate and process (default: the profile's sim.sequences)."
+            "--sequence",
+            "-s",
+            help="One sequence to simulate and process (default: the profile's sim.sequences).",
         ),
     ] = None,
 ) -> None:
     """The whole pipeline on the built-in simulator: simulate -> covariances -> train ->
     Table 2 -> Kalman filter (Table 3) -> summary."""
 
+    sequence = _sequence_names([sequence])[0] if sequence else None
     t0 = time.perf_counter()
     spec = _spec(profile, overrides)
     with _prefect():

@@ -82,10 +82,15 @@ def check_prefect_api() -> Check:
 
 def check_tracking(uri: str) -> Check:
     if uri.startswith(("http://", "https://")):
-        problem = _http_ok(uri.rstrip("/") + "/health")
-        if problem is None:
-            return Check("tracking", "ok", f"MLflow server {uri} answers")
-        return Check("tracking", "fail", f"MLflow server {uri} does not answer ({problem})")
+        from neucov.errors import ConfigError
+        from neucov.flows.runtime import check_tracking_server
+
+        try:  # /health and one API call: a server whose backend store is down answers /health
+            check_tracking_server(uri, timeout_s=5.0, attempts=1)
+        except ConfigError as exc:
+            problem = getattr(exc, "problem", exc)
+            return Check("tracking", "fail", f"MLflow server {uri} does not answer ({problem})")
+        return Check("tracking", "ok", f"MLflow server {uri} answers")
     if uri.startswith("sqlite:///"):
         folder = os.path.dirname(uri.removeprefix("sqlite:///")) or "."
         while folder and not os.path.isdir(folder):  # created on first use: the first existing

@@ -173,10 +173,12 @@ def check_tracking_server(uri: str, timeout_s: float = 5.0, attempts: int = 2) -
             problem = f"/health answers but the API does not ({problem} from {api})"
         if attempt + 1 < attempts:
             time.sleep(1.0)
-    raise ConfigError(
+    error = ConfigError(
         f"MLflow tracking server {uri} is not reachable ({problem}); start it, or set "
         "MLFLOW_TRACKING_URI to a running server or to sqlite:///PATH for a local store"
     )
+    error.problem = problem  # type: ignore[attr-defined]  # what `neucov doctor` shows
+    raise error
 
 
 def check_prefect_api(api_url: str, timeout_s: float = 5.0) -> None:
