@@ -304,6 +304,7 @@ def test_a_frame_blocked_on_a_read_times_out_with_its_stage(tmp_path):
         call_with_timeout(process_frame, 0.3, 7)
     assert time.perf_counter() - t0 < 5
     assert err.value.stage == "load" and err.value.frame == 7 and err.value.seconds >= 0.3
+    os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))  # lets the abandoned read end
     assert call_with_timeout(lambda f: f * 2, 5.0, 21) == 42
     with pytest.raises(ZeroDivisionError):
         call_with_timeout(lambda f: f / 0, 5.0, 1)
