@@ -168,12 +168,18 @@ def test_a_full_4x4_pose_needs_its_last_row(tmp_path):
 
 
 @pytest.mark.kitti
-def test_every_real_kitti_pose_is_rigid():
-    root = Path("/work/shared/kitti/poses")
-    if not root.is_dir():
-        pytest.skip("no KITTI sample")
-    for path in sorted(root.glob("*.txt")):
-        assert len(read_poses(path)) > 0
+def test_real_kitti_passes_the_checks_untouched(kitti_root):
+    """Every real pose of sequences 00-10 is rigid within the tolerance, and no point of the
+    sample's scans is beyond the bound (their farthest is about 80 m)."""
+    for path in sorted((kitti_root / "poses").glob("*.txt")):
+        T = read_poses(path)
+        raw = np.loadtxt(path).reshape(-1, 3, 4)
+        assert np.array_equal(T[:, :3, :], raw), path
+    reader = KittiOdometryReader(kitti_root, "00")
+    for frame in reader.scan_frames:
+        raw = np.fromfile(reader.scan_path(frame), dtype="<f4").reshape(-1, 4)
+        scan = reader.scan(frame)
+        assert scan.n_dropped_out_of_range == 0 and len(scan) == len(raw)
 
 
 def test_a_binary_poses_file_is_named(sim_root, tmp_path):
