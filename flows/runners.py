@@ -1,5 +1,9 @@
 """Task runners by configuration: threads, processes, Dask (an existing cluster or a local one)
-and Ray. Optional runners are imported where they are used, with the extra to install."""
+and Ray. Optional runners are imported where they are used, with the extra to install.
+
+Every runner runs the same shard task, whose frames go through `process_shard`: the per-frame
+time limit (generation.frame_timeout_s, neucov.generation.deadline) applies under each of them
+alike, threads and Dask included, where Prefect's own task timeout cannot interrupt a thread."""
 
 from __future__ import annotations
 
