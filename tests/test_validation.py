@@ -554,3 +554,37 @@ def test_info_wraps_descriptions_instead_of_cutting_them(tmp_path, catalog_for):
         # A word longer than the column (a path pattern) can only be folded.
         for word in (w for w in entry.description.split() if len(w) < 30):
             assert word in words, (entry.name, word)
+
+
+@pytest.mark.parametrize(
+    "relative",
+    [
+        "sequences/00/calib.txt",
+        "sequences/00/times.txt",
+        "poses/00.txt",
+        "sequences/00/oxts/data/0000000003.txt",
+        "sequences/00/oxts/timestamps.txt",
+        "sequences/00/labels/000012.label",
+    ],
+)
+@pytest.mark.parametrize("kind", ["fifo", "binary"])
+def test_every_file_a_reader_opens_is_checked_first(sim_root, tmp_path, relative, kind):
+    root = _copy(sim_root, tmp_path)
+    path = root / relative
+    path.unlink()
+    if kind == "fifo":
+        os.mkfifo(path)
+    else:
+        path.write_bytes(b"\xff\xfe\x00\x81" * 8)
+
+    def read_everything():
+        reader = KittiOdometryReader(root, "00")
+        reader.imu()
+        reader.labels(12)
+
+    outcome = _in_thread(read_everything, timeout_s=20)
+    assert outcome != "hung", f"{relative} as a {kind} blocked the reader"
+    assert isinstance(outcome, DataError), outcome
+    assert outcome.path == path, (outcome.path, path)
+    if kind == "fifo":
+        assert "not a regular file" in str(outcome)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.datasets.files import file_kind, read_text, require_file
 from neucov.datasets.oxts import OxtsRecords, read_oxts, read_sequence_oxts
 from neucov.datasets.reader import Calib, ImuRecords, Labels, Scan, check_sequence_name
 from neucov.errors import DataError, MissingScanError
@@ -33,41 +34,6 @@ _FRAME_TIME_TOL_S = 1e-6
 MAX_ABS_COORD_M = 1e4
 
 
-def _file_kind(path: Path) -> str | None:
-    """None for a regular file, else what it is ("missing", "a FIFO", "a directory", ...),
-    found with stat: never opened, so a FIFO cannot block the reader."""
-    import stat
-
-    try:
-        mode = path.stat().st_mode
-    except FileNotFoundError:
-        return "missing"
-    except OSError as exc:
-        return f"unreadable ({exc.strerror})"
-    if stat.S_ISREG(mode):
-        return None
-    for test, kind in (
-        (stat.S_ISDIR, "a directory"),
-        (stat.S_ISFIFO, "a FIFO (named pipe)"),
-        (stat.S_ISCHR, "a character device"),
-        (stat.S_ISBLK, "a block device"),
-        (stat.S_ISSOCK, "a socket"),
-    ):
-        if test(mode):
-            return kind
-    return "not a regular file"
-
-
-def _require_file(path: Path, what: str, frame: int | None = None) -> None:
-    kind = _file_kind(path)
-    if kind == "missing":
-        raise DataError(f"{what} is missing", path, frame)
-    if kind is not None:
-        raise DataError(
-            f"{what} is {kind}, not a regular file; refused without reading it", path, frame
-        )
-
-
 def _as_4x4(values: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :] = values.reshape(3, 4)
@@ -82,9 +48,9 @@ def read_calib(path: str | Path) -> Calib:
     DataError : the file is missing, has no Tr line, or a line does not hold 12 numbers.
     """
     path = Path(path)
-    _require_file(path, "calib.txt")
+    require_file(path, "calib.txt")
     matrices: dict[str, np.ndarray] = {}
-    for line_no, line in enumerate(_read_text(path).splitlines(), 1):
+    for line_no, line in enumerate(read_text(path).splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -131,9 +97,9 @@ def read_poses(path: str | Path) -> np.ndarray:
         message names the line and the frame.
     """
     path = Path(path)
-    _require_file(path, "poses file")
+    require_file(path, "poses file")
     rows, line_nos = [], []
-    for line_no, line in enumerate(_read_text(path).splitlines(), 1):
+    for line_no, line in enumerate(read_text(path).splitlines(), 1):
         fields = line.split()
         if not fields:
             continue
@@ -185,26 +151,19 @@ def _check_rigid(T: np.ndarray, path: Path, line_nos: list[int]) -> None:
         )
 
 
-def _read_text(path: Path) -> str:
-    try:
-        return path.read_text()
-    except UnicodeDecodeError as exc:
-        raise DataError(f"not a text file ({exc.reason} at byte {exc.start})", path) from None
-
-
 def read_times(path: str | Path) -> np.ndarray:
     """Parse ``times.txt`` into (F,) seconds."""
     path = Path(path)
-    _require_file(path, "times.txt")
+    require_file(path, "times.txt")
     try:
-        return np.array([float(s) for s in _read_text(path).split()], dtype=np.float64)
+        return np.array([float(s) for s in read_text(path).split()], dtype=np.float64)
     except ValueError as exc:
         raise DataError(f"non-numeric time: {exc}", path) from exc
 
 
 def _read_xyzr(path: Path, frame: int) -> np.ndarray:
     """(N, 4) float32 x, y, z, reflectance of one .bin file (a regular file: checked first)."""
-    _require_file(path, "the scan file", frame)
+    require_file(path, "the scan file", frame)
     size = path.stat().st_size
     if size % _BIN_RECORD_BYTES:
         raise DataError(
@@ -336,7 +295,7 @@ class KittiOdometryReader:
         DataError when none is left."""
         self._check_frame(frame)
         path = self.scan_path(frame)
-        if frame not in self._scan_frames or _file_kind(path) == "missing":
+        if frame not in self._scan_frames or file_kind(path) == "missing":
             raise MissingScanError(f"frame has a pose but no scan file {path.name}", path, frame)
         xyzr = _read_xyzr(path, frame)
         finite = np.isfinite(xyzr).all(axis=1)
@@ -415,11 +374,11 @@ class KittiOdometryReader:
             return None
         xyzr, finite, scan_path = self._finite_xyzr(frame)
         path = self.label_path(frame)
-        if not path.is_file():
+        if file_kind(path) == "missing":
             raise DataError(
                 "the sequence has labels/ but no label file for this frame", path, frame
             )
-        _require_file(path, "the label file", frame)
+        require_file(path, "the label file", frame)
         size = path.stat().st_size
         if size % _LABEL_RECORD_BYTES:
             raise DataError(f"size {size} bytes is not a multiple of 4 (uint32)", path, frame)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neucov.datasets.files import read_text
 from neucov.errors import DataError, NeucovError
 
 OXTS_DESCRIPTIONS: dict[str, str] = {
@@ -145,9 +146,11 @@ def _parse_timestamp(text: str, path: Path, line_no: int) -> tuple[datetime, flo
 def read_timestamps(path: str | Path) -> np.ndarray:
     """Read a KITTI raw ``timestamps.txt`` as (F,) seconds since its first line."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError("timestamps file is missing", path)
-    lines = [(i, s) for i, s in enumerate(path.read_text().splitlines(), 1) if s.strip()]
+    lines = [
+        (i, s)
+        for i, s in enumerate(read_text(path, "timestamps file").splitlines(), 1)
+        if s.strip()
+    ]
     parsed = [_parse_timestamp(s, path, i) for i, s in lines]
     if not parsed:
         return np.zeros(0)
@@ -158,9 +161,7 @@ def read_timestamps(path: str | Path) -> np.ndarray:
 def _check_dataformat(path: Path) -> None:
     if not path.is_file():
         return  # optional in practice; the field order is fixed by the devkit
-    names = [
-        line.split(":", 1)[0].strip() for line in path.read_text().splitlines() if line.strip()
-    ]
+    names = [line.split(":", 1)[0].strip() for line in read_text(path).splitlines() if line.strip()]
     if tuple(names) != OXTS_FIELDS:
         raise DataError(f"expected the 30 OXTS fields {OXTS_FIELDS}, found {names}", path)
 
@@ -187,7 +188,7 @@ def read_oxts(folder: str | Path) -> OxtsRecords:
     for expected, file in enumerate(files):
         if not file.stem.isdigit() or int(file.stem) != expected:
             raise DataError(f"expected record {expected:010d}.txt next, found {file.name}", data)
-        values = file.read_text().split()
+        values = read_text(file, "an OXTS record", expected).split()
         if len(values) != len(OXTS_FIELDS):
             raise DataError(f"expected {len(OXTS_FIELDS)} fields, found {len(values)}", file)
         try:
