@@ -138,7 +138,8 @@ class Catalog:
             return self.entries[name]
         except KeyError:
             raise ConfigError(
-                f"{self.file}: no dataset named {name!r}; known: {sorted(self.entries)}"
+                f"{self.file}: no dataset named {name!r}{_did_you_mean(name, self.entries)}; "
+                f"known: {sorted(self.entries)}"
             ) from None
 
     def path(self, name: str) -> Path:
@@ -240,11 +241,19 @@ class Catalog:
         """The validated configuration of a profile, with optional nested overrides."""
         if profile not in self.profiles:
             raise ConfigError(
-                f"{self.file}: no profile named {profile!r}; known: {sorted(self.profiles)}"
+                f"{self.file}: no profile named {profile!r}{_did_you_mean(profile, self.profiles)}"
+                f"; known: {sorted(self.profiles)}"
             )
         values = deep_update(dict(self.profiles[profile]), overrides or {})
         values["profile"] = profile
         return build_config(values)
+
+
+def _did_you_mean(name: str, known) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _is_url(value: object) -> bool:

@@ -588,3 +588,13 @@ def test_every_file_a_reader_opens_is_checked_first(sim_root, tmp_path, relative
     assert outcome.path == path, (outcome.path, path)
     if kind == "fifo":
         assert "not a regular file" in str(outcome)
+
+
+def test_an_unknown_profile_or_dataset_suggests_the_close_one(tmp_path, catalog_for):
+    catalog = catalog_for(tmp_path / "sim")
+    _one_clear_line(
+        _cli(catalog.file, tmp_path, "config", "show", "-p", "tset"), "did you mean 'test'?"
+    )
+    _one_clear_line(
+        _cli(catalog.file, tmp_path, "info", "covariance"), "did you mean 'covariances'?"
+    )
