@@ -592,11 +592,16 @@ def schedule_generate(
     from neucov.flows.deployments import serve_deployments
 
     sequence = _sequence_names(sequence)
+    _frame_ranges(sequence, frames)
+    _check_cron(cron)
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
             "scheduling needs a running Prefect server: start `prefect server start` and set "
             "PREFECT_API_URL=http://127.0.0.1:4200/api"
         )
+    from neucov.flows.runtime import check_prefect_api
+
+    check_prefect_api(os.environ["PREFECT_API_URL"])
     # Not resolved: every scheduled run reads the catalog's profile as it is when it starts.
     spec = _spec(profile, overrides, dataset, check_tracking=False, resolve=False)
     common = {"spec": spec.model_dump(mode="json", exclude={"config"})}
@@ -611,6 +616,23 @@ def schedule_generate(
         + " (Ctrl-C stops)"
     )
     serve_deployments(name, cron, generation, common if downstream else None, dataset)
+
+
+def _check_cron(cron: str) -> None:
+    """A ConfigError for a cron string Prefect would refuse, before any server is contacted."""
+    from pydantic import ValidationError
+
+    from neucov.errors import ConfigError
+
+    try:
+        from prefect.client.schemas.schedules import CronSchedule
+
+        CronSchedule(cron=cron)
+    except ValidationError:
+        raise ConfigError(
+            f"--cron {cron!r}: not a cron schedule (five fields: minute hour day month "
+            'weekday, e.g. "0 2 * * *")'
+        ) from None
 
 
 # -- learning and evaluation ------------------------------------------------------------------

@@ -598,3 +598,15 @@ def test_an_unknown_profile_or_dataset_suggests_the_close_one(tmp_path, catalog_
     _one_clear_line(
         _cli(catalog.file, tmp_path, "info", "covariance"), "did you mean 'covariances'?"
     )
+
+
+def test_schedule_checks_its_cron_and_server_first(tmp_path, catalog_for):
+    catalog = catalog_for(tmp_path / "sim")
+    url = f"http://127.0.0.1:{_free_port()}/api"
+    env = {"PREFECT_API_URL": url}
+    args = ["schedule", "generate", "-p", "test", "--cron"]
+    _one_clear_line(_cli(catalog.file, tmp_path, *args, "bogus", env=env), "--cron 'bogus'")
+    bad_sequence = [*args, "0 2 * * *", "-s", "../x"]
+    _one_clear_line(_cli(catalog.file, tmp_path, *bad_sequence, env=env), "not a path")
+    dead = _cli(catalog.file, tmp_path, *args, "0 2 * * *", env=env)
+    _one_clear_line(dead, f"PREFECT_API_URL {url} does not answer")
