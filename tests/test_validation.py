@@ -610,3 +610,41 @@ def test_schedule_checks_its_cron_and_server_first(tmp_path, catalog_for):
     _one_clear_line(_cli(catalog.file, tmp_path, *bad_sequence, env=env), "not a path")
     dead = _cli(catalog.file, tmp_path, *args, "0 2 * * *", env=env)
     _one_clear_line(dead, f"PREFECT_API_URL {url} does not answer")
+
+
+class _CountingReader(KittiOdometryReader):
+    """The real reader, counting the scans it reads."""
+
+    reads: list[int]
+
+    def scan(self, frame):
+        self.reads.append(frame)
+        return super().scan(frame)
+
+
+def test_an_abandoned_frame_never_touches_the_next_frames_caches(sim_root):
+    from neucov.generation import job as generate
+    from neucov.generation.deadline import run_frame
+    from neucov.generation.localmap import ProblemBuilder
+    from neucov.icp.factory import make_engine
+
+    reader = _CountingReader(sim_root, "00")
+    reader.reads = []
+    late = _config(frame_timeout_s=1e-4)
+    builder = ProblemBuilder(reader, late.local_map, late.seed)
+    engine = make_engine(late.icp, 1)
+    with pytest.raises(FrameTimeoutError):
+        run_frame(generate.process_frame, 11, builder, late, engine)
+    for t in threading.enumerate():  # let the abandoned frame finish on its copies
+        if t.name.startswith("neucov-frame-"):
+            t.join(60)
+    assert reader.reads and builder.points == {} and builder.errors == {}
+    # In time, the builder keeps the frame's scans: the next frame reads only the new one.
+    cfg = _config()
+    reader.reads = []
+    run_frame(generate.process_frame, 11, builder, cfg, engine)
+    window_11 = sorted(set(reader.reads))
+    assert window_11 == [9, 10, 11, 12] and sorted(builder.points) == window_11
+    reader.reads = []
+    run_frame(generate.process_frame, 12, builder, cfg, engine)
+    assert reader.reads == [13]

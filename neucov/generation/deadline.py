@@ -6,11 +6,16 @@ ends with FrameTimeoutError (stage and seconds in it) and the shard goes on with
 Python cannot stop a thread, so the late frame is abandoned, not killed: a frame blocked on a
 read costs nothing, one still computing shares the CPU until it returns, and its result is
 dropped. The process (or the Prefect shard timeout, for processes and Ray) ends it at the latest.
+
+An abandoned frame must not touch what the next frames use: `run_frame` gives each frame its own
+shallow copies of the problem builder (its scan caches) and of the engine (the fast engine caches
+its search grid), and writes the builder's caches back only when the frame returned in time.
 """
 
 from __future__ import annotations
 
 import contextvars
+import copy
 import sys
 import threading
 import time
@@ -88,3 +93,24 @@ def call_with_timeout(
     if "error" in result:
         raise result["error"]
     return result["value"]
+
+
+def _private(obj: T) -> T:
+    """A shallow copy whose dicts, lists and sets are copies: what the copy's methods add to or
+    delete from its caches does not reach `obj`."""
+    twin = copy.copy(obj)
+    for name, value in vars(twin).items():
+        if isinstance(value, (dict, list, set)):
+            setattr(twin, name, type(value)(value))
+    return twin
+
+
+def run_frame(process_frame: Callable[..., T], frame: int, builder, cfg, engine) -> T:
+    """process_frame(frame, builder, cfg, engine) within frame_timeout_s(cfg), on private copies
+    of the builder and engine (module docstring); the builder's caches are kept on success."""
+    own_builder, own_engine = _private(builder), _private(engine)
+    result = call_with_timeout(
+        process_frame, frame_timeout_s(cfg), frame, own_builder, cfg, own_engine
+    )
+    vars(builder).update(vars(own_builder))
+    return result

@@ -28,7 +28,7 @@ from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.datasets.reader import SequenceReader
 from neucov.errors import ConfigError, DataError, NeucovError
-from neucov.generation.deadline import call_with_timeout, frame_timeout_s
+from neucov.generation.deadline import run_frame
 from neucov.generation.localmap import ProblemBuilder
 from neucov.icp.engine import IcpEngine
 from neucov.icp.factory import engine_name, make_engine
@@ -677,9 +677,7 @@ def process_shard(
     for frame, split in todo:
         try:
             with one_blas_thread():
-                row, trials = call_with_timeout(
-                    process_frame, frame_timeout_s(cfg), frame, builder, cfg, engine
-                )
+                row, trials = run_frame(process_frame, frame, builder, cfg, engine)
             row["split"] = split
             buf.rows["covariances"].append(row)
             buf.rows["trials"].extend(trials)
