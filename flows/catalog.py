@@ -204,9 +204,16 @@ class Catalog:
 
     def sequences(self, name: str) -> list[str]:
         """Sequences of a dataset: those the catalog lists, else those present on disk."""
+        from neucov.datasets.reader import SEQUENCE_NAME
+
         entry = self.entry(name)
         listed = [str(s) for s in entry.get("sequences") or []]
-        on_disk = sorted(p.name for p in (self.path(name) / "sequences").glob("*") if p.is_dir())
+        # A folder whose name is not a sequence name (00.bak, "old run") is not a sequence.
+        on_disk = sorted(
+            p.name
+            for p in (self.path(name) / "sequences").glob("*")
+            if p.is_dir() and SEQUENCE_NAME.fullmatch(p.name)
+        )
         return [s for s in listed if s in on_disk] or on_disk
 
     def open_sequence(self, name: str, sequence: str):

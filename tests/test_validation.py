@@ -648,3 +648,11 @@ def test_an_abandoned_frame_never_touches_the_next_frames_caches(sim_root):
     reader.reads = []
     run_frame(generate.process_frame, 12, builder, cfg, engine)
     assert reader.reads == [13]
+
+
+def test_a_folder_that_is_not_a_sequence_name_is_not_a_sequence(sim_root, tmp_path, catalog_for):
+    root = _copy(sim_root, tmp_path)
+    shutil.copytree(root / "sequences" / "00", root / "sequences" / "00.bak")
+    (root / "sequences" / "old run").mkdir()
+    catalog = catalog_for(root)
+    assert catalog.sequences("sim") == ["00"] == catalog.require_sequences("sim")
