@@ -179,6 +179,11 @@ class Catalog:
     def require_sequences(self, name: str, wanted: list[str] | None = None) -> list[str]:
         """The sequences to process (`wanted`, default all), checked against the disk: a clear
         error when the dataset's folder is missing, holds no sequence, or lacks one asked for."""
+        if self.entry(name).type != "kitti_odometry":
+            raise ConfigError(
+                f"{self.file}: dataset {name!r} is a {self.entry(name).type}, not a sequence "
+                f"dataset; sequence datasets: {', '.join(self.sequence_datasets())}"
+            )
         root = self.path(name)
         if not root.is_dir():
             raise ConfigError(

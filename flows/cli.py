@@ -85,6 +85,10 @@ def _model_uri(value: str, option: str = "--model-uri") -> str:
 
     from neucov.errors import ConfigError
 
+    if not value.strip():
+        raise ConfigError(
+            f"{option} {value!r}: empty; expected a model URI, e.g. models:/NAME@ALIAS"
+        )
     for prefix, shape in _URI_SHAPES.items():
         if value.startswith(prefix):
             if re.fullmatch(shape, value):
@@ -171,6 +175,20 @@ def _sequence_names(sequences: list[str] | None) -> list[str] | None:
     return [check_sequence_name(s) for s in sequences] if sequences else None
 
 
+def _sequence_dataset(catalog, name: str) -> Path:
+    """The folder of a sequence dataset; ConfigError for a name that is not one (a table's folder
+    must never receive simulated sequences)."""
+    from neucov.errors import ConfigError
+
+    entry = catalog.entry(name)
+    if entry.type != "kitti_odometry":
+        raise ConfigError(
+            f"--dataset {name!r} is a {entry.type}, not a sequence dataset; sequence datasets: "
+            f"{', '.join(catalog.sequence_datasets())}"
+        )
+    return catalog.path(name)
+
+
 def _catalog():
     from neucov.flows.catalog import Catalog
 
@@ -195,7 +213,7 @@ def handle_errors(fn):
         except NeucovError as exc:
             _error(str(exc))
             raise typer.Exit(2) from None
-        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+        except (typer.Exit, click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
             raise
         except MemoryError:
             _error("out of memory: lower the sizes of the run (--set ...) or free memory")
@@ -351,7 +369,7 @@ def simulate(
 
     sequences = _sequence_names(sequence) or ["00"]
     cfg = _config(profile, overrides)
-    root = _catalog().path(dataset)
+    root = _sequence_dataset(_catalog(), dataset)
     for seq in sequences:
         with Progress(console=console) as progress:
             task = progress.add_task(f"simulating sequence {seq}", total=cfg.sim.n_scans)
@@ -653,6 +671,7 @@ def _spec(
     from neucov.flows.runtime import check_tracking_server
 
     catalog = _catalog()
+    _sequence_dataset(catalog, dataset)
     if check_tracking:
         check_tracking_server(catalog.tracking_uri)
     spec = RunSpec(

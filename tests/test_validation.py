@@ -656,3 +656,21 @@ def test_a_folder_that_is_not_a_sequence_name_is_not_a_sequence(sim_root, tmp_pa
     (root / "sequences" / "old run").mkdir()
     catalog = catalog_for(root)
     assert catalog.sequences("sim") == ["00"] == catalog.require_sequences("sim")
+
+
+def test_a_table_is_not_a_sequence_dataset(sim_root, tmp_path, catalog_for):
+    catalog = catalog_for(sim_root)
+    for command in ("simulate", "generate", "evaluate-kalman", "train"):
+        result = _cli(
+            catalog.file, tmp_path / "data", command, "-p", "test", "--dataset", "failures"
+        )
+        _one_clear_line(result, "'failures' is a delta_table, not a sequence dataset")
+    assert not (tmp_path / "data" / "tables").exists()
+
+
+def test_a_command_exit_code_passes_through_the_error_handler(tmp_path, catalog_for):
+    catalog = catalog_for(tmp_path / "nowhere")
+    env = {"PREFECT_API_URL": f"http://127.0.0.1:{_free_port()}/api"}
+    result = _cli(catalog.file, tmp_path, "doctor", env=env)
+    assert result.exit_code == 1 and "fail prefect" in result.output
+    assert "unexpected" not in result.output and "Traceback" not in result.output
