@@ -674,3 +674,24 @@ def test_a_command_exit_code_passes_through_the_error_handler(tmp_path, catalog_
     result = _cli(catalog.file, tmp_path, "doctor", env=env)
     assert result.exit_code == 1 and "fail prefect" in result.output
     assert "unexpected" not in result.output and "Traceback" not in result.output
+
+
+def test_a_pose_far_beyond_any_earth_coordinate_is_refused(sim_root, tmp_path):
+    root = _copy(sim_root, tmp_path)
+    poses = root / "poses" / "00.txt"
+    _edit_pose_line(poses, 4, lambda T: T + np.pad([[0, 0, 0, 1e300]], ((0, 3), (0, 0))))
+    with pytest.raises(DataError, match=r"line 5: translation .* is beyond 1e\+07 m") as err:
+        KittiOdometryReader(root, "00")
+    assert err.value.frame == 4
+
+
+def test_a_sequence_without_scans_offers_no_frames_and_no_crash(sim_root, tmp_path, catalog_for):
+    root = _copy(sim_root, tmp_path)
+    shutil.copytree(root / "sequences" / "00", root / "sequences" / "01")
+    shutil.copy(root / "poses" / "00.txt", root / "poses" / "01.txt")
+    shutil.rmtree(root / "sequences" / "01" / "velodyne")
+    catalog = catalog_for(root)
+    ok = _cli(catalog.file, tmp_path / "data", "generate", "-p", "test", "-s", "00", "--dry-run")
+    assert ok.exit_code == 0, ok.output
+    only_01 = ["generate", "-p", "test", "-s", "01", "--dry-run"]
+    _one_clear_line(_cli(catalog.file, tmp_path / "data", *only_01), "nothing to do")

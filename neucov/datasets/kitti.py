@@ -83,6 +83,9 @@ def read_calib(path: str | Path) -> Calib:
 #: ground truth is written with 7 significant digits: its worst pose over sequences 00-10 is
 #: 2.7e-7 off, so 1e-6 passes every real pose and refuses a scaled or sheared one.
 RIGID_TOL = 1e-6
+#: Largest |translation| of a pose, metres: ECEF and UTM coordinates are below 1e7 m; a pose
+#: beyond it (1e300, a byte-shifted value) would put its scans' points where no grid reaches.
+MAX_ABS_TRANSLATION_M = 1e7
 
 
 def read_poses(path: str | Path) -> np.ndarray:
@@ -92,9 +95,9 @@ def read_poses(path: str | Path) -> np.ndarray:
     Raises
     ------
     DataError : the file is missing or not a regular file, a line does not hold 12 numbers (line
-        number and count given), a value is not a number or not finite, or a pose is not rigid
-        (rotation not orthonormal within RIGID_TOL, det R not +1, last row not 0 0 0 1): the
-        message names the line and the frame.
+        number and count given), a value is not a number or not finite, a translation is
+        beyond MAX_ABS_TRANSLATION_M, or a pose is not rigid (rotation not orthonormal within
+        RIGID_TOL, det R not +1, last row not 0 0 0 1): the message names the line and frame.
     """
     path = Path(path)
     require_file(path, "poses file")
@@ -133,12 +136,21 @@ def read_poses(path: str | Path) -> np.ndarray:
 
 
 def _check_rigid(T: np.ndarray, path: Path, line_nos: list[int]) -> None:
-    """DataError naming the first line whose pose is not a rotation and a translation."""
+    """DataError naming the first line whose pose is not a rotation and a bounded translation."""
     if not len(T):
         return
     R = T[:, :3, :3]
     ortho_err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(R)
+    far = np.flatnonzero(np.abs(T[:, :3, 3]).max(axis=1) > MAX_ABS_TRANSLATION_M)
+    if far.size:
+        i = int(far[0])
+        raise DataError(
+            f"line {line_nos[i]}: translation {T[i, :3, 3].tolist()} is beyond "
+            f"{MAX_ABS_TRANSLATION_M:g} m; {far.size} such pose(s) in the file",
+            path,
+            frame=i,
+        )
     bad = np.flatnonzero((ortho_err > RIGID_TOL) | (np.abs(det - 1.0) > RIGID_TOL))
     if bad.size:
         i = int(bad[0])

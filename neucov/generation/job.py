@@ -77,6 +77,8 @@ def candidate_frames(
     from neucov.generation.localmap import local_map_frames
 
     available = [f for f in reader.frames if reader.has_scan(f)]
+    if not available:  # a sequence without scans offers no reference frame
+        return []
     lo, hi = frame_range if frame_range else (min(available), max(available))
     return [
         f
