@@ -695,3 +695,18 @@ def test_a_sequence_without_scans_offers_no_frames_and_no_crash(sim_root, tmp_pa
     assert ok.exit_code == 0, ok.output
     only_01 = ["generate", "-p", "test", "-s", "01", "--dry-run"]
     _one_clear_line(_cli(catalog.file, tmp_path / "data", *only_01), "nothing to do")
+
+
+def test_outliers_in_a_neighbour_no_longer_fail_its_window(sim_root, tmp_path):
+    from neucov.generation import job as generate
+
+    root = _copy(sim_root, tmp_path)
+    path = _scan_file(root, 12)
+    xyzr = np.fromfile(path, dtype="<f4").reshape(-1, 4).copy()
+    xyzr[::500, :3] = 1e30
+    xyzr.tofile(path)
+    reader = KittiOdometryReader(root, "00")
+    roots = {name: tmp_path / "tables" / name for name in generate.TABLES}
+    shard = generate.Shard("00", (11, 12, 13), ("train", "train", "train"))
+    report = generate.process_shard(reader, shard, _config(), roots)
+    assert (report.done, report.failed) == (3, 0), report.failures
