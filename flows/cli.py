@@ -129,6 +129,8 @@ def _named_model_uris(items: list[str] | None) -> dict[str, str] | None:
 
 def _numbers(option: str, text: str, kind: type = int, minimum: float | None = None) -> list:
     """Comma-separated numbers of an option, parsed before any server starts."""
+    import math
+
     from neucov.errors import ConfigError
 
     try:
@@ -138,11 +140,10 @@ def _numbers(option: str, text: str, kind: type = int, minimum: float | None = N
             f"{option} {text!r}: expected comma-separated {kind.__name__}s, e.g. "
             + ("20,40,80" if kind is int else "0.01,0.1")
         ) from None
-    import math
-
     bad = [v for v in values if not math.isfinite(v) or (minimum is not None and v < minimum)]
     if bad:
-        raise ConfigError(f"{option} {text!r}: {bad[0]} is out of range (at least {minimum})")
+        bound = "finite" if minimum is None else f"finite and at least {minimum}"
+        raise ConfigError(f"{option} {text!r}: {bad[0]} is out of range (expected {bound})")
     return values
 
 
@@ -717,14 +718,7 @@ def train(
     ] = None,
     run_name: Annotated[str | None, typer.Option(help="MLflow run name.")] = None,
     resume: Annotated[bool, typer.Option(help="Resume from the last checkpoint.")] = True,
-    table_version: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--table-version",
-            help="Train on the covariances table as it was at a version: covariances=V (V "
-            "alone: covariances; default: newest).",
-        ),
-    ] = None,
+    table_version: TableVersionOpt = None,
 ) -> None:
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
 
