@@ -15,7 +15,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 
-from neucov.config import NeucovConfig
+from neucov.config import NeucovConfig, build_config
 from neucov.flows.catalog import Catalog
 
 
@@ -65,7 +65,8 @@ class RunSpec(BaseModel):
         values = spec.cfg.model_dump()
         for name, update in sections.items():
             values[name] = {**values[name], **update}
-        return spec.model_copy(update={"config": NeucovConfig.model_validate(values)})
+        # build_config: an invalid section is a one-line ConfigError naming the key and value.
+        return spec.model_copy(update={"config": build_config(values)})
 
 
 def run_namer(what: str, scope: Callable[[dict[str, Any]], str] | None = None) -> Callable[[], str]:
