@@ -710,3 +710,17 @@ def test_outliers_in_a_neighbour_no_longer_fail_its_window(sim_root, tmp_path):
     shard = generate.Shard("00", (11, 12, 13), ("train", "train", "train"))
     report = generate.process_shard(reader, shard, _config(), roots)
     assert (report.done, report.failed) == (3, 0), report.failures
+
+
+def test_fingerprinting_a_fifo_scan_does_not_block(sim_root, tmp_path):
+    """Re-runs and `info covariances --dataset` hash the scans of every frame they look at."""
+    from neucov.generation import job as generate
+
+    root = _copy(sim_root, tmp_path)
+    path = _scan_file(root, 12)
+    path.unlink()
+    os.mkfifo(path)
+    reader = KittiOdometryReader(root, "00")
+    outcome = _in_thread(lambda: generate.scan_fingerprint(reader, 12), timeout_s=10)
+    assert outcome == "not-a-file"
+    assert generate.scan_fingerprint(reader, 11) not in ("not-a-file", "missing")
