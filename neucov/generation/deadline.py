@@ -99,7 +99,7 @@ def _private(obj: T) -> T:
     """A shallow copy whose dicts, lists and sets are copies: what the copy's methods add to or
     delete from its caches does not reach `obj`."""
     twin = copy.copy(obj)
-    for name, value in vars(twin).items():
+    for name, value in getattr(twin, "__dict__", {}).items():
         if isinstance(value, (dict, list, set)):
             setattr(twin, name, type(value)(value))
     return twin
