@@ -1166,7 +1166,8 @@ def _check_output(output: Path, roots: dict) -> None:
 
 def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
     """--table-version TABLE=V (V alone: covariances), each checked against the versions the
-    table has (an error lists them)."""
+    table has (an error lists them). ``roots``: table name -> location, or None where only the
+    form can be checked yet (no catalog read)."""
     from neucov import table_versions as tv
     from neucov.errors import ConfigError, DataError
 
@@ -1179,6 +1180,9 @@ def _parse_versions(items: list[str], roots: dict) -> dict[str, int]:
                 f"--table-version {item!r}: expected TABLE=VERSION with TABLE one of "
                 f"{sorted(roots)}, or a version number for covariances"
             )
+        if roots[name] is None:
+            versions[name] = int(value)
+            continue
         try:
             versions[name] = tv.check_version(roots[name], int(value))
         except DataError as exc:
