@@ -88,14 +88,21 @@ class SimulatedScan:
 
 
 def simulate_scan(
-    world: World, T_map_velo: np.ndarray, sensor: Hdl64e, rng: np.random.Generator
+    world: World,
+    T_map_velo: np.ndarray,
+    sensor: Hdl64e,
+    rng: np.random.Generator,
+    noise_rng: np.random.Generator | None = None,
 ) -> SimulatedScan:
     """Cast one revolution from the LiDAR pose ``T_map_velo`` (4, 4) and return its points.
 
-    Range noise, dropouts, the azimuth phase of the revolution and the reflectance noise are
-    drawn from ``rng``.
+    The azimuth phase of the revolution is drawn from ``rng``; range noise, dropouts and the
+    reflectance noise from ``noise_rng``, or from ``rng`` after the phase when it is None. With
+    the phase's generator kept and another ``noise_rng``, the same rays meet the same surfaces
+    and only the sensor's noise is drawn again.
     """
     dirs_velo = sensor.directions_velo(rng.uniform(0.0, 2 * np.pi / sensor.n_azimuth))
+    rng = rng if noise_rng is None else noise_rng
     R, t = T_map_velo[:3, :3], T_map_velo[:3, 3]
     dirs_map = dirs_velo @ R.T
     rays = np.hstack([np.broadcast_to(t, dirs_map.shape), dirs_map]).astype(np.float32)

@@ -34,8 +34,9 @@ from neucov.datasets.kitti_writer import (
     write_scan,
     write_times,
 )
+from neucov.errors import DataError
 from neucov.sim.imu_simulator import draw_bias, oxts_records
-from neucov.sim.lidar import Hdl64e, simulate_scan
+from neucov.sim.lidar import Hdl64e, SimulatedScan, simulate_scan
 from neucov.sim.sim_config import SimConfig
 from neucov.sim.trajectory import plan_drive
 from neucov.sim.world import build_world
@@ -162,3 +163,42 @@ def simulate_sequence(
         segments=segments,
         seconds=time.perf_counter() - started,
     )
+
+
+class ScanRenderer:
+    """Renders again the scans of a sequence that :func:`simulate_sequence` wrote, from its
+    ``sim_info.json`` (settings and seed): the same drive and world, rebuilt once.
+
+    ``render(frame)`` is the scan on disk (bit for bit once stored as float32);
+    ``render(frame, draw)`` for draw >= 1 casts the same rays (the revolution's azimuth phase
+    is the frame's) and draws the range noise, dropouts and reflectance noise again from a
+    generator seeded by (seed, sequence, frame, draw): another realisation of the sensor's
+    noise on the same scene.
+    """
+
+    def __init__(self, root: str | Path, sequence: str):
+        info_path = Path(root) / "sequences" / sequence / "sim_info.json"
+        try:
+            info = json.loads(info_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise DataError(f"not a simulated sequence: {exc}", info_path) from exc
+        s = SimConfig(**info["parameters"])
+        self.sequence, self.settings = sequence, s
+        route_rng = _rng(s.seed, sequence, _ROUTE) if s.varied_routes else None
+        self.drive = plan_drive(
+            s.n_scans, s.scan_rate_hz, s.speed_mps, _rng(s.seed, sequence, _DRIVE), route_rng
+        )
+        self.world = build_world(self.drive.route, _rng(s.seed, sequence, _WORLD))
+        self.sensor = Hdl64e(
+            n_beams=s.n_beams, n_azimuth=s.n_azimuth, range_noise_m=s.range_noise_m,
+            dropout=s.dropout,
+        )  # fmt: skip
+
+    def render(self, frame: int, draw: int = 0) -> SimulatedScan:
+        """The scan of ``frame`` with noise realisation ``draw`` (0: the one on disk)."""
+        s = self.settings
+        if not 0 <= frame < s.n_scans:
+            raise DataError(f"no simulated frame {frame} (0..{s.n_scans - 1})", frame=frame)
+        rng = _rng(s.seed, self.sequence, _SCAN, frame)
+        noise = _rng(s.seed, self.sequence, _SCAN, frame, draw) if draw else None
+        return simulate_scan(self.world, self.drive.T_map_velo[frame], self.sensor, rng, noise)
