@@ -98,9 +98,15 @@ class NeucovConfig(_Section):
         always come from one split plan."""
         relevant = {
             "seed": self.seed,
-            # One map draw is how every row was made before the field existed: its hash stays.
+            # One map draw is how every row was made before the field existed: its hash stays
+            # (and likewise without rerender_noise).
             "local_map": self.local_map.model_dump(
-                mode="json", exclude={"map_draws"} if self.local_map.map_draws == 1 else None
+                mode="json",
+                exclude={
+                    name
+                    for name, default in (("map_draws", 1), ("rerender_noise", False))
+                    if getattr(self.local_map, name) == default
+                },
             ),
             "perturbation": self.perturbation.model_dump(mode="json"),
             # Rows made before coarse_stride existed ran without it: their hash stays.

@@ -51,3 +51,55 @@ def test_a_sequence_without_sim_info_is_refused(tmp_path: Path):
 
     with pytest.raises(DataError, match="not a simulated sequence"):
         ScanRenderer(tmp_path, "00")
+
+
+def test_rerender_noise_gives_draws_past_zero_their_own_scan_noise(sim_root: Path):
+    # Draw 0 registers the scan on disk, reduced; draw d >= 1 the scan rendered again with noise
+    # realisation d, reduced the same way; the maps are the map draws' either way. Off, every
+    # draw registers the scan on disk, and the config hash is the one without the field.
+    from neucov.config import build_config
+    from neucov.generation import ProblemBuilder
+    from neucov.generation.localmap import LocalMapConfig, voxel_down_sample
+    from neucov.sim import ScanRenderer
+
+    base = dict(
+        n_prev=3, n_next=2, scan_voxel_m=0.5, edge_policy="partial", pose_noise_m=0.01,
+        map_draws=3,
+    )  # fmt: skip
+    reader = KittiOdometryReader(sim_root, "00")
+    on = ProblemBuilder(reader, LocalMapConfig(**base, rerender_noise=True), seed=0)
+    off = ProblemBuilder(reader, LocalMapConfig(**base), seed=0)
+    renderer = ScanRenderer(sim_root, "00")
+    frame = 8
+    for draw in range(3):
+        p_on, p_off = on.build(frame, draw).problem, off.build(frame, draw).problem
+        np.testing.assert_array_equal(p_on.map_points, p_off.map_points)
+        if draw == 0:
+            np.testing.assert_array_equal(p_on.scan_points, p_off.scan_points)
+        else:
+            scan = renderer.render(frame, draw).points_velo.astype(np.float32)
+            expected = voxel_down_sample(scan.astype(np.float64), 0.5)
+            np.testing.assert_array_equal(p_on.scan_points, expected)
+            assert not np.array_equal(p_on.scan_points, p_off.scan_points)
+    assert (
+        build_config({"local_map": base}).result_hash()
+        != build_config({"local_map": {**base, "rerender_noise": True}}).result_hash()
+    )
+    with pytest.raises(ValueError, match="needs map_draws > 1"):
+        LocalMapConfig(rerender_noise=True)
+
+
+def test_a_config_stored_without_rerender_noise_keeps_its_hash():
+    # A stored config whose local map has no rerender_noise rebuilds (the field at its default,
+    # which the hash leaves out) to the hash its rows carry.
+    import json
+
+    from neucov.config import build_config
+
+    stored = json.loads(
+        (
+            Path(__file__).resolve().parents[1] / "docs/results/map_draws_noise_2026-12-24.json"
+        ).read_text()
+    )
+    assert "rerender_noise" not in stored["config"]["local_map"]
+    assert build_config(stored["config"]).result_hash() == stored["config_hash"]

@@ -54,6 +54,12 @@ class LocalMapConfig(_Section):
     start spread the rest), which no input of a predictor shows; with several, Y estimates
     E[b b^T | scan], the covariance the filter meets over a drive. Needs pose noise, and at
     least one trial per draw.
+
+    ``rerender_noise``: on a simulated sequence, draws 1.. also register another realisation of
+    the reference scan's own sensor noise (range noise, dropouts) on the same rays
+    (`neucov.sim.ScanRenderer`), since a real scan's noise is as unknown to a predictor as its
+    map's error; draw 0 keeps the scan on disk. Needs map_draws > 1 and a sequence written by
+    the simulator.
     """
 
     n_prev: int = Field(20, ge=0)
@@ -66,6 +72,7 @@ class LocalMapConfig(_Section):
     pose_noise_m: float = Field(0.0, ge=0)
     pose_noise_deg: float = Field(0.0, ge=0)
     map_draws: int = Field(1, ge=1)
+    rerender_noise: bool = False
 
     @model_validator(mode="after")
     def _draws_need_noise(self) -> LocalMapConfig:
@@ -73,6 +80,10 @@ class LocalMapConfig(_Section):
             raise ValueError(
                 f"map_draws {self.map_draws} needs pose_noise_m or pose_noise_deg > 0: "
                 "without mapping noise every draw is the same map"
+            )
+        if self.rerender_noise and self.map_draws == 1:
+            raise ValueError(
+                "rerender_noise redraws the scan's noise for map draws 1..: it needs map_draws > 1"
             )
         return self
 
@@ -336,6 +347,7 @@ class ProblemBuilder:
         self.paths: dict[int, object] = {}  # where each scan came from, for error messages
         self.errors: dict[int, Exception] = {}
         self._reduced: tuple[int, np.ndarray] | None = None  # the last frame's reduced scan
+        self._renderer = None  # neucov.sim.ScanRenderer, made on first use (rerender_noise)
 
     def scan(self, frame: int) -> np.ndarray | None:
         """(N, 3) the scan's points, LiDAR frame; None when it does not read."""
@@ -347,6 +359,17 @@ class ProblemBuilder:
                 log.warning("%s", exc)
                 self.errors[frame] = exc
         return self.points.get(frame)
+
+    def rendered(self, frame: int, draw: int) -> np.ndarray:
+        """(N, 3) the reference scan of ``frame`` with its sensor noise drawn again for map draw
+        ``draw`` (`LocalMapConfig.rerender_noise`), rounded to float32 as a scan on disk is.
+        Raises DataError when the sequence was not written by the simulator."""
+        if self._renderer is None:
+            from neucov.sim import ScanRenderer
+
+            self._renderer = ScanRenderer(self.reader.root, self.reader.sequence)
+        points = self._renderer.render(frame, draw).points_velo
+        return points.astype(np.float32).astype(np.float64)
 
     def map_pose(self, frame: int, draw: int = 0) -> np.ndarray:
         """(4, 4) T_world_velo of a scan in the prior map (its mapping pose) of realisation
@@ -387,10 +410,14 @@ class ProblemBuilder:
         poses = {f: self.map_pose(f, draw) for f in scans}
         poses[frame] = self.reader.pose(frame)
         lmap = build_local_map(frame, scans, poses, list(scans), lm)
-        # The reduced scan is the same for every map draw of the frame: reduced once.
-        if self._reduced is None or self._reduced[0] != frame:
-            self._reduced = (frame, voxel_down_sample(scan, lm.scan_voxel_m))
-        reduced = self._reduced[1]
+        if lm.rerender_noise and draw > 0:
+            scan = self.rendered(frame, draw)
+            reduced = voxel_down_sample(scan, lm.scan_voxel_m)
+        else:
+            # The reduced scan is the same for every map draw of the frame: reduced once.
+            if self._reduced is None or self._reduced[0] != frame:
+                self._reduced = (frame, voxel_down_sample(scan, lm.scan_voxel_m))
+            reduced = self._reduced[1]
         if len(reduced) < MIN_SCAN_POINTS:
             raise DataError(
                 f"reference scan has {len(reduced)} points after the {lm.scan_voxel_m} m voxel "
