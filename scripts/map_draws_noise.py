@@ -32,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def demo_config(n_draws: int, trials_per_draw: int, n_scans: int):
+def demo_config(n_draws: int, trials_per_draw: int, n_scans: int, rerender_noise: bool = False):
     import yaml
 
     from neucov.config import build_config, deep_update
@@ -42,7 +42,7 @@ def demo_config(n_draws: int, trials_per_draw: int, n_scans: int):
         dict(profiles["demo"]),
         {
             "sim": {"n_scans": n_scans},
-            "local_map": {"map_draws": n_draws},
+            "local_map": {"map_draws": n_draws, "rerender_noise": rerender_noise},
             "perturbation": {"n_trials": n_draws * trials_per_draw},
             "generation": {"store_trials": True, "shard_size": 1000, "icp_threads": 1},
         },
@@ -81,6 +81,9 @@ def main() -> None:
     ap.add_argument("--trials-per-draw", type=int, default=2)
     ap.add_argument("--frames", type=int, nargs=2, default=None, metavar=("FIRST", "LAST"))
     ap.add_argument("--cell-m", type=float, default=None, help="the fast engine's grid cell")
+    ap.add_argument(
+        "--rerender-noise", action="store_true", help="local_map.rerender_noise for draws 1.."
+    )
     ap.add_argument("--work", type=Path, default=Path("/tmp/neucov_map_draws"))
     args = ap.parse_args()
 
@@ -95,7 +98,7 @@ def main() -> None:
     from neucov.sim import simulate_sequence
 
     d_max, t = max(args.draws), args.trials_per_draw
-    cfg = demo_config(d_max, t, args.n_scans)
+    cfg = demo_config(d_max, t, args.n_scans, args.rerender_noise)
     cfg_hash = cfg.result_hash()
     data = args.work / "sim"
     floor = cfg.kalman.floor_variances()
