@@ -1,6 +1,6 @@
 """Targets against the number of map draws: the noise of Y and the honest oracle's ADE.
 
-    .venv/bin/python scripts/map_draws_noise.py OUT_JSON [--sequences p00 p01] [--n-scans 30]
+    .venv/bin/python scripts/map_draws_noise.py OUT_JSON [--sequences 00 01] [--n-scans 30]
         [--draws 5 10 20 40] [--trials-per-draw 2] [--work DIR]
 
 Simulated drives with the demo profile's settings (sensor, local map, regime, engine, filter),
@@ -75,7 +75,7 @@ def uncentred(xi: np.ndarray) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
-    ap.add_argument("--sequences", nargs="+", default=["p00", "p01"])
+    ap.add_argument("--sequences", nargs="+", default=["00", "01"])
     ap.add_argument("--n-scans", type=int, default=30)
     ap.add_argument("--draws", type=int, nargs="+", default=[5, 10, 20, 40])
     ap.add_argument("--trials-per-draw", type=int, default=2)
