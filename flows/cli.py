@@ -379,7 +379,9 @@ def generate(
     total = sum(len(s.frames) for s in shards)
     roots = {name: catalog.table_uri(name) for name in gen.TABLES}
     if dry_run:
-        _print_markdown(gen.dry_run(shards, cfg, roots, retry_failed).markdown())
+        from neucov.generation import eta
+
+        _print_markdown(eta.dry_run(readers, shards, cfg, roots, retry_failed).markdown())
         return
     with _prefect():
         from neucov.flows.generate import generate_covariances

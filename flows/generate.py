@@ -22,6 +22,7 @@ from neucov.config import NeucovConfig
 from neucov.flows.catalog import Catalog
 from neucov.flows.runners import make_task_runner
 from neucov.flows.spec import RunSpec, run_namer
+from neucov.generation import eta
 from neucov.generation import job as generate
 from neucov.generation.dataset_picture import dataset_picture
 
@@ -133,7 +134,8 @@ def generate_covariances(
     logger.info("config %s: %d shards, splits %s", cfg.result_hash(), len(shards), counts)
     # Reads what the tables hold for every shard first: a damaged table stops the run here,
     # named, before any work (and the plan's ETA goes to the log).
-    logger.info("plan:\n%s", generate.dry_run(shards, cfg, roots, retry_failed).markdown())
+    plan = eta.dry_run(readers, shards, cfg, roots, retry_failed)  # timed on a scan if no rows
+    logger.info("plan:\n%s", plan.markdown())
     runner = make_task_runner(cfg.generation)
     reports, errors = generate_shards.with_options(task_runner=runner)(shards, spec, retry_failed)
     summary = generation_summary(reports, errors, cfg, counts)
