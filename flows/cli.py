@@ -307,14 +307,45 @@ def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | Non
     return {sequences[0]: (first, last)}
 
 
+class _ThroughConsole:
+    """A Prefect console handler's console that prints on the progress bar's console (above the
+    bar), as plain text: a log message is not rich markup."""
+
+    def __init__(self, target: Console):
+        self._target = target
+
+    def __getattr__(self, name):
+        return getattr(self._target, name)
+
+    def print(self, *objects, **kwargs) -> None:
+        self._target.print(*objects, **{"markup": False, "highlight": False, **kwargs})
+
+
 def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
-    """Run fn() in a thread and show progress from the rows that appear in the tables (works for
-    every task runner, Dask workers on other machines included)."""
+    """Run fn() in a thread under a progress bar that advances per scan, with elapsed and
+    remaining time.
+
+    Scans are counted by the shard tasks (`scan_progress`: threads, worker processes and local
+    Dask or Ray workers), or else by the rows that appear in the tables (workers on other
+    machines). Log lines print above the bar: the `neucov` logger writes to sys.stderr, which the
+    bar redirects, and Prefect's console handlers write through it while the bar shows."""
     import contextvars
+    import logging
+    import os
+    import tempfile
     import threading
 
-    from rich.progress import BarColumn, Progress, TimeElapsedColumn
+    from prefect.logging.handlers import PrefectConsoleHandler
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
+    from neucov.flows import scan_progress
+    from neucov.flows.runtime import LEVEL_ENV
     from neucov.generation import job as gen
 
     result: dict = {}
@@ -325,25 +356,62 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
         except BaseException as exc:  # re-raised in the calling thread
             result["error"] = exc
 
-    def count() -> int:
-        return gen.rows_written(roots, sequences)
+    loggers = [logging.getLogger(), *logging.Logger.manager.loggerDict.values()]
+    handlers = {
+        h
+        for lg in loggers
+        if isinstance(lg, logging.Logger)
+        for h in lg.handlers
+        if isinstance(h, PrefectConsoleHandler)
+    }
+    start = gen.rows_written(roots, sequences)
+    with tempfile.TemporaryDirectory(prefix="neucov-progress-") as folder:
 
-    start = count()
-    # The flow's thread sees this thread's Prefect settings (the command's API URL).
-    thread = threading.Thread(target=contextvars.copy_context().run, args=(target,), daemon=True)
-    with Progress(
-        "[progress.description]{task.description}",
-        BarColumn(),
-        "{task.completed}/{task.total}",
-        TimeElapsedColumn(),
-        console=console,
-    ) as progress:
-        task = progress.add_task(label, total=total)
-        thread.start()
-        while thread.is_alive():
-            thread.join(2.0)
-            progress.update(task, completed=min(count() - start, total))
-        progress.update(task, completed=min(count() - start, total))
+        def count() -> int:
+            rows = gen.rows_written(roots, sequences) - start
+            return min(max(rows, scan_progress.scans_finished(folder)), total)
+
+        # Read by the shard tasks. Worker processes write to the terminal directly, past the
+        # bar: while it shows they print warnings and errors only (all lines reach Prefect's UI).
+        child_env = {
+            scan_progress.ENV: folder,
+            "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": "WARNING",
+            LEVEL_ENV: "WARNING",
+        }
+        previous = {k: os.environ.get(k) for k in child_env}
+        os.environ.update(child_env)
+        # The flow's thread sees this thread's Prefect settings (the command's API URL).
+        thread = threading.Thread(
+            target=contextvars.copy_context().run, args=(target,), daemon=True
+        )
+        with Progress(
+            "[progress.description]{task.description}",
+            BarColumn(),
+            MofNCompleteColumn(),
+            "scans",
+            TimeElapsedColumn(),
+            "remaining",
+            TimeRemainingColumn(),
+            console=console,
+        ) as progress:
+            consoles = {h: h.console for h in handlers}
+            for h in handlers:  # lines printed on the bar's console land above it
+                h.console = _ThroughConsole(console)
+            try:
+                task = progress.add_task(label, total=total)
+                thread.start()
+                while thread.is_alive():
+                    thread.join(0.5)
+                    progress.update(task, completed=count())
+                progress.update(task, completed=count())
+            finally:
+                for h, c in consoles.items():
+                    h.console = c
+                for k, v in previous.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
     if "error" in result:
         raise result["error"]
     return result["value"]

@@ -21,6 +21,7 @@ from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.flows.catalog import Catalog
 from neucov.flows.runners import make_task_runner
+from neucov.flows.scan_progress import shard_counter
 from neucov.flows.spec import RunSpec, run_namer
 from neucov.generation import eta
 from neucov.generation import job as generate
@@ -48,9 +49,12 @@ def run_shard(
 ) -> generate.ShardReport:
     catalog = spec.catalog()
     reader = catalog.open_sequence(spec.dataset, shard.sequence)
+    tick = shard_counter(shard.sequence, shard.shard_id)  # per-scan progress for the CLI's bar
     report = generate.process_shard(
-        reader, shard, spec.cfg, table_roots(catalog), retry_failed=retry_failed
+        reader, shard, spec.cfg, table_roots(catalog), progress=tick, retry_failed=retry_failed
     )
+    if tick:
+        tick(report.skipped)
     get_run_logger().info(
         "shard %s:%s done=%d failed=%d skipped=%d %.1f s",
         shard.sequence,
