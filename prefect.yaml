@@ -11,6 +11,11 @@
 # compose stack sets /data), NEUCOV_CATALOG (default: the catalog shipped with the package).
 # Every deployment runs one at a time: a run that comes while the previous one still holds the
 # slot is cancelled (CANCEL_NEW), so a nightly cron on a job of many hours never stacks runs.
+# Generation runs nightly at 02:00 UTC once deployed (its schedule is active; pause it with
+# `prefect deployment schedule pause generate_covariances/generate-covariances --all`). Training
+# runs when a run of that deployment wrote new covariance rows (the event
+# neucov.generation.rows-written; a run that found everything done triggers nothing), and the
+# Kalman evaluation when a run of the training deployment completes. See docs/scheduling.md.
 name: neucov
 prefect-version: 3.9.4
 
@@ -26,22 +31,22 @@ deployments:
     schedules:
       - cron: "0 2 * * *"
         timezone: UTC
-        active: false
+        active: true
     work_pool: {name: neucov-pool}
 
   - name: train-covariance-model
     entrypoint: neucov.flows.train:train_covariance_model
-    description: Train, log and register the covariance model when a generation run completes.
+    description: Train, log and register the covariance model when generation wrote new rows.
     parameters: {spec: {dataset: sim, profile: demo}}
     tags: [neucov, training]
     concurrency_limit: {limit: 1, collision_strategy: CANCEL_NEW}
     triggers:
       - type: event
         enabled: true
-        expect: [prefect.flow-run.Completed]
+        expect: [neucov.generation.rows-written]
         match_related:
-          prefect.resource.role: flow
-          prefect.resource.name: generate_covariances
+          - {prefect.resource.role: flow, prefect.resource.name: generate_covariances}
+          - {prefect.resource.role: deployment, prefect.resource.name: generate-covariances}
     work_pool: {name: neucov-pool}
 
   - name: evaluate-kalman
@@ -55,6 +60,6 @@ deployments:
         enabled: true
         expect: [prefect.flow-run.Completed]
         match_related:
-          prefect.resource.role: flow
-          prefect.resource.name: train_covariance_model
+          - {prefect.resource.role: flow, prefect.resource.name: train_covariance_model}
+          - {prefect.resource.role: deployment, prefect.resource.name: train-covariance-model}
     work_pool: {name: neucov-pool}

@@ -467,35 +467,38 @@ def generate(
     _print_markdown(summary["markdown"])
 
 
-@schedule_app.command("generate")
-@handle_errors
-def schedule_generate(
-    cron: Annotated[str, typer.Option(help='Cron schedule, e.g. "0 2 * * *".')],
-    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
-    sequence: SequenceOpt = None,
-    frames: FramesOpt = None,
-    profile: ProfileOpt = "demo",
-    overrides: SetOpt = None,
-    name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
-    downstream: Annotated[
-        bool,
-        typer.Option(
-            "--downstream/--no-downstream",
-            help="Also serve training and the Kalman evaluation, each triggered when the stage "
-            "before it completes.",
-        ),
-    ] = False,
-) -> None:
-    """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
-    PREFECT_API_URL; the temporary server of a single run cannot schedule).
+CronOpt = Annotated[str, typer.Option(help='Cron schedule in UTC, e.g. "0 2 * * *".')]
+DownstreamOpt = Annotated[
+    bool,
+    typer.Option(
+        "--downstream/--no-downstream",
+        help="Also serve the later stages: training when a generation run wrote new rows, the "
+        "Kalman evaluation when a training run completed.",
+    ),
+]
 
-    Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
-    would start while the previous one still holds the slot (a nightly cron on a job of many
-    hours) is cancelled instead of stacking on the same shards."""
+
+def _serve(stage: str, cron: str, name: str, parameters: dict, downstream: dict | None, dataset):
+    """Serve `stage` (and the stages after it when `downstream`) until Ctrl-C; the triggers'
+    automations are deleted when serving stops."""
+    from neucov.flows.deployments import STAGES, serve_deployments
+
+    later = {"generate": "training and evaluation", "train": "evaluation", "evaluate": ""}
+    out.print(
+        f"serving deployment {STAGES[stage][0].name}/{name} on cron {cron!r} (UTC)"
+        + (f" with {later[stage]} downstream" if downstream and later[stage] else "")
+        + " (Ctrl-C stops; schedules pause, triggers are removed)"
+    )
+    removed = serve_deployments(stage, name, cron, parameters, downstream, dataset)
+    for dep in removed:
+        out.print(f"removed the trigger of {dep}")
+
+
+def _schedule_spec(profile: str, overrides: list[str] | None, dataset: str) -> dict:
+    """The spec parameter of a scheduled deployment, after checking that a server is there."""
     import os
 
     from neucov.errors import ConfigError
-    from neucov.flows.deployments import serve_deployments
 
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
@@ -504,18 +507,62 @@ def schedule_generate(
         )
     # Not resolved: every scheduled run reads the catalog's profile as it is when it starts.
     spec = _spec(profile, overrides, dataset, check_tracking=False, resolve=False)
-    common = {"spec": spec.model_dump(mode="json", exclude={"config"})}
-    generation = {
-        "sequences": sequence,
-        "frame_ranges": _frame_ranges(sequence, frames),
-        **common,
-    }
-    out.print(
-        f"serving deployment generate_covariances/{name} on cron {cron!r}"
-        + (" with training and evaluation downstream" if downstream else "")
-        + " (Ctrl-C stops)"
-    )
-    serve_deployments(name, cron, generation, common if downstream else None, dataset)
+    return {"spec": spec.model_dump(mode="json", exclude={"config"})}
+
+
+@schedule_app.command("generate")
+@handle_errors
+def schedule_generate(
+    cron: CronOpt,
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    sequence: SequenceOpt = None,
+    frames: FramesOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
+    downstream: DownstreamOpt = False,
+) -> None:
+    """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
+    PREFECT_API_URL; the temporary server of a single run cannot schedule).
+
+    Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
+    would start while the previous one still holds the slot (a nightly cron on a job of many
+    hours) is cancelled instead of stacking on the same shards."""
+    common = _schedule_spec(profile, overrides, dataset)
+    generation = {"sequences": sequence, "frame_ranges": _frame_ranges(sequence, frames), **common}
+    _serve("generate", cron, name, generation, common if downstream else None, dataset)
+
+
+@schedule_app.command("train")
+@handle_errors
+def schedule_train(
+    cron: CronOpt,
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "train-covariance-model",
+    downstream: DownstreamOpt = False,
+) -> None:
+    """Serve `train_covariance_model` as a scheduled deployment (on the covariances table as
+    it is when each run starts), optionally with the Kalman evaluation after each run."""
+    common = _schedule_spec(profile, overrides, dataset)
+    _serve("train", cron, name, common, common if downstream else None, dataset)
+
+
+@schedule_app.command("evaluate")
+@handle_errors
+def schedule_evaluate(
+    cron: CronOpt,
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    sequence: SequenceOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "evaluate-kalman",
+) -> None:
+    """Serve `evaluate_kalman` (the Kalman filter with the registered champion) as a scheduled
+    deployment."""
+    common = _schedule_spec(profile, overrides, dataset)
+    _serve("evaluate", cron, name, {"sequences": sequence, **common}, None, dataset)
 
 
 # -- learning and evaluation ------------------------------------------------------------------

@@ -15,6 +15,7 @@ from prefect.artifacts import (
     create_progress_artifact,
     update_progress_artifact,
 )
+from prefect.events import emit_event
 from prefect.tasks import exponential_backoff
 
 from neucov import tables
@@ -143,6 +144,7 @@ def generate_covariances(
     runner = make_task_runner(cfg.generation)
     reports, errors = generate_shards.with_options(task_runner=runner)(shards, spec, retry_failed)
     summary = generation_summary(reports, errors, cfg, counts)
+    announce_rows(summary, dataset)
     picture = dataset_picture(
         catalog.table_uri("covariances"),
         catalog.path("reports") / "dataset" / cfg.result_hash(),
@@ -160,6 +162,24 @@ def generate_covariances(
     if errors:
         raise RuntimeError(f"{len(errors)} shard(s) failed after retries:\n" + "\n".join(errors))
     return summary
+
+
+#: The event a generation run emits when it wrote new covariance rows (what triggers training).
+ROWS_WRITTEN = "neucov.generation.rows-written"
+
+
+def announce_rows(summary: dict[str, Any], dataset: str) -> None:
+    """Emit ROWS_WRITTEN with the count, only when the run wrote rows (Prefect relates the event
+    to the run, its flow and its deployment)."""
+    if summary["done"] > 0:
+        emit_event(
+            ROWS_WRITTEN,
+            resource={
+                "prefect.resource.id": f"neucov.covariances.{summary['config_hash']}",
+                "prefect.resource.name": f"covariances {dataset}",
+            },
+            payload={"rows": summary["done"], "config_hash": summary["config_hash"]},
+        )
 
 
 def generation_summary(
