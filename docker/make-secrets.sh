@@ -9,8 +9,8 @@ umask 077
 mkdir -p "$dir"
 chmod 700 "$dir"  # the folder keeps other users of this machine out
 random() { "${PYTHON:-python3}" -c 'import secrets; print(secrets.token_urlsafe(32))'; }
-for name in postgres_password mlflow_admin_password mlflow_flask_secret_key \
-        prefect_api_auth_string; do
+for name in postgres_password prefect_db_password mlflow_db_password mlflow_admin_password \
+        mlflow_worker_password mlflow_flask_secret_key prefect_api_auth_string; do
     [ -e "$dir/$name" ] && continue
     value=$(random)
     # Prefect's auth string is sent as HTTP basic credentials, user:password.

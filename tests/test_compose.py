@@ -29,7 +29,15 @@ REPO = Path(__file__).resolve().parents[1]
 DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "compose.yaml"
 ENV_EXAMPLE = DOCKER / "env.example"
-STACK = {"postgres", "prefect-server", "prefect-worker", "mlflow", "dask-scheduler", "dask-worker"}
+STACK = {
+    "postgres",
+    "prefect-server",
+    "prefect-worker",
+    "mlflow",
+    "mlflow-users",
+    "dask-scheduler",
+    "dask-worker",
+}
 BIND = "${BIND_ADDRESS:-127.0.0.1}"
 SECRET_NAME = re.compile(r"(PASSWORD|SECRET|TOKEN|API_KEY|ACCESS_KEY|AUTH_STRING)", re.IGNORECASE)
 RUN_SECRETS = "/run/secrets/"
@@ -221,9 +229,10 @@ def command_problems(services: dict) -> list[str]:
 
 def wrapper_problems(services: dict) -> list[str]:
     """A service with NAME_FILE=/run/secrets/... variables that its program does not read itself
-    (Dask reads its own; postgres's entrypoint reads POSTGRES_*_FILE) runs through
-    with-secrets.sh."""
+    (Dask reads its own; postgres's entrypoint reads POSTGRES_*_FILE, its init scripts the files
+    they name) runs through with-secrets.sh."""
     problems = []
+    initdb_text = "".join(p.read_text() for p in (DOCKER / "initdb").glob("*.sh"))
     for name, svc in services.items():
         postgres = str(svc.get("image", "")).startswith("postgres:")
         needs = [
@@ -232,7 +241,7 @@ def wrapper_problems(services: dict) -> list[str]:
             if key.endswith("_FILE")
             and secret_ref(value)
             and not key.startswith("DASK_")
-            and not (postgres and key.startswith("POSTGRES_"))
+            and not (postgres and (key.startswith("POSTGRES_") or key in initdb_text))
         ]
         if not needs:
             continue
@@ -260,6 +269,17 @@ def client_problems(services: dict) -> list[str]:
         problems.append("prefect-server: no PREFECT_SERVER_API_AUTH_STRING_FILE")
     if admin_password is None or not admin_user:
         problems.append("mlflow: no admin user and password file")
+    # mlflow-users makes, as the admin, the one non-admin user every flow run logs as.
+    users_env = environment(services.get("mlflow-users", {}))
+    worker_user = users_env.get("MLFLOW_WORKER_USER")
+    worker_password = secret_ref(users_env.get("MLFLOW_WORKER_PASSWORD_FILE"))
+    if (
+        users_env.get("MLFLOW_TRACKING_USERNAME") != admin_user
+        or secret_ref(users_env.get("MLFLOW_TRACKING_PASSWORD_FILE")) != admin_password
+    ):
+        problems.append("mlflow-users: does not sign in as the admin")
+    if not worker_user or worker_user == admin_user or worker_password in (None, admin_password):
+        problems.append("mlflow-users: no worker user of its own name and password file")
     for name, svc in services.items():
         env = environment(svc)
         if "PREFECT_API_URL" in env and (
@@ -267,12 +287,21 @@ def client_problems(services: dict) -> list[str]:
             or secret_ref(env.get("PREFECT_API_AUTH_STRING_FILE")) != auth_string
         ):
             problems.append(f"{name}: PREFECT_API_AUTH_STRING_FILE is not the server's string")
-        if "MLFLOW_TRACKING_URI" in env and (
-            env.get("MLFLOW_TRACKING_USERNAME") != admin_user
-            or admin_password is None
-            or secret_ref(env.get("MLFLOW_TRACKING_PASSWORD_FILE")) != admin_password
+        if (
+            "MLFLOW_TRACKING_URI" in env
+            and name != "mlflow-users"
+            and (
+                not worker_user
+                or env.get("MLFLOW_TRACKING_USERNAME") != worker_user
+                or worker_password is None
+                or secret_ref(env.get("MLFLOW_TRACKING_PASSWORD_FILE")) != worker_password
+            )
         ):
             problems.append(f"{name}: MLFLOW_TRACKING_USERNAME/PASSWORD_FILE are not a user's")
+        if name not in ("mlflow", "mlflow-users") and "mlflow_admin_password" in mounted_secrets(
+            svc
+        ):
+            problems.append(f"{name}: holds the MLflow admin password")
     return problems
 
 
@@ -522,6 +551,145 @@ def test_the_client_check_rejects_a_client_without_credentials(compose, edit):
     assert client_problems(services)
 
 
+def hardening_problems(services: dict) -> list[str]:
+    """Every service: an explicit non-root user, no capabilities, no privilege gain, a read-only
+    root filesystem and a memory limit."""
+    problems = []
+    for name, svc in services.items():
+        user = str(svc.get("user", ""))
+        if not user or user.split(":")[0] in ("root", "0"):
+            problems.append(f"{name}: user {user!r} (must be set and not root)")
+        if svc.get("cap_drop") != ["ALL"]:
+            problems.append(f"{name}: cap_drop is {svc.get('cap_drop')}, not [ALL]")
+        if svc.get("cap_add"):
+            problems.append(f"{name}: cap_add {svc['cap_add']}")
+        if "no-new-privileges:true" not in (svc.get("security_opt") or []):
+            problems.append(f"{name}: no security_opt no-new-privileges:true")
+        if svc.get("read_only") is not True:
+            problems.append(f"{name}: root filesystem not read_only")
+        limit = svc.get("mem_limit") or (
+            ((svc.get("deploy") or {}).get("resources") or {}).get("limits") or {}
+        ).get("memory")
+        if not limit:
+            problems.append(f"{name}: no memory limit")
+        if svc.get("privileged") or svc.get("network_mode") == "host":
+            problems.append(f"{name}: privileged or on the host network")
+    return problems
+
+
+def separation_problems(services: dict) -> list[str]:
+    """Prefect and MLflow reach Postgres as roles of their own (not the superuser, not each
+    other's), with passwords of their own; the workers hold no MLflow admin credentials; the
+    Dask dashboard is off; MLflow serves the artifacts."""
+    problems = []
+    pg = environment(services["postgres"])
+    prefect, mlflow = environment(services["prefect-server"]), environment(services["mlflow"])
+    users = {
+        "prefect-server": prefect.get("PREFECT_SERVER_DATABASE_USER"),
+        "mlflow": mlflow.get("PGUSER"),
+    }
+    secrets = {
+        "prefect-server": secret_ref(prefect.get("PREFECT_SERVER_DATABASE_PASSWORD_FILE")),
+        "mlflow": secret_ref(mlflow.get("PGPASSWORD_FILE")),
+    }
+    for name in users:
+        if not users[name] or users[name] == pg.get("POSTGRES_USER"):
+            problems.append(f"{name}: logs in to Postgres as the superuser {users[name]!r}")
+        if secrets[name] in (None, secret_ref(pg.get("POSTGRES_PASSWORD_FILE"))):
+            problems.append(f"{name}: has the superuser's password file")
+        if "postgres_password" in mounted_secrets(services[name]):
+            problems.append(f"{name}: mounts the superuser's password")
+    if users["prefect-server"] == users["mlflow"] or secrets["prefect-server"] == secrets["mlflow"]:
+        problems.append("prefect-server and mlflow share a Postgres role or password")
+    for name in ("prefect-worker", "dask-worker"):
+        env = environment(services[name])
+        if any("ADMIN" in key for key in env) or any("admin" in v for v in env.values()):
+            problems.append(f"{name}: MLflow admin settings in its environment")
+    scheduler = services["dask-scheduler"]
+    if "--no-dashboard" not in program(scheduler) or option(
+        program(scheduler), "--dashboard-address"
+    ):
+        problems.append("dask-scheduler: the dashboard (plain HTTP, no auth) is on")
+    if any("8787" in str(p) for s in services.values() for p in s.get("ports") or []):
+        problems.append("the Dask dashboard port is published")
+    args = program(services["mlflow"])
+    if "--serve-artifacts" not in args or not option(args, "--artifacts-destination"):
+        problems.append("mlflow: does not serve the artifacts (--serve-artifacts, destination)")
+    if option(args, "--default-artifact-root") != "mlflow-artifacts:/":
+        problems.append("mlflow: default artifact root is not mlflow-artifacts:/ (served)")
+    return problems
+
+
+def test_every_service_is_hardened(compose):
+    services = compose["services"]
+    assert hardening_problems(services) == []
+    # The image-level user is the Dockerfile's non-root neucov (uid 10001), as compose says.
+    assert all(
+        s["user"] == "10001:10001" for s in services.values() if s.get("image") == "neucov:cpu"
+    )
+
+
+def _set(service: str, key: str, value):
+    return lambda s: s[service].__setitem__(key, value)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda s: s["prefect-server"].pop("user"),
+        _set("postgres", "user", "0:0"),
+        _set("mlflow", "user", "root"),
+        _set("dask-worker", "cap_drop", ["NET_RAW"]),
+        _set("dask-scheduler", "cap_add", ["SYS_ADMIN"]),
+        _set("prefect-worker", "security_opt", []),
+        _set("mlflow-users", "read_only", False),
+        lambda s: s["postgres"].pop("mem_limit"),
+        _set("mlflow", "privileged", True),
+    ],
+)
+def test_the_hardening_check_rejects_a_weaker_service(compose, edit):
+    services = copy.deepcopy(compose["services"])
+    edit(services)
+    assert hardening_problems(services)
+
+
+def test_services_are_separated_and_mlflow_serves_artifacts(compose, resolved):
+    assert separation_problems(compose["services"]) == []
+    assert separation_problems(resolved["services"]) == []  # with env.example's values
+
+
+def _env_set(service: str, key: str, value: str):
+    return lambda s: s[service]["environment"].__setitem__(key, value)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        _env_set("prefect-server", "PREFECT_SERVER_DATABASE_USER", "${POSTGRES_USER}"),
+        _env_set("mlflow", "PGUSER", "${PREFECT_DB_USER:-prefect}"),
+        _env_set("mlflow", "PGPASSWORD_FILE", "/run/secrets/postgres_password"),
+        _env_set("prefect-worker", "MLFLOW_TRACKING_USERNAME", "${MLFLOW_ADMIN_USER:-admin}"),
+        _env_set(
+            "dask-worker", "MLFLOW_TRACKING_PASSWORD_FILE", "/run/secrets/mlflow_admin_password"
+        ),
+        lambda s: s["dask-scheduler"]["command"].remove("--no-dashboard"),
+        lambda s: s["dask-scheduler"]["ports"].append("127.0.0.1:8787:8787"),
+        lambda s: s["mlflow"]["command"].remove("--serve-artifacts"),
+        lambda s: s["mlflow"]["command"].remove("--default-artifact-root=mlflow-artifacts:/"),
+    ],
+)
+def test_the_separation_check_rejects_shared_or_admin_credentials(compose, edit):
+    services = copy.deepcopy(compose["services"])
+    edit(services)
+    assert separation_problems(services)
+
+
+def test_the_client_check_rejects_a_worker_holding_the_admin_password(compose):
+    services = copy.deepcopy(compose["services"])
+    services["prefect-worker"]["secrets"].append("mlflow_admin_password")
+    assert any("admin password" in p for p in client_problems(services))
+
+
 def test_dask_speaks_only_tls(compose):
     services = compose["services"]
     assert dask_problems(services) == []
@@ -706,7 +874,7 @@ def test_builds_refer_to_files_that_exist(compose):
             host = str(volume).split(":")[0]
             if host.startswith("."):
                 assert (DOCKER / host).exists(), f"{name}: volume {volume}"
-    assert builds == 4  # the worker, MLflow and Dask run the project image
+    assert builds == 5  # the worker, MLflow, its user maker and Dask run the project image
     for name in ("Dockerfile.cpu", "Dockerfile.cuda"):
         for src in _copy_sources(DOCKER / name):
             assert (REPO / src).exists(), f"{name}: COPY {src}"

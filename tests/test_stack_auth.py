@@ -209,12 +209,31 @@ def test_with_secrets_refuses_a_missing_file_or_a_second_value(tmp_path, extra, 
 # -- MLflow basic auth --------------------------------------------------------------------------
 
 MLFLOW_CLIENT = """
-import json, mlflow
+import json, os, tempfile, mlflow
 client = mlflow.MlflowClient()
 experiment_id = client.create_experiment("auth-probe")
 run = client.create_run(experiment_id)
 client.log_metric(run.info.run_id, "kl", 0.25)
-print(json.dumps(client.get_run(run.info.run_id).data.metrics))
+with tempfile.TemporaryDirectory() as d:
+    path = os.path.join(d, "model.txt")
+    open(path, "w").write("weights")
+    client.log_artifact(run.info.run_id, path)
+with tempfile.TemporaryDirectory() as d:  # read back over HTTP, as a remote client would
+    got = open(mlflow.artifacts.download_artifacts(
+        run_id=run.info.run_id, artifact_path="model.txt", dst_path=d)).read()
+info = client.get_run(run.info.run_id).info
+print(json.dumps({"metrics": client.get_run(run.info.run_id).data.metrics,
+                  "artifact_uri": info.artifact_uri, "artifact": got}))
+"""
+
+NOT_ADMIN = """
+import os
+from mlflow.exceptions import MlflowException
+from mlflow.server import get_app_client
+try:
+    get_app_client("basic-auth", tracking_uri=os.environ["MLFLOW_TRACKING_URI"]).create_user("intruder", "intruder-password-1")
+except MlflowException as exc:
+    print("refused", "403" if "error code 403" in str(exc) else str(exc))
 """
 
 
@@ -254,12 +273,38 @@ def test_mlflow_basic_auth_refuses_anonymous_and_serves_the_admin_from_the_file(
         assert http_status(search) == 401, tail(log)
         assert http_status(search, f"{admin}:wrong-password") == 401
         assert http_status(search, f"{admin}:{password}") == 200
-        # A client as the stack runs one: the worker's variables, through with-secrets.sh.
+        # mlflow-users, as compose runs it (twice: a restart of the stack), makes the worker.
+        users_env = service_env(stack, "mlflow-users")
+        users_env["MLFLOW_TRACKING_URI"] = url
+        script = str(REPO / "docker" / "mlflow-users.py")
+        for _ in range(2):
+            made = subprocess.run(
+                [*wrapper(stack), sys.executable, script],
+                env=users_env,
+                capture_output=True,
+                text=True,
+                timeout=90,
+            )
+            assert made.returncode == 0, made.stderr[-3000:] + tail(log)
+        worker = environment(compose["services"]["mlflow-users"])["MLFLOW_WORKER_USER"]
+        assert worker != admin
+        assert http_status(search, f"{worker}:{secret(stack, 'mlflow_worker_password')}") == 200
+        assert http_status(search, f"{worker}:{password}") == 401  # not the admin's password
+        # A client as the stack runs one: the worker's variables, through with-secrets.sh; its
+        # artifacts go to the server and come back over HTTP (mlflow-artifacts:/).
         client_env = service_env(stack, "prefect-worker", lambda k: k.startswith("MLFLOW_"))
         client_env["MLFLOW_TRACKING_URI"] = url
         run = run_python(MLFLOW_CLIENT, client_env, wrapper(stack))
         assert run.returncode == 0, run.stderr[-3000:] + tail(log)
-        assert json.loads(run.stdout.strip().splitlines()[-1]) == {"kl": 0.25}
+        got = json.loads(run.stdout.strip().splitlines()[-1])
+        assert got["metrics"] == {"kl": 0.25} and got["artifact"] == "weights"
+        assert got["artifact_uri"].startswith("mlflow-artifacts:/"), got
+        assert list((tmp_path / "artifacts").rglob("model.txt"))  # stored by the server
+        # The worker is no admin: it cannot make users.
+        run = run_python(NOT_ADMIN, client_env, wrapper(stack))
+        assert run.returncode == 0 and run.stdout.split() == ["refused", "403"], (
+            run.stdout + run.stderr[-2000:]
+        )
         # The secrets reached the server through its environment, not its command line.
         cmdlines = tree_cmdlines(proc)
         assert "basic-auth" in cmdlines
@@ -319,8 +364,9 @@ def test_prefect_builds_its_database_url_from_the_compose_parts(stack):
     url = urlsplit(run.stdout.strip().splitlines()[-1])
     settings = read_env_file(ENV_EXAMPLE)
     assert (url.scheme, url.hostname, url.port) == ("postgresql+asyncpg", "postgres", 5432)
-    assert (url.username, url.path) == (settings["POSTGRES_USER"], f"/{settings['POSTGRES_DB']}")
-    assert url.password == secret(stack, "postgres_password")
+    assert (url.username, url.path) == (settings["PREFECT_DB_USER"], f"/{settings['PREFECT_DB']}")
+    assert url.password == secret(stack, "prefect_db_password")
+    assert url.username != settings["POSTGRES_USER"]
 
 
 # -- Dask over TLS ------------------------------------------------------------------------------
@@ -441,7 +487,7 @@ def _postgres_bin() -> Path | None:
 def postgres(stack):
     """A real Postgres on a free port whose superuser is POSTGRES_USER with the password from
     the secret file (what the image's entrypoint does with POSTGRES_PASSWORD_FILE), with the
-    databases the entrypoint (POSTGRES_DB) and docker/initdb make; yields its port."""
+    databases and roles the entrypoint (POSTGRES_DB) and docker/initdb make; yields its port."""
     bin_dir = _postgres_bin()
     if bin_dir is None or not shutil.which("psql"):
         pytest.skip("needs the postgres server binaries and psql")
@@ -476,11 +522,13 @@ def postgres(stack):
         while subprocess.run(["pg_isready", "-q"], env=admin).returncode != 0:
             assert proc.poll() is None and time.monotonic() < deadline, tail(log)
             time.sleep(0.5)
-        create = f"CREATE DATABASE {pg_env['POSTGRES_DB']};"
-        subprocess.run(["psql", "-d", "postgres", "-c", create], env=admin, check=True)
+        if pg_env["POSTGRES_DB"] != "postgres":  # the entrypoint makes POSTGRES_DB
+            create = f"CREATE DATABASE {pg_env['POSTGRES_DB']};"
+            subprocess.run(["psql", "-d", "postgres", "-c", create], env=admin, check=True)
+        script_env = {**service_env(stack, "postgres"), **admin}  # secret paths -> the files
         for script in sorted((work / "initdb").glob("*.sh")):
             run = subprocess.run(
-                ["bash", str(script)], env={**admin, **pg_env}, capture_output=True, text=True
+                ["bash", str(script)], env=script_env, capture_output=True, text=True
             )
             assert run.returncode == 0, f"{script.name}: {run.stderr}"
         yield port
@@ -496,10 +544,12 @@ PSQL_WHO = ["psql", "-At", "-c", "SELECT current_user || ' ' || current_database
 def test_mlflow_and_prefect_reach_postgres_with_only_the_password_file(stack, postgres):
     """MLflow's two URIs name neither user nor password: libpq (psycopg2's, psql's) takes them
     from PGUSER and the PGPASSWORD that with-secrets.sh exports; Prefect's assembled URL logs in
-    with asyncpg. Each reaches its database the init scripts made."""
+    with asyncpg. Each logs in as its own role (not the superuser) and reaches its database the
+    init script made, and only that one: neither role can connect to the other's database, and
+    the init script kept the passwords off psql's command line."""
     pytest.importorskip("asyncpg")
     work, compose = stack
-    user = read_env_file(ENV_EXAMPLE)["POSTGRES_USER"]
+    settings = read_env_file(ENV_EXAMPLE)
     here = f"127.0.0.1:{postgres}"
     mlflow_env = service_env(stack, "mlflow", lambda k: k.startswith("PG"))
     ini = (work / "mlflow-auth.ini").read_text()
@@ -510,7 +560,16 @@ def test_mlflow_and_prefect_reach_postgres_with_only_the_password_file(stack, po
             [*wrapper(stack), *PSQL_WHO, local], env=mlflow_env, capture_output=True, text=True
         )
         assert run.returncode == 0, f"{local}: {run.stderr}"
-        assert run.stdout.split() == [user, urlsplit(uri).path.strip("/")]
+        assert run.stdout.split() == [settings["MLFLOW_DB_USER"], urlsplit(uri).path.strip("/")]
+    # MLflow's role cannot open Prefect's database, nor the superuser's maintenance database.
+    for other in (settings["PREFECT_DB"], "postgres"):
+        run = subprocess.run(
+            [*wrapper(stack), *PSQL_WHO, f"postgresql://{here}/{other}"],
+            env=mlflow_env,
+            capture_output=True,
+            text=True,
+        )
+        assert run.returncode != 0 and "permission denied" in run.stderr, (other, run.stderr)
     # Without the password file libpq has nothing to log in with.
     no_password = {k: v for k, v in mlflow_env.items() if k != "PGPASSWORD_FILE"}
     run = subprocess.run(
@@ -522,15 +581,26 @@ def test_mlflow_and_prefect_reach_postgres_with_only_the_password_file(stack, po
         PREFECT_SERVER_DATABASE_HOST="127.0.0.1", PREFECT_SERVER_DATABASE_PORT=str(postgres)
     )
     code = (
-        "import asyncio, asyncpg\n"
+        "import asyncio, asyncpg, sys\n"
         "from prefect.settings import get_current_settings\n"
         "url = get_current_settings().server.database.connection_url.get_secret_value()\n"
+        "url = url.replace('postgresql+asyncpg', 'postgresql')\n"
         "async def who():\n"
-        "    conn = await asyncpg.connect(url.replace('postgresql+asyncpg', 'postgresql'))\n"
+        "    conn = await asyncpg.connect(url)\n"
         "    print(await conn.fetchval(\"SELECT current_user || ' ' || current_database()\"))\n"
         "    await conn.close()\n"
+        "    try:\n"
+        "        await asyncpg.connect(url.rsplit('/', 1)[0] + '/' + sys.argv[1])\n"
+        "    except asyncpg.InsufficientPrivilegeError:\n"
+        "        print('refused')\n"
         "asyncio.run(who())\n"
     )
-    run = run_python(code, prefect_env, wrapper(stack), timeout_s=60)
+    run = subprocess.run(
+        [*wrapper(stack), sys.executable, "-c", code, settings["MLFLOW_DB"]],
+        env=prefect_env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
-    assert run.stdout.split() == [user, read_env_file(ENV_EXAMPLE)["POSTGRES_DB"]]
+    assert run.stdout.split() == [settings["PREFECT_DB_USER"], settings["PREFECT_DB"], "refused"]
