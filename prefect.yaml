@@ -11,8 +11,10 @@
 # compose stack sets /data), NEUCOV_CATALOG (default: the catalog shipped with the package).
 # Every deployment runs one at a time: a run that comes while the previous one still holds the
 # slot is cancelled (CANCEL_NEW), so a nightly cron on a job of many hours never stacks runs.
-# Generation runs nightly at 02:00 UTC once deployed (its schedule is active; pause it with
-# `prefect deployment schedule pause generate_covariances/generate-covariances --all`). Training
+# Generation runs nightly at 02:00 UTC once deployed (its schedule is active). To pause it:
+#   prefect deployment schedule ls generate_covariances/generate-covariances     # its ID
+#   prefect deployment schedule pause generate_covariances/generate-covariances ID
+# (`resume` with the same arguments turns it back on). Training
 # runs when a run of that deployment wrote new covariance rows (the event
 # neucov.generation.rows-written; a run that found everything done triggers nothing), and the
 # Kalman evaluation when a run of the training deployment completes. See docs/scheduling.md.

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import json
 import os
 import sys
 import time
@@ -266,3 +267,194 @@ def test_scheduled_deployment_on_a_real_server_runs_and_writes_rows(
     assert con.sql("SELECT count(*) FROM failures").fetchall() == [(0,)]
     # Bit for bit what the library computes in-process from the same seeds.
     assert all(np.array_equal(np.asarray(r[3]), want[r[0]]) for r in rows)
+
+
+def _flow_runs_of(client, deployment_id) -> list:
+    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterId
+
+    return client.read_flow_runs(
+        deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[deployment_id]))
+    )
+
+
+TRIGGER_WAIT_S = 60  # event -> automation -> flow run: a few seconds on an idle machine
+QUIET_WAIT_S = 25  # how long a run that wrote nothing is watched for a training run
+
+
+@pytest.mark.services
+@pytest.mark.slow
+def test_training_is_triggered_only_by_generation_runs_that_wrote_rows(
+    prefect_server, sim_root, catalog_for, tmp_path
+):
+    """A served generation deployment and a training deployment with the product's trigger (not
+    served, so its runs stay scheduled and nothing trains): the first generation run writes the
+    rows and creates one training run; a second, which finds every scan done, creates none."""
+    from prefect.client.orchestration import get_client
+    from prefect.deployments import run_deployment
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from neucov.flows.deployments import deployments
+
+    api_url, home = prefect_server
+    name = "generate-covariances-trigger"
+    catalog = catalog_for(sim_root)
+    cron, _ = _cron_in_12_hours(dt.datetime.now(dt.UTC))
+    log = tmp_path / "serve.log"
+    env = _env(home, PREFECT_API_URL=api_url, PREFECT_RUNNER_POLL_FREQUENCY="2")
+    serve = start_group(_serve_args(catalog, cron, name=name), env, REPO, log)
+    try:
+        with (
+            temporary_settings(updates={PREFECT_API_URL: api_url}),
+            get_client(sync_client=True) as client,
+        ):
+            _wait_for(
+                "generation deployment registered",
+                lambda: _read_deployment_named(client, f"{FLOW}/{name}"),
+                120,
+                serve,
+                log,
+            )
+            params = {"spec": {"catalog_file": str(catalog.file), "profile": "test"}}
+            train = deployments("generate", name, cron, params, params, "sim")[1]
+            train_id = train.apply()
+            assert _flow_runs_of(client, train_id) == []
+
+            first = run_deployment(f"{FLOW}/{name}", timeout=RUN_TIMEOUT_S, poll_interval=2)
+            assert first.state.is_completed(), f"{first.state}\n{tail(log)}"
+            t0 = time.monotonic()
+            runs = _wait_for(
+                "a training run after rows were written",
+                lambda: _flow_runs_of(client, train_id),
+                TRIGGER_WAIT_S,
+                serve,
+                log,
+            )
+            latency = time.monotonic() - t0
+            assert len(runs) == 1
+
+            second = run_deployment(f"{FLOW}/{name}", timeout=RUN_TIMEOUT_S, poll_interval=2)
+            assert second.state.is_completed(), f"{second.state}\n{tail(log)}"
+            # It wrote nothing: every one of the 5 selected scans was already there.
+            assert "| 0 | 0 | 5 | 0 |" in _summary_artifact(client, second.id)
+            time.sleep(max(QUIET_WAIT_S, 3 * latency))
+            assert len(_flow_runs_of(client, train_id)) == 1, "a run that wrote nothing triggered"
+    finally:
+        left = stop_tree(serve)
+    assert not left, f"serve processes left behind: {sorted(left)}"
+
+
+def _summary_artifact(client, flow_run_id) -> str:
+    from prefect.client.schemas.filters import (
+        ArtifactFilter,
+        ArtifactFilterKey,
+        FlowRunFilter,
+        FlowRunFilterId,
+    )
+
+    [artifact] = client.read_artifacts(
+        artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["covariance-generation"])),
+        flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])),
+    )
+    return artifact.data
+
+
+def _read_deployment_named(client, full_name: str):
+    from prefect.exceptions import ObjectNotFound
+
+    try:
+        return client.read_deployment_by_name(full_name)
+    except ObjectNotFound:
+        return None
+
+
+@pytest.mark.services
+@pytest.mark.slow
+def test_schedule_train_serves_evaluation_downstream_and_removes_its_trigger_on_stop(
+    prefect_server, sim_root, catalog_for, tmp_path
+):
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    api_url, home = prefect_server
+    catalog = catalog_for(sim_root)
+    cron, _ = _cron_in_12_hours(dt.datetime.now(dt.UTC))
+    args = [sys.executable, "-m", "neucov.flows.cli", "--catalog", str(catalog.file)]
+    args += ["schedule", "train", "--cron", cron, "--profile", "test", "--downstream"]
+    log = tmp_path / "serve.log"
+    env = _env(home, PREFECT_API_URL=api_url)
+    serve = start_group(args, env, REPO, log)
+    try:
+        with (
+            temporary_settings(updates={PREFECT_API_URL: api_url}),
+            get_client(sync_client=True) as client,
+        ):
+            evaluate = _wait_for(
+                "evaluation deployment registered",
+                lambda: _read_deployment_named(client, "evaluate_kalman/evaluate-kalman"),
+                120,
+                serve,
+                log,
+            )
+            train = client.read_deployment_by_name("train_covariance_model/train-covariance-model")
+            assert [(s.active, s.schedule.cron) for s in train.schedules] == [(True, cron)]
+            owner = f"prefect.deployment.{evaluate.id}"
+            [automation] = client.read_resource_related_automations(owner)
+            trigger = automation.trigger
+            assert trigger.expect == {"prefect.flow-run.Completed"}
+            related = [dict(r.root) for r in trigger.match_related]
+            assert {"prefect.resource.role": "deployment"} | {
+                "prefect.resource.name": "train-covariance-model"
+            } in [{k: (v[0] if isinstance(v, list) else v) for k, v in r.items()} for r in related]
+
+            left = stop_tree(serve)
+            assert not left, f"serve processes left behind: {sorted(left)}"
+            assert client.read_resource_related_automations(owner) == [], tail(log)
+            assert client.read_deployment(train.id).paused
+        assert "removed the trigger of evaluate_kalman/evaluate-kalman" in log.read_text()
+    finally:
+        stop_tree(serve)
+
+
+@pytest.mark.services
+@pytest.mark.slow
+def test_prefect_yaml_deploys_an_active_schedule_and_the_documented_pause_works(
+    prefect_server, tmp_path
+):
+    """`prefect deploy --all` from prefect.yaml, as docs/scheduling.md gives it: the nightly
+    schedule is active, the triggers are automations on the custom event and the upstream
+    deployment, and the documented pause command pauses the schedule."""
+    import subprocess
+
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    api_url, home = prefect_server
+    env = _env(home, PREFECT_API_URL=api_url)
+
+    def prefect(*args: str) -> str:
+        done = subprocess.run(
+            [sys.executable, "-m", "prefect", "--no-prompt", *args],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=180,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stdout + done.stderr
+        return done.stdout
+
+    prefect("work-pool", "create", "neucov-pool", "--type", "process", "--overwrite")
+    prefect("deploy", "--all")
+    with (
+        temporary_settings(updates={PREFECT_API_URL: api_url}),
+        get_client(sync_client=True) as client,
+    ):
+        gen = client.read_deployment_by_name("generate_covariances/generate-covariances")
+        assert [(s.active, s.schedule.cron) for s in gen.schedules] == [(True, "0 2 * * *")]
+        train = client.read_deployment_by_name("train_covariance_model/train-covariance-model")
+        [automation] = client.read_resource_related_automations(f"prefect.deployment.{train.id}")
+        assert automation.trigger.expect == {"neucov.generation.rows-written"}
+        # The documented pause and resume: the schedule's id from `schedule ls`.
+        name = "generate_covariances/generate-covariances"
+        [listed] = json.loads(prefect("deployment", "schedule", "ls", name, "-o", "json"))
+        assert listed["id"] == str(gen.schedules[0].id)
+        prefect("deployment", "schedule", "pause", name, listed["id"])
+        assert [s.active for s in client.read_deployment(gen.id).schedules] == [False]
+        prefect("deployment", "schedule", "resume", name, listed["id"])
+        assert [s.active for s in client.read_deployment(gen.id).schedules] == [True]
