@@ -56,12 +56,15 @@ def test_fresh_root_eta_is_timed_on_a_scan_and_agrees_with_the_run(sim_root, tmp
     assert again.todo == 0
 
 
-def test_probe_scales_trials_linearly_and_runs_at_least_one_per_map_draw(sim_root):
+def test_probe_tells_the_cost_per_scan_from_the_cost_per_trial(sim_root):
     cfg = build_config(deep_update(CFG, {"local_map": {"pose_noise_m": 0.01, "map_draws": 3}}))
     reader = KittiOdometryReader(sim_root, "00")
-    t = eta.time_one_scan(reader, 10, cfg, n_probe=2)
-    assert t.n_probe == 3 and t.trials_s > 0 and t.map_s > 0
-    assert t.seconds_per_scan(300) == pytest.approx(t.map_s + 100 * t.trials_s)
+    t = eta.time_one_scan(reader, 10, cfg, n_probe=8)
+    assert t.n_probe == 3 + 8 and t.trial_s > 0 and t.fixed_s > 0
+    assert t.seconds_per_scan(300) == pytest.approx(t.fixed_s + 300 * t.trial_s)
+    # Against the trials' own clock at another count: the frame's trial time at 24 trials.
+    _, trials_24 = eta._process(reader, 10, cfg, 24, generate.make_engine(cfg.icp))
+    assert trials_24 / 2.5 < 24 * t.trial_s < trials_24 * 2.5, (trials_24, t.trial_s)
 
 
 def test_no_scan_to_time_gives_a_labelled_range(sim_copy, tmp_path):

@@ -5,8 +5,13 @@ them (`job.dry_run`). On a fresh data root there are none, so this module times 
 first: it builds the scan's local map(s) and runs a few of its trials with the configured engine
 and settings, exactly as `process_frame` does, then scales
 
-    seconds per scan = (frame time - trial time) + trial time * n_trials / n_probe_trials
+    seconds per trial = (trial time at n2 trials - trial time at n1) / (n2 - n1)
+    seconds per scan = frame time at n2 trials + (n_trials - n2) * seconds per trial
     ETA = scans to do * seconds per scan / scans in parallel
+
+(two probes of the same scan, with one trial per map draw and with a few more, tell what a scan
+costs once, its maps, the engine's search structure per map and the closed forms, from what
+each trial costs). The scans are timed as many at once as the run processes in parallel.
 
 Where no scan can be read (no data yet), the ETA is a labelled range from the per-trial times
 measured on paper-size KITTI scans (BENCHMARKS.md), not a single number.
@@ -41,44 +46,53 @@ MAP_S_RANGE = (0.05, 5.0)
 
 @dataclass(frozen=True)
 class ScanTiming:
-    """One reference scan, timed with a probe's trials.
+    """One reference scan, timed at two trial counts.
 
-    map_s : seconds outside the trials (loading, local map(s), closed forms, row).
-    trials_s : seconds of the probe's ICP trials; n_probe : how many ran.
+    fixed_s : seconds a scan costs whatever its trials (loading, local map(s), the engine's
+        search structure per map, closed forms, the row); trial_s : seconds per trial;
+    n_probe : trials of the larger probe.
     """
 
     sequence: str
     frame: int
-    map_s: float
-    trials_s: float
+    fixed_s: float
+    trial_s: float
     n_probe: int
     engine: str
 
     def seconds_per_scan(self, n_trials: int) -> float:
-        """Seconds for the scan with ``n_trials`` trials (the trials scale linearly)."""
-        return self.map_s + self.trials_s * n_trials / max(self.n_probe, 1)
+        """Seconds for the scan with ``n_trials`` trials."""
+        return self.fixed_s + self.trial_s * n_trials
+
+
+def _process(reader, frame: int, cfg: NeucovConfig, n: int, engine) -> tuple[float, float]:
+    """(frame seconds, trial seconds) of `process_frame` with `n` trials, writing nothing."""
+    probe_cfg = cfg.model_copy(
+        update={"perturbation": cfg.perturbation.model_copy(update={"n_trials": n})}
+    )
+    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
+    t0 = time.perf_counter()
+    with job.one_blas_thread():
+        row, _ = job.process_frame(frame, builder, probe_cfg, engine)
+    return time.perf_counter() - t0, row["seconds"]
 
 
 def time_one_scan(
     reader: SequenceReader, frame: int, cfg: NeucovConfig, n_probe: int = PROBE_TRIALS
 ) -> ScanTiming:
-    """Process ``frame`` of ``reader`` as generation does, with min(n_trials, n_probe) trials
-    (at least one per map draw), writing nothing; raises what processing the frame raises."""
+    """Process ``frame`` of ``reader`` as generation does, twice: with one trial per map draw
+    (at least 2) and with min(n_trials, that + n_probe) trials (at least one more); writes
+    nothing. Raises what processing the frame raises."""
     n = cfg.perturbation.n_trials
-    n_probe = max(min(n, n_probe), cfg.local_map.map_draws, 2)
-    probe_cfg = cfg.model_copy(
-        update={"perturbation": cfg.perturbation.model_copy(update={"n_trials": n_probe})}
-    )
+    n1 = max(cfg.local_map.map_draws, 2)
+    n2 = max(min(n, n1 + n_probe), n1 + 1)
     engine = job.make_engine(cfg.icp, cfg.generation.icp_threads)
-    builder = ProblemBuilder(reader, cfg.local_map, cfg.seed)
-    t0 = time.perf_counter()
-    with job.one_blas_thread():
-        row, _ = job.process_frame(frame, builder, probe_cfg, engine)
-    total = time.perf_counter() - t0
+    _, trials1 = _process(reader, frame, cfg, n1, engine)
+    total2, trials2 = _process(reader, frame, cfg, n2, engine)
+    trial_s = max(trials2 - trials1, 0.0) / (n2 - n1)
     return ScanTiming(
-        reader.sequence, frame, max(total - row["seconds"], 0.0), row["seconds"], n_probe,
-        engine.name,
-    )  # fmt: skip
+        reader.sequence, frame, max(total2 - n2 * trial_s, 0.0), trial_s, n2, engine.name
+    )
 
 
 def parallel_scans(cfg: NeucovConfig, cpus: int | None = None) -> int:
@@ -183,11 +197,11 @@ def dry_run(
         )
     per_scan = sum(t.seconds_per_scan(n) for t in timings) / len(timings)
     where = ", ".join(f"{t.sequence}:{t.frame}" for t in timings)
-    t = timings[0]
+    fixed = sum(t.fixed_s for t in timings) / len(timings)
+    trial = sum(t.trial_s for t in timings) / len(timings)
     source = (
-        f"timed on {len(timings)} scan(s) of this run ({where}) at once: {t.map_s:.2f} s "
-        f"map(s) and closed forms + {t.n_probe} of {n} trials in {t.trials_s:.2f} s with "
-        f"{t.engine} (first scan), scaled"
+        f"timed on {len(timings)} scan(s) of this run at once ({where}) with {timings[0].engine}: "
+        f"{fixed:.2f} s a scan (maps, closed forms) + {trial:.3f} s a trial x {n} trials"
     )
     return dataclasses.replace(
         plan, seconds_per_scan=per_scan, rate_source=source, parallel=parallel
