@@ -231,7 +231,8 @@ import os
 from mlflow.exceptions import MlflowException
 from mlflow.server import get_app_client
 try:
-    get_app_client("basic-auth", tracking_uri=os.environ["MLFLOW_TRACKING_URI"]).create_user("intruder", "intruder-password-1")
+    client = get_app_client("basic-auth", tracking_uri=os.environ["MLFLOW_TRACKING_URI"])
+    client.create_user("intruder", "intruder-password-1")
 except MlflowException as exc:
     print("refused", "403" if "error code 403" in str(exc) else str(exc))
 """
