@@ -414,7 +414,7 @@ def _handshake_refused(port: int, ca_file: Path) -> bool:
 def test_dask_cluster_serves_tls_clients_and_refuses_the_others(stack, tmp_path):
     pytest.importorskip("distributed")
     work, compose = stack
-    dask = str(Path(sys.executable).parent / "dask")
+    dask = [sys.executable, "-m", "dask"]  # the `dask` command, without relying on its script
     port = free_port()
     scheduler_args = program(compose["services"]["dask-scheduler"])
     protocol = option(scheduler_args, "--protocol")
@@ -422,11 +422,11 @@ def test_dask_cluster_serves_tls_clients_and_refuses_the_others(stack, tmp_path)
     assert urlsplit(program(compose["services"]["dask-worker"])[2]).scheme == protocol == "tls"
     procs = []
     try:
-        args = [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port)]
+        args = [*dask, "scheduler", "--host", "127.0.0.1", "--port", str(port)]
         args += ["--protocol", protocol, "--no-dashboard"]
         log = tmp_path / "scheduler.log"
         procs.append((start_group(args, service_env(stack, "dask-scheduler"), tmp_path, log), log))
-        args = [*wrapper(stack), dask, "worker", address, "--host", "127.0.0.1"]
+        args = [*wrapper(stack), *dask, "worker", address, "--host", "127.0.0.1"]
         args += ["--nthreads", "1", "--no-nanny", "--no-dashboard"]
         log = tmp_path / "worker.log"
         procs.append((start_group(args, service_env(stack, "dask-worker"), tmp_path, log), log))
