@@ -497,14 +497,45 @@ def _frame_ranges(sequences: list[str] | None, frames: str | None) -> dict | Non
     return {sequences[0]: (first, last)}
 
 
+class _ThroughConsole:
+    """A Prefect console handler's console that prints on the progress bar's console (above the
+    bar), as plain text: a log message is not rich markup."""
+
+    def __init__(self, target: Console):
+        self._target = target
+
+    def __getattr__(self, name):
+        return getattr(self._target, name)
+
+    def print(self, *objects, **kwargs) -> None:
+        self._target.print(*objects, **{"markup": False, "highlight": False, **kwargs})
+
+
 def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, label: str):
-    """Run fn() in a thread and show progress from the rows that appear in the tables (works for
-    every task runner, Dask workers on other machines included)."""
+    """Run fn() in a thread under a progress bar that advances per scan, with elapsed and
+    remaining time.
+
+    Scans are counted by the shard tasks (`scan_progress`: threads, worker processes and local
+    Dask or Ray workers), or else by the rows that appear in the tables (workers on other
+    machines). Log lines print above the bar: the `neucov` logger writes to sys.stderr, which the
+    bar redirects, and Prefect's console handlers write through it while the bar shows."""
     import contextvars
+    import logging
+    import os
+    import tempfile
     import threading
 
-    from rich.progress import BarColumn, Progress, TimeElapsedColumn
+    from prefect.logging.handlers import PrefectConsoleHandler
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
+    from neucov.flows import scan_progress
+    from neucov.flows.runtime import LEVEL_ENV
     from neucov.generation import job as gen
 
     result: dict = {}
@@ -515,25 +546,62 @@ def _run_with_table_progress(fn, roots: dict, sequences: list[str], total: int, 
         except BaseException as exc:  # re-raised in the calling thread
             result["error"] = exc
 
-    def count() -> int:
-        return gen.rows_written(roots, sequences)
+    loggers = [logging.getLogger(), *logging.Logger.manager.loggerDict.values()]
+    handlers = {
+        h
+        for lg in loggers
+        if isinstance(lg, logging.Logger)
+        for h in lg.handlers
+        if isinstance(h, PrefectConsoleHandler)
+    }
+    start = gen.rows_written(roots, sequences)
+    with tempfile.TemporaryDirectory(prefix="neucov-progress-") as folder:
 
-    start = count()
-    # The flow's thread sees this thread's Prefect settings (the command's API URL).
-    thread = threading.Thread(target=contextvars.copy_context().run, args=(target,), daemon=True)
-    with Progress(
-        "[progress.description]{task.description}",
-        BarColumn(),
-        "{task.completed}/{task.total}",
-        TimeElapsedColumn(),
-        console=console,
-    ) as progress:
-        task = progress.add_task(label, total=total)
-        thread.start()
-        while thread.is_alive():
-            thread.join(2.0)
-            progress.update(task, completed=min(count() - start, total))
-        progress.update(task, completed=min(count() - start, total))
+        def count() -> int:
+            rows = gen.rows_written(roots, sequences) - start
+            return min(max(rows, scan_progress.scans_finished(folder)), total)
+
+        # Read by the shard tasks. Worker processes write to the terminal directly, past the
+        # bar: while it shows they print warnings and errors only (all lines reach Prefect's UI).
+        child_env = {
+            scan_progress.ENV: folder,
+            "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": "WARNING",
+            LEVEL_ENV: "WARNING",
+        }
+        previous = {k: os.environ.get(k) for k in child_env}
+        os.environ.update(child_env)
+        # The flow's thread sees this thread's Prefect settings (the command's API URL).
+        thread = threading.Thread(
+            target=contextvars.copy_context().run, args=(target,), daemon=True
+        )
+        with Progress(
+            "[progress.description]{task.description}",
+            BarColumn(),
+            MofNCompleteColumn(),
+            "scans",
+            TimeElapsedColumn(),
+            "remaining",
+            TimeRemainingColumn(),
+            console=console,
+        ) as progress:
+            consoles = {h: h.console for h in handlers}
+            for h in handlers:  # lines printed on the bar's console land above it
+                h.console = _ThroughConsole(console)
+            try:
+                task = progress.add_task(label, total=total)
+                thread.start()
+                while thread.is_alive():
+                    thread.join(0.5)
+                    progress.update(task, completed=count())
+                progress.update(task, completed=count())
+            finally:
+                for h, c in consoles.items():
+                    h.console = c
+                for k, v in previous.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
     if "error" in result:
         raise result["error"]
     return result["value"]
@@ -569,7 +637,9 @@ def generate(
     total = sum(len(s.frames) for s in shards)
     roots = {name: catalog.table_uri(name) for name in gen.TABLES}
     if dry_run:
-        _print_markdown(gen.dry_run(shards, cfg, roots, retry_failed).markdown())
+        from neucov.generation import eta
+
+        _print_markdown(eta.dry_run(readers, shards, cfg, roots, retry_failed).markdown())
         return
     with _prefect():
         from neucov.flows.generate import generate_covariances
@@ -587,35 +657,38 @@ def generate(
     _print_markdown(summary["markdown"])
 
 
-@schedule_app.command("generate")
-@handle_errors
-def schedule_generate(
-    cron: Annotated[str, typer.Option(help='Cron schedule, e.g. "0 2 * * *".')],
-    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
-    sequence: SequenceOpt = None,
-    frames: FramesOpt = None,
-    profile: ProfileOpt = "demo",
-    overrides: SetOpt = None,
-    name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
-    downstream: Annotated[
-        bool,
-        typer.Option(
-            "--downstream/--no-downstream",
-            help="Also serve training and the Kalman evaluation, each triggered when the stage "
-            "before it completes.",
-        ),
-    ] = False,
-) -> None:
-    """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
-    PREFECT_API_URL; the temporary server of a single run cannot schedule).
+CronOpt = Annotated[str, typer.Option(help='Cron schedule in UTC, e.g. "0 2 * * *".')]
+DownstreamOpt = Annotated[
+    bool,
+    typer.Option(
+        "--downstream/--no-downstream",
+        help="Also serve the later stages: training when a generation run wrote new rows, the "
+        "Kalman evaluation when a training run completed.",
+    ),
+]
 
-    Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
-    would start while the previous one still holds the slot (a nightly cron on a job of many
-    hours) is cancelled instead of stacking on the same shards."""
+
+def _serve(stage: str, cron: str, name: str, parameters: dict, downstream: dict | None, dataset):
+    """Serve `stage` (and the stages after it when `downstream`) until Ctrl-C; the triggers'
+    automations are deleted when serving stops."""
+    from neucov.flows.deployments import STAGES, serve_deployments
+
+    later = {"generate": "training and evaluation", "train": "evaluation", "evaluate": ""}
+    out.print(
+        f"serving deployment {STAGES[stage][0].name}/{name} on cron {cron!r} (UTC)"
+        + (f" with {later[stage]} downstream" if downstream and later[stage] else "")
+        + " (Ctrl-C stops; schedules pause, triggers are removed)"
+    )
+    removed = serve_deployments(stage, name, cron, parameters, downstream, dataset)
+    for dep in removed:
+        out.print(f"removed the trigger of {dep}")
+
+
+def _schedule_spec(profile: str, overrides: list[str] | None, dataset: str) -> dict:
+    """The spec parameter of a scheduled deployment, after checking that a server is there."""
     import os
 
     from neucov.errors import ConfigError
-    from neucov.flows.deployments import serve_deployments
 
     sequence = _sequence_names(sequence)
     _frame_ranges(sequence, frames)
@@ -630,18 +703,62 @@ def schedule_generate(
     check_prefect_api(os.environ["PREFECT_API_URL"])
     # Not resolved: every scheduled run reads the catalog's profile as it is when it starts.
     spec = _spec(profile, overrides, dataset, check_tracking=False, resolve=False)
-    common = {"spec": spec.model_dump(mode="json", exclude={"config"})}
-    generation = {
-        "sequences": sequence,
-        "frame_ranges": _frame_ranges(sequence, frames),
-        **common,
-    }
-    out.print(
-        f"serving deployment generate_covariances/{name} on cron {cron!r}"
-        + (" with training and evaluation downstream" if downstream else "")
-        + " (Ctrl-C stops)"
-    )
-    serve_deployments(name, cron, generation, common if downstream else None, dataset)
+    return {"spec": spec.model_dump(mode="json", exclude={"config"})}
+
+
+@schedule_app.command("generate")
+@handle_errors
+def schedule_generate(
+    cron: CronOpt,
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    sequence: SequenceOpt = None,
+    frames: FramesOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "generate-covariances",
+    downstream: DownstreamOpt = False,
+) -> None:
+    """Serve `generate_covariances` as a scheduled deployment (needs `prefect server start` and
+    PREFECT_API_URL; the temporary server of a single run cannot schedule).
+
+    Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
+    would start while the previous one still holds the slot (a nightly cron on a job of many
+    hours) is cancelled instead of stacking on the same shards."""
+    common = _schedule_spec(profile, overrides, dataset)
+    generation = {"sequences": sequence, "frame_ranges": _frame_ranges(sequence, frames), **common}
+    _serve("generate", cron, name, generation, common if downstream else None, dataset)
+
+
+@schedule_app.command("train")
+@handle_errors
+def schedule_train(
+    cron: CronOpt,
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "train-covariance-model",
+    downstream: DownstreamOpt = False,
+) -> None:
+    """Serve `train_covariance_model` as a scheduled deployment (on the covariances table as
+    it is when each run starts), optionally with the Kalman evaluation after each run."""
+    common = _schedule_spec(profile, overrides, dataset)
+    _serve("train", cron, name, common, common if downstream else None, dataset)
+
+
+@schedule_app.command("evaluate")
+@handle_errors
+def schedule_evaluate(
+    cron: CronOpt,
+    dataset: Annotated[str, typer.Option(help="Catalog sequence dataset.")] = "sim",
+    sequence: SequenceOpt = None,
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    name: Annotated[str, typer.Option(help="Deployment name.")] = "evaluate-kalman",
+) -> None:
+    """Serve `evaluate_kalman` (the Kalman filter with the registered champion) as a scheduled
+    deployment."""
+    common = _schedule_spec(profile, overrides, dataset)
+    _serve("evaluate", cron, name, {"sequences": sequence, **common}, None, dataset)
 
 
 def _check_cron(cron: str) -> None:

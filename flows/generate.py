@@ -15,13 +15,16 @@ from prefect.artifacts import (
     create_progress_artifact,
     update_progress_artifact,
 )
+from prefect.events import emit_event
 from prefect.tasks import exponential_backoff
 
 from neucov import tables
 from neucov.config import NeucovConfig
 from neucov.flows.catalog import Catalog
 from neucov.flows.runners import make_task_runner
+from neucov.flows.scan_progress import shard_counter
 from neucov.flows.spec import RunSpec, run_namer
+from neucov.generation import eta
 from neucov.generation import job as generate
 from neucov.generation.dataset_picture import dataset_picture
 
@@ -47,9 +50,12 @@ def run_shard(
 ) -> generate.ShardReport:
     catalog = spec.catalog()
     reader = catalog.open_sequence(spec.dataset, shard.sequence)
+    tick = shard_counter(shard.sequence, shard.shard_id)  # per-scan progress for the CLI's bar
     report = generate.process_shard(
-        reader, shard, spec.cfg, table_roots(catalog), retry_failed=retry_failed
+        reader, shard, spec.cfg, table_roots(catalog), progress=tick, retry_failed=retry_failed
     )
+    if tick:
+        tick(report.skipped)
     get_run_logger().info(
         "shard %s:%s done=%d failed=%d skipped=%d %.1f s",
         shard.sequence,
@@ -133,10 +139,12 @@ def generate_covariances(
     logger.info("config %s: %d shards, splits %s", cfg.result_hash(), len(shards), counts)
     # Reads what the tables hold for every shard first: a damaged table stops the run here,
     # named, before any work (and the plan's ETA goes to the log).
-    logger.info("plan:\n%s", generate.dry_run(shards, cfg, roots, retry_failed).markdown())
+    plan = eta.dry_run(readers, shards, cfg, roots, retry_failed)  # timed on a scan if no rows
+    logger.info("plan:\n%s", plan.markdown())
     runner = make_task_runner(cfg.generation)
     reports, errors = generate_shards.with_options(task_runner=runner)(shards, spec, retry_failed)
     summary = generation_summary(reports, errors, cfg, counts)
+    announce_rows(summary, dataset)
     picture = dataset_picture(
         catalog.table_uri("covariances"),
         catalog.path("reports") / "dataset" / cfg.result_hash(),
@@ -154,6 +162,24 @@ def generate_covariances(
     if errors:
         raise RuntimeError(f"{len(errors)} shard(s) failed after retries:\n" + "\n".join(errors))
     return summary
+
+
+#: The event a generation run emits when it wrote new covariance rows (what triggers training).
+ROWS_WRITTEN = "neucov.generation.rows-written"
+
+
+def announce_rows(summary: dict[str, Any], dataset: str) -> None:
+    """Emit ROWS_WRITTEN with the count, only when the run wrote rows (Prefect relates the event
+    to the run, its flow and its deployment)."""
+    if summary["done"] > 0:
+        emit_event(
+            ROWS_WRITTEN,
+            resource={
+                "prefect.resource.id": f"neucov.covariances.{summary['config_hash']}",
+                "prefect.resource.name": f"covariances {dataset}",
+            },
+            payload={"rows": summary["done"], "config_hash": summary["config_hash"]},
+        )
 
 
 def generation_summary(
