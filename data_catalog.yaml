@@ -135,7 +135,8 @@ profiles:
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
             sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
             kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}
-    kalman: {strategies: [fixed, predicted, oracle, hessian, hessian_icp, censi_icp],
+    kalman: {strategies: [fixed, fixed_test_mean, untrained, predicted, predicted_uncalibrated,
+                          oracle_own_map, oracle_other_draws, hessian, hessian_icp, censi_icp],
              gyro_noise_radps: 0.03,
              accel_noise_mps2: 0.3, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
@@ -157,7 +158,8 @@ profiles:
             n_points: 2048}
     train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4}
-    kalman: {strategies: [fixed, fixed_predicted, predicted, oracle, hessian, hessian_icp],
+    kalman: {strategies: [fixed, fixed_test_mean, fixed_predicted, untrained, predicted,
+                          oracle_own_map, hessian, hessian_icp],
              gyro_noise_radps: 0.01,
              accel_noise_mps2: 0.1, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
@@ -196,7 +198,8 @@ profiles:
     # (no learned model) over the nine non-test sequences 00-08 (`neucov tune-kalman --profile
     # study -s 00 ... -s 08`, 4 x 5 grid, five map draws: 1.338 cm, ICP only 1.508). Validation
     # sequence 08 alone had picked 0.1 / 1 (1.349 cm over 00-08).
-    kalman: {strategies: [fixed, predicted, oracle, hessian, hessian_icp, censi_icp],
+    kalman: {strategies: [fixed, fixed_test_mean, untrained, predicted, predicted_uncalibrated,
+                          oracle_own_map, oracle_other_draws, hessian, hessian_icp, censi_icp],
              gyro_noise_radps: 0.1,
              accel_noise_mps2: 0.3, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}

@@ -606,8 +606,9 @@ def evaluate_kalman_command(
     strategies: Annotated[
         str | None,
         typer.Option(
-            help="Comma-separated: fixed, fixed_predicted, predicted, oracle, hessian, censi, "
-            "hessian_icp, censi_icp (closed forms at the ICP result)."
+            help="Comma-separated: fixed, fixed_test_mean, fixed_predicted, untrained, "
+            "predicted, predicted_uncalibrated, oracle_own_map, oracle_other_draws, hessian, "
+            "censi, hessian_icp, censi_icp (closed forms at the ICP result)."
         ),
     ] = None,
 ) -> None:

@@ -14,6 +14,7 @@ from prefect.artifacts import create_markdown_artifact
 from neucov import evaluation
 from neucov.config import NeucovConfig
 from neucov.evaluation import trajectory_plots as plots
+from neucov.evaluation.strategies import NEEDS_MODEL
 from neucov.flows import tracking
 from neucov.flows.catalog import Catalog
 from neucov.flows.spec import RunSpec, run_namer
@@ -63,6 +64,7 @@ def _sequence_inputs(
         "oxts_root": catalog.entry(dataset).get("oxts_root"),
         "seed": cfg.seed if seed is None else seed,
         "regime": cfg.perturbation.regime,
+        "map_draws": cfg.local_map.map_draws,
     }
 
 
@@ -115,7 +117,7 @@ def evaluate_kalman(
     if strategies is not None:
         spec = spec.with_config(kalman={"strategies": list(strategies)})
     catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
-    if predictor is None and "predicted" in cfg.kalman.strategies:
+    if predictor is None and NEEDS_MODEL & set(cfg.kalman.strategies):
         predictor = _predictor(model_uri, catalog, dataset, tracking.model_data_key(cfg))
     params = evaluation_params(cfg, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
@@ -237,7 +239,7 @@ def tune_kalman(
     catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     sequences = tuning_sequences(cfg, sequences)
     predictor = None
-    if "predicted" in cfg.kalman.strategies:
+    if NEEDS_MODEL & set(cfg.kalman.strategies):
         predictor = _predictor(model_uri, catalog, dataset, tracking.model_data_key(cfg))
     result = tune_imu_noise_task(
         spec, sequences, predictor, list(gyro_noise_radps), list(accel_noise_mps2), select

@@ -60,7 +60,7 @@ def main(kitti: Path, out: Path) -> None:
     perturbation = {"regime": "deployment", "n_trials": 30, "sigma_m": sigma_m,
                     "sigma_deg": sigma_deg}  # fmt: skip
     kalman = {
-        "strategies": ["fixed", "oracle", "hessian", "hessian_icp"],
+        "strategies": ["fixed_test_mean", "oracle_own_map", "hessian", "hessian_icp"],
         "floor_sensitivity": [0.25, 4.0],
     }
     cfg = build_config(deep_update(BASE, {"perturbation": perturbation, "kalman": kalman}))

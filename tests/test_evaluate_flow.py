@@ -31,7 +31,8 @@ def catalog(catalog_for, tmp_path):
     frames = tuple(range(FRAMES[0], FRAMES[1] + 1))
     generate.process_shard(
         reader,
-        generate.Shard("00", frames, ("test",) * len(frames)),
+        # Three training rows: the deployable fixed covariance is their mean.
+        generate.Shard("00", frames, ("train",) * 3 + ("test",) * (len(frames) - 3)),
         cfg,
         {name: catalog.path(name) for name in generate.TABLES},
     )
@@ -50,11 +51,9 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
     cfg = catalog.config("test")
     predictor = TablePredictor(catalog.path("covariances"), cfg.result_hash(), cfg.icp.engine)
     rows = evaluate_kalman(**kw, predictor=predictor)
-    assert [r["strategy"] for r in rows] == [
-        "icp_only", "fixed", "predicted", "oracle", "hessian", "censi"
-    ]  # fmt: skip
+    assert [r["strategy"] for r in rows] == ["icp_only", *cfg.kalman.strategies]
     by = {r["strategy"]: r for r in rows}
-    assert by["predicted"]["ade_m"] == by["oracle"]["ade_m"]
+    assert by["predicted"]["ade_m"] == by["oracle_own_map"]["ade_m"]
     assert by["icp_only"]["ade_m"] < 0.05 and np.isnan(by["icp_only"]["nees_mean"])
 
     kf_root = catalog.path("kf_results")
@@ -71,14 +70,16 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
 
     reports = catalog.path("reports") / "kalman" / rows[0]["config_hash"]
     pngs = sorted(p.name for p in reports.glob("*.png"))
-    assert "kf-00-trajectories.png" in pngs and "kf-00-ellipses-oracle.png" in pngs
+    assert "kf-00-trajectories.png" in pngs and "kf-00-ellipses-oracle_own_map.png" in pngs
     assert all((reports / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     assert "| 00 | ICP only |" in (reports / "table3.md").read_text()
 
     client = mlflow.MlflowClient(tracking_uri=catalog.tracking_uri)
     experiment = client.get_experiment_by_name("neucov-kalman")
     (run,) = client.search_runs([experiment.experiment_id])
-    assert run.data.metrics["00.oracle.ade_m"] == pytest.approx(by["oracle"]["ade_m"])
+    assert run.data.metrics["00.oracle_own_map.ade_m"] == pytest.approx(
+        by["oracle_own_map"]["ade_m"]
+    )
     assert run.data.params["kalman.measurement_mode"] == "shared"
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert "table3.md" in artifacts and "kf-00-trajectories.png" in artifacts

@@ -29,6 +29,7 @@ from neucov.evaluation import (
     imu_extrinsic,
     imu_timeline,
     kf_rows,
+    label,
     load_table_covariances,
     make_localizer,
     motion_input,
@@ -99,12 +100,14 @@ class NoImuReader:
         return None
 
 
-def write_cov_rows(root: Path, sequence: str, covs: dict[int, np.ndarray]) -> None:
+def write_cov_rows(
+    root: Path, sequence: str, covs: dict[int, np.ndarray], split: str = "test"
+) -> None:
     """Covariance rows with the given `cov` (and scaled closed-form columns), one file."""
     now = dt.datetime.now(dt.UTC)
     rows = [
         {
-            "frame": f, "split": "test", "n_trials": 10, "cov": C, "mean": np.zeros(6),
+            "frame": f, "split": split, "n_trials": 10, "cov": C, "mean": np.zeros(6),
             "cov_centered": C, "cov_hessian": 0.5 * C, "cov_censi": 2.0 * C,
             "regime": "paper", "cov_converged": C, "n_converged": 10, "p_wrong_minimum": 0.0,
             "n_scan_points": 1, "n_map_points": 1, "n_map_scans": 1, "edge_policy": "partial",
@@ -291,13 +294,15 @@ def test_closed_loop_gives_each_strategy_its_own_measurements(reader, localizer)
 # -- strategies from the covariances table -------------------------------------------------
 
 
-def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
+def test_table_strategies_read_the_rows_and_the_fixed_one_is_the_training_mean(
     reader, localizer, tmp_path
 ):
     rng = np.random.default_rng(1)
     frames = list(range(45, 55))
     covs = {f: random_spd(rng) for f in frames}
     write_cov_rows(tmp_path / "cov", "00", covs)
+    train = {f: random_spd(rng, 3e-3) for f in range(5)}
+    write_cov_rows(tmp_path / "cov", "01", train, split="train")
     table = load_table_covariances(_store(tmp_path / "cov"), "00", "h", "open3d")
     np.testing.assert_array_equal(table.frames, frames)
     floor = KalmanConfig().floor_variances()
@@ -309,15 +314,21 @@ def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
         store=_store(tmp_path / "cov"),
         config_hash="h",
         engine_name="open3d",
-        strategies=["fixed", "oracle", "hessian", "censi", "predicted"],
+        strategies=["fixed", "fixed_test_mean", "oracle_own_map", "hessian", "censi", "predicted"],
     )
     np.testing.assert_allclose(  # the floor's sensitivity row: the oracle with 4 x the floor
-        ev.result("oracle_floor_x4").measurement_covariances[1],
+        ev.result("oracle_own_map_floor_x4").measurement_covariances[1],
         covs[46] + 4 * np.diag(floor),
         rtol=1e-12,
     )
     mean = np.mean([covs[f] for f in frames], axis=0) + np.diag(floor)
-    np.testing.assert_allclose(ev.result("fixed").measurement_covariances[3], mean, rtol=1e-12)
+    np.testing.assert_allclose(
+        ev.result("fixed_test_mean").measurement_covariances[3], mean, rtol=1e-12
+    )
+    train_mean = np.mean(list(train.values()), axis=0) + np.diag(floor)
+    np.testing.assert_allclose(
+        ev.result("fixed").measurement_covariances[3], train_mean, rtol=1e-12
+    )
     np.testing.assert_allclose(
         ev.result("censi").measurement_covariances[2], 2 * covs[47] + np.diag(floor), rtol=1e-12
     )
@@ -325,11 +336,11 @@ def test_table_strategies_read_the_rows_and_the_fixed_one_is_their_mean(
     other = load_table_covariances(_store(tmp_path / "cov"), "00", "other", "open3d")
     assert len(other.frames) == 0
     ev2 = evaluate(reader, localizer, frame_range=(44, 50), **_rows(tmp_path / "cov"),
-                   strategies=["oracle", "fixed"])  # fmt: skip
+                   strategies=["oracle_own_map", "fixed", "fixed_test_mean"])  # fmt: skip
     assert "1 of 7 measured frames have no covariance row (first [44])" in (
-        ev2.result("oracle").skipped
+        ev2.result("oracle_own_map").skipped
     )
-    assert ev2.result("fixed").skipped is None
+    assert ev2.result("fixed").skipped is None and ev2.result("fixed_test_mean").skipped is None
 
 
 def test_a_covariance_that_is_not_positive_definite_names_strategy_sequence_and_frame(
@@ -340,20 +351,20 @@ def test_a_covariance_that_is_not_positive_definite_names_strategy_sequence_and_
     covs[47] = np.diag([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, -1e-2])
     write_cov_rows(tmp_path / "cov", "00", covs)
     with pytest.raises(
-        DataError, match=r"frame 47: strategy 'oracle', sequence 00: .*not positive"
+        DataError, match=r"frame 47: strategy 'oracle_own_map', sequence 00: .*not positive"
     ):
         evaluate(reader, localizer, frame_range=(45, 49), **_rows(tmp_path / "cov"),
-                 strategies=["oracle"])  # fmt: skip
+                 strategies=["oracle_own_map"])  # fmt: skip
     # The floor turns a numerically singular (PSD) Monte Carlo covariance into a usable one.
     covs[47] = np.zeros((6, 6))
     write_cov_rows(tmp_path / "cov2", "00", covs)  # covariance rows are never replaced
     ok = evaluate(reader, localizer, frame_range=(45, 49), **_rows(tmp_path / "cov2"),
-                  strategies=["oracle"])  # fmt: skip
-    assert np.isfinite(ok.result("oracle").ade_m)
+                  strategies=["oracle_own_map"])  # fmt: skip
+    assert np.isfinite(ok.result("oracle_own_map").ade_m)
     strict = KalmanConfig(cov_floor_m=0.0, cov_floor_rad=0.0)
-    with pytest.raises(DataError, match="frame 47: strategy 'oracle'"):
+    with pytest.raises(DataError, match="frame 47: strategy 'oracle_own_map'"):
         evaluate(reader, localizer, frame_range=(45, 49), **_rows(tmp_path / "cov2"),
-                 strategies=["oracle"], settings=strict)  # fmt: skip
+                 strategies=["oracle_own_map"], settings=strict)  # fmt: skip
 
 
 class TablePredictor:
@@ -379,9 +390,9 @@ def test_a_perfect_predictor_matches_the_oracle_and_a_failing_one_is_a_clear_err
     rng = np.random.default_rng(3)
     write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 52)})
     kw = dict(frame_range=(45, 51), **_rows(tmp_path / "cov"))
-    ev = evaluate(reader, localizer, strategies=["oracle", "predicted"],
+    ev = evaluate(reader, localizer, strategies=["oracle_own_map", "predicted"],
                   predictor=TablePredictor(tmp_path / "cov"), **kw)  # fmt: skip
-    np.testing.assert_array_equal(ev.result("predicted").poses, ev.result("oracle").poses)
+    np.testing.assert_array_equal(ev.result("predicted").poses, ev.result("oracle_own_map").poses)
     with pytest.raises(NeucovError, match="predictor BrokenPredictor failed .*CUDA out of memory"):
         evaluate(reader, localizer, strategies=["predicted"], predictor=BrokenPredictor(), **kw)
 
@@ -400,9 +411,9 @@ def test_a_filter_fed_with_covariances_of_another_regime_is_refused(reader, loca
     write_cov_rows(tmp_path / "cov", "00", {f: random_spd(rng) for f in range(45, 50)})
     kw = dict(frame_range=(45, 49), **_rows(tmp_path / "cov"))
     with pytest.raises(RegimeMismatchError, match="covariances table .*'deployment'"):
-        evaluate(reader, localizer, strategies=["oracle"], regime="deployment", **kw)
-    ok = evaluate(reader, localizer, strategies=["oracle"], regime="paper", **kw)
-    assert np.isfinite(ok.result("oracle").ade_m)
+        evaluate(reader, localizer, strategies=["oracle_own_map"], regime="deployment", **kw)
+    ok = evaluate(reader, localizer, strategies=["oracle_own_map"], regime="paper", **kw)
+    assert np.isfinite(ok.result("oracle_own_map").ade_m)
 
     class PaperModel(TablePredictor):
         regime = "paper"
@@ -529,23 +540,25 @@ def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer,
     # Monte Carlo covariances are metres wide (a 1 m / 5 deg start often ends in a wrong
     # minimum), so their mean makes the filter ignore ICP everywhere and drift with the 2 Hz IMU;
     # the per-frame oracle only distrusts the field frames.
-    assert ade["oracle"] < ade["fixed"]
-    assert ade["predicted"] == ade["oracle"]
+    assert ade["oracle_own_map"] < ade["fixed_test_mean"]
+    assert ade["predicted"] == ade["oracle_own_map"]
     # The mean of a perfect predictor's covariances is the table's mean: the paper's two
     # readings of "fixed" agree when the predictor is perfect.
-    assert ade["fixed_predicted"] == pytest.approx(ade["fixed"], rel=1e-9)
+    assert ade["fixed_predicted"] == pytest.approx(ade["fixed_test_mean"], rel=1e-9)
+    # Every row here is a test row: the deployable fixed covariance has nothing to read; the
+    # trials were not stored and the model carries no initial weights.
+    skipped = {r.strategy for r in ev.results if r.skipped is not None}
+    assert skipped == {"fixed", "untrained", "oracle_other_draws"}
     for r in ev.results[1:]:
-        assert r.nees is not None and np.isfinite(r.nees.mean_nees) and r.nis.n_steps == 35
+        if r.skipped is None:
+            assert r.nees is not None and np.isfinite(r.nees.mean_nees) and r.nis.n_steps == 35
     rows = kf_rows(ev, "abc", model_uri="models:/m@champion")
-    assert [r["strategy"] for r in rows] == [
-        "icp_only", "fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi",
-        "hessian_icp", "censi_icp",
-    ]  # fmt: skip
+    assert [r["strategy"] for r in rows] == ["icp_only", *STRATEGIES]
     # At the ICP result the closed forms are what a deployed system has; at ground truth they
     # are a reference. ICP ends within centimetres of the truth here, so the two agree closely.
     assert ade["hessian_icp"] == pytest.approx(ade["hessian"], rel=0.2)
     tables.to_table("kf_results", rows)  # fits the schema
-    assert "| 00 | Oracle (Monte Carlo) covariance |" in table and "0.05609 / 0.05321" in table
+    assert f"| 00 | {label('oracle_own_map')} |" in table and "0.05609 / 0.05321" in table
 
 
 # -- plots ----------------------------------------------------------------------------------

@@ -197,11 +197,11 @@ def test_flows_sql_training_and_evaluation_on_s3(
         spec=RunSpec(catalog_file=str(catalog.file), profile="test", overrides=overrides),
         sequences=["00"],
         frame_ranges={"00": (6, 20)},
-        strategies=["fixed", "oracle"],
+        strategies=["fixed", "oracle_own_map"],
         predictor=TablePredictor(
             catalog.table_uri("covariances"), cfg.result_hash(), cfg.icp.engine
         ),
     )
-    assert {r["strategy"] for r in rows} >= {"icp_only", "oracle"}
+    assert {r["strategy"] for r in rows} >= {"icp_only", "oracle_own_map"}
     stored = tables.read(f"{tables_root}/kf_results", "kf_results")
     assert stored.num_rows == len(rows) and set(stored["sequence"].to_pylist()) == {"00"}

@@ -54,7 +54,7 @@ MEASUREMENT_MODES: tuple[str, ...] = get_args(MeasurementMode)
 class StrategyResult:
     """One strategy's filter over the sequence, or why it was skipped.
 
-    strategy : "icp_only", "fixed", "predicted", "oracle", "hessian" or "censi".
+    strategy : "icp_only" or a strategy of neucov.evaluation.strategies (or a floor row).
     poses : (F, 4, 4) estimated T_world_velo (None when skipped).
     pose_covariances : (F, 6, 6) covariances the filter claims, LiDAR frame, [u; omega] (NaN for
         ICP only, which claims none).

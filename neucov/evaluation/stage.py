@@ -22,6 +22,7 @@ from neucov.evaluation.sequence import (
     prepare_sequence,
 )
 from neucov.evaluation.strategies import (
+    FLOOR_ROW_PREFIX,
     CovariancePredictor,
     build_strategies,
     load_table_covariances,
@@ -87,6 +88,7 @@ def prepare(
     oxts_root: str | Path | None = None,
     seed: int = 0,
     regime: str | None = None,
+    map_draws: int | None = None,
 ) -> PreparedSequence:
     """Everything the filters of one sequence share (the ICP chain, the strategies'
     covariances), ready for neucov.evaluation.sequence.filter_sequence; :func:`evaluate` is this
@@ -97,16 +99,19 @@ def prepare(
     reader, localizer : the sequence and ICP against its prior maps (:func:`make_localizer`).
     settings : the kalman section: the filter settings, the measurement mode, the IMU source
         (use_reader_imu, sim_imu_*; neucov.evaluation.motion), the strategies and the floor
-        factors of the extra oracle rows ``oracle_floor_x<f>`` (floor_sensitivity).
+        factors of the extra oracle rows ``oracle_own_map_floor_x<f>`` (floor_sensitivity).
     frame_range : inclusive frame range (default: every frame with a scan).
     strategies : among neucov.evaluation.strategies.STRATEGIES, in the order reported (default
         settings.strategies).
-    store : the covariance store, for fixed, oracle, hessian and censi.
+    store : the covariance store, for fixed (its training split), fixed_test_mean, the oracles,
+        hessian and censi; its trials table for oracle_other_draws.
     config_hash, engine_name : the covariance rows of this config hash and engine.
     predictor : for "predicted" (skipped, with the reason, when None).
     oxts_root, seed : where the raw drive's extrinsic lies; the seed of a simulated IMU.
     regime : the start-distribution regime of the configuration; the table's rows and the
         predictor's model (its optional ``regime`` attribute) must have been made under it.
+    map_draws : the configuration's local_map.map_draws, which tells each trial's map draw
+        (oracle_other_draws; skipped, with the reason, when None).
 
     Raises
     ------
@@ -131,7 +136,7 @@ def prepare(
     table = (
         None
         if store is None
-        else load_table_covariances(store, reader.sequence, config_hash, engine_name)
+        else load_table_covariances(store, reader.sequence, config_hash, engine_name, map_draws)
     )
     if regime is not None and table is not None:
         check_regime(
@@ -147,8 +152,10 @@ def prepare(
     ]
     if table is not None:
         for factor in settings.floor_sensitivity:
-            oracle = table_strategy("oracle", table, reader.sequence, measured, floor * factor)
-            covariances.append(replace(oracle, name=f"oracle_floor_x{factor:g}"))
+            oracle = table_strategy(
+                "oracle_own_map", table, reader.sequence, measured, floor * factor
+            )
+            covariances.append(replace(oracle, name=f"{FLOOR_ROW_PREFIX}{factor:g}"))
     return prepare_sequence(reader, frames, localizer, motion, covariances, settings)
 
 

@@ -3,17 +3,28 @@
 Every strategy gives covariances in the twist order [u; omega], as a right perturbation in the
 scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's convention.
 
-    fixed      the mean of the sequence's Monte Carlo covariances (the table's ``cov``, the
-               paper's uncentred Y) over all its rows for the config hash: one matrix for every
-               frame, the paper's "fixed covariance"
-    fixed_predicted  the mean of the predictor's covariances over the measured frames: the
-               fixed covariance as the paper's last sentence reads it (needs no Monte Carlo
-               covariance of the test sequence)
+    fixed      the mean of the TRAINING split's Monte Carlo covariances (the table's ``cov``,
+               the paper's uncentred Y) for the config hash and engine: one matrix for every
+               frame, the paper's "fixed covariance" as a deployed system can have it (it reads
+               no row of the evaluated sequence)
+    fixed_test_mean  the mean of the evaluated sequence's own Monte Carlo covariances: the
+               fixed covariance read as the paper's sequence mean; a reference, not deployable
+    fixed_predicted  the mean of the predictor's covariances over the measured frames
     predicted  a CovariancePredictor (`neucov.learning.SequencePredictor` over a logged model,
-               or any object with ``predict(sequence, frames)``); a hybrid predictor (its
-               ``closed_form_input`` set) predicts online instead, from each scan and the
-               closed form at the ICP result the filter just got (``predict_at``)
-    oracle     each frame's own Monte Carlo covariance from the table
+               or any object with ``predict(sequence, frames)``), times the model's calibration
+               scale (its ``calibration_scale``, fitted on validation drives; 1 when it has
+               none); a hybrid predictor (its ``closed_form_input`` set) predicts online
+               instead, from each scan and the closed form at the ICP result the filter just got
+               (``predict_at``)
+    predicted_uncalibrated  the same without the calibration scale
+    untrained  the learned model's starting point (the predictor's ``untrained``: for a hybrid
+               the initial blend of the calibrated closed form and the training mean, for a
+               model trained from scratch its initialisation), evaluated as "predicted" is
+    oracle_own_map  each frame's own Monte Carlo covariance from the table, over all map draws:
+               it includes draw 0, the map the filter localizes against, so it partly knows the
+               measurement's own error (neucov.evaluation.draws)
+    oracle_other_draws  each frame's uncentred Monte Carlo covariance over the trials whose map
+               draw is not the filter's (the trials table): the honest ceiling
     hessian    the table's closed-form ``cov_hessian`` of each frame (at ground truth: a reference)
     censi      the table's closed-form ``cov_censi`` of each frame (at ground truth: a reference)
     hessian_icp, censi_icp  the same closed forms at each ICP result, as a deployed system has
@@ -47,9 +58,47 @@ from neucov.kalman.kalman_config import Strategy
 from neucov.store import CovarianceStore
 
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
-_TABLE_COLUMNS = {"oracle": "cov", "hessian": "cov_hessian", "censi": "cov_censi"}
+_TABLE_COLUMNS = {
+    "oracle_own_map": "cov",
+    "oracle_other_draws": "cov_other_draws",
+    "hessian": "cov_hessian",
+    "censi": "cov_censi",
+}
 #: Strategies computed at each ICP result while the filter runs: name -> closed-form method.
 AT_ICP_RESULT = {"hessian_icp": "hessian", "censi_icp": "censi"}
+#: Strategies the learned model gives: name -> (which model, calibrated).
+MODEL_STRATEGIES = {
+    "predicted": ("trained", True),
+    "predicted_uncalibrated": ("trained", False),
+    "untrained": ("untrained", True),
+}
+#: The strategies that need the covariance model.
+NEEDS_MODEL = frozenset({*MODEL_STRATEGIES, "fixed_predicted"})
+#: The prefix of the floor-sensitivity rows: the own-map oracle with the floor times a factor.
+FLOOR_ROW_PREFIX = "oracle_own_map_floor_x"
+#: A reader's label of each strategy (a table may use its own).
+LABELS = {
+    "icp_only": "ICP only",
+    "fixed": "Fixed covariance (training mean)",
+    "fixed_test_mean": "Fixed covariance (test drive's own mean, not deployable)",
+    "fixed_predicted": "Fixed covariance (mean of the predicted)",
+    "predicted": "Predicted covariance (calibrated)",
+    "predicted_uncalibrated": "Predicted covariance (uncalibrated)",
+    "untrained": "Learned model's starting point (untrained)",
+    "oracle_own_map": "Oracle, knows the filter's own map error",
+    "oracle_other_draws": "Oracle from the other map draws (honest ceiling)",
+    "hessian": "Hessian at ground truth (reference)",
+    "censi": "Censi at ground truth (reference)",
+    "hessian_icp": "Hessian at the ICP result",
+    "censi_icp": "Censi at the ICP result",
+}
+
+
+def strategy_label(strategy: str) -> str:
+    """The label of a strategy (floor-sensitivity rows: ``oracle_own_map_floor_x<f>``)."""
+    if strategy.startswith(FLOOR_ROW_PREFIX):
+        return f"{LABELS['oracle_own_map']}, floor x{strategy[len(FLOOR_ROW_PREFIX) :]}"
+    return LABELS.get(strategy, strategy)
 
 
 @runtime_checkable
@@ -71,6 +120,8 @@ class StrategyCovariances:
     floor : (6,) variances the online covariances get added, as every other strategy's.
     correction : for a hybrid model, (frame, closed form) -> its covariance of the frame: the
         online closed form goes through it before the floor.
+    scale : factor on the online covariances before the floor (a model's calibration times the
+        kalman ``covariance_scale``).
     """
 
     name: str
@@ -84,31 +135,90 @@ class StrategyCovariances:
 
 @dataclass(frozen=True)
 class TableCovariances:
-    """The covariances table's rows of one sequence: frame -> (6, 6) for each column."""
+    """The covariances table's rows of one sequence: frame -> (6, 6) for each column, and what
+    the table-based strategies need beside them.
+
+    train_mean : (6, 6) mean ``cov`` of the training split's rows (same config hash and engine),
+        or None when there are none (``fixed`` is then skipped with ``train_skipped``).
+    cov_other_draws : (F, 6, 6) each frame's covariance over the trials not on the filter's map
+        (neucov.evaluation.draws), NaN where a frame has too few; None with ``other_skipped``.
+    """
 
     frames: np.ndarray
     cov: np.ndarray
     cov_hessian: np.ndarray
     cov_censi: np.ndarray
     regimes: tuple[str | None, ...] = ()
+    train_mean: np.ndarray | None = None
+    n_train: int = 0
+    train_skipped: str | None = "the training split's rows were not read"
+    cov_other_draws: np.ndarray | None = None
+    other_skipped: str | None = "the trials were not read (map_draws not given)"
 
 
 def load_table_covariances(
-    store: CovarianceStore, sequence: str, config_hash: str, engine: str
+    store: CovarianceStore,
+    sequence: str,
+    config_hash: str,
+    engine: str,
+    map_draws: int | None = None,
 ) -> TableCovariances:
-    """One sequence's rows of ``config_hash`` and ``engine`` from the covariance store."""
+    """One sequence's rows of ``config_hash`` and ``engine`` from the covariance store, the
+    training split's mean covariance, and (with ``map_draws``, the configuration's
+    ``local_map.map_draws``) each frame's covariance over the trials of the other map draws."""
     rows = store.rows(config_hash, engine, sequence=sequence)
 
     def stack(values) -> np.ndarray:
         return np.array(list(values), dtype=float).reshape(-1, 6, 6)
 
+    frames = np.array([r.frame for r in rows], dtype=int)
+    train = store.rows(config_hash, engine, split="train")
+    train_mean, train_skipped = None, None
+    if train:
+        train_mean = stack(r.Y for r in train).mean(axis=0)
+    else:
+        train_skipped = f"no training-split rows for config hash {config_hash} and engine {engine}"
+    other, other_skipped = _other_draws(store, sequence, config_hash, engine, frames, map_draws)
     return TableCovariances(
-        np.array([r.frame for r in rows], dtype=int),
+        frames,
         stack(r.Y for r in rows),
         stack(r.Y_hessian for r in rows),
         stack(r.Y_censi for r in rows),
         tuple(r.regime for r in rows),
+        train_mean,
+        len(train),
+        train_skipped,
+        other,
+        other_skipped,
     )
+
+
+def _other_draws(
+    store: CovarianceStore,
+    sequence: str,
+    config_hash: str,
+    engine: str,
+    frames: np.ndarray,
+    map_draws: int | None,
+) -> tuple[np.ndarray | None, str | None]:
+    from neucov.evaluation.draws import FILTER_DRAW, draw_covariances, load_trial_errors
+
+    if map_draws is None:
+        return None, "the trials were not read (map_draws not given)"
+    if map_draws < 2:
+        return None, (
+            "one map draw: every trial ran on the filter's own map, so there are no other draws"
+        )
+    if "trials" not in store.tables:
+        return None, "the covariance store names no trials table"
+    errors = load_trial_errors(store, config_hash, engine, [sequence])
+    if not len(errors):
+        return None, (
+            f"no trial rows for sequence {sequence} (config hash {config_hash}, engine "
+            f"{engine}; generation.store_trials off?)"
+        )
+    C, _ = draw_covariances(frames, errors, map_draws, exclude=(FILTER_DRAW,))
+    return C, None
 
 
 def check_positive_definite(
@@ -177,20 +287,30 @@ def table_strategy(
     frames: Sequence[int],
     floor: np.ndarray | None = None,
 ) -> StrategyCovariances:
-    """A covariance strategy from the table: "fixed", "oracle", "hessian" or "censi".
+    """A covariance strategy from the table: "fixed", "fixed_test_mean", "oracle_own_map",
+    "oracle_other_draws", "hessian" or "censi".
 
     floor : (6,) variances added to every covariance (module docstring), or None.
     """
+    if name == "fixed":
+        if table.train_mean is None:
+            return StrategyCovariances(name, None, table.train_skipped)
+        C = np.broadcast_to(table.train_mean, (len(frames), 6, 6)).copy()
+        return StrategyCovariances(
+            name, check_positive_definite(name, sequence, frames, _floored(C, floor))
+        )
     if len(table.frames) == 0:
         return StrategyCovariances(
             name, None, f"no rows for sequence {sequence} in the covariances table"
         )
-    if name == "fixed":
+    if name == "fixed_test_mean":
         mean = table.cov.mean(axis=0)
         C = np.broadcast_to(mean, (len(frames), 6, 6)).copy()
         return StrategyCovariances(
             name, check_positive_definite(name, sequence, frames, _floored(C, floor))
         )
+    if name == "oracle_other_draws" and table.cov_other_draws is None:
+        return StrategyCovariances(name, None, table.other_skipped)
     column = getattr(table, _TABLE_COLUMNS[name])
     index = {int(f): i for i, f in enumerate(table.frames)}
     missing = [int(f) for f in frames if int(f) not in index]
@@ -201,6 +321,15 @@ def table_strategy(
             f"{len(missing)} of {len(frames)} measured frames have no covariance row "
             f"(first {missing[:5]})",
         )
+    if name == "oracle_other_draws":
+        short = [int(f) for f in frames if not np.isfinite(column[index[int(f)]]).all()]
+        if short:
+            return StrategyCovariances(
+                name,
+                None,
+                f"{len(short)} of {len(frames)} measured frames have fewer than two trials off "
+                f"the filter's map (first {short[:5]})",
+            )
     C = column[[index[int(f)] for f in frames]]
     return StrategyCovariances(
         name, check_positive_definite(name, sequence, frames, _floored(C, floor))
@@ -212,25 +341,78 @@ def predicted_strategy(
     sequence: str,
     frames: Sequence[int],
     floor: np.ndarray | None = None,
+    name: str = "predicted",
+    cache: dict[int, StrategyCovariances] | None = None,
 ) -> StrategyCovariances:
-    """The "predicted" strategy: the predictor's covariances plus the floor, checked.
+    """A model strategy (``name`` in MODEL_STRATEGIES: "predicted", "predicted_uncalibrated",
+    "untrained"): the model's covariances, times its calibration scale where the strategy is
+    calibrated, plus the floor, checked. A hybrid model's covariances are computed online, at
+    each ICP result. ``cache`` (id(model) -> its raw predictions) spares a second inference
+    when several strategies use one model.
 
     Raises
     ------
     NeucovError : the predictor raised (the message names it, the sequence and the cause).
     DataError : its output has the wrong shape or is not positive definite.
     """
-    raw = raw_predictions(predictor, sequence, frames)
+    model, calibrated = _model_of(name, predictor)
+    if model is None:
+        return StrategyCovariances(name, None, calibrated)
+    scale = calibration_scale(model) if calibrated is True else 1.0
+    hybrid = getattr(model, "closed_form_input", None)
+    if hybrid is not None:
+        return StrategyCovariances(
+            name,
+            None,
+            at_icp_result=hybrid,
+            floor=floor,
+            correction=lambda frame, C: model.predict_at(sequence, frame, C),
+            scale=scale,
+        )
+    raw = _cached_raw(model, sequence, frames, name, cache)
     if raw.covariances is None:
-        return raw
+        return replace(raw, name=name)
     return StrategyCovariances(
-        "predicted",
-        check_positive_definite("predicted", sequence, frames, _floored(raw.covariances, floor)),
+        name,
+        check_positive_definite(name, sequence, frames, _floored(scale * raw.covariances, floor)),
     )
 
 
+def _cached_raw(model, sequence, frames, name, cache) -> StrategyCovariances:
+    if cache is None:
+        return raw_predictions(model, sequence, frames, name)
+    if id(model) not in cache:
+        cache[id(model)] = raw_predictions(model, sequence, frames, name)
+    return cache[id(model)]
+
+
+def calibration_scale(predictor) -> float:
+    """A model's calibration scale (its ``calibration_scale``; 1 when it has none)."""
+    scale = getattr(predictor, "calibration_scale", None)
+    scale = 1.0 if scale is None else float(scale)
+    if not (np.isfinite(scale) and scale > 0):
+        raise NeucovError(f"model {predictor!r}: calibration scale must be > 0, got {scale}")
+    return scale
+
+
+def _model_of(name: str, predictor) -> tuple[object | None, bool | str]:
+    """(the model a model strategy evaluates, whether calibrated), or (None, why skipped)."""
+    which, calibrated = MODEL_STRATEGIES[name]
+    if predictor is None:
+        return None, "no covariance predictor (model) given"
+    if which == "untrained":
+        initial = getattr(predictor, "untrained", None)
+        if initial is None:
+            return None, "the model carries no initial weights (logged before they were stored)"
+        return initial, calibrated
+    return predictor, calibrated
+
+
 def raw_predictions(
-    predictor: CovariancePredictor | None, sequence: str, frames: Sequence[int]
+    predictor: CovariancePredictor | None,
+    sequence: str,
+    frames: Sequence[int],
+    name: str = "predicted",
 ) -> StrategyCovariances:
     """The predictor's covariances as they come (no floor, not checked), or why there are none.
 
@@ -239,15 +421,15 @@ def raw_predictions(
     NeucovError : the predictor raised (the message names it, the sequence and the cause).
     """
     if predictor is None:
-        return StrategyCovariances("predicted", None, "no covariance predictor (model) given")
+        return StrategyCovariances(name, None, "no covariance predictor (model) given")
     try:
         C = predictor.predict(sequence, list(frames))
     except Exception as exc:
         raise NeucovError(
-            f"strategy 'predicted', sequence {sequence}: predictor {type(predictor).__name__} "
+            f"strategy {name!r}, sequence {sequence}: predictor {type(predictor).__name__} "
             f"failed on {len(frames)} frames: {type(exc).__name__}: {exc}"
         ) from exc
-    return StrategyCovariances("predicted", np.asarray(C, dtype=float))
+    return StrategyCovariances(name, np.asarray(C, dtype=float))
 
 
 def scale_strategy(
@@ -259,13 +441,14 @@ def scale_strategy(
 ) -> StrategyCovariances:
     """The strategy with its covariances times ``scale`` before the floor (kalman
     ``covariance_scale``): C' = scale (C - floor) + floor for covariances given up front, the
-    online ones scaled as they are computed. A skipped strategy stays as it is."""
+    online ones scaled as they are computed (on top of a model's calibration). A skipped
+    strategy stays as it is."""
     if scale == 1.0 or strategy.skipped is not None:
         return strategy
     if not scale > 0:
         raise NeucovError(f"strategy {strategy.name!r}: covariance scale must be > 0, got {scale}")
     if strategy.covariances is None:
-        return replace(strategy, scale=scale)
+        return replace(strategy, scale=strategy.scale * scale)
     F = 0.0 if floor is None else np.diag(np.asarray(floor, dtype=float))
     C = scale * (strategy.covariances - F) + F
     return replace(
@@ -289,47 +472,12 @@ def build_strategies(
     if unknown:
         raise NeucovError(f"unknown covariance strategies {unknown}; known: {list(STRATEGIES)}")
     out = []
-    predicted = None
-    hybrid = getattr(predictor, "closed_form_input", None)
-    if ("predicted" in names or "fixed_predicted" in names) and hybrid is None:
-        predicted = raw_predictions(predictor, sequence, frames)
+    cache: dict[int, StrategyCovariances] = {}
     for name in names:
-        if name == "predicted" and hybrid is not None:
-            out.append(
-                StrategyCovariances(
-                    name,
-                    None,
-                    at_icp_result=hybrid,
-                    floor=floor,
-                    correction=lambda frame, C: predictor.predict_at(sequence, frame, C),
-                )
-            )
-        elif name == "fixed_predicted" and hybrid is not None:
-            out.append(
-                StrategyCovariances(
-                    name, None, "a hybrid model predicts at each ICP result, not per sequence"
-                )
-            )
-        elif name == "predicted":
-            C = predicted.covariances
-            out.append(
-                StrategyCovariances("predicted", None, predicted.skipped)
-                if C is None
-                else StrategyCovariances(
-                    "predicted", check_positive_definite(name, sequence, frames, _floored(C, floor))
-                )
-            )
+        if name in MODEL_STRATEGIES:
+            out.append(predicted_strategy(predictor, sequence, frames, floor, name, cache))
         elif name == "fixed_predicted":
-            C = predicted.covariances
-            if C is None:
-                out.append(StrategyCovariances(name, None, predicted.skipped))
-                continue
-            mean = np.broadcast_to(C.mean(axis=0), C.shape).copy()
-            out.append(
-                StrategyCovariances(
-                    name, check_positive_definite(name, sequence, frames, _floored(mean, floor))
-                )
-            )
+            out.append(_fixed_predicted(predictor, sequence, frames, floor, cache))
         elif name in AT_ICP_RESULT:
             out.append(StrategyCovariances(name, None, at_icp_result=AT_ICP_RESULT[name],
                                            floor=floor))  # fmt: skip
@@ -338,3 +486,22 @@ def build_strategies(
         else:
             out.append(table_strategy(name, table, sequence, frames, floor))
     return out
+
+
+def _fixed_predicted(
+    predictor, sequence: str, frames: Sequence[int], floor: np.ndarray | None, cache=None
+) -> StrategyCovariances:
+    """The mean of the (calibrated) predicted covariances over the measured frames."""
+    name = "fixed_predicted"
+    if predictor is not None and getattr(predictor, "closed_form_input", None) is not None:
+        return StrategyCovariances(
+            name, None, "a hybrid model predicts at each ICP result, not per sequence"
+        )
+    raw = _cached_raw(predictor, sequence, frames, name, cache)
+    if raw.covariances is None:
+        return replace(raw, name=name)
+    C = calibration_scale(predictor) * raw.covariances
+    mean = np.broadcast_to(C.mean(axis=0), C.shape).copy()
+    return StrategyCovariances(
+        name, check_positive_definite(name, sequence, frames, _floored(mean, floor))
+    )

@@ -19,7 +19,8 @@ from neucov.sections import _Section
 MeasurementMode = Literal["shared", "closed_loop"]
 #: The measurement covariances a filter can be fed (neucov.evaluation.strategies builds them).
 Strategy = Literal[
-    "fixed", "fixed_predicted", "predicted", "oracle", "hessian", "censi", "hessian_icp",
+    "fixed", "fixed_test_mean", "fixed_predicted", "predicted", "predicted_uncalibrated",
+    "untrained", "oracle_own_map", "oracle_other_draws", "hessian", "censi", "hessian_icp",
     "censi_icp",
 ]  # fmt: skip
 
@@ -28,7 +29,10 @@ class _Measurements(_Section):
     """The kalman section's first keys: which measurements, which strategies, how many seeds."""
 
     measurement_mode: MeasurementMode = "shared"
-    strategies: tuple[Strategy, ...] = ("fixed", "predicted", "oracle", "hessian", "censi")
+    strategies: tuple[Strategy, ...] = (
+        "fixed", "fixed_test_mean", "untrained", "predicted", "oracle_own_map",
+        "oracle_other_draws", "hessian", "censi",
+    )  # fmt: skip
     seeds: tuple[int, ...] = ()
 
 
@@ -47,8 +51,9 @@ class KalmanConfig(ImuNoise, _Measurements):
     errors; the filter starts at the ground-truth pose and velocity (biases: estimate_biases).
     ``cov_floor_m``, ``cov_floor_rad``: standard deviations of the floor added to every
     strategy's measurement covariance (neucov.evaluation.strategies explains why); 0 disables it.
-    ``floor_sensitivity``: factors of the floor for extra rows of the oracle strategy (e.g.
-    (0.1, 10.0)), so a reader sees how much the floor decides. ``covariance_scale``: strategy
+    ``floor_sensitivity``: factors of the floor for extra rows of the oracle_own_map strategy
+    (``oracle_own_map_floor_x<f>``, e.g. (0.1, 10.0)), so a reader sees how much the floor
+    decides. ``covariance_scale``: strategy
     -> a factor on its covariances before the floor (default 1), a filter setting to choose on
     a validation sequence like the IMU noise (a covariance that describes ICP's error is not the
     one a filter with white measurement noise does best with when the errors are correlated
