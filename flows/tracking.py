@@ -348,16 +348,35 @@ def model_regime(model_uri: str) -> str | None:
 
 
 def load_scan_model(model_uri: str) -> ScanCovarianceModel:
-    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out)."""
+    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out), with
+    its validation calibration scale and its initial state (`untrained_scan_model`)."""
     model = mlflow.pyfunc.load_model(model_uri)
     wrapped = model.unwrap_python_model()
+    weights = getattr(wrapped, "weights", None)
+    regime = model_regime(model_uri)
     return ScanCovarianceModel(
         model_uri,
-        model_regime(model_uri),
+        regime,
         lambda raw, closed_forms=None: np.asarray(
             model.predict(scans_frame(raw, closed_forms))
         ).reshape(-1, 6, 6),
-        getattr(getattr(wrapped, "weights", None), "closed_form_input", None),
+        getattr(weights, "closed_form_input", None),
+        getattr(weights, "calibration_scale", 1.0),
+        untrained_scan_model(model_uri, regime, weights),
+    )
+
+
+def untrained_scan_model(model_uri: str, regime: str | None, weights) -> ScanCovarianceModel | None:
+    """The logged model as initialised (its weights file's initial state), or None."""
+    initial = weights.initial() if weights is not None and hasattr(weights, "initial") else None
+    if initial is None:
+        return None
+    return ScanCovarianceModel(
+        f"{model_uri} (as initialised)",
+        regime,
+        lambda raw, closed_forms=None: initial.predict(raw, closed_forms),
+        initial.closed_form_input,
+        initial.calibration_scale,
     )
 
 
@@ -676,13 +695,20 @@ def track_training(
                 **learning.metrics_dict(trained.test, "test"),
             }
         )
+        log_training_outcome(trained)
         with tempfile.TemporaryDirectory() as tmp:
             for path in learning.training_plots(trained, data, Path(tmp), cfg.train.n_plot_scans):
                 mlflow.log_artifact(str(path), "plots")
         logged = log_covariance_model(trained.model, trained.preparer, name if register else None)
         mlflow.set_tag("neucov.model_uri", logged.model_uri)
         champion = False
-        if register and logged.version is not None:
+        if register and logged.version is not None and not trained.improved_over_init:
+            log.warning(
+                "%s version %s: no trained epoch beat the initialisation; %s is not moved",
+                name, logged.version, alias,
+            )  # fmt: skip
+            tag_version(name, logged.version, {"neucov.improved_over_init": "false"})
+        elif register and logged.version is not None:
             tag_version(
                 name,
                 logged.version,
@@ -702,6 +728,31 @@ def track_training(
     return TrainingRun(
         run_id, logged.model_uri, name if register else "", logged.version, champion, trained
     )
+
+
+def log_training_outcome(trained) -> None:
+    """Beside the best epoch: the validation numbers as initialised (``initial_val_kl``,
+    ``initial_val_score``), the tag ``improved_over_init``, and the calibration scales
+    (params ``calibration_scale``, ``calibration_scale_initial``; metric
+    ``val_mean_nees_uncalibrated``)."""
+    values = {
+        "initial_val_kl": trained.initial_val_kl,
+        "initial_val_score": trained.initial_val_score,
+        "best_val_score": trained.best_val_score,
+        "val_mean_nees_uncalibrated": trained.calibration.mean_nees_before,
+    }
+    log_metrics({k: v for k, v in values.items() if np.isfinite(v)})
+    mlflow.set_tag("improved_over_init", str(bool(trained.improved_over_init)).lower())
+    params = {
+        "calibration_scale": f"{trained.calibration.scale:.6g}",
+        "calibration_scale_initial": f"{trained.initial_calibration.scale:.6g}",
+        "calibration_block": trained.calibration.block,
+        "calibration_source": trained.calibration.source[:250],
+    }
+    try:
+        mlflow.log_params(params)
+    except mlflow.exceptions.MlflowException:  # a resumed run that calibrated anew
+        mlflow.set_tags({f"resumed.{k}": v for k, v in params.items()})
 
 
 @dataclass(frozen=True)

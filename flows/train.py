@@ -69,19 +69,30 @@ def train_covariance_model(
     )
     _link_mlflow_run(run.run_id)
     trained = run.trained
-    best = "as initialised" if trained.best_epoch < 0 else f"epoch {trained.best_epoch}"
+    if not trained.improved_over_init:
+        print(
+            f"WARNING: {trained.variant}: no trained epoch beat the initialisation (val score "
+            f"{trained.best_val_score:.4g} at epoch {trained.best_epoch + 1} against "
+            f"{trained.initial_val_score:.4g} as initialised); champion not moved"
+        )
     print(
-        f"{trained.variant}: best val KL {trained.best_val_kl:.4g} ({best}), "
+        f"{trained.variant}: best val KL {trained.best_val_kl:.4g} (epoch "
+        f"{trained.best_epoch + 1}; as initialised {trained.initial_val_kl:.4g}), "
         f"test KL {trained.test.mean_kl(spec.cfg.train.kl_direction):.4g} "
-        f"({spec.cfg.train.kl_direction}); {run.model_uri} version {run.version} "
-        f"champion {run.champion}"
+        f"({spec.cfg.train.kl_direction}); calibration scale {trained.calibration.scale:.4g} "
+        f"(validation mean NEES {trained.calibration.mean_nees_before:.3g} -> 6); "
+        f"{run.model_uri} version {run.version} champion {run.champion}"
     )
     return {
         "run_id": run.run_id,
         "model_uri": run.model_uri,
         "version": run.version,
         "champion": run.champion,
+        "best_epoch": trained.best_epoch,
         "best_val_kl": trained.best_val_kl,
+        "initial_val_kl": trained.initial_val_kl,
+        "improved_over_init": trained.improved_over_init,
+        "calibration_scale": trained.calibration.scale,
         "test_kl": trained.test.mean_kl(spec.cfg.train.kl_direction),
     }
 

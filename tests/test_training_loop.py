@@ -88,13 +88,13 @@ def test_early_stopping_returns_the_best_epoch_and_the_fitted_scale(splits, tmp_
     assert [line.split(":")[0] for line in lines] == [f"epoch {e + 1}/6" for e in range(len(kls))]
     assert all(f"val KL {kl:.4g}" in line for line, kl in zip(lines, kls, strict=True))
     assert all(" ETA " in line for line in lines)
-    # With patience 1 the run goes on while every epoch improves on the best so far, the model
-    # as initialised included, and stops at the first that does not.
-    scores = [result.initial_val.kl, *kls]
-    stop = next((e for e in range(len(kls)) if kls[e] >= min(scores[: e + 1])), None)
+    # With patience 1 the run goes on while every epoch improves on the best trained epoch so
+    # far and stops at the first that does not; the initialisation is no candidate.
+    stop = next((e for e in range(1, len(kls)) if kls[e] >= min(kls[:e])), None)
     assert len(kls) == (stop + 1 if stop is not None else s.epochs)
     assert result.stopped_early == (stop is not None and stop + 1 < s.epochs)
-    assert result.best_epoch == int(np.argmin(scores)) - 1 and result.best_val_kl == min(scores)
+    assert result.best_epoch == int(np.argmin(kls)) and result.best_val_kl == min(kls)
+    assert result.improved_over_init == (min(kls) < result.initial_val.kl)
     _, metrics, _ = evaluate_split(result.model, val, prep, s)
     assert metrics.kl == pytest.approx(result.best_val_kl, rel=1e-9)
     geo = np.exp(0.5 * np.log(np.diagonal(train.Y, axis1=1, axis2=2)).mean(axis=0))
@@ -106,30 +106,44 @@ def test_early_stopping_on_the_median_kl_keeps_the_epoch_of_the_lowest_median(sp
     prep = ScanPreparer(0.8)
     s = SETTINGS.model_copy(update=dict(epochs=5, patience=2, lr=0.05, early_stopping="median_kl"))
     result = fit(_model(), train, val, prep, s, tmp_path)
-    medians = [result.initial_val.kl_median, *(h.val.kl_median for h in result.history)]
-    best = int(np.argmin(medians)) - 1  # -1: the model as initialised
+    medians = [h.val.kl_median for h in result.history]
+    best = int(np.argmin(medians))
     assert result.best_epoch == best
-    kept = result.initial_val if best < 0 else result.history[best].val
-    assert result.best_val_kl == kept.kl  # reported: that epoch's mean KL
+    assert result.best_val_kl == result.history[best].val.kl  # reported: that epoch's mean KL
+    assert result.initial_val_score == result.initial_val.kl_median
     _, metrics, Y_hat = evaluate_split(result.model, val, prep, s)
     # The median is the per-scan KL's, against an independent KL (torch.distributions).
     floor = np.diag(RESOLUTION_VAR)
     per_scan = kl_reference(Y_hat.astype(np.float64) + floor, val.Y + floor)
     assert metrics.kl_median == pytest.approx(np.median(per_scan), rel=1e-4)
-    assert metrics.kl_median == pytest.approx(medians[best + 1], rel=1e-9)
+    assert metrics.kl_median == pytest.approx(medians[best], rel=1e-9)
 
 
-def test_a_run_that_only_gets_worse_keeps_the_model_as_initialised(splits, tmp_path):
+def test_a_run_that_only_gets_worse_says_so_and_keeps_its_best_trained_epoch(
+    splits, tmp_path, caplog
+):
     """A learning rate that makes every epoch worse than the start (0.5 here, where 0.05
-    improves): early stopping keeps the initialisation."""
+    improves): the best epoch is still a trained one (never the initialisation), the run warns
+    and flags it, and the initialisation's state and score are kept beside it."""
     train, val = splits
     prep = ScanPreparer(0.8)
     s = SETTINGS.model_copy(update=dict(epochs=2, patience=2, lr=0.5))
-    result = fit(_model(), train, val, prep, s, tmp_path)
-    assert all(h.val.kl > result.initial_val.kl for h in result.history)
-    assert result.best_epoch == -1 and result.best_val_kl == result.initial_val.kl
+    model = _model()
+    with caplog.at_level("WARNING", logger="neucov.learning.loop"):
+        result = fit(model, train, val, prep, s, tmp_path)
+    kls = [h.val.kl for h in result.history]
+    assert all(kl > result.initial_val.kl for kl in kls)
+    assert result.best_epoch == int(np.argmin(kls)) >= 0
+    assert result.best_val_kl == min(kls) and not result.improved_over_init
+    assert any("NO TRAINED EPOCH BEAT THE INITIALISATION" in r.getMessage() for r in caplog.records)
     _, metrics, _ = evaluate_split(result.model, val, prep, s)
-    assert metrics.kl == pytest.approx(result.initial_val.kl, rel=1e-9)
+    assert metrics.kl == pytest.approx(min(kls), rel=1e-9)
+    # The initial state scores what the run measured before its first epoch.
+    start = _model()
+    start.load_state_dict(result.initial_state)
+    _, initial, _ = evaluate_split(start, val, prep, s)
+    assert initial.kl == pytest.approx(result.initial_val.kl, rel=1e-9)
+    assert ckpt.load_checkpoint(tmp_path / "init.pt")["epoch"] == -1
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):

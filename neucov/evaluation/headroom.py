@@ -4,7 +4,7 @@
 
 0 is the deployable fixed covariance (the training split's mean), 1 is the honest ceiling, the
 per-scan Monte Carlo covariance from the map draws the filter does not use
-(neucov.evaluation.draws); a strategy below 0 is worse than fixed, one above 1 knows more than a
+(neucov.draws); a strategy below 0 is worse than fixed, one above 1 knows more than a
 predictor can (oracle_own_map, which holds the filter's own map error, is above 1).
 
 The ADEs are means over the runs (sequence, seed) in which fixed, the ceiling and the strategy

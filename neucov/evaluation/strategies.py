@@ -22,7 +22,7 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
                model trained from scratch its initialisation), evaluated as "predicted" is
     oracle_own_map  each frame's own Monte Carlo covariance from the table, over all map draws:
                it includes draw 0, the map the filter localizes against, so it partly knows the
-               measurement's own error (neucov.evaluation.draws)
+               measurement's own error (neucov.draws)
     oracle_other_draws  each frame's uncentred Monte Carlo covariance over the trials whose map
                draw is not the filter's (the trials table): the honest ceiling
     hessian    the table's closed-form ``cov_hessian`` of each frame (at ground truth: a reference)
@@ -141,7 +141,7 @@ class TableCovariances:
     train_mean : (6, 6) mean ``cov`` of the training split's rows (same config hash and engine),
         or None when there are none (``fixed`` is then skipped with ``train_skipped``).
     cov_other_draws : (F, 6, 6) each frame's covariance over the trials not on the filter's map
-        (neucov.evaluation.draws), NaN where a frame has too few; None with ``other_skipped``.
+        (neucov.draws), NaN where a frame has too few; None with ``other_skipped``.
     """
 
     frames: np.ndarray
@@ -201,7 +201,7 @@ def _other_draws(
     frames: np.ndarray,
     map_draws: int | None,
 ) -> tuple[np.ndarray | None, str | None]:
-    from neucov.evaluation.draws import FILTER_DRAW, draw_covariances, load_trial_errors
+    from neucov.draws import FILTER_DRAW, draw_covariances, load_trial_errors
 
     if map_draws is None:
         return None, "the trials were not read (map_draws not given)"

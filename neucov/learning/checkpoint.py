@@ -101,21 +101,26 @@ WEIGHTS = "weights"
 
 
 def save_weights(model, preparer, path: Path) -> Path:
-    """weights.pt: network spec, CPU state dict and the scan preparation (a `ScanPreparer`)."""
+    """weights.pt: network spec, CPU state dict and the scan preparation (a `ScanPreparer`);
+    with them, when training set them on the model, its validation calibration
+    (``calibration``) and its state as initialised (``initial_state_dict``)."""
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    torch.save(
-        {
-            "spec": model.spec(),
-            "state_dict": state,
-            "preparer": {"scan_voxel_m": preparer.scan_voxel_m, "n_points": preparer.n_points},
-        },
-        path,
-    )
+    blob = {
+        "spec": model.spec(),
+        "state_dict": state,
+        "preparer": {"scan_voxel_m": preparer.scan_voxel_m, "n_points": preparer.n_points},
+    }
+    if getattr(model, "calibration", None) is not None:
+        blob["calibration"] = model.calibration
+    if getattr(model, "initial_state", None) is not None:
+        blob["initial_state_dict"] = {k: v.detach().cpu() for k, v in model.initial_state.items()}
+    torch.save(blob, path)
     return path
 
 
 def load_weights(path: Path):
-    """(CovarianceNet in eval mode, ScanPreparer) from a weights.pt."""
+    """(CovarianceNet in eval mode, ScanPreparer) from a weights.pt; the model's
+    ``calibration`` and ``initial_state`` are the file's (None when it has none)."""
     from neucov.learning.data import ScanPreparer
     from neucov.learning.model import model_from_spec
 
@@ -125,4 +130,6 @@ def load_weights(path: Path):
     model = model_from_spec(blob["spec"])
     model.load_state_dict(blob["state_dict"])
     model.eval()
+    model.calibration = blob.get("calibration")
+    model.initial_state = blob.get("initial_state_dict")
     return model, ScanPreparer(**blob["preparer"])

@@ -233,12 +233,15 @@ class SplitData:
 
 @dataclass(frozen=True)
 class TrainingData:
-    """The three splits and what was left out of them."""
+    """The three splits and what was left out of them. ``val_icp_errors``: per validation scan
+    (in the split's order) ICP's errors on the filter's own map, (n_k, 6) [u; omega], for the
+    calibration (neucov.learning.calibration); None when not read."""
 
     splits: dict[str, SplitData]
     skipped: dict[str, SkipReport]
     config_hash: str | None
     table_version: int | None = None
+    val_icp_errors: tuple[np.ndarray, ...] | None = None
 
     def __getitem__(self, split: str) -> SplitData:
         return self.splits[split]

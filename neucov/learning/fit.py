@@ -8,6 +8,7 @@ and logs the result.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ import torch
 from neucov.config import NeucovConfig, stable_hash
 from neucov.icp.factory import engine_name
 from neucov.learning import checkpoint as ckpt
+from neucov.learning.calibration import Calibration, fit_calibration
 from neucov.learning.data import ScanPreparer, TrainingData, load_training_data
 from neucov.learning.inference import choose_device, predict_covariances
 from neucov.learning.loop import EpochRecord, evaluate_split, fit
@@ -35,8 +37,15 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainedModel:
-    """What a training run produced: the best model (on the CPU), its scan preparation and its
-    numbers. ``Y_test`` are its predictions of the test split, in the split's order."""
+    """What a training run produced: the best trained model (on the CPU), its scan preparation
+    and its numbers. ``Y_test`` are its predictions of the test split, in the split's order.
+    ``best_epoch`` is a trained epoch (0-based), never the initialisation, whose validation
+    numbers are ``initial_val`` / ``initial_val_kl`` (mean KL) / ``initial_val_score`` (the
+    early-stopping score); ``improved_over_init`` False says no trained epoch beat it.
+    ``calibration`` (and ``initial_calibration``, the model as initialised) is the scale fitted
+    on the validation drives' ICP errors (neucov.learning.calibration); the model carries both
+    and its initial weights (``model.calibration``, ``model.initial_state``) into its weights
+    file."""
 
     model: CovarianceNet
     preparer: ScanPreparer
@@ -52,6 +61,13 @@ class TrainedModel:
     checkpoint_dir: Path
     warm_start: WarmStart | None
     device: str
+    initial_val: CovarianceMetrics | None = None
+    initial_val_kl: float = float("nan")
+    initial_val_score: float = float("nan")
+    best_val_score: float = float("nan")
+    improved_over_init: bool = True
+    calibration: Calibration = Calibration()
+    initial_calibration: Calibration = Calibration()
 
 
 def preparer_for(cfg: NeucovConfig) -> ScanPreparer:
@@ -93,13 +109,41 @@ def load_data(
     configured table version (``train.table_version``, None: the newest)."""
     if cfg.train.table_version is not None:
         store = store.at_version(cfg.train.table_version)
-    return load_training_data(
+    data = load_training_data(
         store,
         reader_for,
         preparer_for(cfg),
         cfg.result_hash(),
         engine_name(cfg.icp),
         closed_form=closed_form_column(cfg),
+    )
+    if "val" not in data.splits:
+        return data
+    errors = validation_icp_errors(store, cfg, data["val"].targets)
+    return dataclasses.replace(data, val_icp_errors=errors)
+
+
+def validation_icp_errors(
+    store: CovarianceStore, cfg: NeucovConfig, targets
+) -> tuple[np.ndarray, ...] | None:
+    """Per target (sequence, frame) the errors of its trials on the filter's own map (draw 0 of
+    ``local_map.map_draws``, neucov.draws), (n_k, 6) [u; omega]; None when the store has no
+    trials of this configuration (generation.store_trials off)."""
+    from neucov.draws import FILTER_DRAW, load_trial_errors, map_draw
+
+    if "trials" not in store.tables or not targets:
+        return None
+    sequences = sorted({t.sequence for t in targets})
+    errors = load_trial_errors(store, cfg.result_hash(), engine_name(cfg.icp), sequences)
+    if not len(errors):
+        return None
+    own = errors.select(map_draw(errors.trial, cfg.local_map.map_draws) == FILTER_DRAW)
+    by_scan: dict[tuple[str, int], list[np.ndarray]] = {}
+    for seq, frame, xi in zip(own.sequence, own.frame, own.xi_err, strict=True):
+        by_scan.setdefault((str(seq), int(frame)), []).append(xi)
+    return tuple(
+        np.array(by_scan.get((t.sequence, int(t.frame)), []), dtype=np.float64).reshape(-1, 6)
+        for t in targets
     )
 
 
@@ -178,6 +222,14 @@ def train_model(
         hybrid_base=cfg.model.hybrid_base,
     )
     _, test_metrics, Y_test = evaluate_split(result.model, data["test"], preparer, settings)
+    calibration, initial_calibration = calibrate(result, data, preparer, settings)
+    model = result.model
+    model.calibration = {
+        "trained": calibration.as_dict(),
+        "initial": initial_calibration.as_dict(),
+    }
+    model.initial_state = result.initial_state
+    kl_dir = settings.kl_direction
     return TrainedModel(
         model=result.model.cpu(),
         preparer=preparer,
@@ -193,7 +245,52 @@ def train_model(
         checkpoint_dir=Path(checkpoint_dir),
         warm_start=warm,
         device=str(device),
+        initial_val=result.initial_val,
+        initial_val_kl=(
+            float("nan") if result.initial_val is None else result.initial_val.mean_kl(kl_dir)
+        ),
+        initial_val_score=result.initial_val_score,
+        best_val_score=result.best_val_score,
+        improved_over_init=result.improved_over_init,
+        calibration=calibration,
+        initial_calibration=initial_calibration,
     )
+
+
+def calibrate(
+    result, data: TrainingData, preparer: ScanPreparer, settings
+) -> tuple[Calibration, Calibration]:
+    """The calibration of the trained model and of the model as initialised on the validation
+    drives' ICP errors (`data.val_icp_errors`); uncalibrated (scale 1, with the reason) when
+    there are none."""
+    import copy
+
+    errors = data.val_icp_errors
+    val = data["val"] if "val" in data.splits else None
+    if errors is None or val is None or not len(val) or not any(len(e) for e in errors):
+        none = Calibration(source="not calibrated: no validation trials on the filter's map")
+        log.warning("%s", none.source)
+        return none, none
+    source = "validation ICP errors on the filter's map (draw 0 trials)"
+    _, _, Y_val = evaluate_split(result.model, val, preparer, settings)
+    trained = fit_calibration(Y_val, errors, source)
+    initial = Calibration(source="not calibrated: no initial state")
+    if result.initial_state is not None:
+        start = copy.deepcopy(result.model)
+        start.load_state_dict(result.initial_state)
+        _, _, Y_init = evaluate_split(start, val, preparer, settings)
+        initial = fit_calibration(Y_init, errors, source)
+    log.info(
+        "calibration on %d validation scans (%d ICP errors): scale %.4g (mean NEES %.3g -> 6); "
+        "as initialised: scale %.4g (mean NEES %.3g)",
+        trained.n_scans,
+        trained.n_errors,
+        trained.scale,
+        trained.mean_nees_before,
+        initial.scale,
+        initial.mean_nees_before,
+    )
+    return trained, initial
 
 
 def training_plots(

@@ -31,6 +31,9 @@ from neucov.models import covariance_from_cholesky, fit_axis_scale
 
 log = logging.getLogger(__name__)
 
+#: The model as initialised (fitted scale and base, untrained weights), beside last.pt/best.pt.
+INIT = "init.pt"
+
 
 @dataclass(frozen=True)
 class EpochRecord:
@@ -47,10 +50,13 @@ class EpochRecord:
 
 @dataclass(frozen=True)
 class FitResult:
-    """The model holds the best epoch's weights: the lowest validation score (the mean or the
-    median KL, TrainConfig.early_stopping, in TrainConfig.kl_direction); ``best_val_kl`` is that
-    epoch's mean KL in the same direction. ``best_epoch`` -1: no epoch beat the model as
-    initialised, whose validation metrics are ``initial_val`` (None for a resumed run)."""
+    """The model holds the best trained epoch's weights: the lowest validation score (the mean
+    or the median KL, TrainConfig.early_stopping, in TrainConfig.kl_direction) among the epochs
+    that ran; ``best_val_kl`` is that epoch's mean KL in the same direction. The model as
+    initialised is never a candidate: its validation metrics are ``initial_val`` and its score
+    ``initial_val_score``, and ``improved_over_init`` says whether the best epoch beat it (a run
+    whose training only made the model worse says so instead of handing back its start).
+    ``initial_state`` is the state dict as initialised (fitted scale and base included)."""
 
     model: torch.nn.Module
     history: list[EpochRecord]
@@ -61,6 +67,10 @@ class FitResult:
     checkpoint_dir: Path
     extra: dict[str, Any] = field(default_factory=dict)
     initial_val: CovarianceMetrics | None = None
+    initial_val_score: float = float("nan")
+    best_val_score: float = float("nan")
+    improved_over_init: bool = True
+    initial_state: dict[str, torch.Tensor] | None = None
 
 
 def _loss(model, batch, s: TrainConfig):
@@ -96,21 +106,25 @@ def fit(
 
     Before the first epoch the head's per-axis scale is fitted on the training targets
     (`fit_axis_scale`) and a hybrid head's base (``hybrid_base``, `ModelConfig`); they are
-    buffers, saved with the weights. The model as initialised is scored on validation too
-    (best epoch -1 when no epoch beats it), so training never keeps weights worse than its
-    start. With ``resume`` and a ``last.pt`` in ``checkpoint_dir`` the run goes on after its
-    last finished epoch. ``checkpoint_extra`` is stored in every checkpoint (configuration,
-    MLflow run id).
+    buffers, saved with the weights. The model as initialised is scored on validation too and
+    kept (``init.pt``, FitResult.initial_state), but the best epoch is chosen among the trained
+    epochs only; when none beats the initialisation the run logs a warning and
+    FitResult.improved_over_init is False. With ``resume`` and a ``last.pt`` in
+    ``checkpoint_dir`` the run goes on after its last finished epoch. ``checkpoint_extra`` is
+    stored in every checkpoint (configuration, MLflow run id).
     """
     checkpoint_dir = Path(checkpoint_dir)
     device = model_device(model)
     optimiser = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     history: list[EpochRecord] = []
     initial_val: CovarianceMetrics | None = None
+    init_score = float("nan")
+    initial_state: dict[str, torch.Tensor] | None = None
     # best_score decides (the early_stopping criterion); best_kl is that epoch's mean KL, the
     # number every run reports, so runs stopped on different criteria stay comparable.
     start, best_score, best_kl, best_epoch, bad = 0, float("inf"), float("inf"), -1, 0
     last = checkpoint_dir / ckpt.LAST
+    init_path = checkpoint_dir / INIT
     if resume and last.is_file():
         state = ckpt.load_checkpoint(last)
         model.load_state_dict(state["model"])
@@ -123,6 +137,11 @@ def fit(
             state["bad_epochs"],
         )
         best_score = state.get("best_val_score", best_kl)
+        if state.get("initial_val") is not None:
+            initial_val = CovarianceMetrics(**state["initial_val"])
+            init_score = float(state.get("initial_val_score", float("nan")))
+        if init_path.is_file():
+            initial_state = ckpt.load_checkpoint(init_path)["model"]
         history = [_record_from_dict(h) for h in state["history"]]
         log.info("resumed from %s after epoch %d", last, state["epoch"])
     else:
@@ -143,14 +162,11 @@ def fit(
             else:
                 model.head.set_correction_scale(scale)
                 log.info("hybrid head starts at %.4g x the closed form (fitted on train)", scale)
+        initial_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        ckpt.save_atomic({"model": initial_state, "epoch": -1}, init_path)
         if len(val):
             _, initial_val, _ = evaluate_split(model, val, preparer, s)
             init_score = initial_val.score(s.kl_direction, s.early_stopping)
-            if math.isfinite(init_score):
-                best_score, best_kl = init_score, initial_val.mean_kl(s.kl_direction)
-                ckpt.save_atomic(
-                    {"model": model.state_dict(), "epoch": -1}, checkpoint_dir / ckpt.BEST
-                )
             log.info(
                 "as initialised: val KL %.4g, median %.4g (%s)",
                 initial_val.mean_kl(s.kl_direction),
@@ -194,7 +210,9 @@ def fit(
         )
         history.append(record)
         score = val_metrics.score(s.kl_direction, s.early_stopping)
-        if score < best_score:
+        # The first trained epoch is the best so far whatever its score (NaN included): the
+        # model handed back is always a trained one.
+        if score < best_score or best_epoch < 0:
             best_score, best_kl, best_epoch, bad = (
                 score,
                 val_metrics.mean_kl(s.kl_direction),
@@ -216,6 +234,8 @@ def fit(
                 "best_val_score": best_score,
                 "best_epoch": best_epoch,
                 "bad_epochs": bad,
+                "initial_val": None if initial_val is None else asdict(initial_val),
+                "initial_val_score": init_score,
                 "history": [asdict(h) for h in history],
                 "rng": ckpt.rng_states(),
                 **(checkpoint_extra or {}),
@@ -243,6 +263,18 @@ def fit(
         epoch += 1
     if (checkpoint_dir / ckpt.BEST).is_file():
         model.load_state_dict(ckpt.load_checkpoint(checkpoint_dir / ckpt.BEST)["model"])
+    improved = not (math.isfinite(init_score) and not best_score < init_score)
+    if not improved:
+        log.warning(
+            "NO TRAINED EPOCH BEAT THE INITIALISATION: best epoch %d scores %.4g (%s, %s) "
+            "against %.4g as initialised; the model is the best trained epoch, flagged "
+            "improved_over_init=false",
+            best_epoch + 1,
+            best_score,
+            s.early_stopping,
+            s.kl_direction,
+            init_score,
+        )
     return FitResult(
         model,
         history,
@@ -252,6 +284,10 @@ def fit(
         resumed_from,
         checkpoint_dir,
         initial_val=initial_val,
+        initial_val_score=init_score,
+        best_val_score=best_score,
+        improved_over_init=improved,
+        initial_state=initial_state,
     )
 
 

@@ -34,6 +34,11 @@ class CovarianceNet(nn.Module):
         self.backbone = self.registered.name
         self.net_config = net_config
         self.net: nn.Module = self.registered.network(net_config)
+        # Set by training, carried by the weights file (neucov.learning.checkpoint.save_weights):
+        # the validation calibration ({"trained": ..., "initial": ...}, neucov.learning.
+        # calibration) and the state dict as initialised (the "untrained" strategy's model).
+        self.calibration: dict[str, Any] | None = None
+        self.initial_state: dict[str, Tensor] | None = None
 
     @property
     def head(self) -> nn.Module:

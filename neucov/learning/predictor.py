@@ -24,12 +24,17 @@ class ScanCovarianceModel:
     regime it was trained under (None when not recorded); stages refuse a model of another
     regime. ``closed_form_input`` ("hessian" for a hybrid, None for scan-only): a hybrid's
     ``predict(scans, closed_forms)`` takes each scan's (6, 6) closed form at its ICP result.
+    ``calibration_scale``: the factor fitted on validation drives (1: none); the Kalman stage's
+    "predicted" strategy applies it. ``untrained``: the same model as initialised (None when
+    its weights file has no initial state).
     """
 
     uri: str
     regime: str | None
     predict: Callable[..., np.ndarray]
     closed_form_input: str | None = None
+    calibration_scale: float = 1.0
+    untrained: ScanCovarianceModel | None = None
 
 
 class SequencePredictor:
@@ -51,8 +56,14 @@ class SequencePredictor:
         self.model, self.batch_size = model, batch_size
         self.model_uri, self.regime = model.uri, model.regime
         self.closed_form_input = model.closed_form_input
+        self.calibration_scale = model.calibration_scale
         self._reader_for = reader_for
         self._readers: dict[str, object] = {}
+        self.untrained = (
+            None
+            if model.untrained is None
+            else SequencePredictor(model.untrained, reader_for, batch_size)
+        )
 
     def _reader(self, sequence: str):
         if sequence not in self._readers:
@@ -126,11 +137,34 @@ class WeightsModel:
     """A model read from a weights.pt: ``predict(raw scans)`` -> (B, 6, 6), each scan reduced
     exactly as in training, in batches of ``batch_size`` on the CPU."""
 
-    def __init__(self, path, batch_size: int = 8):
+    def __init__(self, path, batch_size: int = 8, state: str = "trained"):
         from neucov.learning.checkpoint import load_weights
 
+        self._path = path
         self.model, self.preparer = load_weights(path)
         self.batch_size = batch_size
+        self.state = state
+        calibration = self.model.calibration or {}
+        self.calibration = calibration.get(state)
+        self.has_initial_state = self.model.initial_state is not None
+        if state == "initial":
+            if not self.has_initial_state:
+                from neucov.errors import DataError
+
+                raise DataError("this weights file holds no initial state", path=path)
+            self.model.load_state_dict(self.model.initial_state)
+            self.model.eval()
+
+    @property
+    def calibration_scale(self) -> float:
+        """The validation calibration's scale of this state (1 when the file has none)."""
+        return 1.0 if self.calibration is None else float(self.calibration["scale"])
+
+    def initial(self) -> WeightsModel | None:
+        """The same weights file's model as initialised, or None when it holds none."""
+        if not self.has_initial_state:
+            return None
+        return WeightsModel(self._path, self.batch_size, "initial")
 
     @property
     def closed_form_input(self) -> str | None:
