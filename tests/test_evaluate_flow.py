@@ -64,8 +64,14 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
         "SELECT strategy, ade_m, imu_source, measurement_mode, skipped_reason, n_measured "
         "FROM kf_results ORDER BY strategy"
     ).fetchall()
-    assert {r[0]: r[1] for r in stored} == {s: r["ade_m"] for s, r in by.items()}
-    assert {r[2:5] for r in stored} == {("reader simulated", "shared", None)}
+    assert {r[0]: r[1] for r in stored} == pytest.approx(
+        {s: r["ade_m"] for s, r in by.items()}, nan_ok=True
+    )
+    # Every row here is split "test" but three: oracle_other_draws (the test profile has one
+    # map draw) and untrained (the table predictor has no initial state) are skipped.
+    assert {s for s, r in by.items() if r["skipped_reason"]} == {"untrained", "oracle_other_draws"}
+    assert {r[2:4] for r in stored} == {("reader simulated", "shared")}
+    assert {r[0] for r in stored if r[4] is not None} == {"untrained", "oracle_other_draws"}
     assert all(0 < r[5] <= FRAMES[1] - FRAMES[0] + 1 for r in stored)
 
     reports = catalog.path("reports") / "kalman" / rows[0]["config_hash"]
@@ -91,7 +97,7 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
     after = sorted(p for p in tmp_path.joinpath("data").rglob("*") if p.is_file())
     assert [p for p in after if p not in before and "mlflow" not in p.name] == []
     assert tables.version(kf_root) == kf_version
-    assert tables.read(kf_root, "kf_results").num_rows == 6
+    assert tables.read(kf_root, "kf_results").num_rows == len(rows)
 
 
 def test_tuning_flow_writes_the_grid_and_logs_it(prefect_harness, catalog, tmp_path):
