@@ -217,15 +217,31 @@ def tag_version(name: str, version: str, tags: dict[str, str]) -> None:
         client.set_model_version_tag(name, version, key, str(value))
 
 
-def promote_if_better(name: str, alias: str, version: str, val_kl: float, data_hash: str) -> bool:
+def promote_if_better(
+    name: str,
+    alias: str,
+    version: str,
+    val_kl: float,
+    data_hash: str,
+    improved_over_init: bool = True,
+) -> bool:
     """Move `champion-<data_hash>` to ``version`` when its validation KL beats that alias's
     current version (trained on the same data). The plain ``alias`` follows only when it is
     unset or points at a version trained on the same data; True when the per-data alias moved.
+    A version whose training never beat its initialisation (``improved_over_init`` False) is
+    tagged ``neucov.improved_over_init=false`` and never becomes champion.
     """
     from mlflow import MlflowClient
 
     client = MlflowClient()
     per_data = champion_alias(alias, data_hash)
+    if not improved_over_init:
+        client.set_model_version_tag(name, version, "neucov.improved_over_init", "false")
+        log.warning(
+            "%s version %s: no trained epoch beat the initialisation; %s is not moved",
+            name, version, per_data,
+        )  # fmt: skip
+        return False
     current, current_kl, _ = champion_metric(client, name, per_data)
     if current is not None and not val_kl < current_kl:
         log.info(
@@ -702,13 +718,7 @@ def track_training(
         logged = log_covariance_model(trained.model, trained.preparer, name if register else None)
         mlflow.set_tag("neucov.model_uri", logged.model_uri)
         champion = False
-        if register and logged.version is not None and not trained.improved_over_init:
-            log.warning(
-                "%s version %s: no trained epoch beat the initialisation; %s is not moved",
-                name, logged.version, alias,
-            )  # fmt: skip
-            tag_version(name, logged.version, {"neucov.improved_over_init": "false"})
-        elif register and logged.version is not None:
+        if register and logged.version is not None:
             tag_version(
                 name,
                 logged.version,
@@ -723,7 +733,12 @@ def track_training(
                 },
             )
             champion = promote_if_better(
-                name, alias, logged.version, trained.best_val_kl, model_data_key(cfg)
+                name,
+                alias,
+                logged.version,
+                trained.best_val_kl,
+                model_data_key(cfg),
+                improved_over_init=trained.improved_over_init,
             )
     return TrainingRun(
         run_id, logged.model_uri, name if register else "", logged.version, champion, trained

@@ -63,6 +63,11 @@ def test_champion_is_chosen_among_models_of_the_same_data(registry):
     assert _alias(client, "champion-kitti") == v4 and _alias(client, "champion") == v4
     assert _alias(client, "champion-sim") == v2
     assert client.get_model_version("m", v4).tags["neucov.data_hash"] == "kitti"
+    # A lower KL whose training never beat its initialisation does not become champion.
+    v5 = _version(client, exp, 0.5, "kitti")
+    assert not promote_if_better("m", "champion", v5, 0.5, "kitti", improved_over_init=False)
+    assert _alias(client, "champion-kitti") == v4 and _alias(client, "champion") == v4
+    assert client.get_model_version("m", v5).tags["neucov.improved_over_init"] == "false"
 
 
 @pytest.fixture
