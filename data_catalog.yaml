@@ -131,10 +131,16 @@ profiles:
     # paper's scan-only Cylinder3D is trained beside it for Table 2.
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048, closed_form_input: hessian}
-    train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 3.0e-3, patience: 4,
-            max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
-            sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
-            kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}
+    # Uniform sampling and lr 1e-3: with the tempered law (draws ~ max|Y|^0.5) the loss is a
+    # reweighted KL whose optimum is not the uniform one that validation and the hybrid's fitted
+    # starting blend measure, and at lr 3e-3 Adam's steps soon undo that blend: on 4 small
+    # simulated drives (70 training / 30 validation scans, 5 map draws) validation KL(Y || Y_hat)
+    # rose 3.935 -> 3.950, 4.119, 4.167 with the tempered law at 3e-3, and fell to 3.867 (3
+    # epochs), 3.822 (4) uniform at 1e-3.
+    train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 1.0e-3, patience: 4,
+            max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
+            early_stopping: median_kl, kl_direction: target_to_prediction,
+            compare_closed_form_inputs: [none]}
     kalman: {strategies: [fixed, fixed_test_mean, untrained, predicted, predicted_uncalibrated,
                           oracle_own_map, oracle_other_draws, hessian, hessian_icp, censi_icp],
              gyro_noise_radps: 0.03,
@@ -190,10 +196,11 @@ profiles:
     generation: {shard_size: 25, task_runner: threads, max_workers: 2, icp_threads: 1}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048, closed_form_input: hessian}
-    train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 3.0e-3, patience: 4,
-            max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: tempered,
-            sampling_gamma: 0.5, sampling_uniform_mix: 0.1, early_stopping: median_kl,
-            kl_direction: target_to_prediction, compare_closed_form_inputs: [none]}
+    # Uniform sampling and lr 1e-3, as the demo's (the demo profile says why).
+    train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 1.0e-3, patience: 4,
+            max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
+            early_stopping: median_kl, kl_direction: target_to_prediction,
+            compare_closed_form_inputs: [none]}
     # The filter's IMU noise, chosen as the demo's is: the best mean ADE of the fixed strategy
     # (no learned model) over the nine non-test sequences 00-08 (`neucov tune-kalman --profile
     # study -s 00 ... -s 08`, 4 x 5 grid, five map draws: 1.338 cm, ICP only 1.508). Validation
