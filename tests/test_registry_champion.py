@@ -138,3 +138,38 @@ def test_kalman_metrics_of_the_predicted_strategy_are_logged_against_the_model(l
     assert {m.run_id for m in on_model} == {run_id}
     run_metrics = client.get_run(run_id).data.metrics
     assert run_metrics["05.icp_only.ade_m"] == 0.02 and run_metrics["05.predicted.ade_m"] == 0.015
+
+
+def test_a_logged_model_carries_its_calibration_and_its_initial_state(registry, tmp_path):
+    """What the Kalman stage loads (tracking.load_scan_model): the calibration scale of the
+    trained and of the initial state, and the model as initialised predicting as it did."""
+    import mlflow
+    import numpy as np
+    import torch
+
+    from neucov.config import ModelConfig
+    from neucov.flows import tracking
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.inference import predict_covariances
+    from neucov.learning.model import build_model
+
+    _, exp = registry
+    cfg = ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8)
+    torch.manual_seed(0)
+    start = build_model(cfg)
+    model = build_model(cfg)
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    model.initial_state = start.state_dict()
+    model.calibration = {"trained": {"scale": 1.7}, "initial": {"scale": 0.6}}
+    with mlflow.start_run(experiment_id=exp):
+        logged = tracking.log_covariance_model(model, ScanPreparer(0.8), None)
+    loaded = tracking.load_scan_model(logged.model_uri)
+    assert loaded.calibration_scale == 1.7 and loaded.untrained.calibration_scale == 0.6
+    rng = np.random.default_rng(0)
+    raw = [(rng.uniform(-20, 20, (400, 3)) * [1, 1, 0.1], rng.uniform(0, 1, 400)) for _ in "ab"]
+    prep = ScanPreparer(0.8)
+    expected = predict_covariances(start, [prep(*r) for r in raw])
+    np.testing.assert_allclose(loaded.untrained.predict(raw), expected, rtol=1e-5)
+    assert not np.allclose(loaded.predict(raw), expected, rtol=1e-3)
