@@ -217,15 +217,31 @@ def tag_version(name: str, version: str, tags: dict[str, str]) -> None:
         client.set_model_version_tag(name, version, key, str(value))
 
 
-def promote_if_better(name: str, alias: str, version: str, val_kl: float, data_hash: str) -> bool:
+def promote_if_better(
+    name: str,
+    alias: str,
+    version: str,
+    val_kl: float,
+    data_hash: str,
+    improved_over_init: bool = True,
+) -> bool:
     """Move `champion-<data_hash>` to ``version`` when its validation KL beats that alias's
     current version (trained on the same data). The plain ``alias`` follows only when it is
     unset or points at a version trained on the same data; True when the per-data alias moved.
+    A version whose training never beat its initialisation (``improved_over_init`` False) is
+    tagged ``neucov.improved_over_init=false`` and never becomes champion.
     """
     from mlflow import MlflowClient
 
     client = MlflowClient()
     per_data = champion_alias(alias, data_hash)
+    if not improved_over_init:
+        client.set_model_version_tag(name, version, "neucov.improved_over_init", "false")
+        log.warning(
+            "%s version %s: no trained epoch beat the initialisation; %s is not moved",
+            name, version, per_data,
+        )  # fmt: skip
+        return False
     current, current_kl, _ = champion_metric(client, name, per_data)
     if current is not None and not val_kl < current_kl:
         log.info(
@@ -348,16 +364,35 @@ def model_regime(model_uri: str) -> str | None:
 
 
 def load_scan_model(model_uri: str) -> ScanCovarianceModel:
-    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out)."""
+    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out), with
+    its validation calibration scale and its initial state (`untrained_scan_model`)."""
     model = mlflow.pyfunc.load_model(model_uri)
     wrapped = model.unwrap_python_model()
+    weights = getattr(wrapped, "weights", None)
+    regime = model_regime(model_uri)
     return ScanCovarianceModel(
         model_uri,
-        model_regime(model_uri),
+        regime,
         lambda raw, closed_forms=None: np.asarray(
             model.predict(scans_frame(raw, closed_forms))
         ).reshape(-1, 6, 6),
-        getattr(getattr(wrapped, "weights", None), "closed_form_input", None),
+        getattr(weights, "closed_form_input", None),
+        getattr(weights, "calibration_scale", 1.0),
+        untrained_scan_model(model_uri, regime, weights),
+    )
+
+
+def untrained_scan_model(model_uri: str, regime: str | None, weights) -> ScanCovarianceModel | None:
+    """The logged model as initialised (its weights file's initial state), or None."""
+    initial = weights.initial() if weights is not None and hasattr(weights, "initial") else None
+    if initial is None:
+        return None
+    return ScanCovarianceModel(
+        f"{model_uri} (as initialised)",
+        regime,
+        lambda raw, closed_forms=None: initial.predict(raw, closed_forms),
+        initial.closed_form_input,
+        initial.calibration_scale,
     )
 
 
@@ -676,6 +711,7 @@ def track_training(
                 **learning.metrics_dict(trained.test, "test"),
             }
         )
+        log_training_outcome(trained)
         with tempfile.TemporaryDirectory() as tmp:
             for path in learning.training_plots(trained, data, Path(tmp), cfg.train.n_plot_scans):
                 mlflow.log_artifact(str(path), "plots")
@@ -697,11 +733,41 @@ def track_training(
                 },
             )
             champion = promote_if_better(
-                name, alias, logged.version, trained.best_val_kl, model_data_key(cfg)
+                name,
+                alias,
+                logged.version,
+                trained.best_val_kl,
+                model_data_key(cfg),
+                improved_over_init=trained.improved_over_init,
             )
     return TrainingRun(
         run_id, logged.model_uri, name if register else "", logged.version, champion, trained
     )
+
+
+def log_training_outcome(trained) -> None:
+    """Beside the best epoch: the validation numbers as initialised (``initial_val_kl``,
+    ``initial_val_score``), the tag ``improved_over_init``, and the calibration scales
+    (params ``calibration_scale``, ``calibration_scale_initial``; metric
+    ``val_mean_nees_uncalibrated``)."""
+    values = {
+        "initial_val_kl": trained.initial_val_kl,
+        "initial_val_score": trained.initial_val_score,
+        "best_val_score": trained.best_val_score,
+        "val_mean_nees_uncalibrated": trained.calibration.mean_nees_before,
+    }
+    log_metrics({k: v for k, v in values.items() if np.isfinite(v)})
+    mlflow.set_tag("improved_over_init", str(bool(trained.improved_over_init)).lower())
+    params = {
+        "calibration_scale": f"{trained.calibration.scale:.6g}",
+        "calibration_scale_initial": f"{trained.initial_calibration.scale:.6g}",
+        "calibration_block": trained.calibration.block,
+        "calibration_source": trained.calibration.source[:250],
+    }
+    try:
+        mlflow.log_params(params)
+    except mlflow.exceptions.MlflowException:  # a resumed run that calibrated anew
+        mlflow.set_tags({f"resumed.{k}": v for k, v in params.items()})
 
 
 @dataclass(frozen=True)
