@@ -684,14 +684,13 @@ def _serve(stage: str, cron: str, name: str, parameters: dict, downstream: dict 
         out.print(f"removed the trigger of {dep}")
 
 
-def _schedule_spec(profile: str, overrides: list[str] | None, dataset: str) -> dict:
-    """The spec parameter of a scheduled deployment, after checking that a server is there."""
+def _schedule_spec(profile: str, overrides: list[str] | None, dataset: str, cron: str) -> dict:
+    """The spec parameter of a scheduled deployment, after checking the cron string and that a
+    server is there."""
     import os
 
     from neucov.errors import ConfigError
 
-    sequence = _sequence_names(sequence)
-    _frame_ranges(sequence, frames)
     _check_cron(cron)
     if not os.environ.get("PREFECT_API_URL"):
         raise ConfigError(
@@ -724,8 +723,10 @@ def schedule_generate(
     Every deployment has a concurrency limit of 1 with the CANCEL_NEW strategy: a run that
     would start while the previous one still holds the slot (a nightly cron on a job of many
     hours) is cancelled instead of stacking on the same shards."""
-    common = _schedule_spec(profile, overrides, dataset)
-    generation = {"sequences": sequence, "frame_ranges": _frame_ranges(sequence, frames), **common}
+    sequence = _sequence_names(sequence)
+    ranges = _frame_ranges(sequence, frames)
+    common = _schedule_spec(profile, overrides, dataset, cron)
+    generation = {"sequences": sequence, "frame_ranges": ranges, **common}
     _serve("generate", cron, name, generation, common if downstream else None, dataset)
 
 
@@ -741,7 +742,7 @@ def schedule_train(
 ) -> None:
     """Serve `train_covariance_model` as a scheduled deployment (on the covariances table as
     it is when each run starts), optionally with the Kalman evaluation after each run."""
-    common = _schedule_spec(profile, overrides, dataset)
+    common = _schedule_spec(profile, overrides, dataset, cron)
     _serve("train", cron, name, common, common if downstream else None, dataset)
 
 
@@ -757,7 +758,8 @@ def schedule_evaluate(
 ) -> None:
     """Serve `evaluate_kalman` (the Kalman filter with the registered champion) as a scheduled
     deployment."""
-    common = _schedule_spec(profile, overrides, dataset)
+    sequence = _sequence_names(sequence)
+    common = _schedule_spec(profile, overrides, dataset, cron)
     _serve("evaluate", cron, name, {"sequences": sequence, **common}, None, dataset)
 
 

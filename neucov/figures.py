@@ -32,23 +32,18 @@ STRATEGY_STYLES: dict[str, tuple[str, str]] = {
     "hessian_icp": ("tab:purple", "-"),
     "censi_icp": ("tab:brown", "-"),
 }
-#: Older tables' name of oracle_own_map.
-ALIASES = {"oracle": "oracle_own_map"}
 #: The Monte Carlo covariance (the dataset's ground truth) and the ground-truth path.
 REFERENCE_STYLE = ("black", "-")
 _EXTRA_COLOURS = ("tab:olive", "tab:cyan", "tab:pink", "black", "tab:gray")
 _LINE_STYLES = ("-", "--", ":", "-.")
 
 
-def canonical(strategy: str) -> str:
-    """The strategy's current name (``oracle`` -> ``oracle_own_map``)."""
-    return ALIASES.get(strategy, strategy)
-
-
 def strategy_styles(strategies: Iterable[str]) -> dict[str, tuple[str, str]]:
     """(colour, line style) for each name: its entry in :data:`STRATEGY_STYLES` (through
-    :data:`ALIASES`), else the next combination no known strategy uses, in sorted order of the
-    unknown names, so the styles of one call are all different."""
+    neucov.evaluation.strategies.canonical), else the next combination no known strategy uses,
+    in sorted order of the unknown names, so the styles of one call are all different."""
+    from neucov.evaluation.strategies import canonical
+
     names = list(dict.fromkeys(strategies))
     out = {s: STRATEGY_STYLES[canonical(s)] for s in names if canonical(s) in STRATEGY_STYLES}
     used = set(STRATEGY_STYLES.values())

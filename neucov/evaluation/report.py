@@ -14,23 +14,11 @@ from typing import Any
 
 from neucov.config import stable_hash
 from neucov.evaluation.sequence import SequenceEvaluation
+from neucov.evaluation.strategies import FLOOR_ROW_PREFIX, canonical, strategy_label
+from neucov.evaluation.strategies import LABELS as STRATEGY_LABELS
 
-LABELS = {
-    "icp_only": "ICP only",
-    "fixed": "Fixed covariance (training split's mean)",
-    "fixed_test_mean": "Fixed covariance (the test drive's own mean, a reference)",
-    "fixed_predicted": "Fixed covariance (mean of the predicted)",
-    "untrained": "Untrained model (the starting point)",
-    "predicted": "Predicted covariance",
-    "predicted_uncalibrated": "Predicted covariance, uncalibrated",
-    "oracle": "Oracle (Monte Carlo) covariance",
-    "oracle_own_map": "Oracle, own map (Monte Carlo with the filter's map draw)",
-    "oracle_other_draws": "Oracle, other map draws (the honest ceiling)",
-    "hessian": "Hessian (closed form at ground truth)",
-    "censi": "Censi (closed form at ground truth)",
-    "hessian_icp": "Hessian (closed form at the ICP result)",
-    "censi_icp": "Censi (closed form at the ICP result)",
-}
+#: The labels of strategies: one mapping, neucov.evaluation.strategies'.
+LABELS = STRATEGY_LABELS
 #: The paper's Table 3 (ADE, FDE in metres) on its one sequence.
 PAPER = {
     "icp_only": (0.05609, 0.05321),
@@ -40,21 +28,21 @@ PAPER = {
 
 
 def label(strategy: str) -> str:
-    """The table label of a strategy (floor-sensitivity rows: oracle_floor_x<f>)."""
-    if strategy.startswith("oracle_floor_x"):
-        return f"Oracle, floor x{strategy[len('oracle_floor_x') :]}"
-    return LABELS.get(strategy, strategy)
+    """The table label of a strategy (floor-sensitivity rows: ``oracle_own_map_floor_x<f>``;
+    names of tables written before the oracle's rename are read as today's)."""
+    return strategy_label(canonical(strategy))
 
 
 def _rank(strategy: str) -> tuple[int, float, str]:
     """Sort key: the order of LABELS (floor-sensitivity rows after the oracles, by factor),
     unknown names last, by name."""
+    strategy = canonical(strategy)
     names = list(LABELS)
     if strategy in names:
         return (names.index(strategy), 0.0, strategy)
-    if strategy.startswith("oracle_floor_x"):
+    if strategy.startswith(FLOOR_ROW_PREFIX):
         try:
-            factor = float(strategy[len("oracle_floor_x") :])
+            factor = float(strategy[len(FLOOR_ROW_PREFIX) :])
         except ValueError:
             factor = math.inf
         return (names.index("oracle_other_draws"), factor, strategy)

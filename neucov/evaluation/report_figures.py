@@ -25,9 +25,9 @@ import numpy as np
 
 from neucov.errors import NeucovError
 from neucov.evaluation.report import label
+from neucov.evaluation.strategies import canonical
 from neucov.figures import (
     REFERENCE_STYLE,
-    canonical,
     legend_outside,
     new_figure,
     nice_factor,

@@ -22,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
+from neucov.evaluation import headroom
 from neucov.evaluation.report import _rank, label, mean_interval
-from neucov.figures import canonical
+from neucov.evaluation.strategies import canonical
 
 #: The strategy every paired difference is taken against, and the honest ceiling of the gap.
-REFERENCE = "fixed"
-CEILING = "oracle_other_draws"
+REFERENCE = headroom.BASELINE
+CEILING = headroom.CEILING
 
 
 # -- Table 3 ----------------------------------------------------------------------------------
@@ -94,7 +95,8 @@ def table3(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 def gap_share(by: Mapping[str, Mapping], strategy: str) -> float:
     """(ADE_fixed - ADE_s) / (ADE_fixed - ADE_oracle_other_draws), mean ADEs over the drives
-    where all three ran; NaN when a row is missing or the gap is zero."""
+    where all three ran (neucov.evaluation.headroom); NaN when a row is missing or there is no
+    gap."""
     if REFERENCE not in by or CEILING not in by or strategy not in by:
         return math.nan
     common = set(by[REFERENCE]) & set(by[CEILING]) & set(by[strategy])
@@ -104,8 +106,7 @@ def gap_share(by: Mapping[str, Mapping], strategy: str) -> float:
     def ade(s: str) -> float:
         return float(np.mean([by[s][k]["ade_m"] for k in common]))
 
-    gap = ade(REFERENCE) - ade(CEILING)
-    return (ade(REFERENCE) - ade(strategy)) / gap if gap != 0 else math.nan
+    return headroom.gap_share(ade(strategy), ade(REFERENCE), ade(CEILING))
 
 
 def _ci(v: Mapping[str, float], scale: float = 1.0, fmt: str = ".3f") -> str:

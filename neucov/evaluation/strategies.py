@@ -94,6 +94,18 @@ LABELS = {
 }
 
 
+#: Names in tables written before a rename -> today's (``oracle`` knew the filter's own map).
+RENAMED = {"oracle": "oracle_own_map", "oracle_floor_x": FLOOR_ROW_PREFIX}
+
+
+def canonical(strategy: str) -> str:
+    """Today's name of a strategy, also for rows written under an older name."""
+    for old, new in RENAMED.items():
+        if strategy == old or (old.endswith("_x") and strategy.startswith(old)):
+            return new + strategy[len(old) :]
+    return strategy
+
+
 def strategy_label(strategy: str) -> str:
     """The label of a strategy (floor-sensitivity rows: ``oracle_own_map_floor_x<f>``)."""
     if strategy.startswith(FLOOR_ROW_PREFIX):
