@@ -366,34 +366,75 @@ def generate(
             "--dry-run", help="Print shards, frames already done and an ETA; run nothing."
         ),
     ] = False,
+    allow_failures: Annotated[
+        bool,
+        typer.Option(
+            "--allow-failures",
+            help="Exit 0 when some frames failed (the summary still names them); default: 1.",
+        ),
+    ] = False,
+    keep_stale: Annotated[
+        bool,
+        typer.Option(
+            "--keep-stale",
+            help="Keep rows whose inputs changed since they were written; default: rebuild.",
+        ),
+    ] = False,
 ) -> None:
-    """Generate the covariance dataset (Prefect flow `generate_covariances`)."""
+    """Generate the covariance dataset (Prefect flow `generate_covariances`).
+
+    Exit 0 when every planned frame has its row, 1 when frames failed (each named with its
+    cause; --allow-failures makes that 0), 2 when the run could not start or stopped."""
+    from neucov import tables
     from neucov.generation import job as gen
+    from neucov.generation.splits import SplitPlanError
 
     catalog = _catalog()
     cfg = _config(profile, overrides)
     sequences = catalog.require_sequences(dataset, sequence)
     ranges = _frame_ranges(sequence, frames)
     readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
-    shards, _ = gen.plan(readers, cfg, sequences, ranges)
-    total = sum(len(s.frames) for s in shards)
     roots = {name: catalog.table_uri(name) for name in gen.TABLES}
+    try:
+        shards, _ = gen.plan(readers, cfg, sequences, ranges, table_roots=roots)
+    except SplitPlanError as exc:
+        if exc.replan is None:
+            raise
+        import shlex
+
+        command = shlex.join(["neucov", *sys.argv[1:], "--set", exc.replan])
+        raise SplitPlanError(f"{exc}; the command: {command}") from None
+    total = sum(len(s.frames) for s in shards)
     if dry_run:
-        _print_markdown(gen.dry_run(shards, cfg, roots, retry_failed).markdown())
+        plan = gen.dry_run(shards, cfg, roots, retry_failed, readers, not keep_stale)
+        _print_markdown(plan.markdown())
         return
+    for root in roots.values():  # before a Prefect server starts for nothing
+        tables.check_writable(root)
     with _prefect():
         from neucov.flows.generate import generate_covariances
 
         spec = _spec(profile, overrides, dataset, check_tracking=False, config=cfg)
-        summary = _run_with_table_progress(
-            lambda: generate_covariances(
-                spec=spec, sequences=sequences, frame_ranges=ranges, retry_failed=retry_failed
-            ),
-            roots,
-            sequences,
-            total,
-            f"covariances {dataset}:{','.join(sequences)}",
-        )
+        try:
+            summary = _run_with_table_progress(
+                lambda: generate_covariances(
+                    spec=spec,
+                    sequences=sequences,
+                    frame_ranges=ranges,
+                    retry_failed=retry_failed,
+                    rebuild_stale=not keep_stale,
+                    allow_failures=allow_failures,
+                ),
+                roots,
+                sequences,
+                total,
+                f"covariances {dataset}:{','.join(sequences)}",
+            )
+        except gen.IncompleteGenerationError as exc:
+            if exc.summary.get("markdown"):
+                _print_markdown(exc.summary["markdown"])
+            console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True)
+            raise typer.Exit(2 if exc.summary.get("shards_failed") else 1) from None
     _print_markdown(summary["markdown"])
 
 

@@ -43,18 +43,24 @@ def _retry_unless_fatal(task, task_run, state) -> bool:
 
 @task(name="run_shard", task_run_name="shard {shard.sequence}:{shard.shard_id}")
 def run_shard(
-    shard: generate.Shard, spec: RunSpec, retry_failed: bool = False
+    shard: generate.Shard, spec: RunSpec, retry_failed: bool = False, rebuild_stale: bool = True
 ) -> generate.ShardReport:
     catalog = spec.catalog()
     reader = catalog.open_sequence(spec.dataset, shard.sequence)
     report = generate.process_shard(
-        reader, shard, spec.cfg, table_roots(catalog), retry_failed=retry_failed
+        reader,
+        shard,
+        spec.cfg,
+        table_roots(catalog),
+        retry_failed=retry_failed,
+        rebuild_stale=rebuild_stale,
     )
     get_run_logger().info(
-        "shard %s:%s done=%d failed=%d skipped=%d %.1f s",
+        "shard %s:%s done=%d (rebuilt %d) failed=%d skipped=%d %.1f s",
         shard.sequence,
         shard.shard_id,
         report.done,
+        report.rebuilt,
         report.failed,
         report.skipped,
         report.seconds,
@@ -64,7 +70,10 @@ def run_shard(
 
 @flow(name="generate_shards")
 def generate_shards(
-    shards: list[generate.Shard], spec: RunSpec, retry_failed: bool = False
+    shards: list[generate.Shard],
+    spec: RunSpec,
+    retry_failed: bool = False,
+    rebuild_stale: bool = True,
 ) -> tuple[list[generate.ShardReport], list[str]]:
     """Map the shards over the task runner; a shard that still fails after its retries is reported,
     the others go on. A write error is fatal: it is raised at once."""
@@ -80,7 +89,7 @@ def generate_shards(
         else 0,
         retry_condition_fn=_retry_unless_fatal,
     )
-    futures = [shard_task.submit(s, spec, retry_failed) for s in shards]
+    futures = [shard_task.submit(s, spec, retry_failed, rebuild_stale) for s in shards]
     # The run's progress in the UI (deployed runs have no console): percent of shards finished.
     progress = create_progress_artifact(
         0.0, key="generation-progress", description=f"{len(shards)} shards"
@@ -90,8 +99,7 @@ def generate_shards(
         try:
             reports.append(future.result())
         except tables.TableWriteError:
-            for other in futures:
-                other.cancel()
+            _cancel_pending(futures)
             raise
         except Exception as exc:  # reported below; the other shards' work is kept
             errors.append(f"{shard.sequence}:{shard.shard_id}: {type(exc).__name__}: {exc}")
@@ -101,6 +109,22 @@ def generate_shards(
             description=f"{i}/{len(shards)} shards, {len(errors)} failed",
         )
     return reports, errors
+
+
+def _cancel_pending(futures) -> None:
+    """Cancel the shards that have not started, on whatever runner they were submitted to.
+
+    Prefect's futures have no cancel of their own; the future each wraps (a concurrent.futures
+    future for threads and processes, a Dask future) does. A shard already running finishes
+    (or fails at its own next write)."""
+    for future in futures:
+        wrapped = getattr(future, "wrapped_future", None)
+        cancel = getattr(wrapped, "cancel", None)
+        if callable(cancel):
+            try:
+                cancel()
+            except Exception as exc:  # cancelling is best effort; the write error is what counts
+                get_run_logger().debug("could not cancel %s: %s", future, exc)
 
 
 @flow(
@@ -113,18 +137,23 @@ def generate_covariances(
     sequences: list[str] | None = None,
     frame_ranges: dict[str, tuple[int, int]] | None = None,
     retry_failed: bool = False,
+    rebuild_stale: bool = True,
+    allow_failures: bool = False,
 ) -> dict[str, Any]:
     """Generate the covariance dataset of the named sequences (all of the spec's dataset by
     default).
 
     `retry_failed` re-runs the frames of the failures table (their rows are marked resolved
-    when they succeed)."""
+    when they succeed). Rows whose inputs changed since they were written are built again
+    unless `rebuild_stale` is False. The run fails (IncompleteGenerationError, after its
+    summary and artifacts) when a frame failed or was skipped for an unresolved failure,
+    unless `allow_failures`, or when a shard failed."""
     logger = get_run_logger()
     spec = spec.resolved()
     catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     readers = {seq: catalog.open_sequence(dataset, seq) for seq in catalog.sequences(dataset)}
-    shards, counts = generate.plan(readers, cfg, sequences, frame_ranges)
     roots = table_roots(catalog)
+    shards, counts = generate.plan(readers, cfg, sequences, frame_ranges, table_roots=roots)
     for root in roots.values():
         tables.check_writable(root)
         removed = tables.vacuum(root, retention_hours=1)
@@ -133,9 +162,17 @@ def generate_covariances(
     logger.info("config %s: %d shards, splits %s", cfg.result_hash(), len(shards), counts)
     # Reads what the tables hold for every shard first: a damaged table stops the run here,
     # named, before any work (and the plan's ETA goes to the log).
-    logger.info("plan:\n%s", generate.dry_run(shards, cfg, roots, retry_failed).markdown())
+    plan = generate.dry_run(shards, cfg, roots, retry_failed, readers, rebuild_stale)
+    logger.info("plan:\n%s", plan.markdown())
+    # The split plan is stored with the config before any row: a later run over a grown
+    # dataset places its frames by it (the first run's plan is the one kept).
+    generate.record_split_plan(
+        roots, cfg, generate.dataset_candidates(readers, cfg), dataset=dataset
+    )
     runner = make_task_runner(cfg.generation)
-    reports, errors = generate_shards.with_options(task_runner=runner)(shards, spec, retry_failed)
+    reports, errors = generate_shards.with_options(task_runner=runner)(
+        shards, spec, retry_failed, rebuild_stale
+    )
     summary = generation_summary(reports, errors, cfg, counts)
     picture = dataset_picture(
         catalog.table_uri("covariances"),
@@ -152,7 +189,16 @@ def generate_covariances(
         description="Covariance generation summary",
     )
     if errors:
-        raise RuntimeError(f"{len(errors)} shard(s) failed after retries:\n" + "\n".join(errors))
+        raise generate.IncompleteGenerationError(
+            f"{len(errors)} shard(s) failed after retries: " + "; ".join(errors), summary
+        )
+    if summary["failed_frames"] and not allow_failures:
+        raise generate.IncompleteGenerationError(
+            f"{len(summary['failed_frames'])} frame(s) have no row: "
+            + "; ".join(summary["failed_frames"][:10])
+            + (" ..." if len(summary["failed_frames"]) > 10 else ""),
+            summary,
+        )
     return summary
 
 
@@ -161,6 +207,9 @@ def generation_summary(
 ) -> dict[str, Any]:
     done = sum(r.done for r in reports)
     failed = sum(r.failed for r in reports)
+    rebuilt = sum(r.rebuilt for r in reports)
+    failed_frames = [f"{r.sequence}:{f}" for r in reports for f in r.failures]
+    known = [f"{r.sequence}:{f}" for r in reports for f in r.known_failures]
     skipped = sum(r.skipped for r in reports)
     trials = sum(r.trials for r in reports)
     busy = sum(r.seconds for r in reports)
@@ -175,12 +224,19 @@ def generation_summary(
         "",
         f"splits: {counts}",
     ]
-    for r in reports:
-        lines.extend(f"- failed scan {r.sequence}:{f}" for f in r.failures)
+    if rebuilt:
+        lines.append(f"rebuilt {rebuilt} stale row(s) (their inputs changed since)")
+    lines.extend(f"- failed scan {f}" for f in failed_frames)
+    lines.extend(
+        f"- skipped scan {f} (failed before from the same inputs; --retry-failed retries it)"
+        for f in known
+    )
     lines.extend(f"- failed shard {e}" for e in errors)
     return {
         "done": done,
         "failed": failed,
+        "failed_frames": failed_frames + known,
+        "rebuilt": rebuilt,
         "skipped": skipped,
         "shards_failed": len(errors),
         "trials": trials,

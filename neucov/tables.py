@@ -116,6 +116,7 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("iterations", pa.int32()),
             ("engine", pa.string()),
             ("config_hash", pa.string()),
+            ("inputs_hash", pa.string()),
         ]
     ),
     "failures": pa.schema(
@@ -179,6 +180,7 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("config", pa.string()),
             ("provenance", pa.string()),
             ("created_at", _TS),
+            ("split_plan", pa.string()),
         ]
     ),
 }
@@ -198,11 +200,19 @@ OPTIONAL_COLUMNS: dict[str, frozenset[str]] = {
     "covariances": frozenset(
         {"inputs_hash", "engine_backend", "frame_seconds", "cov_hessian_icp", "cov_censi_icp"}
     ),
+    "trials": frozenset({"inputs_hash"}),
     "failures": frozenset({"inputs_hash", "attempts", "resolved_at"}),
+    "configs": frozenset({"split_plan"}),
 }
 
-#: Tables whose rows, once written, are never replaced (the Monte Carlo results).
+#: Tables whose rows, once written, are never replaced (the Monte Carlo results)...
 INSERT_ONLY = frozenset({"covariances", "trials", "configs"})
+
+#: ... except by a row built from other inputs: a row of these tables whose fingerprint column
+#: differs from the one being written (a scan of its local map was fixed or changed since) is
+#: replaced, all its columns; a row of the same inputs is kept as it is. The replaced version
+#: stays in the table's history.
+REPLACED_WHEN_CHANGED: dict[str, str] = {"covariances": "inputs_hash", "trials": "inputs_hash"}
 
 #: Columns an upsert computes from the row it replaces (t) instead of taking the new one (s).
 MATCH_UPDATES: dict[str, dict[str, str]] = {"failures": {"attempts": "t.attempts + 1"}}
@@ -282,10 +292,14 @@ def _require_atomic_commits(root: str | Path) -> None:
 
 
 def exists(root: str | Path) -> bool:
-    """Whether a Delta table is at root."""
+    """Whether a Delta table is at root. Never creates anything: a local root without a
+    transaction log is no table (deltalake's own check makes the folder, which a dry run or a
+    read-only data root must not)."""
     from deltalake import DeltaTable
 
     _migrate_legacy(root)
+    if not is_remote(root) and not (Path(location(root)) / "_delta_log").is_dir():
+        return False
     return DeltaTable.is_deltatable(location(root), storage_options=storage_options(root))
 
 
@@ -315,7 +329,19 @@ def version(root: str | Path) -> int | None:
 def dataset(root: str | Path, name: str, version: int | None = None) -> pads.Dataset:
     """The table as an Arrow dataset (lazy; at `version` when given); empty when none yet."""
     dt = open_table(root, version)
-    return empty_dataset(name) if dt is None else dt.to_pyarrow_dataset()
+    if dt is None:
+        return empty_dataset(name)
+    if is_remote(root):
+        return dt.to_pyarrow_dataset()
+    # A local table is read through Arrow's own file system. deltalake's default wraps its Rust
+    # store in Python file objects, so Arrow's I/O threads call into Python; one still doing so
+    # when the interpreter exits is stopped inside C++ and aborts the process ("terminate
+    # called without an active exception", exit 134: apache/arrow#34314, #50482).
+    import pyarrow.fs as pafs
+
+    return dt.to_pyarrow_dataset(
+        filesystem=pafs.SubTreeFileSystem(location(root), pafs.LocalFileSystem())
+    )
 
 
 def empty_dataset(name: str) -> pads.Dataset:
@@ -449,17 +475,36 @@ def write(
                 updates = {c: f"s.{c}" for c in table.column_names}
                 updates.update(MATCH_UPDATES.get(name, {}))
                 merger = merger.when_matched_update(updates)
+            elif name in REPLACED_WHEN_CHANGED:
+                col = REPLACED_WHEN_CHANGED[name]
+                merger = merger.when_matched_update(
+                    {c: f"s.{c}" for c in table.column_names},
+                    predicate=f"t.{col} IS DISTINCT FROM s.{col}",
+                )
             return merger.when_not_matched_insert_all().execute()
         except CommitFailedError:
             # Another writer committed between our read and our commit: read again, retry.
             time.sleep(min(2.0, 0.02 * 2 ** min(attempt, 6)) * (0.5 + random.random()))
         except (OSError, DeltaError, DataError) as exc:
-            raise TableWriteError(
-                f"table {name} at {root}: write failed: {type(exc).__name__}: {exc}"
-            ) from exc
+            raise TableWriteError(f"table {name} at {root}: write failed: {_cause(exc)}") from exc
     raise TableWriteError(
         f"table {name} at {root}: {MAX_COMMIT_ATTEMPTS} commit conflicts in a row"
     )
+
+
+def _cause(exc: BaseException) -> str:
+    """The cause of a failed write in one line: a full disk or a read-only folder by name
+    (deltalake reports an OS error inside a longer message, sometimes over several lines)."""
+    import errno
+
+    text = " ".join(str(exc).split())
+    code = getattr(exc, "errno", None)
+    known = {errno.ENOSPC: "No space left on device", errno.EROFS: "Read-only file system",
+             errno.EACCES: "Permission denied", errno.EDQUOT: "Disk quota exceeded"}  # fmt: skip
+    for number, words in known.items():
+        if code == number or words.lower() in text.lower():
+            return f"{words} ({type(exc).__name__}: {text})"
+    return f"{type(exc).__name__}: {text}"
 
 
 def _check_unique(name: str, table: pa.Table) -> None:

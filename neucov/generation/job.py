@@ -29,6 +29,7 @@ from neucov.config import NeucovConfig
 from neucov.datasets.reader import SequenceReader
 from neucov.errors import ConfigError, DataError, NeucovError
 from neucov.generation.localmap import ProblemBuilder
+from neucov.generation.splits import decode_candidates
 from neucov.icp.engine import IcpEngine
 from neucov.icp.factory import engine_name, make_engine
 
@@ -38,6 +39,15 @@ TABLES = ("covariances", "trials", "failures", "configs")
 
 #: The split of a frame that a run asked for explicitly but the split plan does not select.
 UNASSIGNED = "unassigned"
+
+
+class IncompleteGenerationError(NeucovError):
+    """A run that ended with frames (or shards) it could not process. ``summary`` is the run's
+    summary (the generate flow's dict, its markdown naming each frame and its cause)."""
+
+    def __init__(self, message: str, summary: Mapping | None = None):
+        super().__init__(message)
+        self.summary = dict(summary or {})
 
 
 @dataclass(frozen=True)
@@ -62,7 +72,13 @@ class ShardReport:
     skipped: int
     trials: int
     seconds: float
+    #: "frame (stage): error: message" of each frame that failed in this run.
     failures: tuple[str, ...] = field(default_factory=tuple)
+    #: Frames whose rows were built from inputs that changed since, built again.
+    rebuilt: int = 0
+    #: "frame (stage): error: message" of frames skipped because they failed before from the
+    #: same inputs (unresolved failures; `retry_failed` retries them).
+    known_failures: tuple[str, ...] = field(default_factory=tuple)
 
 
 def candidate_frames(
@@ -84,21 +100,39 @@ def candidate_frames(
     ]
 
 
+def dataset_candidates(
+    readers: Mapping[str, SequenceReader], cfg: NeucovConfig
+) -> dict[str, list[int]]:
+    """Every candidate reference frame of every sequence of the dataset: what a split plan is
+    drawn over."""
+    lm = cfg.local_map
+    return {
+        seq: candidate_frames(r, None, lm.n_prev, lm.n_next, lm.edge_policy)
+        for seq, r in readers.items()
+    }
+
+
 def plan(
     readers: Mapping[str, SequenceReader],
     cfg: NeucovConfig,
     sequences: Sequence[str] | None = None,
     frame_ranges: Mapping[str, tuple[int, int]] | None = None,
+    table_roots: Mapping[str, str | Path] | None = None,
 ) -> tuple[list[Shard], dict[str, int]]:
     """The shards of a run over `readers`, every sequence of the dataset (the split plan is
     drawn over all of them), for the selected `sequences` (default all) and inclusive frame
     ranges. Raises ConfigError for a range that selects no frame or a sequence not in the
-    dataset."""
+    dataset.
+
+    With `table_roots`, the plan is the one stored with the config's rows there (drawn over
+    the dataset as it was then; :func:`neucov.generation.splits.stored_plan` says how frames
+    that joined since are placed) and the run is checked against the rows already there: its
+    test drives must be those the profile's rows were made with, and its splits those of the
+    rows (:class:`~neucov.generation.splits.SplitPlanError` otherwise). Reads only."""
     lm = cfg.local_map
-    every = {
-        seq: candidate_frames(r, None, lm.n_prev, lm.n_next, lm.edge_policy)
-        for seq, r in readers.items()
-    }
+    every = dataset_candidates(readers, cfg)
+    if table_roots is not None:
+        check_test_drives(table_roots, cfg)
     chosen = list(sequences or readers)
     unknown = [s for s in chosen if s not in readers]
     if unknown:
@@ -128,7 +162,21 @@ def plan(
                 )
         else:
             requested[seq] = None  # the plan's frames
-    shards, counts = plan_generation(every, cfg, requested)
+    stored, taken = None, frozenset()
+    if table_roots is not None:
+        configs = _configs(table_roots)
+        taken = frozenset(r["config_hash"] for r in configs)
+        stored = next(
+            (
+                decode_candidates(r["split_plan"])
+                for r in configs
+                if r["config_hash"] == cfg.result_hash() and r.get("split_plan")
+            ),
+            None,
+        )
+    shards, counts = plan_generation(every, cfg, requested, stored, taken)
+    if table_roots is not None:
+        check_rows_agree(table_roots, cfg, shards)
     if not any(s.frames for s in shards):
         raise ConfigError(
             f"nothing to do: no reference frame with a scan in {','.join(chosen)} (local map of "
@@ -160,6 +208,8 @@ def plan_generation(
     dataset_candidates: Mapping[str, Sequence[int]],
     cfg: NeucovConfig,
     requested: Mapping[str, Sequence[int] | None] | None = None,
+    stored: Mapping[str, Sequence[int]] | None = None,
+    taken: frozenset[str] = frozenset(),
 ) -> tuple[list[Shard], dict[str, int]]:
     """Select train/val/test frames and cut the requested ones into shards.
 
@@ -169,14 +219,27 @@ def plan_generation(
     ranges, sequences or shard sizes agree. `requested` maps the sequences of this run to the
     frames asked for explicitly (processed all, those outside the plan with split "unassigned")
     or to None (the plan's frames); by default every sequence, the plan's frames.
-    Returns the shards and the counts per split of the whole plan.
+    `stored`: the candidates the config's plan was first drawn over, when the tables hold one;
+    the plan is then that plan, grown by its rule (SplitPlanError for requested frames that no
+    rule places). Returns the shards and the counts per split of the whole plan.
     """
-    from neucov.generation.splits import plan_splits
+    from neucov.generation.splits import plan_splits, stored_plan
 
-    plan = plan_splits(dataset_candidates, cfg.split, cfg.local_map.n_prev, cfg.local_map.n_next)
-    shards: list[Shard] = []
+    lm = cfg.local_map
     if requested is None:
         requested = dict.fromkeys(dataset_candidates)
+    if stored is None:
+        plan = plan_splits(dataset_candidates, cfg.split, lm.n_prev, lm.n_next)
+    else:
+        plan, unplaced = stored_plan(stored, dataset_candidates, cfg.split, lm.n_prev, lm.n_next)
+        asked = {
+            seq: [f for f in unplaced.get(seq, []) if frames is None or f in set(frames)]
+            for seq, frames in requested.items()
+        }
+        asked = {seq: frames for seq, frames in asked.items() if frames}
+        if asked:
+            raise _unplaced_error(cfg, stored, asked, taken)
+    shards: list[Shard] = []
     for seq, asked in requested.items():
         if asked is None:
             chosen = sorted(f for (s, f) in plan.assignment if s == seq)
@@ -188,6 +251,144 @@ def plan_generation(
             shards.append(Shard(seq, frames_i, splits_i))
     check_size(cfg, sum(len(s.frames) for s in shards))
     return shards, plan.counts
+
+
+def _configs(table_roots: Mapping[str, str | Path]) -> list[dict]:
+    """The rows of the configs table (one per config hash); [] without a table."""
+    return tables.read(table_roots["configs"], "configs").to_pylist()
+
+
+def _runs(frames: Sequence[int]) -> str:
+    """Frames as inclusive runs: 0..29, 31, 40..44."""
+    import json
+
+    from neucov.generation.splits import encode_candidates
+
+    runs = json.loads(encode_candidates({"s": frames}))["candidates"]["s"]
+    return ", ".join(f"{a}..{b}" if b > a else str(a) for a, b in runs)
+
+
+def _free_seed(cfg: NeucovConfig, taken: frozenset[str]) -> int:
+    """The first split seed after this config's whose config hash has no rows yet."""
+    seed = cfg.split.seed + 1
+    while True:
+        other = cfg.model_copy(update={"split": cfg.split.model_copy(update={"seed": seed})})
+        if other.result_hash() not in taken:
+            return seed
+        seed += 1
+
+
+def _unplaced_error(
+    cfg: NeucovConfig,
+    stored: Mapping[str, Sequence[int]],
+    asked: Mapping[str, Sequence[int]],
+    taken: frozenset[str],
+):
+    from neucov.generation.splits import SplitPlanError
+
+    seed = _free_seed(cfg, taken)
+    joined = "; ".join(f"sequence {s} frames {_runs(f)}" for s, f in sorted(asked.items()))
+    planned = "; ".join(f"{s}: {_runs(f)}" for s, f in sorted(stored.items()) if f)
+    return SplitPlanError(
+        f"{joined} joined the dataset after the split plan of config {cfg.result_hash()} "
+        f"(profile {cfg.profile}, split mode {cfg.split.mode}) was drawn over frames {planned}; "
+        f"that mode cannot place new frames without moving frames between splits (only whole "
+        "sequences held out by name, split.mode=sequence with val_sequences/test_sequences, "
+        f"grow by their listing). Generate the planned sequences only (-s "
+        f"{' -s '.join(s for s in sorted(stored) if stored[s])}), or draw a new plan over the "
+        f"grown dataset under a new config hash, every frame generated again and the rows of "
+        f"config {cfg.result_hash()} kept: --set split.seed={seed}",
+        replan=f"split.seed={seed}",
+    )
+
+
+def check_test_drives(table_roots: Mapping[str, str | Path], cfg: NeucovConfig) -> None:
+    """Pre-registration: a profile's held-out test drives (split.test_sequences) are fixed by
+    its first rows. Raises SplitPlanError when the covariances table holds rows of a config of
+    the same profile whose test_sequences differ from this run's, naming both lists."""
+    import json
+
+    from neucov.generation.splits import SplitPlanError
+
+    mine = [str(s) for s in cfg.split.test_sequences]
+    others = {}
+    for row in _configs(table_roots):
+        if row["profile"] != cfg.profile or row["config_hash"] == cfg.result_hash():
+            continue
+        theirs = json.loads(row["config"]).get("split", {}).get("test_sequences", [])
+        if [str(s) for s in theirs] != mine:
+            others[row["config_hash"]] = [str(s) for s in theirs]
+    if not others:
+        return
+    import pyarrow.dataset as pads
+
+    with_rows = set(
+        tables.read(
+            table_roots["covariances"],
+            "covariances",
+            ["config_hash"],
+            pads.field("config_hash").isin(sorted(others)),
+        )["config_hash"].to_pylist()
+    )
+    clash = {h: others[h] for h in sorted(with_rows)}
+    if clash:
+        h, theirs = next(iter(clash.items()))
+        raise SplitPlanError(
+            f"profile {cfg.profile!r} has rows in {table_roots['covariances']} made with test "
+            f"drives split.test_sequences={theirs} (config {h}"
+            + (f" and {len(clash) - 1} more" if len(clash) > 1 else "")
+            + f"); this run's are {mine}. A profile's test drives are fixed once rows exist for "
+            "it. To hold out other drives, start a new dataset: another data root "
+            "(--data-root NEW) or tables root (NEUCOV_TABLES_ROOT=NEW)"
+        )
+
+
+def check_rows_agree(
+    table_roots: Mapping[str, str | Path], cfg: NeucovConfig, shards: Sequence[Shard]
+) -> None:
+    """Refuse a plan whose split of a frame differs from the split of that frame's row already
+    in the table for the same config hash (rows made before the plan was stored with them)."""
+    import pyarrow.dataset as pads
+
+    from neucov.generation.splits import SplitPlanError
+
+    wanted = {(s.sequence, f): sp for s in shards for f, sp in zip(s.frames, s.splits, strict=True)}
+    rows = tables.read(
+        table_roots["covariances"],
+        "covariances",
+        ["sequence", "frame", "split"],
+        (pads.field("config_hash") == cfg.result_hash())
+        & pads.field("sequence").isin(sorted({s.sequence for s in shards})),
+    ).to_pylist()
+    bad = sorted(
+        (r["sequence"], r["frame"], r["split"], wanted[key])
+        for r in rows
+        if (key := (r["sequence"], r["frame"])) in wanted and wanted[key] != r["split"]
+    )
+    if bad:
+        seed = _free_seed(cfg, frozenset(r["config_hash"] for r in _configs(table_roots)))
+        shown = ", ".join(f"{s}:{f} {a} -> {b}" for s, f, a, b in bad[:5])
+        raise SplitPlanError(
+            f"{len(bad)} row(s) of config {cfg.result_hash()} in {table_roots['covariances']} "
+            f"have another split than this run's plan gives them ({shown}"
+            + (", ..." if len(bad) > 5 else "")
+            + "): the dataset's frames changed since those rows were written. Draw a new plan "
+            f"under a new config hash (the rows of config {cfg.result_hash()} stay): "
+            f"--set split.seed={seed}",
+            replan=f"split.seed={seed}",
+        )
+
+
+def record_split_plan(
+    table_roots: Mapping[str, str | Path], cfg: NeucovConfig, candidates, **meta
+) -> None:
+    """Store the split plan with the config (its configs row, written once: the first run's
+    plan is the one kept): the candidates it is drawn over, from which it is recomputed."""
+    from neucov.generation.splits import encode_candidates
+
+    if any(r["config_hash"] == cfg.result_hash() for r in _configs(table_roots)):
+        return  # written once: no empty commit on every re-run
+    record_config(table_roots, cfg, split_plan=encode_candidates(candidates), **meta)
 
 
 #: Trials per scan beyond which a run is refused (a mistake, not a dataset).
@@ -380,6 +581,7 @@ def process_frame(
         raise
     est = mc.estimate
     cfg_hash = cfg.result_hash()
+    inputs = inputs_hash(builder.reader, frame, builder.available, cfg)
     row = {
         "frame": frame,
         "n_trials": est.n_trials,
@@ -405,7 +607,7 @@ def process_frame(
         "mean_iterations": est.mean_iterations,
         "engine": engine.name,
         "config_hash": cfg_hash,
-        "inputs_hash": inputs_hash(builder.reader, frame, builder.available, cfg),
+        "inputs_hash": inputs,
         "engine_backend": getattr(engine, "backend_name", engine.name),
         "seconds": seconds,
         "frame_seconds": time.perf_counter() - t_frame,
@@ -423,6 +625,7 @@ def process_frame(
                 "iterations": int(mc.iterations[i]),
                 "engine": engine.name,
                 "config_hash": cfg_hash,
+                "inputs_hash": inputs,
             }
             for i in range(len(xi_init))
         ]
@@ -458,6 +661,7 @@ class FrameStatus:
     done: dict[int, str]  # frame -> inputs_hash of its covariance row
     split: dict[int, str]  # frame -> split of its covariance row
     failed: dict[int, str]  # unresolved failures: frame -> inputs_hash
+    cause: dict[int, str] = field(default_factory=dict)  # failed frame -> "(stage) error: msg"
 
 
 def frame_status(
@@ -477,18 +681,32 @@ def frame_status(
     fail = tables.read(
         table_roots["failures"],
         "failures",
-        ["frame", "inputs_hash"],
+        ["frame", "inputs_hash", "stage", "error", "message"],
         match & pads.field("resolved_at").is_null(),
     ).to_pylist()
     return FrameStatus(
         done={r["frame"]: r["inputs_hash"] for r in cov},
         split={r["frame"]: r["split"] for r in cov},
         failed={r["frame"]: r["inputs_hash"] for r in fail},
+        cause={r["frame"]: f"({r['stage']}) {r['error']}: {r['message']}" for r in fail},
     )
 
 
-def record_config(table_roots: Mapping[str, str | Path], cfg: NeucovConfig, **meta) -> None:
-    """One row per config hash in the configs table: the configuration and who ran it."""
+def is_stale(row_inputs: str | None, now: str) -> bool:
+    """Whether a row built from the inputs fingerprinted `row_inputs` no longer matches its
+    inputs on disk (`now`). A row without a fingerprint cannot be checked: it counts as stale,
+    so it is built again rather than trusted."""
+    return row_inputs != now
+
+
+def record_config(
+    table_roots: Mapping[str, str | Path],
+    cfg: NeucovConfig,
+    split_plan: str | None = None,
+    **meta,
+) -> None:
+    """One row per config hash in the configs table: the configuration, who ran it, and the
+    split plan (:func:`record_split_plan`); the first row of a hash is kept."""
     import json
 
     cfg_hash = cfg.result_hash()
@@ -499,6 +717,7 @@ def record_config(table_roots: Mapping[str, str | Path], cfg: NeucovConfig, **me
         "config": cfg.model_dump_json(),
         "provenance": json.dumps(prov, sort_keys=True),
         "created_at": _now(),
+        "split_plan": split_plan,
     }
     tables.write(table_roots["configs"], "configs", tables.to_table("configs", [row]), meta)
 
@@ -515,6 +734,7 @@ class DryRun:
     seconds_per_scan: float
     rate_source: str
     parallel: int
+    stale: dict[str, int] = field(default_factory=dict)
 
     @property
     def eta_s(self) -> float:
@@ -531,6 +751,9 @@ class DryRun:
                 f"| {seq} | {len(mine)} | {sum(len(s.frames) for s in mine)} | "
                 f"{self.done.get(seq, 0)} | {self.failed.get(seq, 0)} |"
             )
+        n_stale = sum(self.stale.values())
+        if n_stale:
+            lines += ["", f"{n_stale} stale row(s) will be rebuilt (their inputs changed since)"]
         h = self.eta_s / 3600
         lines += [
             "",
@@ -545,19 +768,42 @@ def dry_run(
     cfg: NeucovConfig,
     table_roots: Mapping[str, str | Path],
     retry_failed: bool = False,
+    readers: Mapping[str, SequenceReader] | None = None,
+    rebuild_stale: bool = True,
 ) -> DryRun:
-    """The plan of a run and its ETA, without running anything."""
+    """The plan of a run and its ETA, without running anything (or writing anything). With
+    `readers`, the rows whose inputs changed since (stale, rebuilt by the run unless
+    `rebuild_stale` is False) are counted: that reads and hashes every scan of their maps."""
     import pyarrow.dataset as pads
 
     cfg_hash, engine = cfg.result_hash(), engine_name(cfg.icp)
     done: dict[str, int] = {}
     failed: dict[str, int] = {}
+    stale: dict[str, int] = {}
     todo = 0
     for seq in sorted({s.sequence for s in shards}):
         status = frame_status(table_roots, seq, cfg_hash, engine)
         frames = [f for s in shards if s.sequence == seq for f in s.frames]
-        done[seq] = sum(f in status.done for f in frames)
-        failed[seq] = 0 if retry_failed else sum(f in status.failed for f in frames)
+        stale[seq] = 0
+        skipped_failures = [f for f in frames if f in status.failed and not retry_failed]
+        if readers is not None and seq in readers:
+            reader = readers[seq]
+            available = [f for f in reader.frames if reader.has_scan(f)]
+
+            def now(f: int) -> str:
+                try:
+                    return inputs_hash(reader, f, available, cfg)  # noqa: B023
+                except Exception:
+                    return "unknown"
+
+            if rebuild_stale:
+                stale[seq] = sum(
+                    is_stale(status.done[f], now(f)) for f in frames if f in status.done
+                )
+            # A failure whose inputs changed since is retried.
+            skipped_failures = [f for f in skipped_failures if status.failed[f] == now(f)]
+        done[seq] = sum(f in status.done for f in frames) - stale[seq]
+        failed[seq] = len(skipped_failures)
         todo += len(frames) - done[seq] - failed[seq]
     rows = tables.read(
         table_roots["covariances"],
@@ -584,7 +830,7 @@ def dry_run(
         )
     gen = cfg.generation
     parallel = 1 if gen.task_runner == "sequential" else gen.max_workers
-    return DryRun(list(shards), done, failed, todo, per_scan, source, parallel)
+    return DryRun(list(shards), done, failed, todo, per_scan, source, parallel, stale)
 
 
 def stale_rows(
@@ -626,14 +872,19 @@ def process_shard(
     engine: IcpEngine | None = None,
     progress: Callable[[int], None] | None = None,
     retry_failed: bool = False,
+    rebuild_stale: bool = True,
 ) -> ShardReport:
     """Run one shard and merge its rows into the tables.
 
-    Skipped: frames whose covariance row exists for this config hash and engine, and frames with
-    an unresolved failure built from the same inputs (unless `retry_failed`); a failure whose
-    inputs changed since is retried. Rows are written in bounded batches, trials first, so a
-    kill loses at most one batch and a re-run finishes it without duplicates or gaps. A frame
-    that succeeds marks its earlier failure resolved.
+    Skipped: frames whose covariance row exists for this config hash and engine and was built
+    from the inputs on disk now, and frames with an unresolved failure built from the same
+    inputs (unless `retry_failed`); a failure whose inputs changed since is retried. A row whose
+    inputs changed (a scan of its local map or the reference scan fixed, replaced or damaged
+    since, or a pose changed) is stale: it is built again and replaces the old row and its
+    trials (unless `rebuild_stale` is False); the old version stays in the tables' history.
+    Rows are written in bounded batches, trials first, so a kill loses at most one batch and a
+    re-run finishes it without duplicates or gaps. A frame that succeeds marks its earlier
+    failure resolved.
     """
     t0 = time.perf_counter()
     engine = engine or make_engine(cfg.icp, cfg.generation.icp_threads)
@@ -642,11 +893,28 @@ def process_shard(
     status = frame_status(table_roots, shard.sequence, cfg_hash, engine.name)
     _check_split_plan(shard, status, cfg_hash)
     todo = []
+    rebuilt = 0
+    known_failures: list[str] = []
+
+    def now(f: int) -> str:
+        try:
+            return inputs_hash(reader, f, available, cfg)
+        except Exception:  # the frame's pose itself may be what is broken
+            return "unknown"
+
     for f, s in zip(shard.frames, shard.splits, strict=True):
         if f in status.done:
-            continue
-        if f in status.failed and not retry_failed:
-            if status.failed[f] == inputs_hash(reader, f, available, cfg):
+            if not rebuild_stale or not is_stale(status.done[f], now(f)):
+                continue
+            log.info(
+                "sequence %s frame %d: its inputs changed since its row was written; rebuilding",
+                shard.sequence,
+                f,
+            )
+            rebuilt += 1
+        elif f in status.failed and not retry_failed:
+            if status.failed[f] == now(f):
+                known_failures.append(f"{f} {status.cause.get(f, '')}".strip())
                 continue
             log.info(
                 "sequence %s frame %d: inputs changed since it failed; retrying", shard.sequence, f
@@ -688,15 +956,11 @@ def process_shard(
                 exc,
                 traceback.format_exc(limit=3),
             )
-            try:
-                inputs = inputs_hash(reader, frame, available, cfg)
-            except Exception:  # the frame's pose itself may be what is broken
-                inputs = "unknown"
             buf.rows["failures"].append(
-                _failure_row(frame, stage, exc, cfg_hash, engine.name, inputs)
+                _failure_row(frame, stage, exc, cfg_hash, engine.name, now(frame))
             )
             counts["failed"] += 1
-            failures.append(f"{frame}: {exc}")
+            failures.append(f"{frame} ({stage}) {type(exc).__name__}: {exc}")
         if progress:
             progress(1)
         if buf.n_trial_rows() >= FLUSH_TRIAL_ROWS:
@@ -711,15 +975,19 @@ def process_shard(
         trials=counts["done"] * cfg.perturbation.n_trials,
         seconds=time.perf_counter() - t0,
         failures=tuple(failures),
+        rebuilt=rebuilt,
+        known_failures=tuple(known_failures),
     )
 
 
 def _check_split_plan(shard: Shard, status: FrameStatus, cfg_hash: str) -> None:
     """Refuse to add rows whose split disagrees with the rows already there for the same hash
     (the dataset's frames changed since, so the plan drawn over them did too)."""
+    from neucov.generation.splits import SplitPlanError
+
     for f, s in zip(shard.frames, shard.splits, strict=True):
         if f in status.split and status.split[f] != s:
-            raise ConfigError(
+            raise SplitPlanError(
                 f"sequence {shard.sequence} frame {f}: the table has it in split "
                 f"{status.split[f]!r} for config {cfg_hash}, this run's plan puts it in {s!r}: the "
                 "dataset's frames changed since those rows were written; use another split.seed "

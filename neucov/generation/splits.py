@@ -18,7 +18,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from neucov.errors import NeucovError
+from neucov.errors import ConfigError, NeucovError
 from neucov.sections import _Section
 
 SPLITS = ("train", "val", "test")
@@ -305,3 +305,100 @@ def window_leaks(
         for j in range(k - n_prev, k + n_next + 1)
         if j != k and (s, j) in train
     ]
+
+
+# -- the stored plan of a dataset, and its growth -------------------------------------------------
+
+
+class SplitPlanError(ConfigError):
+    """A run whose frames the dataset's stored split plan cannot place, or whose held-out test
+    drives differ from those the existing rows were made with.
+
+    replan : the ``--set`` override that draws a new plan (a new config hash), when there is one.
+    """
+
+    def __init__(self, message: str, replan: str | None = None):
+        super().__init__(message)
+        self.replan = replan
+
+
+def encode_candidates(candidates: Mapping[str, Sequence[int]]) -> str:
+    """The keys a plan was drawn over, as JSON: sequence -> inclusive runs [first, last]."""
+    import json
+
+    out = {}
+    for seq, frames in sorted(candidates.items()):
+        runs: list[list[int]] = []
+        for f in sorted({int(f) for f in frames}):
+            if runs and f == runs[-1][1] + 1:
+                runs[-1][1] = f
+            else:
+                runs.append([f, f])
+        out[str(seq)] = runs
+    return json.dumps({"candidates": out}, sort_keys=True, separators=(",", ":"))
+
+
+def decode_candidates(text: str) -> dict[str, list[int]]:
+    """The inverse of :func:`encode_candidates`."""
+    import json
+
+    runs = json.loads(text)["candidates"]
+    return {s: [f for lo, hi in r for f in range(lo, hi + 1)] for s, r in runs.items()}
+
+
+def grows_by_listing(split: SplitConfig, stored: Mapping[str, Sequence[int]]) -> bool:
+    """Whether a plan drawn over `stored` takes new frames by a rule that moves none of its own:
+    whole sequences held out by name (mode "sequence", or "leak_free" over several sequences,
+    with val_sequences or test_sequences given), where a frame's split is its sequence's."""
+    named = bool(split.val_sequences or split.test_sequences)
+    several = len([s for s in stored if stored[s]]) > 1
+    return named and (split.mode == "sequence" or (split.mode == "leak_free" and several))
+
+
+def listed_split(split: SplitConfig, sequence: str) -> str:
+    """The split a sequence is listed under: val, test, or train when it is named in neither."""
+    if sequence in {str(s) for s in split.test_sequences}:
+        return "test"
+    if sequence in {str(s) for s in split.val_sequences}:
+        return "val"
+    return "train"
+
+
+def stored_plan(
+    stored: Mapping[str, Sequence[int]],
+    current: Mapping[str, Sequence[int]],
+    split: SplitConfig,
+    n_prev: int,
+    n_next: int,
+) -> tuple[SplitPlan, dict[str, list[int]]]:
+    """The plan of a dataset whose plan was first drawn over `stored` and which now has the
+    candidate frames `current`.
+
+    The frames of `stored` keep the split the first draw gave them (:func:`plan_splits` over
+    `stored`, recomputed: it is a pure function). A frame that joined since takes the split of
+    its sequence's listing when the plan grows by listing (:func:`grows_by_listing`; every such
+    frame is kept: the counts cap the first draw only). Frames no longer candidates drop out.
+    Returns the plan over the current frames and the frames that joined (sequence -> frames)
+    which no rule places (empty when the plan grows by listing).
+    """
+    base = plan_splits(stored, split, n_prev, n_next)
+    old = {(str(s), int(f)) for s, frames in stored.items() for f in frames}
+    now = {(str(s), int(f)) for s, frames in current.items() for f in frames}
+    assignment = {k: v for k, v in base.assignment.items() if k in now}
+    unplaced: dict[str, list[int]] = {}
+    for s, f in sorted(now - old):
+        if grows_by_listing(split, stored):
+            assignment[(s, f)] = listed_split(split, s)
+        else:
+            unplaced.setdefault(s, []).append(f)
+    used = Counter(assignment.values())
+    plan = SplitPlan(
+        assignment=assignment,
+        n_train=used["train"],
+        n_val=used["val"],
+        n_test=used["test"],
+        n_requested=base.n_requested,
+        n_keys=len(now),
+        scaled=(used["train"], used["val"], used["test"]) != base.n_requested,
+    )
+    return plan, unplaced
