@@ -15,6 +15,7 @@ from prefect.artifacts import (
     create_progress_artifact,
     update_progress_artifact,
 )
+from prefect.states import Failed
 from prefect.tasks import exponential_backoff
 
 from neucov import tables
@@ -188,17 +189,20 @@ def generate_covariances(
         key="covariance-generation",
         description="Covariance generation summary",
     )
+    incomplete = None
     if errors:
-        raise generate.IncompleteGenerationError(
-            f"{len(errors)} shard(s) failed after retries: " + "; ".join(errors), summary
-        )
-    if summary["failed_frames"] and not allow_failures:
-        raise generate.IncompleteGenerationError(
+        incomplete = f"{len(errors)} shard(s) failed after retries: " + "; ".join(errors)
+    elif summary["failed_frames"] and not allow_failures:
+        incomplete = (
             f"{len(summary['failed_frames'])} frame(s) have no row: "
             + "; ".join(summary["failed_frames"][:10])
-            + (" ..." if len(summary["failed_frames"]) > 10 else ""),
-            summary,
+            + (" ..." if len(summary["failed_frames"]) > 10 else "")
         )
+    if incomplete:
+        # A failed run, told by its state (a caller gets the error raised, its summary on it);
+        # returned rather than raised: the cause is in the summary, not in a traceback.
+        error = generate.IncompleteGenerationError(incomplete, summary)
+        return Failed(message=incomplete, data=error)
     return summary
 
 

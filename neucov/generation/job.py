@@ -949,13 +949,14 @@ def process_shard(
         except Exception as exc:
             stage = getattr(exc, "neucov_stage", "unknown")
             log.error(
-                "sequence %s frame %d failed at %s: %s\n%s",
+                "sequence %s frame %d failed at %s: %s: %s",
                 shard.sequence,
                 frame,
                 stage,
+                type(exc).__name__,
                 exc,
-                traceback.format_exc(limit=3),
             )
+            log.debug("sequence %s frame %d:\n%s", shard.sequence, frame, traceback.format_exc())
             buf.rows["failures"].append(
                 _failure_row(frame, stage, exc, cfg_hash, engine.name, now(frame))
             )
