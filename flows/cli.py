@@ -433,7 +433,9 @@ def generate(
         except gen.IncompleteGenerationError as exc:
             if exc.summary.get("markdown"):
                 _print_markdown(exc.summary["markdown"])
-            console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True)
+            from rich.markup import escape
+
+            console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
             raise typer.Exit(2 if exc.summary.get("shards_failed") else 1) from None
     _print_markdown(summary["markdown"])
 
