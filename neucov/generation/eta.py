@@ -162,10 +162,12 @@ def dry_run(
     cfg: NeucovConfig,
     table_roots: Mapping[str, str | Path],
     retry_failed: bool = False,
+    rebuild_stale: bool = True,
 ) -> job.DryRun:
-    """`job.dry_run`, with the ETA timed on one scan of the plan when the tables hold no row of
-    this configuration (a fresh data root), or a labelled range when no scan can be read."""
-    plan = job.dry_run(shards, cfg, table_roots, retry_failed)
+    """`job.dry_run` (stale rows counted), with the ETA timed on one scan of the plan when the
+    tables hold no row of this configuration (a fresh data root), or a labelled range when no
+    scan can be read."""
+    plan = job.dry_run(shards, cfg, table_roots, retry_failed, readers, rebuild_stale)
     if plan.todo == 0 or "this configuration" in plan.rate_source:  # measured on its own rows
         return plan
     parallel = parallel_scans(cfg)
