@@ -36,7 +36,8 @@ def test_mean_and_interval_match_scipy_t_interval():
     assert summary["oracle"]["nees_runs_inside"] == (4, 4)
     assert list(summary) == ["icp_only", "oracle"]
     text = summary_markdown(summary)
-    assert f"| Oracle, knows the filter's own map error | 4 | {np.mean(ade['oracle']):.4f} [" in text
+    own_map = "Oracle, knows the filter's own map error"
+    assert f"| {own_map} | 4 | {np.mean(ade['oracle']):.4f} [" in text
     # One run: no interval, the mean alone.
     single = run_summary([_row("icp_only", 0.02)])
     assert math.isnan(single["icp_only"]["ade_m"][1])
