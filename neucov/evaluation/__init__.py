@@ -14,6 +14,7 @@ from neucov.evaluation.motion import (
     MotionInput,
     imu_extrinsic,
     imu_timeline,
+    matched_settings,
     motion_input,
     read_imu_to_velo,
 )
@@ -92,6 +93,7 @@ __all__ = [
     "load_table_covariances",
     "make_localizer",
     "imu_timeline",
+    "matched_settings",
     "motion_input",
     "read_imu_to_velo",
     "results_table",

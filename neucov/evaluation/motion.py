@@ -8,6 +8,15 @@ Sources, in this order:
    given noise and bias, so a sequence without IMU still gets a motion model;
 3. neither IMU nor ground truth: a DataError.
 
+The filter's IMU model. Records simulated from ground truth carry a known error: the noise and
+bias added to them (neucov.kalman.measured_noise measures it against the ground truth, into
+``MotionInput.imu_noise``). :func:`matched_settings` gives the filter that noise as its IMU
+model. On KITTI 00 (frames 0-40, ICP against a noisy prior map) a gyro model 15 times the
+IMU's own noise makes the filter with the fixed covariance worse than ICP alone: it takes its
+attitude from ICP, whose errors are correlated from scan to scan (lag-one correlation 0.9) and
+with the translation errors, and gravity turns a 0.1 deg tilt into 1.7 cm/s^2 of acceleration
+(docs/kitti.md has the measurements). A real IMU's noise is the settings' to state.
+
 Extrinsic. ``calib_imu_to_velo.txt`` (KITTI raw's format: ``R: 9 floats``, ``T: 3 floats``)
 gives T_velo_imu, p_velo = R p_imu + T. It is read from the sequence folder (the simulator writes
 an identity there), else from the raw drive's date folder under ``oxts_root`` (where KITTI raw
@@ -17,6 +26,7 @@ y left, z up, like the Velodyne, so the identity is the right first guess.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +35,16 @@ import numpy as np
 
 from neucov.datasets.reader import ImuRecords, SequenceReader
 from neucov.errors import DataError, NeucovError
-from neucov.kalman import simulate_imu
+from neucov.kalman import measured_noise, simulate_imu
+from neucov.kalman.imu import MeasuredImuNoise
 from neucov.kalman.kalman_config import KalmanConfig
 from neucov.lie import so3_exp
 
+log = logging.getLogger(__name__)
+
 EXTRINSIC_FILE = "calib_imu_to_velo.txt"
+#: The factor beyond which the filter's IMU model and a simulated IMU's noise disagree (logged).
+NOISE_MISMATCH_FACTOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -52,6 +67,8 @@ class MotionInput:
         measures gravity along the world's z. A tilt of 0.5 deg left in would be a 0.09 m/s^2
         accelerometer error.
     level_source : where T_level_world came from.
+    imu_noise : the records' per-record noise and bias against the ground truth when they were
+        simulated from it (neucov.kalman.measured_noise), else None.
     """
 
     imu: ImuRecords
@@ -61,6 +78,7 @@ class MotionInput:
     rows: np.ndarray
     T_level_world: np.ndarray = field(default_factory=lambda: np.eye(4))
     level_source: str = "world frame taken as level"
+    imu_noise: MeasuredImuNoise | None = None
 
     @property
     def frame_times_s(self) -> np.ndarray:
@@ -244,4 +262,38 @@ def motion_input(
         gravity=settings.gravity_mps2,
         frames=np.asarray(frames),
     )
-    return MotionInput(imu, T_velo_imu, "ground truth", extrinsic_source, np.arange(len(frames)))
+    noise = measured_noise(T_world_velo @ T_velo_imu, times, imu, settings.gravity_mps2)
+    _log_mismatch(reader.sequence, settings, noise)
+    return MotionInput(
+        imu, T_velo_imu, "ground truth", extrinsic_source, np.arange(len(frames)),
+        imu_noise=noise,
+    )  # fmt: skip
+
+
+def _log_mismatch(sequence: str, settings: KalmanConfig, noise: MeasuredImuNoise) -> None:
+    pairs = (
+        ("gyro", settings.gyro_noise_radps, noise.gyro_noise_radps, "rad/s"),
+        ("accel", settings.accel_noise_mps2, noise.accel_noise_mps2, "m/s^2"),
+    )
+    for name, assumed, actual, unit in pairs:
+        lo, hi = sorted((assumed, actual))
+        if hi > NOISE_MISMATCH_FACTOR * lo:
+            log.warning(
+                "sequence %s: the filter assumes %s noise %.3g %s, the IMU simulated from ground "
+                "truth has %.3g (neucov.evaluation.motion.matched_settings gives it that)",
+                sequence, name, assumed, unit, actual,
+            )  # fmt: skip
+
+
+def matched_settings(settings: KalmanConfig, motion: MotionInput) -> KalmanConfig:
+    """The kalman section with the filter's IMU model (gyro_noise_radps, accel_noise_mps2) set to
+    the noise the records carry when they were simulated from ground truth (motion.imu_noise);
+    the settings unchanged for a reader's IMU, whose noise only the settings can state."""
+    if motion.imu_noise is None:
+        return settings
+    return settings.model_copy(
+        update={
+            "gyro_noise_radps": motion.imu_noise.gyro_noise_radps,
+            "accel_noise_mps2": motion.imu_noise.accel_noise_mps2,
+        }
+    )

@@ -19,9 +19,20 @@ telescope for uniform dt, so the noise-free position drift stays bounded by abou
 dt^2 |a_end - a_start| / 4 over any horizon instead of growing with it.
 
 The last record has no interval after it and repeats the one before.
+
+Because the noise-free records reproduce the poses they come from, the error of an IMU against
+a trajectory is the difference between its records and the noise-free ones simulated from that
+trajectory (:func:`measured_noise`): for an IMU simulated here it is exactly the noise and bias
+that were added, whatever the poses' own jitter (differentiating cm-level ground-truth noise
+twice gives accelerations of ~1 m/s^2, but the records carry them and the propagation reproduces
+the jittered poses). The filter's IMU model (neucov.kalman.filter.ImuNoise) should be that
+error: a larger gyro model lets ICP's attitude errors, correlated from scan to scan, into the
+attitude, and through gravity into the position.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -113,6 +124,54 @@ def simulate_imu(
         raise ValueError(f"simulate_imu: expected frames ({F},), got {frames.shape}")
     return ImuRecords(
         times_s=t, accel_mps2=accel, gyro_radps=gyro, frames=frames, source="simulated"
+    )
+
+
+@dataclass(frozen=True)
+class MeasuredImuNoise:
+    """The error of IMU records against a trajectory, per record (the filter's units).
+
+    gyro_noise_radps, accel_noise_mps2 : RMS over records and axes of the error minus its
+        per-axis mean, rad/s and m/s^2 (the white noise of one record).
+    gyro_bias_radps, accel_bias_mps2 : (3,) the per-axis means (constant biases).
+    n_records : the records compared (all but the last, which repeats the one before).
+    """
+
+    gyro_noise_radps: float
+    accel_noise_mps2: float
+    gyro_bias_radps: np.ndarray
+    accel_bias_mps2: np.ndarray
+    n_records: int
+
+
+def measured_noise(
+    T_world_imu: np.ndarray, times_s: np.ndarray, imu: ImuRecords, gravity: float = 9.81
+) -> MeasuredImuNoise:
+    """The per-record noise and bias of ``imu`` against the trajectory ``T_world_imu``: its
+    records minus the noise-free records :func:`simulate_imu` makes from the trajectory.
+
+    Parameters
+    ----------
+    T_world_imu : (F, 4, 4) poses of the IMU (body) frame at the records' times, F >= 3.
+    times_s : (F,) the records' times, seconds.
+    imu : F records (body frame; accel is the specific force).
+    gravity : the gravity the records measure, m/s^2.
+    """
+    clean = simulate_imu(T_world_imu, times_s, gravity=gravity)
+    gyro, accel = np.asarray(imu.gyro_radps, float), np.asarray(imu.accel_mps2, float)
+    if gyro.shape != clean.gyro_radps.shape or accel.shape != clean.accel_mps2.shape:
+        raise ValueError(
+            f"measured_noise: {len(clean.times_s)} poses, but gyro {gyro.shape} and accel "
+            f"{accel.shape}"
+        )
+    dg, da = (gyro - clean.gyro_radps)[:-1], (accel - clean.accel_mps2)[:-1]
+    bg, ba = dg.mean(axis=0), da.mean(axis=0)
+    return MeasuredImuNoise(
+        gyro_noise_radps=float(np.sqrt(np.mean((dg - bg) ** 2))),
+        accel_noise_mps2=float(np.sqrt(np.mean((da - ba) ** 2))),
+        gyro_bias_radps=bg,
+        accel_bias_mps2=ba,
+        n_records=len(dg),
     )
 
 
