@@ -1,5 +1,5 @@
 """KITTI 00 (the sample's frames 0-40): deployment-regime covariances and Table 3, as library
-calls; the README's KITTI numbers come from this script.
+calls; docs/kitti.md's numbers come from this script.
 
     .venv/bin/python scripts/kitti_deployment.py [KITTI_ROOT] [OUT_DIR]
 

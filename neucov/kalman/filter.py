@@ -63,10 +63,13 @@ class ImuNoise(_Section):
     gravity_mps2 : magnitude of gravity; the world frame has z up.
     """
 
-    # Per-record values well above a good IMU's own (the simulator's is 0.002 rad/s, 0.05 m/s^2):
-    # a filter that trusts the IMU that much is overconfident against ICP corrections whose errors
-    # are correlated from scan to scan, and a 10 Hz IMU's zero-order hold misses the motion
-    # between records. Profiles set their own (the demo's were chosen on its validation sequence).
+    # Per-record values above a good IMU's own (the simulator's is 0.002 rad/s, 0.05 m/s^2), for
+    # a 10 Hz IMU whose zero-order hold misses the motion between records. Profiles set their own
+    # (the demo's were chosen on its validation sequence). A gyro model above the IMU's noise has
+    # a cost when ICP's errors are correlated from scan to scan: the filter takes ICP's attitude,
+    # and gravity turns its tilt into acceleration (KITTI 00, docs/kitti.md: 15 times the noise
+    # makes the fixed covariance worse than ICP alone). An IMU simulated from ground truth gets
+    # its own measured noise through neucov.evaluation.matched_settings.
     gyro_noise_radps: float = Field(0.01, ge=0)
     accel_noise_mps2: float = Field(0.3, ge=0)
     estimate_biases: bool = False
