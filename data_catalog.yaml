@@ -186,14 +186,15 @@ profiles:
                       "p10", "p11", "p12", "p13", "p14", "p15", "p16", "p17", "p18", "p19"],
           seed: 0, n_scans: 100, scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024,
           varied_routes: true}
-    # The 50 trials of a scan are spread over five realisations of its prior map (10 each; draw
+    # The 40 trials of a scan are spread over twenty realisations of its prior map (2 each; draw
     # 0 is the filter's map): with one map, 98% of a target is one draw b b^T of the scan's error
-    # against that map, which no input shows (README, "Targets over five map draws");
-    # `--set local_map.map_draws=1` gives the targets of the study's earlier tables. Map builds
+    # against that map, which no input shows. Twenty draws is where, on training drives 00 and
+    # 01, the targets' noise reference fell below the learned model's KL and the honest ceiling
+    # stopped improving (docs/science.md, "Targets against the number of map draws"). Map builds
     # are single-threaded, so two shards run at once, one kernel thread each.
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
-                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5}
-    perturbation: {regime: deployment, n_trials: 50, sigma_m: [0.018, 0.013, 0.009],
+                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 20}
+    perturbation: {regime: deployment, n_trials: 40, sigma_m: [0.018, 0.013, 0.009],
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
     split: {mode: sequence, seed: 0, n_train: 600, n_val: 80, n_test: 1000,
