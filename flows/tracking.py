@@ -145,42 +145,75 @@ def input_example(
     return scans_frame(scans, C)
 
 
+def model_settings(cfg: NeucovConfig | None) -> dict[str, Any]:
+    """What model.json records beside the network: the ICP and local-map settings a hybrid's
+    closed form is computed with, the start-distribution regime and the data hash."""
+    if cfg is None:
+        return {}
+    return {
+        "icp": cfg.icp.model_dump(mode="json"),
+        "local_map": cfg.local_map.model_dump(mode="json"),
+        "regime": cfg.perturbation.regime,
+        "data_hash": cfg.result_hash(),
+    }
+
+
 def log_covariance_model(
     model: CovarianceNet,
     preparer: ScanPreparer,
     registered_name: str | None,
     name: str = "model",
+    settings: dict[str, Any] | None = None,
 ) -> LoggedModel:
-    """Log the model from code (`flows/mlflow_model_code.py` + the neucov package +
-    weights.pt), with its real requirements, signature and an input example; registered when a
-    name is given. Returns its URI (models:/m-...) and version."""
+    """Log the model from code (`flows/mlflow_model_code.py` + the neucov package) with its
+    plain files (model.json + weights.pt, which neucov's loader reads without running any code),
+    its real requirements, its variant's signature and an input example; registered when a name
+    is given. Returns its URI (models:/m-...) and version."""
     import neucov
-    from neucov.learning.checkpoint import WEIGHTS, save_weights
+    from neucov.learning.model_files import variant_of, write_model_files
 
     package = Path(neucov.__file__).resolve().parent
+    variant = variant_of(model)
     with tempfile.TemporaryDirectory() as tmp:
-        weights = save_weights(model, preparer, Path(tmp) / "weights.pt")
+        files = write_model_files(model, preparer, Path(tmp), settings)
         info = mlflow.pyfunc.log_model(
             name=name,
             python_model=str(Path(__file__).resolve().parent / "mlflow_model_code.py"),
             code_paths=[str(package)],
-            artifacts={WEIGHTS: str(weights)},
-            signature=signature(),
-            input_example=input_example(preparer, closed_form=model.closed_form_input is not None),
+            artifacts={key: str(path) for key, path in files.items()},
+            signature=signature(variant),
+            input_example=input_example(preparer, closed_form=variant == "hybrid"),
             registered_model_name=registered_name,
             pip_requirements=model_requirements(),
+            metadata={"neucov.variant": variant},
         )
     version = None if info.registered_model_version is None else str(info.registered_model_version)
     return LoggedModel(info.model_uri, registered_name or "", version, False)
 
 
-def champion_alias(alias: str, data_hash: str) -> str:
-    """The alias of the best model trained on one dataset: `champion-<data hash>`.
+def champion_alias(alias: str, data_key: str) -> str:
+    """The alias of the best model trained on one dataset: `champion-<first 8 of the data
+    hash>` (and the KL-direction suffix of `model_data_key`, when there is one).
 
     A model is only comparable with models trained and validated on the same covariance rows
     (the same config hash, which includes the start-distribution regime and the engine), so each
     data hash has its own champion; a simulator model never dethrones a KITTI one."""
-    return f"{alias}-{data_hash}"
+    data_hash, sep, rest = data_key.partition("-")
+    return f"{alias}-{data_hash[:8]}{sep}{rest}"
+
+
+def registered_name(catalog, variant: str) -> str:
+    """The registered model of a variant ("scan" or "hybrid"): the catalog's
+    ``covariance_model.names``. Each variant has its own name, so `@champion` of a name is
+    always a model with that name's input contract."""
+    from neucov.errors import ConfigError
+
+    names = catalog.entry("covariance_model").get("names") or {}
+    if variant not in names:
+        raise ConfigError(
+            f"covariance_model.names has no {variant!r} entry (it names {sorted(names)})"
+        )
+    return str(names[variant])
 
 
 def model_data_key(cfg: NeucovConfig) -> str:
@@ -250,7 +283,11 @@ def promote_if_better(name: str, alias: str, version: str, val_kl: float, data_h
 
 
 def log_table_input(
-    root: str, version: int | None, config_hash: str, sizes: dict[str, int]
+    root: str,
+    version: int | None,
+    config_hash: str,
+    sizes: dict[str, int],
+    context: str = "training",
 ) -> None:
     """The covariances table, at the version read, as the run's MLflow dataset input: the run
     names the exact state of the data (``neucov train --table-version V`` reads it again)."""
@@ -263,13 +300,46 @@ def log_table_input(
     )
     mlflow.log_input(
         dataset,
-        context="training",
+        context=context,
         tags={"config_hash": config_hash, **{f"n_{k}": str(v) for k, v in sizes.items()}},
     )
     mlflow.set_tag("neucov.table_version", str(version))
 
 
 TABLE2_EXPERIMENT = "neucov-table2"
+#: Artifact folders by file type: a run's files are never logged flat at its root.
+ARTIFACT_FOLDERS = {".png": "plots", ".svg": "plots", ".pdf": "plots", ".md": "tables",
+                    ".csv": "tables", ".json": "tables", ".parquet": "tables"}  # fmt: skip
+
+
+def artifact_folder(path: str | Path) -> str:
+    """The run folder a file is logged under (plots/, tables/, else files/)."""
+    return ARTIFACT_FOLDERS.get(Path(path).suffix.lower(), "files")
+
+
+def log_files(paths) -> None:
+    """Log files into their type's folder (`artifact_folder`), keeping each one's parent
+    folder name when files of the same name come from several folders (per-seed plots)."""
+    paths = [Path(p) for p in paths]
+    names = [p.name for p in paths]
+    for path in paths:
+        folder = artifact_folder(path)
+        if names.count(path.name) > 1:
+            folder = f"{folder}/{path.parent.name}"
+        mlflow.log_artifact(str(path), folder)
+
+
+def log_covariances_input(catalog, cfg: NeucovConfig, context: str) -> None:
+    """The covariances table a run read (its current Delta version and the configuration's
+    data hash) as the run's MLflow dataset input."""
+    from neucov import tables
+
+    root = catalog.table_uri("covariances")
+    try:
+        version = tables.version(root)
+    except Exception:  # a run over data that has no covariances table yet: nothing read
+        version = None
+    log_table_input(root, version, cfg.result_hash(), {}, context=context)
 
 
 def _slug(text: str) -> str:
@@ -278,12 +348,16 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
 
 
-def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str) -> str:
-    """Table 2 in its own run: every row's metrics, and each model's row also against the model
-    it evaluates (MLflow's model-linked metrics: they show on the model's page). Returns the run
-    id."""
+def log_table2(catalog, cfg: NeucovConfig, rows, dataset: str, markdown: str | None = None) -> str:
+    """Table 2 in its own run: the configuration, the covariances table read (dataset input),
+    every row's metrics, each model's row also against the model it evaluates (MLflow's
+    model-linked metrics: they show on the model's page), and the table as
+    tables/table2.md. Returns the run id."""
     with run(catalog, TABLE2_EXPERIMENT, f"table2-{cfg.result_hash()}") as active:
-        mlflow.set_tags({"neucov.data_hash": cfg.result_hash(), "neucov.dataset": dataset})
+        log_config(cfg, {"neucov.data_hash": cfg.result_hash(), "neucov.dataset": dataset})
+        log_covariances_input(catalog, cfg, "evaluation")
+        if markdown is not None:
+            mlflow.log_text(markdown + "\n", "tables/table2.md")
         for r in rows:
             values = {
                 "table2_kl": r.kl,
@@ -321,34 +395,99 @@ def scans_frame(scans: RawScans, closed_forms: np.ndarray | None = None) -> pd.D
     return pd.DataFrame(columns)
 
 
-def signature():
-    """The logged model's signature (flows/mlflow_model_code.py documents it)."""
+def signature(variant: str = "scan"):
+    """The logged model's signature for its variant (flows/mlflow_model_code.py documents it):
+    a scan-only model needs the points alone; a hybrid needs the closed form at the scan's ICP
+    result too (required), or the prior map it computes it from."""
     from mlflow.models import ModelSignature
     from mlflow.types.schema import Array, ColSpec, Schema, TensorSpec
 
+    columns = [
+        ColSpec(Array("double"), "points"),
+        ColSpec(Array("double"), "reflectance", required=False),
+    ]
+    if variant == "hybrid":
+        columns += [
+            ColSpec(Array("double"), "closed_form"),
+            ColSpec(Array("double"), "map_points", required=False),
+            ColSpec(Array("double"), "T_world_scan_init", required=False),
+        ]
     return ModelSignature(
-        inputs=Schema(
-            [
-                ColSpec(Array("double"), "points"),
-                ColSpec(Array("double"), "reflectance", required=False),
-                ColSpec(Array("double"), "closed_form", required=False),
-            ]
-        ),
-        outputs=Schema([TensorSpec(np.dtype("float64"), (-1, 36))]),
+        inputs=Schema(columns), outputs=Schema([TensorSpec(np.dtype("float64"), (-1, 36))])
     )
+
+
+def model_variant(cfg: NeucovConfig) -> str:
+    """ "hybrid" when the configured model takes a closed form beside the scan, else "scan"."""
+    return "scan" if cfg.model.closed_form_input == "none" else "hybrid"
 
 
 def model_regime(model_uri: str) -> str | None:
     """The start-distribution regime a logged model was trained under (its run's
-    ``neucov.regime`` tag), or None for a model logged before regimes were recorded."""
-    info = mlflow.models.get_model_info(model_uri)
+    ``neucov.regime`` tag), or None for a model logged before regimes were recorded (or a
+    folder outside any run)."""
+    try:
+        info = mlflow.models.get_model_info(model_uri)
+    except Exception:  # MLflow raises several types for a folder it does not know
+        return None
     if not info.run_id:
         return None
-    return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.regime")
+    try:
+        return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.regime")
+    except Exception:  # a folder copied from another tracking store: its run is not here
+        return None
 
 
-def load_scan_model(model_uri: str) -> ScanCovarianceModel:
-    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out)."""
+# -- loading a model: plain files by default, its code only when trusted -------------------------
+
+
+def _is_local_path(uri: str) -> bool:
+    return "://" not in uri and not uri.startswith(("models:/", "runs:/"))
+
+
+def is_trusted(uri: str, catalog=None, trust_model_code: bool = False) -> bool:
+    """Whether a model's own code may run when it loads: with ``trust_model_code`` (the
+    user's explicit ``--trust-model-code``), or when it comes from a registry the catalog names
+    in ``covariance_model.trusted_registries`` (a tracking URI: its ``models:/`` and ``runs:/``
+    URIs; or an artifact URI prefix such as ``s3://models/``)."""
+    if trust_model_code:
+        return True
+    if catalog is None:
+        return False
+    trusted = [str(t).rstrip("/") for t in catalog.entry("covariance_model").get(
+        "trusted_registries", []) or [] if str(t)]  # fmt: skip
+    if not trusted:
+        return False
+    if uri.startswith(("models:/", "runs:/")):
+        return catalog.tracking_uri.rstrip("/") in trusted
+    if _is_local_path(uri):
+        uri = Path(uri).resolve().as_uri()
+    return any(uri == t or uri.startswith(t + "/") for t in trusted)
+
+
+def model_folder(uri: str) -> Path:
+    """The model's files on this machine: a local folder as it is, any other URI
+    (``models:/``, ``runs:/``, ``mlflow-artifacts:``, ``s3://``, ``file://``) downloaded through
+    MLflow's artifact repositories into a temporary folder. Downloading runs nothing."""
+    from neucov.errors import DataError
+
+    if _is_local_path(uri):
+        path = Path(uri)
+        if not path.is_dir():
+            raise DataError("no model folder there", path=path)
+        return path
+    try:
+        return Path(
+            mlflow.artifacts.download_artifacts(
+                artifact_uri=uri, dst_path=tempfile.mkdtemp(prefix="neucov-model-")
+            )
+        )
+    except Exception as exc:  # MLflow raises several types for an unknown URI or alias
+        raise DataError(f"model {uri!r} does not download: {type(exc).__name__}: {exc}") from None
+
+
+def _pyfunc_scan_model(model_uri: str) -> ScanCovarianceModel:
+    """The model through its MLflow pyfunc (runs the code the model ships: trusted only)."""
     model = mlflow.pyfunc.load_model(model_uri)
     wrapped = model.unwrap_python_model()
     return ScanCovarianceModel(
@@ -358,29 +497,53 @@ def load_scan_model(model_uri: str) -> ScanCovarianceModel:
             model.predict(scans_frame(raw, closed_forms))
         ).reshape(-1, 6, 6),
         getattr(getattr(wrapped, "weights", None), "closed_form_input", None),
+        getattr(getattr(wrapped, "weights", None), "settings", None),
     )
 
 
-def registered_model_uri(catalog, data_hash: str | None = None) -> str:
-    """``models:/<name>@<alias>`` of the catalog's registered covariance model; with a data
-    hash the champion trained on those covariances (``@<alias>-<data_hash>``)."""
+def load_scan_model(
+    model_uri: str, catalog=None, trust_model_code: bool = False
+) -> ScanCovarianceModel:
+    """A logged covariance model as the library takes it (raw scans in, (B, 6, 6) out).
+
+    By default the network is rebuilt by neucov from the model's model.json and weights.pt
+    (`neucov.learning.model_files`): nothing the model folder ships is unpickled or run, and a
+    folder that only loads by running its code is refused (UntrustedModelError, naming the
+    file). The MLflow pyfunc, which runs the folder's code, is used only when the model is
+    trusted (`is_trusted`)."""
+    from neucov.learning.predictor import scan_model_from_folder
+
+    if is_trusted(model_uri, catalog, trust_model_code):
+        return _pyfunc_scan_model(model_uri)
+    folder = model_folder(model_uri)
+    return scan_model_from_folder(folder, model_uri, model_regime(model_uri))
+
+
+def registered_model_uri(catalog, data_hash: str | None = None, variant: str = "scan") -> str:
+    """``models:/<name>@<alias>`` of the catalog's registered model of a variant; with a data
+    hash the champion trained on those covariances (``@<alias>-<first 8 of data_hash>``)."""
     entry = catalog.entry("covariance_model")
     alias = str(entry.get("alias", "champion"))
     if data_hash:
         alias = champion_alias(alias, data_hash)
-    return f"models:/{entry.get('name')}@{alias}"
+    return f"models:/{registered_name(catalog, variant)}@{alias}"
 
 
-def init_state(source: str):
-    """The state dict ``train.init_from`` names: an MLflow model URI of a model logged by
-    neucov, or a checkpoint path (read by the library)."""
+def init_state(source: str, catalog=None, trust_model_code: bool = False):
+    """The state dict ``train.init_from`` names: an MLflow model URI or folder of a model logged
+    by neucov (its weights.pt, read as tensors only; its code runs only when trusted), or a
+    checkpoint path (read by the library)."""
     import torch
 
     from neucov.errors import DataError
+    from neucov.learning.model_files import load_model_folder
     from neucov.learning.warmstart import checkpoint_state_dict, is_model_uri
 
-    if not is_model_uri(source):
+    local_model = _is_local_path(source) and (Path(source) / "MLmodel").is_file()
+    if not (is_model_uri(source) or local_model):
         return checkpoint_state_dict(source)
+    if not is_trusted(source, catalog, trust_model_code):
+        return load_model_folder(model_folder(source)).model.state_dict()
     try:
         wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
     except Exception as exc:  # MLflow raises several types for an unknown URI
@@ -455,9 +618,11 @@ def log_evaluation_run(
     artifacts=(),
     run_name: str | None = None,
     model_uri: str | None = None,
+    cfg: NeucovConfig | None = None,
 ) -> str:
     """One Kalman evaluation as a run of the "neucov-kalman" experiment: the flat parameters,
-    the metrics of :func:`metric_items` and the files given (plots, the markdown table).
+    the metrics of :func:`metric_items`, the files given (plots/ and tables/) and, with
+    ``cfg``, the covariances table of its data hash as the run's dataset input.
     With ``model_uri`` (the model the "predicted" strategies used) their metrics are also logged
     against that model (MLflow's model-linked metrics: they show on the model's page, beside
     its Table 2 row). Returns the run id."""
@@ -469,8 +634,9 @@ def log_evaluation_run(
             model_id = mlflow.models.get_model_info(model_uri).model_id
             on_model = {f"kalman.{k}": v for k, v in metric_items(predicted).items()}
             mlflow.log_metrics(on_model, model_id=model_id)
-        for path in artifacts:
-            mlflow.log_artifact(str(path))
+        if cfg is not None:
+            log_covariances_input(catalog, cfg, "evaluation")
+        log_files(artifacts)
         return active.info.run_id
 
 
@@ -489,8 +655,7 @@ def log_tuning_run(catalog, params: dict[str, Any], tuning, artifacts, key: str)
             for name in tuning.strategies:
                 metrics[f"grid.{point}.{name}.ade_m"] = p.mean_ade_m(name)
         log_metrics(metrics)
-        for path in artifacts:
-            mlflow.log_artifact(str(path))
+        log_files(artifacts)
         return active.info.run_id
 
 
@@ -611,28 +776,33 @@ def track_training(
     run_name: str | None = None,
     resume: bool = True,
     register: bool = True,
+    trust_model_code: bool = False,
 ) -> TrainingRun:
     """Train the configured covariance model (`neucov.learning.train_model`) inside an MLflow
     run: parameters, the table version read, epoch metrics, test metrics, plots, the logged
     model, its registration and the per-data `champion` alias when its validation KL is best.
 
     ``run_name`` names the run and its checkpoint folder (default ``<variant>-<key>``); with
-    ``resume`` a checkpoint folder's ``last.pt`` and its MLflow run are continued.
+    ``resume`` a checkpoint folder's ``last.pt`` and its MLflow run are continued. The model
+    is registered under its variant's name (`registered_name`); ``trust_model_code`` lets an
+    MLflow ``train.init_from`` run its own code (`init_state`).
     """
     import json
 
     from neucov import learning
     from neucov.icp.factory import engine_name
 
+    use_catalog(catalog)  # a models:/ URI of init_from lives in the catalog's tracking store
+    state = None
+    if cfg.train.init_from:  # first: a model that does not load safely stops the run at once
+        state = init_state(cfg.train.init_from, catalog, trust_model_code)
     data = learning.load_data(catalog.store(), lambda seq: catalog.open_sequence(dataset, seq), cfg)
     variant, key = learning.variant_name(cfg), learning.training_key(cfg)
     run_name = run_name or f"{variant}-{key}"
     checkpoint_dir = catalog.path("checkpoints") / run_name
     previous_run = learning.previous_run_id(checkpoint_dir) if resume else None
-    use_catalog(catalog)  # a models:/ URI of init_from lives in the catalog's tracking store
-    state = init_state(cfg.train.init_from) if cfg.train.init_from else None
     entry = catalog.entry("covariance_model")
-    name, alias = str(entry.get("name")), str(entry.get("alias", "champion"))
+    name, alias = registered_name(catalog, model_variant(cfg)), str(entry.get("alias", "champion"))
     with run(catalog, EXPERIMENT, run_name, previous_run) as active:
         run_id = active.info.run_id
         if previous_run is None:
@@ -679,7 +849,10 @@ def track_training(
         with tempfile.TemporaryDirectory() as tmp:
             for path in learning.training_plots(trained, data, Path(tmp), cfg.train.n_plot_scans):
                 mlflow.log_artifact(str(path), "plots")
-        logged = log_covariance_model(trained.model, trained.preparer, name if register else None)
+        logged = log_covariance_model(
+            trained.model, trained.preparer, name if register else None,
+            settings=model_settings(cfg),
+        )  # fmt: skip
         mlflow.set_tag("neucov.model_uri", logged.model_uri)
         champion = False
         if register and logged.version is not None:
@@ -734,7 +907,9 @@ def track_pretraining(catalog, cfg: NeucovConfig, dataset: str = "sim") -> Pretr
         folder = catalog.path("checkpoints") / f"pretrain-{r.info.run_id}"
         folder.mkdir(parents=True, exist_ok=True)
         weights = save_weights(result.model, preparer, folder / "weights.pt")
-        logged = log_covariance_model(result.model, preparer, None, name="backbone")
+        logged = log_covariance_model(
+            result.model, preparer, None, name="backbone", settings=model_settings(cfg)
+        )
     return PretrainRun(
         r.info.run_id, logged.model_uri, weights, result.history, result.n_train, result.n_val
     )

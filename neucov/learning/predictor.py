@@ -24,12 +24,15 @@ class ScanCovarianceModel:
     regime it was trained under (None when not recorded); stages refuse a model of another
     regime. ``closed_form_input`` ("hessian" for a hybrid, None for scan-only): a hybrid's
     ``predict(scans, closed_forms)`` takes each scan's (6, 6) closed form at its ICP result.
+    ``settings``: what its model.json records (the "icp" and "local_map" settings the closed
+    form was computed with in training), None when unknown.
     """
 
     uri: str
     regime: str | None
     predict: Callable[..., np.ndarray]
     closed_form_input: str | None = None
+    settings: dict | None = None
 
 
 class SequencePredictor:
@@ -123,21 +126,55 @@ def parse_scans(points_cells, reflectance_cells=None) -> RawScans:
 
 
 class WeightsModel:
-    """A model read from a weights.pt: ``predict(raw scans)`` -> (B, 6, 6), each scan reduced
-    exactly as in training, in batches of ``batch_size`` on the CPU."""
+    """A network read without running any code: ``predict(raw scans)`` -> (B, 6, 6), each scan
+    reduced exactly as in training, in batches of ``batch_size`` on the CPU.
+
+    ``path`` : a model folder (or its artifacts folder) holding model.json and weights.pt
+    (`neucov.learning.model_files`), or a self-describing weights.pt (spec, state_dict, preparer).
+    """
 
     def __init__(self, path, batch_size: int = 8):
-        from neucov.learning.checkpoint import load_weights
+        from pathlib import Path
 
-        self.model, self.preparer = load_weights(path)
+        from neucov.learning.model_files import MODEL_JSON, load_model_folder
+
+        path = Path(path)
+        if path.is_dir() or path.name == MODEL_JSON:
+            loaded = load_model_folder(path)
+            self.model, self.preparer = loaded.model, loaded.preparer
+            self.description = loaded.description
+        else:
+            from neucov.learning.checkpoint import load_weights
+
+            self.model, self.preparer = load_weights(path)
+            self.description = {}
         self.batch_size = batch_size
 
     @property
     def closed_form_input(self) -> str | None:
         return self.model.closed_form_input
 
+    @property
+    def settings(self) -> dict:
+        """The settings model.json records (ICP and local map of a hybrid's closed form)."""
+        return dict(self.description.get("settings") or {})
+
     def predict(self, scans: RawScans, closed_forms: np.ndarray | None = None) -> np.ndarray:
         from neucov.learning.inference import predict_covariances
 
         prepared = [self.preparer(p, r) for p, r in scans]
         return predict_covariances(self.model, prepared, self.batch_size, closed_forms)
+
+
+def scan_model_from_folder(
+    folder, uri: str | None = None, regime: str | None = None, batch_size: int = 8
+) -> ScanCovarianceModel:
+    """The model of a (downloaded) model folder as the stages take it, read from its
+    model.json and weights.pt only (nothing the folder ships is run; see
+    `neucov.learning.model_files.load_model_folder`). ``regime`` defaults to the one model.json
+    records."""
+    weights = WeightsModel(folder, batch_size)
+    regime = regime or weights.settings.get("regime")
+    return ScanCovarianceModel(
+        uri or str(folder), regime, weights.predict, weights.closed_form_input, weights.settings
+    )
