@@ -67,9 +67,18 @@ datasets:
     description: MLflow tracking server or database (SQLite by default).
   covariance_model:
     type: mlflow_model
-    name: neucov-covariance
+    # One registered model per variant: each name's versions share one input contract.
+    names:
+      scan: neucov-covariance-scan      # input: the scan's points
+      hybrid: neucov-covariance-hybrid  # input: the points and the closed form at the ICP result
     alias: champion
-    description: Registered covariance model; the alias `champion` marks the best validation KL.
+    # Registries whose models may run their own code when they load (an MLflow tracking URI,
+    # whose models:/ and runs:/ URIs it covers, or an artifact URI prefix). Empty: neucov reads
+    # every model from its model.json and weights.pt alone; --trust-model-code opts in per call.
+    trusted_registries: []
+    description: >-
+      Registered covariance models, one per variant; on each, the alias `champion` marks the best
+      validation KL and `champion-<first 8 of data hash>` the best on one dataset.
   prefect:
     type: prefect_settings
     api_url: ${env:PREFECT_API_URL,}

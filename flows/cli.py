@@ -480,6 +480,14 @@ def _spec(
 
 
 DatasetOpt = Annotated[str, typer.Option(help="Catalog sequence dataset.")]
+TrustOpt = Annotated[
+    bool,
+    typer.Option(
+        "--trust-model-code",
+        help="Let an MLflow model run the code it ships when it loads (default: neucov reads "
+        "only its model.json and weights.pt and refuses a folder that needs its code).",
+    ),
+]
 
 
 @app.command()
@@ -518,6 +526,7 @@ def train(
             help="Train on the covariances table as it was at this version (default: newest).",
         ),
     ] = None,
+    trust_model_code: TrustOpt = False,
 ) -> None:
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
 
@@ -529,7 +538,9 @@ def train(
     with _prefect():
         from neucov.flows.train import train_covariance_model
 
-        result = train_covariance_model(spec=spec, run_name=run_name, resume=resume)
+        result = train_covariance_model(
+            spec=spec, run_name=run_name, resume=resume, trust_model_code=trust_model_code
+        )
     out.print(
         f"model {result['model_uri']} (version {result['version']}, champion: "
         f"{result['champion']}), best val KL {result['best_val_kl']:.4g}, "
@@ -573,6 +584,7 @@ def evaluate_model_command(
         list[str] | None,
         typer.Option(help="NAME=MODEL_URI to evaluate (default: the trained variants)."),
     ] = None,
+    trust_model_code: TrustOpt = False,
 ) -> None:
     """KL and MAE on the test split (the paper's Table 2) next to the baselines."""
     from neucov.errors import ConfigError
@@ -587,7 +599,9 @@ def evaluate_model_command(
     with _prefect():
         from neucov.flows.train import evaluate_covariance_model
 
-        result = evaluate_covariance_model(spec=spec, model_uris=uris)
+        result = evaluate_covariance_model(
+            spec=spec, model_uris=uris, trust_model_code=trust_model_code
+        )
     _print_markdown(result["markdown"])
 
 
@@ -610,6 +624,7 @@ def evaluate_kalman_command(
             "hessian_icp, censi_icp (closed forms at the ICP result)."
         ),
     ] = None,
+    trust_model_code: TrustOpt = False,
 ) -> None:
     """Kalman filter with IMU motion model and ICP corrections: ADE/FDE/NEES per strategy."""
     from neucov.evaluation import table_markdown
@@ -626,6 +641,7 @@ def evaluate_kalman_command(
             frame_ranges=ranges,
             model_uri=model_uri,
             strategies=strategies.split(",") if strategies else None,
+            trust_model_code=trust_model_code,
         )
     _print_markdown(table_markdown([r for r in rows if r.get("skipped_reason") is None]))
     for r in rows:
@@ -661,6 +677,7 @@ def tune_kalman_command(
         str | None,
         typer.Option(help="Model for the predicted strategy (default: the registered champion)."),
     ] = None,
+    trust_model_code: TrustOpt = False,
 ) -> None:
     """Choose the filter's IMU noise on validation sequences (flow `tune_kalman`): a grid of
     gyro x accel values on one ICP chain per sequence; test sequences are refused."""
@@ -682,10 +699,133 @@ def tune_kalman_command(
             select=select,
             sequences=sequence,
             model_uri=model_uri,
+            trust_model_code=trust_model_code,
         )
     _print_markdown(result["markdown"])
     out.print("use: " + " ".join(f"--set {o}" for o in result["overrides"]))
     out.print(f"report: {result['report']}")
+
+
+def _pose_option(text: str) -> list[float]:
+    from neucov.errors import ConfigError
+
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise ConfigError(f"--init-pose {text!r}: expected numbers") from None
+    if len(values) not in (12, 16):
+        raise ConfigError(
+            f"--init-pose: {len(values)} numbers; expected 12 or 16 (row-major T_world_scan)"
+        )
+    return values + ([0.0, 0.0, 0.0, 1.0] if len(values) == 12 else [])
+
+
+@app.command()
+@handle_errors
+def predict(
+    scan: Annotated[Path, typer.Argument(help="The scan: a KITTI .bin, or .npy of (N, 3|4).")],
+    map_source: Annotated[
+        str,
+        typer.Option(
+            "--map",
+            help="The prior map: DATASET:SEQUENCE:FRAME (the local map generation builds from "
+            "that frame's neighbours) or a point cloud file Open3D reads (.pcd, .ply).",
+        ),
+    ],
+    init_pose: Annotated[
+        str | None,
+        typer.Option(
+            help="Where ICP starts: 12 or 16 numbers, row-major T_world_scan (default: the "
+            "frame's pose for a dataset map, the identity for a map file).",
+        ),
+    ] = None,
+    model_uri: Annotated[
+        str | None, typer.Option(help="Covariance model (models:/..., runs:/..., a folder).")
+    ] = None,
+    fmt: Annotated[str, typer.Option("--format", help="table or json.")] = "table",
+    profile: ProfileOpt = "demo",
+    overrides: SetOpt = None,
+    trust_model_code: TrustOpt = False,
+) -> None:
+    """Pose, closed-form covariances and the model's covariance of one scan against a map."""
+    import json
+
+    import numpy as np
+
+    from neucov.errors import ConfigError
+    from neucov.generation.localmap import LocalMapConfig
+    from neucov.icp.engine import IcpConfig
+    from neucov.predict import (
+        predict_covariance,
+        prior_map_from_dataset,
+        prior_map_from_points,
+        read_point_cloud,
+    )
+
+    if fmt not in ("table", "json"):
+        raise ConfigError(f"--format {fmt!r}: expected table or json")
+    catalog = _catalog()
+    cfg = _config(profile, overrides)
+    model = None
+    icp, local_map = cfg.icp, cfg.local_map
+    if model_uri:
+        from neucov.flows import tracking
+
+        tracking.use_catalog(catalog)
+        model = tracking.load_scan_model(model_uri, catalog, trust_model_code)
+        recorded = model.settings or {}
+        if "icp" in recorded and not overrides:  # the settings its closed form was trained on
+            icp = IcpConfig(**recorded["icp"])
+            local_map = LocalMapConfig(**recorded["local_map"])
+    points = read_point_cloud(scan)
+    T_init = None if init_pose is None else np.asarray(_pose_option(init_pose)).reshape(4, 4)
+    if Path(map_source).is_file():
+        prior = prior_map_from_points(read_point_cloud(map_source), local_map, map_source)
+        T_init = np.eye(4) if T_init is None else T_init
+    else:
+        parts = map_source.split(":")
+        if len(parts) != 3 or not parts[2].isdigit():
+            raise ConfigError(f"--map {map_source!r}: not a file, and not DATASET:SEQUENCE:FRAME")
+        dataset, sequence, frame = parts[0], parts[1], int(parts[2])
+        reader = catalog.open_sequence(dataset, sequence)
+        prior = prior_map_from_dataset(reader, frame, local_map, cfg.seed)
+        T_init = reader.pose(frame) if T_init is None else T_init
+    result = predict_covariance(points, prior, T_init, model, icp, local_map)
+    if fmt == "json":
+        payload = {
+            "scan": str(scan),
+            "map": prior.source,
+            "T_world_scan": result.T_world_scan.tolist(),
+            "T_world_scan_init": result.T_world_scan_init.tolist(),
+            "fitness": result.fitness,
+            "inlier_rmse_m": result.inlier_rmse,
+            "iterations": result.iterations,
+            "cov_hessian": result.cov_hessian.tolist(),
+            "cov_censi": result.cov_censi.tolist(),
+            "cov_model": None if result.cov_model is None else result.cov_model.tolist(),
+            "model_uri": result.model_uri,
+            "variant": result.variant,
+            "twist_order": "[u; omega] = (x, y, z, roll, pitch, yaw), scan frame, m^2 / rad^2",
+        }
+        out.print_json(json.dumps(payload))
+        return
+    np.set_printoptions(precision=6, suppress=False, linewidth=120)
+    out.print(f"scan {scan}: {result.n_scan_points} points after reduction")
+    out.print(f"map {prior.source}: {result.n_map_points} points")
+    out.print(
+        f"ICP: fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.4f} m, "
+        f"{result.iterations} iterations"
+    )
+    out.print(f"T_world_scan:\n{result.T_world_scan}", highlight=False)
+    out.print("covariances of [u; omega] = (x, y, z, roll, pitch, yaw), scan frame [m^2, rad^2]")
+    out.print(f"closed form (Hessian, sigma^2 H^-1):\n{result.cov_hessian}", highlight=False)
+    out.print(f"closed form (Censi):\n{result.cov_censi}", highlight=False)
+    if result.cov_model is None:
+        out.print("model: none given (--model-uri): no learned covariance")
+    else:
+        out.print(
+            f"model {result.model_uri} ({result.variant}):\n{result.cov_model}", highlight=False
+        )
 
 
 @app.command()

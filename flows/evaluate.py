@@ -21,21 +21,31 @@ from neucov.icp.factory import engine_name
 
 
 def _predictor(
-    model_uri: str | None, catalog: Catalog, dataset: str, data_hash: str | None = None
+    model_uri: str | None,
+    catalog: Catalog,
+    dataset: str,
+    data_hash: str | None = None,
+    variant: str = "scan",
+    trust_model_code: bool = False,
 ) -> Any | None:
     """The MLflow-backed covariance predictor for `model_uri`.
 
     An explicit URI that does not load is a ConfigError naming it; with no URI the catalog's
     registered model at its per-data alias (the champion trained on `data_hash`'s covariances)
     is used, and None (the strategy is then reported as skipped) when there is none yet.
+    The model loads from its plain files unless trusted (`tracking.load_scan_model`); a model
+    folder that only loads by running its code is refused whatever the URI.
     """
     from neucov.errors import ConfigError
     from neucov.learning import SequencePredictor
+    from neucov.learning.model_files import UntrustedModelError
 
     tracking.use_catalog(catalog)
-    uri = model_uri or tracking.registered_model_uri(catalog, data_hash)
+    uri = model_uri or tracking.registered_model_uri(catalog, data_hash, variant)
     try:
-        model = tracking.load_scan_model(uri)
+        model = tracking.load_scan_model(uri, catalog, trust_model_code)
+    except UntrustedModelError:
+        raise
     except Exception as exc:  # MLflow raises its own types for a missing model or alias
         if model_uri is None:
             get_run_logger().warning("no registered covariance model to predict with: %s", exc)
@@ -104,6 +114,7 @@ def evaluate_kalman(
     model_uri: str | None = None,
     strategies: list[str] | None = None,
     predictor: Any | None = None,
+    trust_model_code: bool = False,
 ) -> list[dict[str, Any]]:
     """Evaluate the covariance strategies in the Kalman filter; returns the kf_results rows.
 
@@ -116,7 +127,10 @@ def evaluate_kalman(
         spec = spec.with_config(kalman={"strategies": list(strategies)})
     catalog, cfg, dataset = spec.catalog(), spec.cfg, spec.dataset
     if predictor is None and "predicted" in cfg.kalman.strategies:
-        predictor = _predictor(model_uri, catalog, dataset, tracking.model_data_key(cfg))
+        predictor = _predictor(
+            model_uri, catalog, dataset, tracking.model_data_key(cfg),
+            tracking.model_variant(cfg), trust_model_code,
+        )  # fmt: skip
     params = evaluation_params(cfg, dataset, model_uri)
     config_hash = evaluation.evaluation_hash({**params, "frame_ranges": frame_ranges})
     sequences = sequences or catalog.sequences(dataset)
@@ -140,6 +154,7 @@ def evaluate_kalman(
             artifacts,
             run_name=f"kalman-{dataset}-{config_hash}",
             model_uri=getattr(predictor, "model_uri", None),
+            cfg=cfg,
         )
     except Exception as exc:  # tracking is a report, not a result: the rows are written
         logger.warning("MLflow logging failed: %s: %s", type(exc).__name__, exc)
@@ -224,6 +239,7 @@ def tune_kalman(
     select: str = "fixed",
     sequences: list[str] | None = None,
     model_uri: str | None = None,
+    trust_model_code: bool = False,
 ) -> dict[str, Any]:
     """Choose the filter's IMU noise on the sequences given (default: the split's validation
     sequences; training ones may be named too); a test sequence is refused. Writes the grid
@@ -238,7 +254,10 @@ def tune_kalman(
     sequences = tuning_sequences(cfg, sequences)
     predictor = None
     if "predicted" in cfg.kalman.strategies:
-        predictor = _predictor(model_uri, catalog, dataset, tracking.model_data_key(cfg))
+        predictor = _predictor(
+            model_uri, catalog, dataset, tracking.model_data_key(cfg),
+            tracking.model_variant(cfg), trust_model_code,
+        )  # fmt: skip
     result = tune_imu_noise_task(
         spec, sequences, predictor, list(gyro_noise_radps), list(accel_noise_mps2), select
     )

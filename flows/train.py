@@ -60,13 +60,18 @@ def pretrain_segmentation_flow(spec: RunSpec = RunSpec()) -> dict[str, Any]:
 
 @flow(name="train_covariance_model", log_prints=True, flow_run_name=run_namer("train"))
 def train_covariance_model(
-    spec: RunSpec = RunSpec(), run_name: str | None = None, resume: bool = True
+    spec: RunSpec = RunSpec(),
+    run_name: str | None = None,
+    resume: bool = True,
+    trust_model_code: bool = False,
 ) -> dict[str, Any]:
-    """Train, log and register the configured covariance model."""
+    """Train, log and register the configured covariance model (``trust_model_code``: an
+    MLflow ``train.init_from`` may run its own code)."""
     spec = spec.resolved()
     run = tracking.track_training(
-        spec.catalog(), spec.cfg, spec.dataset, run_name=run_name, resume=resume
-    )
+        spec.catalog(), spec.cfg, spec.dataset, run_name=run_name, resume=resume,
+        trust_model_code=trust_model_code,
+    )  # fmt: skip
     _link_mlflow_run(run.run_id)
     trained = run.trained
     best = "as initialised" if trained.best_epoch < 0 else f"epoch {trained.best_epoch}"
@@ -116,13 +121,15 @@ def learning_curve_flow(
 
 @flow(name="evaluate_covariance_model", log_prints=True, flow_run_name=run_namer("table2"))
 def evaluate_covariance_model(
-    spec: RunSpec = RunSpec(), model_uris: dict[str, str] | None = None
+    spec: RunSpec = RunSpec(),
+    model_uris: dict[str, str] | None = None,
+    trust_model_code: bool = False,
 ) -> dict[str, Any]:
     """Table 2 on the test split; predictions go to the predictions table."""
     spec = spec.resolved()
     catalog = spec.catalog()
-    result = table2(catalog, spec.cfg, model_uris, spec.dataset)
-    table2_run = tracking.log_table2(catalog, spec.cfg, result.rows, spec.dataset)
+    result = table2(catalog, spec.cfg, model_uris, spec.dataset, trust_model_code)
+    table2_run = tracking.log_table2(catalog, spec.cfg, result.rows, spec.dataset, result.markdown)
     _link_mlflow_run(table2_run)
     create_markdown_artifact(
         markdown="# Covariance models (test split)\n\n" + result.markdown,
@@ -138,14 +145,22 @@ def evaluate_covariance_model(
 
 
 def table2(
-    catalog: Catalog, cfg, model_uris: dict[str, str] | None = None, dataset: str = "sim"
+    catalog: Catalog,
+    cfg,
+    model_uris: dict[str, str] | None = None,
+    dataset: str = "sim",
+    trust_model_code: bool = False,
 ) -> Table2:
-    """Table 2 of the given models (by default the best run of each variant in MLflow)."""
+    """Table 2 of the given models (by default the best run of each variant in MLflow), each
+    loaded from its plain files unless trusted (`tracking.load_scan_model`)."""
     from neucov.learning.table2 import frame_segments
 
     uris = model_uris if model_uris is not None else tracking.find_models(catalog, cfg)
     tracking.use_catalog(catalog)
-    models = {variant: tracking.load_scan_model(uri) for variant, uri in uris.items()}
+    models = {
+        variant: tracking.load_scan_model(uri, catalog, trust_model_code)
+        for variant, uri in uris.items()
+    }
     return evaluate_model(
         catalog.store(),
         lambda seq: catalog.open_sequence(dataset, seq),
