@@ -543,7 +543,7 @@ def init_state(source: str, catalog=None, trust_model_code: bool = False):
     if not (is_model_uri(source) or local_model):
         return checkpoint_state_dict(source)
     if not is_trusted(source, catalog, trust_model_code):
-        return load_model_folder(model_folder(source)).model.state_dict()
+        return load_model_folder(model_folder(source), source).model.state_dict()
     try:
         wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
     except Exception as exc:  # MLflow raises several types for an unknown URI

@@ -84,7 +84,8 @@ def test_the_library_loaders_refuse_and_run_nothing(crafted):
         with pytest.raises(UntrustedModelError) as info:
             load()
         message = str(info.value)
-        assert name in message and "--trust-model-code" in message and "\n" not in message
+        assert folder.name in message and name in message and "\n" not in message
+        assert "--trust-model-code" in message
         assert not marker.exists()
 
 
@@ -152,29 +153,68 @@ def test_predict_refuses_a_crafted_model_and_runs_it_with_the_flag(crafted, sim_
     assert marker.exists(), trusted.output
 
 
+#: Runs the `neucov` app on each argument list in turn, in one process (the imports once), and
+#: after each reports its exit code and whether the marker exists, on stderr.
+DRIVER = """
+import json, sys
+from pathlib import Path
+import click
+from neucov.flows.cli import app
+marker = Path(sys.argv[1])
+for label, args in json.loads(sys.argv[2]).items():
+    try:
+        rc = app(args, standalone_mode=False)  # click returns an Exit's code here
+        rc = rc if isinstance(rc, int) else 0
+    except click.exceptions.Exit as exc:
+        rc = exc.exit_code
+    except SystemExit as exc:
+        rc = exc.code
+    print(f"@@ {label} rc={rc} marker={marker.exists()}", file=sys.stderr, flush=True)
+"""
+
+
 @pytest.mark.slow
 def test_every_flow_command_refuses_a_crafted_model(
-    crafted, prefect_harness, catalog_for, sim_root, tmp_path, monkeypatch
+    crafted, prefect_harness, catalog_for, sim_root, tmp_path
 ):
-    """train --init-from, evaluate-model --model and evaluate-kalman --model-uri, each through
-    its Prefect flow: exit 2, the file named, nothing run; with the flag the code runs."""
+    """train --init-from, evaluate-model --model and evaluate-kalman --model-uri, each the real
+    command running its Prefect flow (in a process of their own): exit 2, one line naming the
+    file, nothing run; with --trust-model-code the code runs."""
+    import json
+    import os
+    import subprocess
+    import sys
+
     folder, name, marker = crafted
     catalog = catalog_for(sim_root, tmp_path / "data")
-    monkeypatch.setenv("PREFECT_API_URL", prefect_harness)
-    common = ["--profile", "test"]
+    env = {**os.environ, "PREFECT_API_URL": prefect_harness}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    common = ["--catalog", str(catalog.file), "--data-root", str(tmp_path / "data")]
+    kalman = ["evaluate-kalman", "--profile", "test", "--strategies", "predicted",
+              "--model-uri", str(folder)]  # fmt: skip
     commands = {
-        "train": ["train", *common, "--init-from", folder.as_uri()],
-        "train (path)": ["train", *common, "--init-from", str(folder)],
-        "evaluate-model": ["evaluate-model", *common, "--model", f"crafted={folder}"],
-        "evaluate-kalman": ["evaluate-kalman", *common, "--strategies", "predicted",
-                            "--model-uri", str(folder)],
-    }  # fmt: skip
-    for label, args in commands.items():
-        result = runner.invoke(app, ["--catalog", str(catalog.file), *args])
-        assert result.exit_code == 2, (label, result.output)
-        assert name in result.output and "--trust-model-code" in result.output, label
-        assert not marker.exists(), label
-    trusted = runner.invoke(
-        app, ["--catalog", str(catalog.file), *commands["evaluate-kalman"], "--trust-model-code"]
-    )
-    assert marker.exists(), trusted.output
+        "train": ["train", "--profile", "test", "--init-from", folder.as_uri()],
+        "train-path": ["train", "--profile", "test", "--init-from", str(folder)],
+        "evaluate-model": ["evaluate-model", "--profile", "test", "--model", f"x={folder}"],
+        "evaluate-kalman": kalman,
+        "trusted": [*kalman, "--trust-model-code"],
+    }
+    commands = {label: [*common, *args] for label, args in commands.items()}
+    run = subprocess.run(
+        [sys.executable, "-c", DRIVER, str(marker), json.dumps(commands)],
+        capture_output=True, text=True, timeout=900, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    blocks, errors = {}, []
+    for line in run.stderr.splitlines():
+        if line.startswith("error:"):
+            errors.append(line)
+        elif line.startswith("@@ "):
+            label, rc, seen = line[3:].split()
+            blocks[label] = (rc, seen, errors)
+            errors = []
+    assert set(blocks) == set(commands), run.stderr[-4000:]
+    for label in ("train", "train-path", "evaluate-model", "evaluate-kalman"):
+        rc, seen, lines = blocks[label]
+        assert rc == "rc=2" and seen == "marker=False", (label, blocks[label])
+        assert len(lines) == 1 and name in lines[0] and "--trust-model-code" in lines[0], label
+    assert blocks["trusted"][1] == "marker=True", blocks["trusted"]

@@ -148,8 +148,9 @@ def code_in_folder(folder: Path) -> tuple[str, str] | None:
     return None
 
 
-def load_model_folder(folder: str | Path) -> LoadedModel:
-    """The network of a (downloaded) model folder, from its model.json and weights.pt alone.
+def load_model_folder(folder: str | Path, source: str | None = None) -> LoadedModel:
+    """The network of a (downloaded) model folder, from its model.json and weights.pt alone;
+    ``source`` (the URI it was downloaded from) names it in the messages.
 
     Raises UntrustedModelError naming the file when the folder has no model.json but holds code
     or a pickle (the one-line message says what it is), DataError when model.json or weights.pt
@@ -170,7 +171,7 @@ def load_model_folder(folder: str | Path) -> LoadedModel:
         found = code_in_folder(folder)
         if found is not None:
             name, what = found
-            raise UntrustedModelError(f"{name}: {what}; {TRUST_HINT}", path=folder)
+            raise UntrustedModelError(f"{source or folder}: {name}: {what}; {TRUST_HINT}")
         raise DataError(
             f"not a neucov model folder: no {MODEL_JSON} (neucov writes it beside the "
             "pyfunc flavour of every model it logs)",

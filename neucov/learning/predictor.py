@@ -133,14 +133,14 @@ class WeightsModel:
     (`neucov.learning.model_files`), or a self-describing weights.pt (spec, state_dict, preparer).
     """
 
-    def __init__(self, path, batch_size: int = 8):
+    def __init__(self, path, batch_size: int = 8, source: str | None = None):
         from pathlib import Path
 
         from neucov.learning.model_files import MODEL_JSON, load_model_folder
 
         path = Path(path)
         if path.is_dir() or path.name == MODEL_JSON:
-            loaded = load_model_folder(path)
+            loaded = load_model_folder(path, source)
             self.model, self.preparer = loaded.model, loaded.preparer
             self.description = loaded.description
         else:
@@ -173,7 +173,7 @@ def scan_model_from_folder(
     model.json and weights.pt only (nothing the folder ships is run; see
     `neucov.learning.model_files.load_model_folder`). ``regime`` defaults to the one model.json
     records."""
-    weights = WeightsModel(folder, batch_size)
+    weights = WeightsModel(folder, batch_size, uri)
     regime = regime or weights.settings.get("regime")
     return ScanCovarianceModel(
         uri or str(folder), regime, weights.predict, weights.closed_form_input, weights.settings
