@@ -3,8 +3,9 @@
 `neucov.flows.tracking.log_covariance_model` logs this file as the model's `python_model` and
 the neucov library as its code: loading the model imports neucov from the model's own folder and
 runs this file, so nothing is unpickled. This file imports only mlflow and the library (never
-`neucov.flows`), so a model loads wherever neucov's library is. Loading a model still runs the
-code it ships: load models only from registries you trust (README, "Trust").
+`neucov.flows`), so a model loads wherever neucov's library is. Loading the pyfunc runs the code
+it ships; neucov's own commands read only the model's model.json and weights.pt unless told to
+trust it (README, "Trust").
 
 Signature (stored with the model; one per variant):
 

@@ -86,7 +86,7 @@ def test_training_against_a_real_mlflow_server(mlflow_server, sim_root, catalog_
     assert len(history) == 2 and all(h.value == h.value for h in history)  # 2 epochs, no NaN
     assert {"train_loss", "val_kl", "val_mae_x", "val_mae_yaw"} <= set(found.data.metrics)
     # The model is registered, versioned and marked champion; it loads back over HTTP.
-    name = catalog.entry("covariance_model").get("name")
+    name = catalog.entry("covariance_model").get("names")["scan"]
     champion = client.get_model_version_by_alias(name, "champion")
     assert champion.run_id == run.run_id
     artifacts = {a.path for a in client.list_artifacts(run.run_id)}

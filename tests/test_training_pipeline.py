@@ -107,7 +107,7 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     catalog, cfg = world
     client = MlflowClient()
     run = client.get_run(small_run.run_id)
-    model = mlflow.pyfunc.load_model("models:/neucov-covariance@champion")
+    model = mlflow.pyfunc.load_model("models:/neucov-covariance-scan@champion")
     data = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg)
     test = data["test"]
     raw = [store_scan(catalog, t) for t in test.targets]
@@ -165,10 +165,10 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     client = MlflowClient()
     kls = {
         v.version: client.get_run(v.run_id).data.metrics["best_val_kl"]
-        for v in client.search_model_versions("name = 'neucov-covariance'")
+        for v in client.search_model_versions("name = 'neucov-covariance-scan'")
     }
     kls = {str(v): kl for v, kl in kls.items()}
-    champion = str(client.get_model_version_by_alias("neucov-covariance", "champion").version)
+    champion = str(client.get_model_version_by_alias("neucov-covariance-scan", "champion").version)
     assert champion == min(kls, key=kls.get), kls
     assert warm.champion == (champion == "2")
 

@@ -162,6 +162,14 @@ class WeightsModel:
     def predict(self, scans: RawScans, closed_forms: np.ndarray | None = None) -> np.ndarray:
         from neucov.learning.inference import predict_covariances
 
+        if self.closed_form_input is not None and closed_forms is None:
+            from neucov.errors import DataError
+
+            raise DataError(
+                "this covariance model is a hybrid: it needs each scan's closed_form (the "
+                f"{self.closed_form_input} closed form at its ICP result; neucov.predict computes "
+                "it from a scan and a map)"
+            )
         prepared = [self.preparer(p, r) for p, r in scans]
         return predict_covariances(self.model, prepared, self.batch_size, closed_forms)
 
