@@ -62,8 +62,12 @@ def experiment_id(name: str, artifact_location: str | None) -> str:
         return found.experiment_id
     location = None
     if artifact_location:
-        location = Path(artifact_location).as_uri() if "://" not in artifact_location else None
-        location = location or artifact_location
+        # A local folder becomes a file URI; any URI (s3://, mlflow-artifacts:/) stays as it is.
+        location = (
+            Path(artifact_location).resolve().as_uri()
+            if _is_local_path(artifact_location)
+            else artifact_location
+        )
     return mlflow.create_experiment(name, artifact_location=location)
 
 
@@ -442,7 +446,10 @@ def model_regime(model_uri: str) -> str | None:
 
 
 def _is_local_path(uri: str) -> bool:
-    return "://" not in uri and not uri.startswith(("models:/", "runs:/"))
+    """A path on this machine, not a URI (``models:/``, ``mlflow-artifacts:/``, ``s3://``...)."""
+    import re
+
+    return re.match(r"^[A-Za-z][A-Za-z0-9+.-]+:", uri) is None
 
 
 def is_trusted(uri: str, catalog=None, trust_model_code: bool = False) -> bool:
