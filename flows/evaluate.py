@@ -291,7 +291,7 @@ def tune_kalman(
     logger.info("IMU noise grid %s\n%s", key, markdown)
     try:
         tracking.log_tuning_run(
-            catalog, params, result, [reports / "grid.md", reports / "grid.json"], key
+            catalog, params, result, [reports / "grid.md", reports / "grid.json"], key, cfg
         )
     except Exception as exc:  # tracking is a report, not a result: the files are written
         logger.warning("MLflow logging failed: %s: %s", type(exc).__name__, exc)

@@ -647,12 +647,17 @@ def log_evaluation_run(
         return active.info.run_id
 
 
-def log_tuning_run(catalog, params: dict[str, Any], tuning, artifacts, key: str) -> str:
+def log_tuning_run(
+    catalog, params: dict[str, Any], tuning, artifacts, key: str, cfg: NeucovConfig | None = None
+) -> str:
     """An IMU-noise grid (neucov.evaluation.tuning) as a run of the "neucov-kalman" experiment:
     the parameters, the chosen values, each grid point's mean ADE per strategy as a metric
-    (``grid.<gyro>_<accel>.<strategy>.ade_m``), and the grid's files. Returns the run id."""
+    (``grid.<gyro>_<accel>.<strategy>.ade_m``), the grid's files (tables/) and, with ``cfg``,
+    the covariances table as the run's dataset input. Returns the run id."""
     with run(catalog, KALMAN_EXPERIMENT, f"kalman-noise-{key}", system_metrics=False) as active:
         _log_flat_params(params)
+        if cfg is not None:
+            log_covariances_input(catalog, cfg, "tuning")
         metrics = {
             "best.gyro_noise_radps": tuning.best.gyro_noise_radps,
             "best.accel_noise_mps2": tuning.best.accel_noise_mps2,
@@ -763,6 +768,10 @@ def track_learning_curve(
             }
             log_metrics(metrics, step=point.n_train)
 
+        log_table_input(
+            catalog.table_uri("covariances"), data.table_version, cfg.result_hash(),
+            {s: len(d) for s, d in data.splits.items()},
+        )  # fmt: skip
         points = learning_curve(
             data, cfg, sizes, catalog.path("checkpoints") / f"curve-{key}", seeds, log_point
         )
@@ -903,6 +912,8 @@ def track_pretraining(catalog, cfg: NeucovConfig, dataset: str = "sim") -> Pretr
 
     with run(catalog, PRETRAIN_EXPERIMENT, f"pretrain-{cfg.model.size}") as r:
         log_config(cfg, {"neucov.variant": "pretrain", "neucov.dataset": dataset})
+        # The covariances table names the held-out frames whose map windows pre-training skips.
+        log_covariances_input(catalog, cfg, "pretraining")
         result = learning.pretrain_segmentation(
             catalog.store(),
             lambda seq: catalog.open_sequence(dataset, seq),
