@@ -140,3 +140,63 @@ def test_cli_predict_on_real_kitti_recovers_the_ground_truth_pose(
         np.asarray(payload["cov_hessian"]), from_truth.cov_hessian, rtol=0.05,
         atol=1e-3 * np.abs(from_truth.cov_hessian).max(),
     )  # fmt: skip
+
+
+def test_cli_predict_with_a_hybrid_model_gives_its_covariance_at_the_icp_result(
+    sim, tmp_path, monkeypatch
+):
+    """The hybrid's covariance from `neucov predict` is the model's at the closed form of the
+    ICP result (the model given that closed form directly), from the model's recorded
+    settings."""
+    import mlflow
+    import torch
+
+    from neucov.config import ModelConfig
+    from neucov.flows import tracking
+    from neucov.flows.catalog import Catalog
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.model import build_model
+
+    reader, T_gt, T_init = sim
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("NEUCOV_DATA_ROOT", str(tmp_path / "data"))
+    catalog = Catalog.load(None, tmp_path / "data")
+    cfg = catalog.config("test", {"local_map": {"scan_voxel_m": 0.3}})
+    torch.manual_seed(0)
+    model = build_model(
+        ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8,
+                    closed_form_input="hessian")
+    )  # fmt: skip
+    mlflow.set_tracking_uri(uri)
+    try:
+        exp = mlflow.create_experiment("e", artifact_location=(tmp_path / "art").as_uri())
+        with mlflow.start_run(experiment_id=exp):
+            logged = tracking.log_covariance_model(
+                model, ScanPreparer(0.8), None, settings=tracking.model_settings(cfg)
+            )
+        scan = reader.scan(FRAME)
+        scan_path = tmp_path / "scan.npy"
+        np.save(scan_path, np.column_stack([scan.points_velo, scan.reflectance]))
+        map_path = tmp_path / "map.npy"
+        builder = ProblemBuilder(reader, LOCAL_MAP, 0)
+        np.save(map_path, np.vstack([
+            reader.scan(f).points_velo @ reader.pose(f)[:3, :3].T + reader.pose(f)[:3, 3]
+            for f in builder.neighbours(FRAME)
+        ]))  # fmt: skip
+        pose = ",".join(f"{v:.12g}" for v in T_init.reshape(-1))
+        result = runner.invoke(
+            app,
+            ["predict", str(scan_path), "--map", str(map_path), "--init-pose", pose,
+             "--model-uri", logged.model_uri, "--format", "json"],
+        )  # fmt: skip
+        assert result.exit_code == 0, result.output
+        payload = json.loads(result.stdout)
+        assert payload["variant"] == "hybrid"
+        safe = tracking.load_scan_model(logged.model_uri)
+        C = np.asarray(payload["cov_hessian"])[None]
+        expected = safe.predict([(scan.points_velo, scan.reflectance)], C)[0]
+        np.testing.assert_allclose(np.asarray(payload["cov_model"]), expected, rtol=1e-9)
+        assert _pose_error(np.asarray(payload["T_world_scan"]), T_gt)[0] < 0.05
+    finally:
+        mlflow.set_tracking_uri(None)

@@ -115,6 +115,12 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     from neucov.learning.inference import metrics_of
 
     m = metrics_of(Y_hat, test.Y)
+    # neucov's own loader (model.json + weights.pt, no code of the folder run) predicts the same.
+    from neucov.flows import tracking
+
+    safe = tracking.load_scan_model("models:/neucov-covariance-scan@champion", catalog)
+    Y_safe = safe.predict(raw)
+    assert np.all(np.abs(Y_safe - Y_hat) <= 1e-6 * np.abs(Y_hat).max(axis=(1, 2), keepdims=True))
     logged = run.data.metrics
     assert m.kl == pytest.approx(logged["test_kl"], rel=1e-6)
     assert m.mae_upper == pytest.approx(logged["test_mae"], rel=1e-6)
