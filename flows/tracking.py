@@ -461,14 +461,17 @@ def is_trusted(uri: str, catalog=None, trust_model_code: bool = False) -> bool:
         return True
     if catalog is None:
         return False
-    trusted = [str(t).rstrip("/") for t in catalog.entry("covariance_model").get(
-        "trusted_registries", []) or [] if str(t)]  # fmt: skip
+    listed = catalog.entry("covariance_model").get("trusted_registries") or []
+    trusted = [str(t).rstrip("/") for t in listed if str(t)]
     if not trusted:
         return False
     if uri.startswith(("models:/", "runs:/")):
         return catalog.tracking_uri.rstrip("/") in trusted
-    if _is_local_path(uri):
-        uri = Path(uri).resolve().as_uri()
+    if _is_local_path(uri) or uri.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+
+        path = unquote(urlparse(uri).path) if uri.startswith("file:") else uri
+        uri = Path(path).resolve().as_uri()  # no ../ walks out of a trusted folder
     return any(uri == t or uri.startswith(t + "/") for t in trusted)
 
 
