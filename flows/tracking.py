@@ -3,7 +3,9 @@ its registration and the per-data `champion` alias), pre-training, Table 2 and t
 evaluation, and loading a logged model back for the library (`load_scan_model`).
 
 The tracking URI and the artifact location come from the catalog (``tracking``); the registered
-name and alias from ``covariance_model``.
+names (one per variant), the alias and the trusted registries from ``covariance_model``. A model
+loads from its model.json and weights.pt (`neucov.learning.model_files`); its pyfunc, which runs
+the code the model ships, only when trusted (`is_trusted`).
 """
 
 from __future__ import annotations
@@ -475,25 +477,33 @@ def is_trusted(uri: str, catalog=None, trust_model_code: bool = False) -> bool:
     return any(uri == t or uri.startswith(t + "/") for t in trusted)
 
 
-def model_folder(uri: str) -> Path:
-    """The model's files on this machine: a local folder as it is, any other URI
-    (``models:/``, ``runs:/``, ``mlflow-artifacts:``, ``s3://``, ``file://``) downloaded through
-    MLflow's artifact repositories into a temporary folder. Downloading runs nothing."""
+@contextmanager
+def model_folder(uri: str) -> Iterator[Path]:
+    """The model's files on this machine while the block runs: a local folder as it is, any
+    other URI (``models:/``, ``runs:/``, ``mlflow-artifacts:``, ``s3://``, ``file://``) downloaded
+    through MLflow's artifact repositories into a temporary folder, removed afterwards (the
+    network is in memory by then). Downloading runs nothing."""
+    import shutil
+
     from neucov.errors import DataError
 
     if _is_local_path(uri):
         path = Path(uri)
         if not path.is_dir():
             raise DataError("no model folder there", path=path)
-        return path
+        yield path
+        return
+    tmp = tempfile.mkdtemp(prefix="neucov-model-")
     try:
-        return Path(
-            mlflow.artifacts.download_artifacts(
-                artifact_uri=uri, dst_path=tempfile.mkdtemp(prefix="neucov-model-")
-            )
-        )
-    except Exception as exc:  # MLflow raises several types for an unknown URI or alias
-        raise DataError(f"model {uri!r} does not download: {type(exc).__name__}: {exc}") from None
+        try:
+            folder = mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=tmp)
+        except Exception as exc:  # MLflow raises several types for an unknown URI or alias
+            raise DataError(
+                f"model {uri!r} does not download: {type(exc).__name__}: {exc}"
+            ) from None
+        yield Path(folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _pyfunc_scan_model(model_uri: str) -> ScanCovarianceModel:
@@ -525,8 +535,8 @@ def load_scan_model(
 
     if is_trusted(model_uri, catalog, trust_model_code):
         return _pyfunc_scan_model(model_uri)
-    folder = model_folder(model_uri)
-    return scan_model_from_folder(folder, model_uri, model_regime(model_uri))
+    with model_folder(model_uri) as folder:
+        return scan_model_from_folder(folder, model_uri, model_regime(model_uri))
 
 
 def registered_model_uri(catalog, data_hash: str | None = None, variant: str = "scan") -> str:
@@ -553,7 +563,8 @@ def init_state(source: str, catalog=None, trust_model_code: bool = False):
     if not (is_model_uri(source) or local_model):
         return checkpoint_state_dict(source)
     if not is_trusted(source, catalog, trust_model_code):
-        return load_model_folder(model_folder(source), source).model.state_dict()
+        with model_folder(source) as folder:
+            return load_model_folder(folder, source).model.state_dict()
     try:
         wrapper = mlflow.pyfunc.load_model(source).unwrap_python_model()
     except Exception as exc:  # MLflow raises several types for an unknown URI

@@ -102,11 +102,12 @@ def test_the_safe_loader_predicts_what_the_pyfunc_and_the_network_predict(regist
 
 def test_the_weights_file_is_tensors_only_and_model_json_describes_the_network(registry):
     catalog, models, _, _, _ = registry
-    folder = tracking.model_folder(f"models:/{models['hybrid'][1].name}@champion")
-    description = json.loads((folder / "artifacts" / "model.json").read_text())
+    with tracking.model_folder(f"models:/{models['hybrid'][1].name}@champion") as folder:
+        description = json.loads((folder / "artifacts" / "model.json").read_text())
+        state = torch.load(folder / "artifacts" / "weights.pt", weights_only=True)
+    assert not folder.exists()  # the download is removed once read
     assert description["variant"] == "hybrid" and description["closed_form_input"] == "hessian"
     assert description["network"]["backbone"] == "cylinder3d"
-    state = torch.load(folder / "artifacts" / "weights.pt", weights_only=True)
     assert all(isinstance(v, torch.Tensor) for v in state.values())
     assert set(state) == set(models["hybrid"][0].state_dict())
 
