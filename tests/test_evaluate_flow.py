@@ -80,8 +80,14 @@ def test_flow_writes_rows_plots_and_an_mlflow_run_and_nothing_when_it_fails(
     (run,) = client.search_runs([experiment.experiment_id])
     assert run.data.metrics["00.oracle.ade_m"] == pytest.approx(by["oracle"]["ade_m"])
     assert run.data.params["kalman.measurement_mode"] == "shared"
-    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
-    assert "table3.md" in artifacts and "kf-00-trajectories.png" in artifacts
+
+    def listed(folder=None):
+        return {a.path for a in client.list_artifacts(run.info.run_id, folder)}
+
+    assert listed() == {"plots", "tables"}  # files in folders, never flat at the root
+    assert "tables/table3.md" in listed("tables")
+    assert "plots/kf-00-trajectories.png" in listed("plots")
+    assert [d.dataset.name for d in run.inputs.dataset_inputs] == ["covariances"]
 
     # A failing predictor: a clear error, and nothing new on disk.
     before = sorted(p for p in tmp_path.joinpath("data").rglob("*") if p.is_file())
