@@ -218,3 +218,36 @@ def test_every_flow_command_refuses_a_crafted_model(
         assert rc == "rc=2" and seen == "marker=False", (label, blocks[label])
         assert len(lines) == 1 and name in lines[0] and "--trust-model-code" in lines[0], label
     assert blocks["trusted"][1] == "marker=True", blocks["trusted"]
+
+
+def test_a_folder_with_a_self_describing_weights_file_loads_without_its_code(sim_root, tmp_path):
+    """A model folder whose neucov file is a weights.pt holding its own spec (no model.json),
+    beside a models-from-code file that would write the marker: the network loads from the
+    weights alone and predicts what the network in memory predicts; the code never runs."""
+    import yaml
+
+    from neucov.config import ModelConfig
+    from neucov.datasets import open_sequence
+    from neucov.learning.checkpoint import save_weights
+    from neucov.learning.data import ScanPreparer
+    from neucov.learning.inference import predict_covariances
+    from neucov.learning.model import build_model
+
+    marker = tmp_path / "marker.txt"
+    folder = tmp_path / "legacy"
+    (folder / "artifacts").mkdir(parents=True)
+    model = build_model(ModelConfig(size="tiny", covariance_from="bottleneck", scan_voxel_m=0.8))
+    save_weights(model, ScanPreparer(0.8), folder / "artifacts" / "weights.pt")
+    (folder / "mlflow_model_code.py").write_text(f"open({str(marker)!r}, 'w').write('ran')\n")
+    pyfunc = {
+        "loader_module": "mlflow.pyfunc.loaders.code_model",
+        "model_code_path": str(folder / "mlflow_model_code.py"),
+        "artifacts": {"weights": {"path": "artifacts/weights.pt"}},
+    }
+    (folder / "MLmodel").write_text(yaml.safe_dump({"flavors": {"python_function": pyfunc}}))
+    scan = open_sequence("kitti_odometry", sim_root, "00").scan(4)
+    loaded = tracking.load_scan_model(str(folder))
+    Y = loaded.predict([(scan.points_velo, scan.reflectance)])
+    direct = predict_covariances(model, [ScanPreparer(0.8)(scan.points_velo, scan.reflectance)])
+    np.testing.assert_allclose(Y, direct, rtol=1e-6)
+    assert not marker.exists()

@@ -8,7 +8,8 @@ neucov writes two files beside the MLflow pyfunc flavour of every model it logs:
     weights.pt   the state dict: tensors only, read with torch.load(weights_only=True)
 
 `load_model_folder` builds the network from neucov's own code (`model_from_spec`) and these two
-files. It never imports, unpickles or executes anything the folder ships: a folder without
+files (or, in a folder without model.json, from a weights.pt that holds its own spec, read the
+same way). It never imports, unpickles or executes anything the folder ships: a folder without
 model.json (a pickled ``python_model.pkl``, a models-from-code file, a pickled torch model) is
 refused with an `UntrustedModelError` naming the file and what it is. Running a folder's code is
 the edge's decision (``--trust-model-code``, or a registry the catalog names as trusted).
@@ -167,6 +168,9 @@ def load_model_folder(folder: str | Path, source: str | None = None) -> LoadedMo
         raise DataError("no model folder there", path=folder)
     mlmodel = _mlmodel(folder)
     json_path = _artifact_path(folder, mlmodel, "model_json")
+    legacy = _artifact_path(folder, mlmodel, "weights")
+    if not json_path.is_file() and legacy.is_file():
+        return _load_self_describing(legacy, folder)
     if not json_path.is_file():
         found = code_in_folder(folder)
         if found is not None:
@@ -206,4 +210,20 @@ def load_model_folder(folder: str | Path, source: str | None = None) -> LoadedMo
             f"the weights do not fit the network model.json describes: {exc}", path=weights_path
         ) from None
     model.eval()
+    return LoadedModel(model, preparer, description, folder)
+
+
+def _load_self_describing(path: Path, folder: Path) -> LoadedModel:
+    """A model folder whose only neucov file is a weights.pt holding its own spec, state dict
+    and preparer (read with weights_only=True, like every weights file)."""
+    from neucov.learning.checkpoint import load_weights
+
+    model, preparer = load_weights(path)
+    description = {
+        "format": FORMAT,
+        "variant": variant_of(model),
+        "closed_form_input": model.closed_form_input,
+        "network": model.spec(),
+        "settings": {},
+    }
     return LoadedModel(model, preparer, description, folder)
