@@ -810,22 +810,21 @@ def predict(
         out.print_json(json.dumps(payload))
         return
     np.set_printoptions(precision=6, suppress=False, linewidth=120)
-    out.print(f"scan {scan}: {result.n_scan_points} points after reduction")
-    out.print(f"map {prior.source}: {result.n_map_points} points")
-    out.print(
+    say = functools.partial(out.print, markup=False, highlight=False)  # [u; omega] is text
+    say(f"scan {scan}: {result.n_scan_points} points after reduction")
+    say(f"map {prior.source}: {result.n_map_points} points")
+    say(
         f"ICP: fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.4f} m, "
         f"{result.iterations} iterations"
     )
-    out.print(f"T_world_scan:\n{result.T_world_scan}", highlight=False)
-    out.print("covariances of [u; omega] = (x, y, z, roll, pitch, yaw), scan frame [m^2, rad^2]")
-    out.print(f"closed form (Hessian, sigma^2 H^-1):\n{result.cov_hessian}", highlight=False)
-    out.print(f"closed form (Censi):\n{result.cov_censi}", highlight=False)
+    say(f"T_world_scan:\n{result.T_world_scan}")
+    say("covariances of [u; omega] = (x, y, z, roll, pitch, yaw), scan frame [m^2, rad^2]")
+    say(f"closed form (Hessian, sigma^2 H^-1):\n{result.cov_hessian}")
+    say(f"closed form (Censi):\n{result.cov_censi}")
     if result.cov_model is None:
-        out.print("model: none given (--model-uri): no learned covariance")
+        say("model: none given (--model-uri): no learned covariance")
     else:
-        out.print(
-            f"model {result.model_uri} ({result.variant}):\n{result.cov_model}", highlight=False
-        )
+        say(f"model {result.model_uri} ({result.variant}):\n{result.cov_model}")
 
 
 @app.command()

@@ -91,6 +91,7 @@ def test_cli_predict_on_a_map_file_prints_pose_and_closed_forms_and_says_no_mode
     assert table.exit_code == 0, table.output
     assert "T_world_scan" in table.stdout and "closed form (Censi)" in table.stdout
     assert "model: none given" in table.stdout
+    assert "[u; omega] = (x, y, z, roll, pitch, yaw), scan frame [m^2, rad^2]" in table.stdout
 
 
 def test_a_bad_map_argument_is_one_line(tmp_path):
@@ -185,11 +186,9 @@ def test_cli_predict_with_a_hybrid_model_gives_its_covariance_at_the_icp_result(
             for f in builder.neighbours(FRAME)
         ]))  # fmt: skip
         pose = ",".join(f"{v:.12g}" for v in T_init.reshape(-1))
-        result = runner.invoke(
-            app,
-            ["predict", str(scan_path), "--map", str(map_path), "--init-pose", pose,
-             "--model-uri", logged.model_uri, "--format", "json"],
-        )  # fmt: skip
+        args = ["predict", str(scan_path), "--map", str(map_path), "--init-pose", pose,
+                "--model-uri", logged.model_uri, "--format", "json"]  # fmt: skip
+        result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output
         payload = json.loads(result.stdout)
         assert payload["variant"] == "hybrid"
@@ -198,5 +197,8 @@ def test_cli_predict_with_a_hybrid_model_gives_its_covariance_at_the_icp_result(
         expected = safe.predict([(scan.points_velo, scan.reflectance)], C)[0]
         np.testing.assert_allclose(np.asarray(payload["cov_model"]), expected, rtol=1e-9)
         assert _pose_error(np.asarray(payload["T_world_scan"]), T_gt)[0] < 0.05
+        table = runner.invoke(app, args[:-2])
+        assert table.exit_code == 0, table.output
+        assert f"model {logged.model_uri} (hybrid):" in table.stdout
     finally:
         mlflow.set_tracking_uri(None)
