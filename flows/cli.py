@@ -531,6 +531,9 @@ def train(
     """Train the covariance model (flow `train_covariance_model`), log it to MLflow."""
 
     if init_from:
+        from neucov.flows.tracking import check_model_source
+
+        check_model_source(init_from, _catalog(), trust_model_code)  # before any work starts
         overrides = [*(overrides or []), f"train.init_from={init_from}"]
     if table_version is not None:
         overrides = [*(overrides or []), f"train.table_version={table_version}"]
@@ -595,6 +598,10 @@ def evaluate_model_command(
             uris = dict(m.split("=", 1) for m in model)
         except ValueError:
             raise ConfigError(f"--model {model}: expected NAME=MODEL_URI") from None
+        from neucov.flows.tracking import check_model_source
+
+        for uri in uris.values():  # before any work starts
+            check_model_source(uri, _catalog(), trust_model_code)
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.train import evaluate_covariance_model
@@ -631,6 +638,10 @@ def evaluate_kalman_command(
 
     sequence = _catalog().require_sequences(dataset, sequence) if sequence else None
     ranges = _frame_ranges(sequence, frames)
+    if model_uri:
+        from neucov.flows.tracking import check_model_source
+
+        check_model_source(model_uri, _catalog(), trust_model_code)  # before any work starts
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.evaluate import evaluate_kalman
@@ -688,6 +699,10 @@ def tune_kalman_command(
         gyros, accels = [float(v) for v in gyro.split(",")], [float(v) for v in accel.split(",")]
     except ValueError:
         raise ConfigError(f"--gyro {gyro!r} / --accel {accel!r}: expected numbers") from None
+    if model_uri:
+        from neucov.flows.tracking import check_model_source
+
+        check_model_source(model_uri, _catalog(), trust_model_code)  # before any work starts
     spec = _spec(profile, overrides, dataset)
     with _prefect():
         from neucov.flows.evaluate import tune_kalman

@@ -506,6 +506,21 @@ def model_folder(uri: str) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def check_model_source(uri: str, catalog, trust_model_code: bool = False) -> None:
+    """Refuse, before any work starts, a model that would only load by running its code
+    (UntrustedModelError naming the file); nothing when it is trusted or a checkpoint path.
+    Reads the folder's MLmodel and file names only."""
+    from neucov.learning.model_files import neucov_files
+    from neucov.learning.warmstart import is_model_uri
+
+    local_model = _is_local_path(uri) and (Path(uri) / "MLmodel").is_file()
+    if is_trusted(uri, catalog, trust_model_code) or not (is_model_uri(uri) or local_model):
+        return
+    use_catalog(catalog)
+    with model_folder(uri) as folder:
+        neucov_files(folder, uri)
+
+
 def _pyfunc_scan_model(model_uri: str) -> ScanCovarianceModel:
     """The model through its MLflow pyfunc (runs the code the model ships: trusted only)."""
     model = mlflow.pyfunc.load_model(model_uri)

@@ -178,8 +178,8 @@ def test_every_flow_command_refuses_a_crafted_model(
     crafted, prefect_harness, catalog_for, sim_root, tmp_path
 ):
     """train --init-from, evaluate-model --model and evaluate-kalman --model-uri, each the real
-    command running its Prefect flow (in a process of their own): exit 2, one line naming the
-    file, nothing run; with --trust-model-code the code runs."""
+    command (in a process of their own): exit 2, one line naming the file and no traceback,
+    nothing run; with --trust-model-code the code runs. The flows refuse on their own too."""
     import json
     import os
     import subprocess
@@ -206,7 +206,7 @@ def test_every_flow_command_refuses_a_crafted_model(
     )  # fmt: skip
     blocks, errors = {}, []
     for line in run.stderr.splitlines():
-        if line.startswith("error:"):
+        if line.startswith(("error:", "Traceback")):
             errors.append(line)
         elif line.startswith("@@ "):
             label, rc, seen = line[3:].split()
@@ -218,6 +218,28 @@ def test_every_flow_command_refuses_a_crafted_model(
         assert rc == "rc=2" and seen == "marker=False", (label, blocks[label])
         assert len(lines) == 1 and name in lines[0] and "--trust-model-code" in lines[0], label
     assert blocks["trusted"][1] == "marker=True", blocks["trusted"]
+    marker.unlink()
+
+    # The flows themselves refuse too (a deployment calls them without the command line).
+    from neucov.flows.evaluate import evaluate_kalman
+    from neucov.flows.spec import RunSpec
+    from neucov.flows.train import evaluate_covariance_model, train_covariance_model
+
+    os.environ["PREFECT_API_URL"] = prefect_harness
+    try:
+        spec = RunSpec(catalog_file=str(catalog.file), data_root=str(tmp_path / "data"),
+                       profile="test")  # fmt: skip
+        init = spec.model_copy(update={"overrides": {"train": {"init_from": folder.as_uri()}}})
+        for call in (
+            lambda: evaluate_kalman(spec=spec, model_uri=str(folder), strategies=["predicted"]),
+            lambda: evaluate_covariance_model(spec=spec, model_uris={"x": str(folder)}),
+            lambda: train_covariance_model(spec=init),
+        ):
+            with pytest.raises(UntrustedModelError, match=name):
+                call()
+            assert not marker.exists()
+    finally:
+        os.environ.pop("PREFECT_API_URL", None)
 
 
 def test_a_folder_with_a_self_describing_weights_file_loads_without_its_code(sim_root, tmp_path):

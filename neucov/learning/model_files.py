@@ -149,6 +149,31 @@ def code_in_folder(folder: Path) -> tuple[str, str] | None:
     return None
 
 
+def neucov_files(folder: str | Path, source: str | None = None) -> tuple[Path, Path]:
+    """(model.json, weights.pt) of a model folder; when there is no model.json, the weights.pt
+    must describe itself. Reads nothing but MLmodel (YAML) and file names.
+
+    Raises UntrustedModelError naming the file when the folder has neither but holds code or a
+    pickle (``source``, the URI it came from, names the folder), DataError otherwise."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError("no model folder there", path=folder)
+    mlmodel = _mlmodel(folder)
+    json_path = _artifact_path(folder, mlmodel, "model_json")
+    weights = _artifact_path(folder, mlmodel, "weights")
+    if json_path.is_file() or weights.is_file():
+        return json_path, weights
+    found = code_in_folder(folder)
+    if found is not None:
+        name, what = found
+        raise UntrustedModelError(f"{source or folder}: {name}: {what}; {TRUST_HINT}")
+    raise DataError(
+        f"not a neucov model folder: no {MODEL_JSON} (neucov writes it beside the "
+        "pyfunc flavour of every model it logs)",
+        path=folder,
+    )
+
+
 def load_model_folder(folder: str | Path, source: str | None = None) -> LoadedModel:
     """The network of a (downloaded) model folder, from its model.json and weights.pt alone;
     ``source`` (the URI it was downloaded from) names it in the messages.
@@ -164,23 +189,9 @@ def load_model_folder(folder: str | Path, source: str | None = None) -> LoadedMo
     folder = Path(folder)
     if folder.is_file() and folder.name == MODEL_JSON:
         folder = folder.parent
-    if not folder.is_dir():
-        raise DataError("no model folder there", path=folder)
-    mlmodel = _mlmodel(folder)
-    json_path = _artifact_path(folder, mlmodel, "model_json")
-    legacy = _artifact_path(folder, mlmodel, "weights")
-    if not json_path.is_file() and legacy.is_file():
-        return _load_self_describing(legacy, folder)
+    json_path, legacy = neucov_files(folder, source)
     if not json_path.is_file():
-        found = code_in_folder(folder)
-        if found is not None:
-            name, what = found
-            raise UntrustedModelError(f"{source or folder}: {name}: {what}; {TRUST_HINT}")
-        raise DataError(
-            f"not a neucov model folder: no {MODEL_JSON} (neucov writes it beside the "
-            "pyfunc flavour of every model it logs)",
-            path=folder,
-        )
+        return _load_self_describing(legacy, folder)
     try:
         description = json.loads(json_path.read_text())
     except (OSError, ValueError) as exc:
@@ -193,7 +204,7 @@ def load_model_folder(folder: str | Path, source: str | None = None) -> LoadedMo
             f"reads ({FORMAT_VERSION})",
             path=json_path,
         )
-    weights_path = _artifact_path(folder, mlmodel, "weights")
+    weights_path = legacy
     state = safe_load(weights_path, "model weights file")
     if not (
         isinstance(state, dict)
