@@ -107,7 +107,7 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     catalog, cfg = world
     client = MlflowClient()
     run = client.get_run(small_run.run_id)
-    model = mlflow.pyfunc.load_model("models:/neucov-covariance@champion")
+    model = mlflow.pyfunc.load_model("models:/neucov-covariance-scan@champion")
     data = load_data(catalog.store(), lambda s: catalog.open_sequence("sim", s), cfg)
     test = data["test"]
     raw = [store_scan(catalog, t) for t in test.targets]
@@ -115,6 +115,12 @@ def test_registered_model_reproduces_the_logged_test_metrics(world, small_run):
     from neucov.learning.inference import metrics_of
 
     m = metrics_of(Y_hat, test.Y)
+    # neucov's own loader (model.json + weights.pt, no code of the folder run) predicts the same.
+    from neucov.flows import tracking
+
+    safe = tracking.load_scan_model("models:/neucov-covariance-scan@champion", catalog)
+    Y_safe = safe.predict(raw)
+    assert np.all(np.abs(Y_safe - Y_hat) <= 1e-6 * np.abs(Y_hat).max(axis=(1, 2), keepdims=True))
     logged = run.data.metrics
     assert m.kl == pytest.approx(logged["test_kl"], rel=1e-6)
     assert m.mae_upper == pytest.approx(logged["test_mae"], rel=1e-6)
@@ -165,10 +171,10 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     client = MlflowClient()
     kls = {
         v.version: client.get_run(v.run_id).data.metrics["best_val_kl"]
-        for v in client.search_model_versions("name = 'neucov-covariance'")
+        for v in client.search_model_versions("name = 'neucov-covariance-scan'")
     }
     kls = {str(v): kl for v, kl in kls.items()}
-    champion = str(client.get_model_version_by_alias("neucov-covariance", "champion").version)
+    champion = str(client.get_model_version_by_alias("neucov-covariance-scan", "champion").version)
     assert champion == min(kls, key=kls.get), kls
     assert warm.champion == (champion == "2")
 

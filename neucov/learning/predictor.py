@@ -26,7 +26,9 @@ class ScanCovarianceModel:
     ``predict(scans, closed_forms)`` takes each scan's (6, 6) closed form at its ICP result.
     ``calibration_scale``: the factor fitted on validation drives (1: none); the Kalman stage's
     "predicted" strategy applies it. ``untrained``: the same model as initialised (None when
-    its weights file has no initial state).
+    its weights file has no initial state). ``settings``: what its model.json records (the
+    "icp" and "local_map" settings the closed form was computed with in training), None when
+    unknown.
     """
 
     uri: str
@@ -35,6 +37,7 @@ class ScanCovarianceModel:
     closed_form_input: str | None = None
     calibration_scale: float = 1.0
     untrained: ScanCovarianceModel | None = None
+    settings: dict | None = None
 
 
 class SequencePredictor:
@@ -134,26 +137,31 @@ def parse_scans(points_cells, reflectance_cells=None) -> RawScans:
 
 
 class WeightsModel:
-    """A model read from a weights.pt: ``predict(raw scans)`` -> (B, 6, 6), each scan reduced
-    exactly as in training, in batches of ``batch_size`` on the CPU."""
+    """A network read without running any code: ``predict(raw scans)`` -> (B, 6, 6), each scan
+    reduced exactly as in training, in batches of ``batch_size`` on the CPU.
 
-    def __init__(self, path, batch_size: int = 8, state: str = "trained"):
-        from neucov.learning.checkpoint import load_weights
+    ``path`` : a model folder (or its artifacts folder) holding model.json and weights.pt
+    (`neucov.learning.model_files`), or a self-describing weights.pt (spec, state_dict, preparer).
+    """
 
-        self._path = path
-        self.model, self.preparer = load_weights(path)
+    def __init__(self, path, batch_size: int = 8, source: str | None = None):
+        from pathlib import Path
+
+        from neucov.learning.model_files import MODEL_JSON, load_model_folder
+
+        path = Path(path)
+        if path.is_dir() or path.name == MODEL_JSON:
+            loaded = load_model_folder(path, source)
+            self.model, self.preparer = loaded.model, loaded.preparer
+            self.description = loaded.description
+        else:
+            from neucov.learning.checkpoint import load_weights
+
+            self.model, self.preparer = load_weights(path)
+            self.description = {}
         self.batch_size = batch_size
-        self.state = state
-        calibration = self.model.calibration or {}
-        self.calibration = calibration.get(state)
+        self.calibration = (self.model.calibration or {}).get("trained")
         self.has_initial_state = self.model.initial_state is not None
-        if state == "initial":
-            if not self.has_initial_state:
-                from neucov.errors import DataError
-
-                raise DataError("this weights file holds no initial state", path=path)
-            self.model.load_state_dict(self.model.initial_state)
-            self.model.eval()
 
     @property
     def calibration_scale(self) -> float:
@@ -161,17 +169,70 @@ class WeightsModel:
         return 1.0 if self.calibration is None else float(self.calibration["scale"])
 
     def initial(self) -> WeightsModel | None:
-        """The same weights file's model as initialised, or None when it holds none."""
+        """The same model as initialised (its weights file's initial state), or None when the
+        file holds none. Built in memory: the folder may be gone by then."""
         if not self.has_initial_state:
             return None
-        return WeightsModel(self._path, self.batch_size, "initial")
+        import copy
+
+        other = copy.copy(self)
+        other.model = copy.deepcopy(self.model)
+        other.model.load_state_dict(self.model.initial_state)
+        other.model.eval()
+        other.calibration = (self.model.calibration or {}).get("initial")
+        other.has_initial_state = False
+        return other
 
     @property
     def closed_form_input(self) -> str | None:
         return self.model.closed_form_input
 
+    @property
+    def settings(self) -> dict:
+        """The settings model.json records (ICP and local map of a hybrid's closed form)."""
+        return dict(self.description.get("settings") or {})
+
     def predict(self, scans: RawScans, closed_forms: np.ndarray | None = None) -> np.ndarray:
         from neucov.learning.inference import predict_covariances
 
+        if self.closed_form_input is not None and closed_forms is None:
+            from neucov.errors import DataError
+
+            raise DataError(
+                "this covariance model is a hybrid: it needs each scan's closed_form (the "
+                f"{self.closed_form_input} closed form at its ICP result; neucov.predict computes "
+                "it from a scan and a map)"
+            )
         prepared = [self.preparer(p, r) for p, r in scans]
         return predict_covariances(self.model, prepared, self.batch_size, closed_forms)
+
+
+def scan_model_from_folder(
+    folder, uri: str | None = None, regime: str | None = None, batch_size: int = 8
+) -> ScanCovarianceModel:
+    """The model of a (downloaded) model folder as the stages take it, read from its
+    model.json and weights.pt only (nothing the folder ships is run; see
+    `neucov.learning.model_files.load_model_folder`). ``regime`` defaults to the one model.json
+    records."""
+    weights = WeightsModel(folder, batch_size, uri)
+    regime = regime or weights.settings.get("regime")
+    initial = weights.initial()
+    untrained = None
+    if initial is not None:
+        untrained = ScanCovarianceModel(
+            f"{uri or folder} (as initialised)",
+            regime,
+            initial.predict,
+            initial.closed_form_input,
+            initial.calibration_scale,
+            settings=initial.settings,
+        )
+    return ScanCovarianceModel(
+        uri or str(folder),
+        regime,
+        weights.predict,
+        weights.closed_form_input,
+        weights.calibration_scale,
+        untrained,
+        weights.settings,
+    )
