@@ -61,6 +61,7 @@ def test_the_weights_file_carries_the_calibration_and_the_model_as_initialised(s
     trained.initial_state = start.state_dict()
     trained.calibration = {"trained": {"scale": 2.5}, "initial": {"scale": 0.75}}
     path = save_weights(trained, ScanPreparer(0.8), tmp_path / "weights.pt")
+    _check_the_model_folder_carries_them_too(trained, start, sim_root, tmp_path / "folder")
 
     reader = KittiOdometryReader(sim_root, "00")
     raw = [(s.points_velo, s.reflectance) for s in (reader.scan(f) for f in (3, 9))]
@@ -86,3 +87,27 @@ def test_the_weights_file_carries_the_calibration_and_the_model_as_initialised(s
     bare = build_model(cfg)
     assert WeightsModel(save_weights(bare, prep, tmp_path / "bare.pt")).initial() is None
     assert WeightsModel(tmp_path / "bare.pt").calibration_scale == 1.0
+
+
+def _check_the_model_folder_carries_them_too(trained, start, sim_root, folder):
+    """The logged model's plain files (model.json, weights.pt: what neucov loads without running
+    any code) give the same calibrated and initial models as the self-describing weights file,
+    and the folder alone builds both, even once it is gone."""
+    import shutil
+
+    from neucov.learning.model_files import write_model_files
+    from neucov.learning.predictor import scan_model_from_folder
+
+    write_model_files(trained, ScanPreparer(0.8), folder)
+    reader = KittiOdometryReader(sim_root, "00")
+    raw = [(s.points_velo, s.reflectance) for s in (reader.scan(f) for f in (3, 9))]
+    model = scan_model_from_folder(folder, "m")
+    shutil.rmtree(folder)
+    prep = ScanPreparer(0.8)
+    assert model.calibration_scale == 2.5 and model.untrained.calibration_scale == 0.75
+    np.testing.assert_allclose(
+        model.untrained.predict(raw), predict_covariances(start, [prep(*r) for r in raw]), rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        model.predict(raw), predict_covariances(trained, [prep(*r) for r in raw]), rtol=1e-6
+    )
