@@ -504,7 +504,7 @@ def test_measurement_covariance_moves_to_the_imu_frame_as_the_samples_do():
 
 def test_kalman_settings_reject_unknown_settings():
     assert build_config({"kalman": {}}).kalman == KalmanConfig()
-    with pytest.raises(NeucovError, match=r"kalman\.gyro_noise: Extra inputs"):
+    with pytest.raises(NeucovError, match=r"kalman\.gyro_noise: unknown key"):
         build_config({"kalman": {"gyro_noise": 1.0}})
     with pytest.raises(NeucovError, match=r"kalman\.measurement_mode"):
         build_config({"kalman": {"measurement_mode": "open_loop"}})

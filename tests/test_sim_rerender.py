@@ -101,5 +101,7 @@ def test_a_config_stored_without_rerender_noise_keeps_its_hash():
             Path(__file__).resolve().parents[1] / "docs/results/map_draws_noise_2026-12-24.json"
         ).read_text()
     )
-    assert "rerender_noise" not in stored["config"]["local_map"]
+    legacy = json.loads(json.dumps(stored["config"]))
+    legacy["local_map"].pop("rerender_noise", None)  # as stored before the field existed
+    assert build_config(legacy).result_hash() == stored["config_hash"]
     assert build_config(stored["config"]).result_hash() == stored["config_hash"]
