@@ -54,7 +54,7 @@ from typing import Protocol, get_args, runtime_checkable
 import numpy as np
 
 from neucov.errors import DataError, NeucovError
-from neucov.kalman.kalman_config import Strategy
+from neucov.kalman.kalman_config import RENAMED_STRATEGIES, Strategy
 from neucov.store import CovarianceStore
 
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
@@ -95,7 +95,7 @@ LABELS = {
 
 
 #: Names in tables written before a rename -> today's (``oracle`` knew the filter's own map).
-RENAMED = {"oracle": "oracle_own_map", "oracle_floor_x": FLOOR_ROW_PREFIX}
+RENAMED = {**RENAMED_STRATEGIES, "oracle_floor_x": FLOOR_ROW_PREFIX}
 
 
 def canonical(strategy: str) -> str:

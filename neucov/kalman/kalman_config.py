@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from neucov.kalman.filter import ImuNoise
 from neucov.sections import _Section
@@ -25,6 +25,11 @@ Strategy = Literal[
 ]  # fmt: skip
 
 
+#: Strategy names of configurations stored before a rename -> today's (``oracle`` knew the
+#: filter's own map error).
+RENAMED_STRATEGIES = {"oracle": "oracle_own_map"}
+
+
 class _Measurements(_Section):
     """The kalman section's first keys: which measurements, which strategies, how many seeds."""
 
@@ -34,6 +39,14 @@ class _Measurements(_Section):
         "oracle_other_draws", "hessian", "censi",
     )  # fmt: skip
     seeds: tuple[int, ...] = ()
+
+    @field_validator("strategies", mode="before")
+    @classmethod
+    def _renamed(cls, value):
+        # A configuration the configs table stored before a rename still builds.
+        if isinstance(value, list | tuple):
+            return type(value)(RENAMED_STRATEGIES.get(v, v) for v in value)
+        return value
 
 
 # The bases come in this order so the section's keys keep their order in a dump (the configs
