@@ -18,6 +18,7 @@ from torch import Tensor
 
 from neucov.errors import DataError
 from neucov.learning.trainset import (
+    MapFeatureStore,
     ScanStore,
     SkipReport,
     Target,
@@ -118,6 +119,23 @@ class ScanPreparer:
         """A raw scan (N, 3), (N,) -> network input tensors (inference path)."""
         return self.finish(*self.reduce(points, reflectance))
 
+    def with_map(
+        self,
+        points: np.ndarray,
+        reflectance: np.ndarray,
+        prior,
+        T_map_scan: np.ndarray,
+        max_correspondence_m: float,
+    ) -> tuple[Tensor, Tensor]:
+        """A map-aware network's input (inference path): the reduced scan, each point's
+        reflectance followed by its map features against ``prior`` (a
+        `neucov.learning.map_features.PriorMap`) at the ICP result ``T_map_scan`` (4, 4)."""
+        from neucov.learning.map_features import map_features
+
+        pts, refl = self.reduce(points, reflectance)
+        F = map_features(pts, prior, T_map_scan, max_correspondence_m)
+        return self.finish(pts, np.column_stack((refl, F)))
+
 
 @dataclass(frozen=True)
 class Batch:
@@ -149,6 +167,8 @@ class SplitData:
 
     ``closed_form`` names the covariance-row column the hybrid network takes beside each scan
     (`neucov.store.CLOSED_FORMS`, "hessian_icp": at the ICP result); its matrices are ``C``.
+    ``map_store`` (a map-aware network): each scan's reflectance column is followed by its map
+    features at the ICP result (`MapFeatureStore`), turned with the scan by the augmentation.
     """
 
     def __init__(
@@ -157,8 +177,10 @@ class SplitData:
         targets: Sequence[Target],
         store: ScanStore,
         closed_form: str | None = None,
+        map_store: MapFeatureStore | None = None,
     ):
         self.split = split
+        self.map_store = map_store
         self.targets = list(targets)
         self.store = store
         self.closed_form = closed_form
@@ -171,15 +193,24 @@ class SplitData:
     def subset(self, indices: Sequence[int]) -> SplitData:
         """The targets at ``indices`` (a nested training subset), same store and closed form."""
         return SplitData(
-            self.split, [self.targets[i] for i in indices], self.store, self.closed_form
+            self.split,
+            [self.targets[i] for i in indices],
+            self.store,
+            self.closed_form,
+            self.map_store,
         )
 
     def __len__(self) -> int:
         return len(self.targets)
 
     def scan(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Reduced points (N, 3) and reflectance (N,), or (N, 7) with the map features."""
         t = self.targets[i]
-        return self.store.get(t.sequence, t.frame)
+        points, refl = self.store.get(t.sequence, t.frame)
+        if self.map_store is not None:
+            F = self.map_store.features(t.sequence, t.frame, points)
+            refl = np.column_stack((refl, F))
+        return points, refl
 
     def batch(
         self,
@@ -201,6 +232,12 @@ class SplitData:
                 extra = [] if C is None else [C]
                 points, Y, *moved = augment(points.astype(np.float64), Y, T, *extra)
                 C = moved[0] if moved else None
+                if refl.ndim == 2:
+                    from neucov.learning.map_features import rotate_map_features
+
+                    refl = np.column_stack(
+                        (refl[:, 0], rotate_map_features(refl[:, 1:], T[:3, :3]))
+                    )
             scans.append(preparer.finish(points, refl, rng))
             Ys.append(Y)
             Cs.append(C)
@@ -252,11 +289,14 @@ def load_training_data(
     engine: str,
     splits: Sequence[str] = SPLITS,
     closed_form: str | None = None,
+    map_store: MapFeatureStore | None = None,
 ) -> TrainingData:
     """Targets of the splits from the covariance store and their scans through the readers.
 
     ``closed_form`` (a hybrid network's input column, "hessian_icp"): rows without a finite one
     (written before the column existed) are skipped and counted like the others.
+    ``map_store`` (a map-aware network's map features): rows without an ICP result in the
+    trials table are skipped and counted (``missing_icp_result``).
 
     Every split is read from one version of the table: the store's version, else the newest
     when the call starts (recorded in the result), so rows committed meanwhile never mix in.
@@ -272,7 +312,13 @@ def load_training_data(
     out, skipped = {}, {}
     for split in splits:
         targets, report = load_targets(store, split, config_hash, engine, closed_form)
-        out[split] = SplitData(split, scans.check(targets, report), scans, closed_form)
+        if map_store is not None:
+            report.missing_icp_result.extend(
+                (t.sequence, t.frame) for t in targets if not map_store.has(t.sequence, t.frame)
+            )
+            targets = [t for t in targets if map_store.has(t.sequence, t.frame)]
+        kept = scans.check(targets, report)
+        out[split] = SplitData(split, kept, scans, closed_form, map_store)
         skipped[split] = report
     if "train" in out and len(out["train"]) == 0:
         raise DataError(

@@ -100,7 +100,16 @@ def load_data(
         cfg.result_hash(),
         engine_name(cfg.icp),
         closed_form=closed_form_column(cfg),
+        map_store=map_store_for(store, reader_for, cfg) if cfg.model.map_features else None,
     )
+
+
+def map_store_for(store: CovarianceStore, reader_for, cfg: NeucovConfig):
+    """A map-aware model's map features: generation's draw-0 maps at trial 0's ICP results."""
+    from neucov.learning.trainset import MapFeatureStore, icp_result_poses
+
+    T_icp = icp_result_poses(store, cfg.result_hash(), engine_name(cfg.icp))
+    return MapFeatureStore(reader_for, cfg.local_map, cfg.seed, cfg.icp.max_correspondence_m, T_icp)
 
 
 def closed_form_column(cfg: NeucovConfig) -> str | None:

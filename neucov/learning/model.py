@@ -45,6 +45,12 @@ class CovarianceNet(nn.Module):
         Hessian's covariance at the ICP result), None for a scan-only network."""
         return "hessian" if getattr(self.net_config, "closed_form_input", False) else None
 
+    @property
+    def map_features(self) -> bool:
+        """Whether each scan point carries its prior-map features at the ICP result
+        (`neucov.learning.map_features`) after its reflectance."""
+        return bool(getattr(self.net_config, "map_features", False))
+
     def forward(
         self, scans: Sequence[tuple[Tensor, Tensor]], closed_form: Tensor | None = None
     ) -> Tensor:
@@ -64,6 +70,8 @@ def build_model(cfg: ModelConfig) -> CovarianceNet:
     net_config = backbone(cfg.backbone).config(cfg.size, cfg.covariance_from)
     if cfg.closed_form_input != "none":
         net_config = dataclasses.replace(net_config, closed_form_input=True)
+    if cfg.map_features:
+        net_config = dataclasses.replace(net_config, map_features=True)
     return CovarianceNet(cfg.backbone, net_config)
 
 

@@ -31,6 +31,10 @@ class ModelConfig(_Section):
     before the first epoch: "closed_form", the closed form times the scale of least mean KL
     (`fit_closed_form_scale`), or "mean_blend", the log-Euclidean blend of that with the
     training mean covariance, its weight of least mean KL (`fit_mean_blend`).
+    ``map_features``: every scan point also carries its features against the prior map (draw
+    0, the filter's) at the ICP result (`neucov.learning.map_features`: nearest-map distance,
+    point-to-plane residual, map normal, inlier flag), so the network sees what the error
+    depends on; training reads each scan's ICP result from the trials table (trial 0).
     """
 
     backbone: Literal["cylinder3d", "pointnet2"] = "cylinder3d"
@@ -40,6 +44,7 @@ class ModelConfig(_Section):
     n_points: int = Field(16384, ge=16)
     closed_form_input: Literal["none", "hessian"] = "none"
     hybrid_base: Literal["closed_form", "mean_blend"] = "mean_blend"
+    map_features: bool = False
 
 
 class TrainConfig(_Section):

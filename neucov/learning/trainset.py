@@ -31,10 +31,16 @@ class SkipReport:
     nonfinite_target: list[tuple[str, int]] = field(default_factory=list)
     missing_scan: list[tuple[str, int]] = field(default_factory=list)
     missing_closed_form: list[tuple[str, int]] = field(default_factory=list)
+    missing_icp_result: list[tuple[str, int]] = field(default_factory=list)
 
     @property
     def total(self) -> int:
-        return len(self.nonfinite_target) + len(self.missing_scan) + len(self.missing_closed_form)
+        return (
+            len(self.nonfinite_target)
+            + len(self.missing_scan)
+            + len(self.missing_closed_form)
+            + len(self.missing_icp_result)
+        )
 
 
 def load_targets(
@@ -197,3 +203,92 @@ class ScanStore:
                 continue
             kept.append(t)
         return kept
+
+
+def icp_result_poses(
+    store: CovarianceStore, config_hash: str, engine: str
+) -> dict[tuple[str, int], np.ndarray]:
+    """(sequence, frame) -> (4, 4) T_map_scan the first trial's ICP returned, in the local map's
+    frame (where the ground truth is the identity): the pose generation computed the closed
+    forms at the ICP result from (`neucov.generation.job.icp_result_pose`), rebuilt from the
+    trials table's xi_err of trial 0 of ``config_hash`` and ``engine``."""
+    from neucov.generation.job import icp_result_pose
+    from neucov.sql import connect, connection_errors
+
+    con = connect({"trials": store.uri("trials")})
+    try:
+        if "trials" in connection_errors(con):
+            raise DataError(
+                f"the trials table cannot be read: {connection_errors(con)['trials']}",
+                path=store.uri("trials"),
+            )
+        rows = con.execute(
+            "SELECT sequence, frame, xi_err FROM trials WHERE trial = 0 AND config_hash = $h "
+            "AND engine = $e",
+            {"h": config_hash, "e": engine},
+        ).fetchall()
+    finally:
+        con.close()
+    out = {}
+    for seq, frame, xi in rows:
+        xi = np.asarray(xi, dtype=np.float64)
+        if xi.shape == (6,) and np.all(np.isfinite(xi)):
+            out[(str(seq), int(frame))] = icp_result_pose(xi)
+    return out
+
+
+class MapFeatureStore:
+    """Each training scan's features against its prior map at its ICP result
+    (`neucov.learning.map_features`), as a deployed filter has them: the map is draw 0 (the
+    filter's), rebuilt with generation's `ProblemBuilder` (same settings and seed, so the same
+    map), and the pose is the first trial's ICP result. Features are computed once per scan and
+    kept (6 doubles per reduced point).
+
+    Parameters
+    ----------
+    reader_for : sequence -> SequenceReader; settings : the local-map section of generation;
+    seed : generation's seed (the mapping-pose noise); max_correspondence_m : the inlier radius
+    (cfg.icp's); T_icp : (sequence, frame) -> (4, 4) ICP result (`icp_result_poses`).
+    """
+
+    def __init__(
+        self,
+        reader_for: Callable[[str], object],
+        settings,
+        seed: int,
+        max_correspondence_m: float,
+        T_icp: dict[tuple[str, int], np.ndarray],
+    ):
+        self._reader_for = reader_for
+        self.settings, self.seed = settings, seed
+        self.max_correspondence_m = float(max_correspondence_m)
+        self.T_icp = dict(T_icp)
+        self._builders: dict[str, object] = {}
+        self._cache: dict[tuple[str, int], np.ndarray] = {}
+
+    def has(self, sequence: str, frame: int) -> bool:
+        return (sequence, int(frame)) in self.T_icp
+
+    def prior(self, sequence: str, frame: int):
+        """The prior map (draw 0) of a frame, in its local map frame."""
+        from neucov.generation.localmap import ProblemBuilder
+        from neucov.learning.map_features import PriorMap
+
+        if sequence not in self._builders:
+            reader = self._reader_for(sequence)
+            self._builders[sequence] = ProblemBuilder(reader, self.settings, self.seed)
+        lmap = self._builders[sequence].build(int(frame), 0).local_map
+        return PriorMap(lmap.points, lmap.normals)
+
+    def features(self, sequence: str, frame: int, points_scan: np.ndarray) -> np.ndarray:
+        """(N, 6) map features of the reduced scan ``points_scan`` (N, 3), scan frame."""
+        from neucov.learning.map_features import map_features
+
+        key = (sequence, int(frame))
+        if key not in self._cache:
+            if key not in self.T_icp:
+                raise DataError("no ICP result (trial 0) for the map features", frame=frame)
+            self._cache[key] = map_features(
+                points_scan, self.prior(*key), self.T_icp[key], self.max_correspondence_m
+            )
+        return self._cache[key]

@@ -117,7 +117,7 @@ def _pointnet2_from_json(values: dict[str, Any]) -> PointNet2Config:
 
 def _pointnet2_chol(net: nn.Module, scans: Scans, closed_form: Tensor | None = None) -> Tensor:
     points = torch.stack([p for p, _ in scans])
-    refl = torch.stack([r.reshape(-1, 1) for _, r in scans])
+    refl = torch.stack([r.reshape(len(r), -1) for _, r in scans])
     return net(points, refl, closed_form).chol
 
 

@@ -26,6 +26,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from neucov.learning.map_features import N_MAP_FEATURES
 from neucov.models.cylinder_blocks import ReconBlock, ResBlock, ResContextBlock, UpBlock
 from neucov.models.cylinder_partition import (
     CylinderGrid,
@@ -52,6 +53,10 @@ class Cylinder3DConfig:
     covariance_from : "decoder" (4w) or "bottleneck" (16w) features for the covariance head.
     head_hidden : Linear-ReLU widths of the covariance head.
     diag_floor : pivot floor of the head's Cholesky parameterisation.
+    closed_form_input : the head also takes a closed-form covariance (the hybrid).
+    map_features : every point also carries its features against the prior map at the ICP
+        result (`neucov.learning.map_features`, 6 channels after the reflectance), appended to
+        the point encoder's 9 inputs.
     """
 
     grid: CylinderGrid = field(default_factory=CylinderGrid)
@@ -64,6 +69,7 @@ class Cylinder3DConfig:
     head_hidden: tuple[int, ...] = (256, 128)
     diag_floor: float = DEFAULT_DIAG_FLOOR
     closed_form_input: bool = False
+    map_features: bool = False
 
     @classmethod
     def small(cls, **overrides) -> Cylinder3DConfig:
@@ -136,7 +142,10 @@ class Cylinder3D(nn.Module):
         self.config = config = config or Cylinder3DConfig()
         w = config.init_size
         self.point_net = PointFeatureNet(
-            9, config.point_hidden, config.point_pooled, config.backbone_in
+            9 + (N_MAP_FEATURES if config.map_features else 0),
+            config.point_hidden,
+            config.point_pooled,
+            config.backbone_in,
         )
         self.context = ResContextBlock(config.backbone_in, w)
         self.down = nn.ModuleList(
@@ -171,12 +180,25 @@ class Cylinder3D(nn.Module):
         batch_index: Tensor,
         batch_size: int | None = None,
     ) -> tuple[SparseTensor, CylinderPartition]:
-        """Partition and point encoder: the backbone's input SparseTensor and the partition."""
+        """Partition and point encoder: the backbone's input SparseTensor and the partition.
+
+        ``reflectance`` (P,), or (P, 1 + 6) with a map-aware network: the reflectance, then the
+        point's map features, which join the 9 partition features of the point encoder."""
+        extra = None
+        if reflectance.ndim == 2:
+            reflectance, extra = reflectance[:, 0], reflectance[:, 1:]
+        if (extra is not None) != self.config.map_features or (
+            extra is not None and extra.shape[1] != N_MAP_FEATURES
+        ):
+            got = 0 if extra is None else extra.shape[1]
+            want = N_MAP_FEATURES if self.config.map_features else 0
+            raise ValueError(f"expected {want} map feature channels per point, got {got}")
         part = cylinder_partition(points, reflectance, batch_index, self.config.grid, batch_size)
         dtype = self.point_net.compression[0].weight.dtype
-        features = self.point_net(
-            part.point_features.to(dtype), part.point_to_voxel, len(part.voxel_coords)
-        )
+        point_features = part.point_features.to(dtype)
+        if extra is not None:
+            point_features = torch.cat((point_features, extra.to(dtype)), dim=1)
+        features = self.point_net(point_features, part.point_to_voxel, len(part.voxel_coords))
         x = SparseTensor(features, part.voxel_coords, self.config.grid.grid_size, part.batch_size)
         return x, part
 

@@ -76,7 +76,8 @@ class CylinderPartition:
 def collate_scans(scans: Sequence[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor, Tensor]:
     """Flatten a list of (points (N_b, 3), reflectance (N_b,)) into (points, reflectance, batch)."""
     points = torch.cat([p for p, _ in scans])
-    reflectance = torch.cat([r.reshape(-1) for _, r in scans])
+    # (N_b,) reflectance, or (N_b, C) reflectance and map features (a map-aware network)
+    reflectance = torch.cat([r if r.ndim == 2 else r.reshape(-1) for _, r in scans])
     batch = torch.cat(
         [
             torch.full((len(p),), b, dtype=torch.int64, device=p.device)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from neucov.learning.map_features import N_MAP_FEATURES
 from neucov.models.head import DEFAULT_DIAG_FLOOR, covariance_from_cholesky, make_head
 
 QUERY_CHUNK = 1 << 22  # distance-matrix entries per ball-query chunk
@@ -138,6 +139,8 @@ class PointNet2Config:
     global_widths : MLP of the global level (its last width is the feature size F).
     in_features : per-point input features (1 for reflectance, 0 for none).
     head_hidden, diag_floor : covariance head (see `neucov.models.head`).
+    map_features : each point also carries its 6 prior-map features at the ICP result
+        (`neucov.learning.map_features`) after its ``in_features``.
     """
 
     n_centres: tuple[int, ...] = (1024, 256, 64)
@@ -149,6 +152,12 @@ class PointNet2Config:
     head_hidden: tuple[int, ...] = (256, 128)
     diag_floor: float = DEFAULT_DIAG_FLOOR
     closed_form_input: bool = False
+    map_features: bool = False
+
+    @property
+    def point_channels(self) -> int:
+        """Channels of each point's input features: ``in_features`` plus the map features."""
+        return self.in_features + (N_MAP_FEATURES if self.map_features else 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,7 +181,7 @@ class PointNet2(nn.Module):
         self.config = config = config or PointNet2Config()
         levels = zip(config.n_centres, config.radii, config.n_samples, config.widths, strict=True)
         self.levels = nn.ModuleList()
-        channels = config.in_features
+        channels = config.point_channels
         for n_centres, radius, n_samples, widths in levels:
             self.levels.append(SetAbstraction(n_centres, radius, n_samples, channels, widths))
             channels = self.levels[-1].out_channels
@@ -191,9 +200,12 @@ class PointNet2(nn.Module):
         (B, 6, 6) for the hybrid head (``config.closed_form_input``)."""
         if points.ndim != 3 or points.shape[-1] != 3:
             raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
-        if (features is None) != (self.config.in_features == 0):
+        want = self.config.point_channels
+        if (features is None) != (want == 0) or (
+            features is not None and features.shape[-1] != want
+        ):
             got = None if features is None else tuple(features.shape)
-            raise ValueError(f"expected {self.config.in_features} point features, got {got}")
+            raise ValueError(f"expected {want} point features, got {got}")
         for level in self.levels:
             points, features = level(points, features)
         pooled = features[:, 0]
