@@ -161,13 +161,20 @@ def test_training_features_come_from_the_first_trials_icp_result(generated, sim_
         assert not np.allclose(refl[:, 1:], at_gt, atol=1e-6)
 
 
-def test_a_tiny_map_aware_model_trains_and_predicts_spd_covariances(generated, sim_root, tmp_path):
+@pytest.fixture(scope="module")
+def trained(generated, sim_root, tmp_path_factory):
     from neucov.learning.fit import load_data, train_model
+
+    store, _ = generated
+    data = load_data(store, lambda s: KittiOdometryReader(sim_root, s), CFG)
+    return data, train_model(data, CFG, tmp_path_factory.mktemp("ckpt"), resume=False)
+
+
+def test_a_tiny_map_aware_model_trains_and_predicts_spd_covariances(generated, trained):
     from neucov.learning.inference import predict_covariances
 
-    store, reader = generated
-    data = load_data(store, lambda s: KittiOdometryReader(sim_root, s), CFG)
-    trained = train_model(data, CFG, tmp_path / "ckpt", resume=False)
+    _, reader = generated
+    data, trained = trained
     assert trained.model.map_features
     assert np.all(np.isfinite(trained.Y_test)) and np.all(np.linalg.eigvalsh(trained.Y_test) > 0)
     # The inference path (the filter's): raw scan, prior map and ICP result -> the same input.
@@ -184,3 +191,41 @@ def test_a_tiny_map_aware_model_trains_and_predicts_spd_covariances(generated, s
     # A scan-only input is refused by a map-aware network, not silently accepted.
     with pytest.raises(ValueError, match="map feature channels"):
         predict_covariances(trained.model, [trained.preparer(scan.points_velo, scan.reflectance)])
+
+
+def test_the_filter_predicts_against_its_prior_map_at_the_icp_result(generated, trained, tmp_path):
+    from neucov.evaluation.localizer import MapLocalizer
+    from neucov.evaluation.strategies import at_icp_result, build_strategies
+    from neucov.icp.factory import make_engine
+    from neucov.learning.checkpoint import save_weights
+    from neucov.learning.predictor import ScanCovarianceModel, SequencePredictor, WeightsModel
+
+    _, reader = generated
+    _, trained = trained
+    weights = WeightsModel(save_weights(trained.model, trained.preparer, tmp_path / "w.pt"))
+    seen = []
+
+    def predict(scans, closed_forms=None, maps=None):
+        seen.append(maps)
+        return weights.predict(scans, closed_forms, maps)
+
+    model = ScanCovarianceModel("weights.pt", None, predict, None, map_features=True)
+    predictor = SequencePredictor(model, lambda s: reader)
+    localizer = MapLocalizer(reader, make_engine(CFG.icp, 1), CFG.local_map, CFG.seed, 1.0)
+    frame = 20
+    T_gt = reader.pose(frame)
+    T_pred = T_gt @ se3_exp(np.array([0.06, -0.04, 0.02, 0.0, 0.0, 0.01]))
+    measurement = localizer.measure(frame, T_pred)
+    (strategy,) = build_strategies(["predicted"], "00", [frame], None, predictor)
+    assert strategy.map_aware and strategy.covariances is None
+    Y = at_icp_result(strategy, localizer.closed_form, "00", measurement, localizer.map_input)
+    assert np.all(np.isfinite(Y)) and np.all(np.linalg.eigvalsh(Y) > 0)
+    (m,) = seen[0]
+    T_local = np.linalg.inv(T_gt) @ measurement.T_world_velo
+    np.testing.assert_allclose(m.T_map_scan, T_local, atol=1e-12)
+    assert not np.allclose(m.T_map_scan, np.eye(4), atol=1e-4)
+    lmap = ProblemBuilder(reader, CFG.local_map, CFG.seed).build(frame, 0).local_map
+    np.testing.assert_array_equal(m.prior.points, lmap.points)
+    # Scan-only prediction of a map-aware model is refused, naming why.
+    with pytest.raises(DataError, match="map-aware"):
+        predictor.predict("00", [frame])

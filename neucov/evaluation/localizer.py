@@ -88,6 +88,7 @@ class MapLocalizer:
         self.max_correspondence_m = float(max_correspondence_m)
         self.builder = ProblemBuilder(reader, settings, seed)
         self._problems: dict[int, IcpProblem | None] = {}
+        self._prior = None  # (frame, PriorMap) of the last map-aware prediction
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
@@ -165,6 +166,20 @@ class MapLocalizer:
             raise DataError("no local map for the closed form", frame=measurement.frame)
         T_local = se3_inv(self.reader.pose(measurement.frame)) @ measurement.T_world_velo
         return methods[method](problem, T_local, self.max_correspondence_m).cov
+
+    def map_input(self, measurement: IcpMeasurement):
+        """A map-aware model's input at the measurement: the frame's prior map and the pose ICP
+        returned, in the local map's frame (`neucov.learning.map_features.MapInput`); like the
+        closed forms, the features depend only on the scan's pose relative to the map."""
+        from neucov.learning.map_features import MapInput, PriorMap
+
+        problem = self.problem(measurement.frame)
+        if problem is None:
+            raise DataError("no local map for the map features", frame=measurement.frame)
+        T_local = se3_inv(self.reader.pose(measurement.frame)) @ measurement.T_world_velo
+        if self._prior is None or self._prior[0] != measurement.frame:  # its search tree, once
+            self._prior = (measurement.frame, PriorMap(problem.map_points, problem.map_normals))
+        return MapInput(self._prior[1], T_local, self.max_correspondence_m)
 
     def frames_with_map(self, frames: Sequence[int]) -> list[int]:
         """The frames of `frames` that get a measurement."""

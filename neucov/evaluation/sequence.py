@@ -244,7 +244,10 @@ def prepare_sequence(
             continue
         sig_velo = np.full((len(frames), 6, 6), np.nan)
         if online:
-            covariance_at = partial(at_icp_result, strategy, localizer.closed_form, reader.sequence)
+            covariance_at = partial(
+                at_icp_result, strategy, localizer.closed_form, reader.sequence,
+                map_input=localizer.map_input,
+            )  # fmt: skip
             # Closed loop computes them at its own measurements; here they only mark the frames.
             sig_velo[idx] = (
                 np.eye(6) if closed_loop else [covariance_at(chain.measurements[k]) for k in idx]

@@ -80,6 +80,9 @@ class StrategyCovariances:
     floor: np.ndarray | None = None
     correction: Callable[[int, np.ndarray], np.ndarray] | None = None
     scale: float = 1.0
+    #: The correction is a map-aware model's: (frame, closed form, map input) -> covariance,
+    #: the map input the filter's prior map at its ICP result (MapLocalizer.map_input).
+    map_aware: bool = False
 
 
 @dataclass(frozen=True)
@@ -146,15 +149,19 @@ def check_positive_definite(
 
 
 def at_icp_result(
-    strategy: StrategyCovariances, closed_form, sequence: str, measurement
+    strategy: StrategyCovariances, closed_form, sequence: str, measurement, map_input=None
 ) -> np.ndarray:
     """The online strategy's covariance of one ICP measurement: the closed form at its result
     (through a hybrid model's correction, when the strategy has one) plus the strategy's floor,
-    checked (``closed_form(measurement, method)`` computes it)."""
+    checked (``closed_form(measurement, method)`` computes it; ``map_input(measurement)`` the
+    prior map and ICP result a map-aware model takes)."""
     C = closed_form(measurement, strategy.at_icp_result)
     if strategy.correction is not None:
         try:
-            C = strategy.correction(measurement.frame, C)
+            if strategy.map_aware:
+                C = strategy.correction(measurement.frame, C, map_input(measurement))
+            else:
+                C = strategy.correction(measurement.frame, C)
         except Exception as exc:
             raise NeucovError(
                 f"strategy {strategy.name!r}, sequence {sequence}, frame {measurement.frame}: "
@@ -291,9 +298,24 @@ def build_strategies(
     out = []
     predicted = None
     hybrid = getattr(predictor, "closed_form_input", None)
+    # A map-aware model predicts online too: against the filter's prior map at each ICP result.
+    map_aware = bool(getattr(predictor, "map_features", False))
+    hybrid = hybrid or ("hessian" if map_aware else None)
     if ("predicted" in names or "fixed_predicted" in names) and hybrid is None:
         predicted = raw_predictions(predictor, sequence, frames)
     for name in names:
+        if name == "predicted" and map_aware:
+            out.append(
+                StrategyCovariances(
+                    name,
+                    None,
+                    at_icp_result=hybrid,
+                    floor=floor,
+                    correction=lambda frame, C, m: predictor.predict_at(sequence, frame, C, m),
+                    map_aware=True,
+                )
+            )
+            continue
         if name == "predicted" and hybrid is not None:
             out.append(
                 StrategyCovariances(

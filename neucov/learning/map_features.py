@@ -56,6 +56,16 @@ class PriorMap:
         return np.asarray(j, dtype=np.int64), np.asarray(d, dtype=np.float64)
 
 
+@dataclass(frozen=True, eq=False)
+class MapInput:
+    """What a map-aware prediction takes beside the scan: the filter's prior map, the pose its
+    ICP just returned (T_map_scan (4, 4), map frame) and the inlier radius [m]."""
+
+    prior: PriorMap
+    T_map_scan: np.ndarray
+    max_correspondence_m: float
+
+
 def map_features(
     points_scan: np.ndarray,
     prior: PriorMap,

@@ -30,6 +30,8 @@ class ScanCovarianceModel:
     regime: str | None
     predict: Callable[..., np.ndarray]
     closed_form_input: str | None = None
+    #: A map-aware model: ``predict(scans, closed_forms, maps=[MapInput, ...])``.
+    map_features: bool = False
 
 
 class SequencePredictor:
@@ -51,6 +53,7 @@ class SequencePredictor:
         self.model, self.batch_size = model, batch_size
         self.model_uri, self.regime = model.uri, model.regime
         self.closed_form_input = model.closed_form_input
+        self.map_features = model.map_features
         self._reader_for = reader_for
         self._readers: dict[str, object] = {}
 
@@ -59,14 +62,32 @@ class SequencePredictor:
             self._readers[sequence] = self._reader_for(sequence)
         return self._readers[sequence]
 
-    def predict_at(self, sequence: str, frame: int, closed_form: np.ndarray) -> np.ndarray:
+    def predict_at(
+        self, sequence: str, frame: int, closed_form: np.ndarray, map_input=None
+    ) -> np.ndarray:
         """(6, 6) a hybrid's covariance of one frame's scan, given the closed form at the ICP
-        result the filter just got for it (what a deployed system has)."""
+        result the filter just got for it (what a deployed system has); a map-aware model also
+        takes ``map_input`` (`neucov.learning.map_features.MapInput`: the filter's prior map
+        and that ICP result)."""
         s = self._reader(sequence).scan(int(frame))
         C = np.asarray(closed_form, dtype=np.float64).reshape(1, 6, 6)
+        if self.map_features:
+            if map_input is None:
+                from neucov.errors import DataError
+
+                raise DataError(f"model {self.model_uri} is map-aware: it needs the prior map")
+            C = C if self.closed_form_input is not None else None
+            return self.model.predict([(s.points_velo, s.reflectance)], C, maps=[map_input])[0]
         return self.model.predict([(s.points_velo, s.reflectance)], C)[0]
 
     def predict(self, sequence: str, frames: Sequence[int]) -> np.ndarray:
+        if self.map_features:
+            from neucov.errors import DataError
+
+            raise DataError(
+                f"model {self.model_uri} is map-aware: it predicts at each ICP result against "
+                "the prior map (predict_at), not from the scans alone"
+            )
         if self.closed_form_input is not None:
             from neucov.errors import DataError
 
@@ -136,8 +157,22 @@ class WeightsModel:
     def closed_form_input(self) -> str | None:
         return self.model.closed_form_input
 
-    def predict(self, scans: RawScans, closed_forms: np.ndarray | None = None) -> np.ndarray:
+    @property
+    def map_features(self) -> bool:
+        return self.model.map_features
+
+    def predict(
+        self, scans: RawScans, closed_forms: np.ndarray | None = None, maps=None
+    ) -> np.ndarray:
+        """``maps`` [MapInput, ...] (`neucov.learning.map_features`): one per scan, for a
+        map-aware model (the prior map and the ICP result its features are taken at)."""
         from neucov.learning.inference import predict_covariances
 
+        if maps is not None:
+            prepared = [
+                self.preparer.with_map(p, r, m.prior, m.T_map_scan, m.max_correspondence_m)
+                for (p, r), m in zip(scans, maps, strict=True)
+            ]
+            return predict_covariances(self.model, prepared, self.batch_size, closed_forms)
         prepared = [self.preparer(p, r) for p, r in scans]
         return predict_covariances(self.model, prepared, self.batch_size, closed_forms)
