@@ -229,3 +229,13 @@ def test_the_filter_predicts_against_its_prior_map_at_the_icp_result(generated, 
     # Scan-only prediction of a map-aware model is refused, naming why.
     with pytest.raises(DataError, match="map-aware"):
         predictor.predict("00", [frame])
+
+
+def test_map_features_is_in_the_training_key_and_the_variant():
+    from neucov.learning.fit import training_key, variant_name
+
+    scan_only = CFG.model_copy(
+        update={"model": CFG.model.model_copy(update={"map_features": False})}
+    )
+    assert training_key(scan_only) != training_key(CFG)
+    assert variant_name(CFG) == "cylinder3d-map" and variant_name(scan_only) == "cylinder3d"

@@ -80,7 +80,10 @@ def training_key(cfg: NeucovConfig) -> str:
         {
             "data": cfg.result_hash(),
             "engine": engine_name(cfg.icp),
-            "model": cfg.model.model_dump(mode="json"),
+            # Runs made before map_features existed were scan-only: their key stays.
+            "model": cfg.model.model_dump(
+                mode="json", exclude=None if cfg.model.map_features else {"map_features"}
+            ),
             "train": train,
         }
     )
