@@ -1,7 +1,9 @@
 """Validation median KL(Y || Y_hat) of the scan-only, hybrid and map-aware models on a tiny
 simulated dataset: training drives 00-02, validation drives 03-04 (demo settings, fewer trials).
 
-    .venv/bin/python benchmarks/map_aware_kl.py OUT_DIR [N_SCANS] [N_TRIALS]
+    .venv/bin/python benchmarks/map_aware_kl.py OUT_DIR [N_SCANS] [N_TRIALS] [TRAIN_SEED]
+
+A second run over the same OUT_DIR reuses the drives and tables (generation skips what exists).
 
 Only training and validation drives are simulated; the validation split also stands in for the
 test split train_model asks for, so the numbers are validation numbers (early stopping included).
@@ -13,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from neucov.config import build_config
@@ -20,6 +23,7 @@ from neucov.datasets import KittiOdometryReader
 from neucov.generation import job as generate
 from neucov.learning.data import TrainingData
 from neucov.learning.fit import load_data, train_model
+from neucov.learning.inference import metrics_of
 from neucov.learning.loop import evaluate_split
 from neucov.sim import SimConfig, simulate_sequence
 from neucov.store import CovarianceStore
@@ -27,7 +31,7 @@ from neucov.store import CovarianceStore
 TRAIN, VAL = ("00", "01", "02"), ("03", "04")
 
 
-def main(out: Path, n_scans: int = 30, n_trials: int = 10) -> None:
+def main(out: Path, n_scans: int = 30, n_trials: int = 10, train_seed: int = 0) -> None:
     torch.set_num_threads(1)
     base = {
         "seed": 0,
@@ -43,7 +47,8 @@ def main(out: Path, n_scans: int = 30, n_trials: int = 10) -> None:
         "train": {"epochs": 3, "batch_size": 8, "samples_per_epoch": 64, "lr": 3.0e-3,
                   "patience": 4, "sampling": "tempered", "sampling_gamma": 0.5,
                   "sampling_uniform_mix": 0.1, "early_stopping": "median_kl",
-                  "kl_direction": "target_to_prediction", "n_plot_scans": 0, "num_threads": 1},
+                  "kl_direction": "target_to_prediction", "n_plot_scans": 0, "num_threads": 1,
+                  "seed": train_seed},
     }  # fmt: skip
     cfg = build_config(base)
     sim = out / "sim"
@@ -69,12 +74,17 @@ def main(out: Path, n_scans: int = 30, n_trials: int = 10) -> None:
         "map-aware": {"closed_form_input": "none", "map_features": True},
         "hybrid+map": {"closed_form_input": "hessian", "map_features": True},
     }
+    data = load_data(store, lambda s: KittiOdometryReader(sim, s), cfg)
+    Y_mean = np.broadcast_to(data["train"].Y.mean(axis=0), data["val"].Y.shape)
+    m = metrics_of(np.ascontiguousarray(Y_mean), data["val"].Y)
+    print(f"training mean covariance: val median KL(Y||Y_hat) {m.kl_target_median:.3f} "
+          f"mean {m.kl_target:.3f}", flush=True)  # fmt: skip
     for name, model in variants.items():
         vcfg = build_config({**base, "model": {**base["model"], **model}})
         data = load_data(store, lambda s: KittiOdometryReader(sim, s), vcfg)
         data = TrainingData({**data.splits, "test": data["val"]}, data.skipped, data.config_hash)
         t = time.perf_counter()
-        trained = train_model(data, vcfg, out / "ckpt" / name, resume=False)
+        trained = train_model(data, vcfg, out / "ckpt" / f"{name}-{train_seed}", resume=False)
         _, m, _ = evaluate_split(trained.model, data["val"], trained.preparer, vcfg.train)
         print(f"{name}: n_train {len(data['train'])} n_val {len(data['val'])} val median "
               f"KL(Y||Y_hat) {m.kl_target_median:.3f} mean {m.kl_target:.3f} "
