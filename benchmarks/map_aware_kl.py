@@ -1,7 +1,9 @@
 """Validation median KL(Y || Y_hat) of the scan-only, hybrid and map-aware models on a tiny
 simulated dataset: training drives 00-02, validation drives 03-04 (demo settings, fewer trials).
 
-    .venv/bin/python benchmarks/map_aware_kl.py OUT_DIR [N_SCANS] [N_TRIALS] [TRAIN_SEED]
+    .venv/bin/python benchmarks/map_aware_kl.py OUT_DIR [N_SCANS N_TRIALS SEED EPOCHS VARIANTS]
+
+VARIANTS: a comma-separated subset of scan-only,hybrid,map-aware,hybrid+map (default all).
 
 A second run over the same OUT_DIR reuses the drives and tables (generation skips what exists).
 
@@ -31,7 +33,14 @@ from neucov.store import CovarianceStore
 TRAIN, VAL = ("00", "01", "02"), ("03", "04")
 
 
-def main(out: Path, n_scans: int = 30, n_trials: int = 10, train_seed: int = 0) -> None:
+def main(
+    out: Path,
+    n_scans: int = 30,
+    n_trials: int = 10,
+    train_seed: int = 0,
+    epochs: int = 3,
+    only: str = "",
+) -> None:
     torch.set_num_threads(1)
     base = {
         "seed": 0,
@@ -44,7 +53,7 @@ def main(out: Path, n_scans: int = 30, n_trials: int = 10, train_seed: int = 0) 
         "generation": {"icp_threads": 1},
         "model": {"backbone": "cylinder3d", "size": "small", "covariance_from": "bottleneck",
                   "scan_voxel_m": 0.5},
-        "train": {"epochs": 3, "batch_size": 8, "samples_per_epoch": 64, "lr": 3.0e-3,
+        "train": {"epochs": epochs, "batch_size": 8, "samples_per_epoch": 64, "lr": 3.0e-3,
                   "patience": 4, "sampling": "tempered", "sampling_gamma": 0.5,
                   "sampling_uniform_mix": 0.1, "early_stopping": "median_kl",
                   "kl_direction": "target_to_prediction", "n_plot_scans": 0, "num_threads": 1,
@@ -80,11 +89,15 @@ def main(out: Path, n_scans: int = 30, n_trials: int = 10, train_seed: int = 0) 
     print(f"training mean covariance: val median KL(Y||Y_hat) {m.kl_target_median:.3f} "
           f"mean {m.kl_target:.3f}", flush=True)  # fmt: skip
     for name, model in variants.items():
+        if only and name not in only.split(","):
+            continue
         vcfg = build_config({**base, "model": {**base["model"], **model}})
         data = load_data(store, lambda s: KittiOdometryReader(sim, s), vcfg)
         data = TrainingData({**data.splits, "test": data["val"]}, data.skipped, data.config_hash)
         t = time.perf_counter()
-        trained = train_model(data, vcfg, out / "ckpt" / f"{name}-{train_seed}", resume=False)
+        trained = train_model(
+            data, vcfg, out / "ckpt" / f"{name}-{train_seed}-{epochs}", resume=False
+        )
         _, m, _ = evaluate_split(trained.model, data["val"], trained.preparer, vcfg.train)
         print(f"{name}: n_train {len(data['train'])} n_val {len(data['val'])} val median "
               f"KL(Y||Y_hat) {m.kl_target_median:.3f} mean {m.kl_target:.3f} "
@@ -93,4 +106,5 @@ def main(out: Path, n_scans: int = 30, n_trials: int = 10, train_seed: int = 0) 
 
 if __name__ == "__main__":
     args = sys.argv[1:]
-    main(Path(args[0]), *(int(a) for a in args[1:]))
+    numbers = [int(a) for a in args[1:5]]
+    main(Path(args[0]), *numbers, *args[5:6])
