@@ -78,8 +78,10 @@ def preparer_for(cfg: NeucovConfig) -> ScanPreparer:
 
 def variant_name(cfg: NeucovConfig) -> str:
     """pointnet2, cylinder3d or cylinder3d-pretrained (the rows of the paper's Table 2), with
-    "-hybrid" after the backbone for the closed-form correction (cylinder3d-hybrid, ...)."""
+    "-hybrid" after the backbone for the closed-form correction (cylinder3d-hybrid, ...) and
+    "-map" after that for a map-aware model (cylinder3d-map, cylinder3d-hybrid-map, ...)."""
     hybrid = "-hybrid" if cfg.model.closed_form_input != "none" else ""
+    hybrid += "-map" if cfg.model.map_features else ""
     return cfg.model.backbone + hybrid + ("-pretrained" if cfg.train.init_from else "")
 
 
@@ -94,7 +96,10 @@ def training_key(cfg: NeucovConfig) -> str:
         {
             "data": cfg.result_hash(),
             "engine": engine_name(cfg.icp),
-            "model": cfg.model.model_dump(mode="json"),
+            # Runs made before map_features existed were scan-only: their key stays.
+            "model": cfg.model.model_dump(
+                mode="json", exclude=None if cfg.model.map_features else {"map_features"}
+            ),
             "train": train,
         }
     )
@@ -116,6 +121,7 @@ def load_data(
         cfg.result_hash(),
         engine_name(cfg.icp),
         closed_form=closed_form_column(cfg),
+        map_store=map_store_for(store, reader_for, cfg) if cfg.model.map_features else None,
     )
     if "val" not in data.splits:
         return data
@@ -145,6 +151,14 @@ def validation_icp_errors(
         np.array(by_scan.get((t.sequence, int(t.frame)), []), dtype=np.float64).reshape(-1, 6)
         for t in targets
     )
+
+
+def map_store_for(store: CovarianceStore, reader_for, cfg: NeucovConfig):
+    """A map-aware model's map features: generation's draw-0 maps at trial 0's ICP results."""
+    from neucov.learning.trainset import MapFeatureStore, icp_result_poses
+
+    T_icp = icp_result_poses(store, cfg.result_hash(), engine_name(cfg.icp))
+    return MapFeatureStore(reader_for, cfg.local_map, cfg.seed, cfg.icp.max_correspondence_m, T_icp)
 
 
 def closed_form_column(cfg: NeucovConfig) -> str | None:
