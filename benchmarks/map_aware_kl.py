@@ -1,9 +1,8 @@
 """Validation median KL(Y || Y_hat) of the scan-only, hybrid and map-aware models on a tiny
 simulated dataset: training drives 00-02, validation drives 03-04 (demo settings, fewer trials).
 
-    .venv/bin/python benchmarks/map_aware_kl.py OUT_DIR [N_SCANS N_TRIALS SEED EPOCHS VARIANTS]
-
-VARIANTS: a comma-separated subset of scan-only,hybrid,map-aware,hybrid+map (default all).
+    .venv/bin/python benchmarks/map_aware_kl.py OUT_DIR [N_SCANS N_TRIALS SEED EPOCHS]
+        [--variants scan-only,hybrid,map-aware,hybrid+map]  (default all)
 
 A second run over the same OUT_DIR reuses the drives and tables (generation skips what exists).
 
@@ -13,7 +12,6 @@ test split train_model asks for, so the numbers are validation numbers (early st
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -105,6 +103,13 @@ def main(
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    numbers = [int(a) for a in args[1:5]]
-    main(Path(args[0]), *numbers, *args[5:6])
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", type=Path, help="folder for the drives, tables and models")
+    ap.add_argument("numbers", type=int, nargs="*", help="N_SCANS N_TRIALS SEED EPOCHS")
+    ap.add_argument("--variants", default=None, help="comma-separated subset (default all)")
+    a = ap.parse_args()
+    if len(a.numbers) > 4:
+        ap.error("at most four numbers: N_SCANS N_TRIALS SEED EPOCHS")
+    main(a.out, *a.numbers, *([a.variants] if a.variants else []))

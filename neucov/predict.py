@@ -142,7 +142,9 @@ def read_point_cloud(path: str | Path) -> np.ndarray:
         return points.astype(np.float64)
     import open3d as o3d
 
-    cloud = o3d.io.read_point_cloud(str(path))
+    # Quiet whatever level the process left Open3D's log at: stdout carries the result (JSON).
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points, dtype=np.float64)
     if len(points) == 0:
         raise DataError("Open3D read no point from it", path=path)

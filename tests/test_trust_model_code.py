@@ -2,7 +2,7 @@
 
 Two folders whose loading runs code: a pyfunc whose pickled python_model writes a marker file
 when it is unpickled, and a models-from-code folder whose code writes it when it is imported.
-Every loading path (the library loader, `train --init-from`, `evaluate-model --model`,
+Every loading path (the library loader, `train --init-from`, `evaluate-model --model-uri`,
 `evaluate-kalman --model-uri`, `predict --model-uri`) must refuse them with one line naming
 the file, the marker absent; `--trust-model-code` (or a registry the catalog trusts) runs them.
 """
@@ -177,7 +177,7 @@ for label, args in json.loads(sys.argv[2]).items():
 def test_every_flow_command_refuses_a_crafted_model(
     crafted, prefect_harness, catalog_for, sim_root, tmp_path
 ):
-    """train --init-from, evaluate-model --model and evaluate-kalman --model-uri, each the real
+    """train --init-from, evaluate-model --model-uri and evaluate-kalman --model-uri, each the real
     command (in a process of their own): exit 2, one line naming the file and no traceback,
     nothing run; with --trust-model-code the code runs. The flows refuse on their own too."""
     import json
@@ -195,7 +195,7 @@ def test_every_flow_command_refuses_a_crafted_model(
     commands = {
         "train": ["train", "--profile", "test", "--init-from", folder.as_uri()],
         "train-path": ["train", "--profile", "test", "--init-from", str(folder)],
-        "evaluate-model": ["evaluate-model", "--profile", "test", "--model", f"x={folder}"],
+        "evaluate-model": ["evaluate-model", "--profile", "test", "--model-uri", f"x={folder}"],
         "evaluate-kalman": kalman,
         "trusted": [*kalman, "--trust-model-code"],
     }

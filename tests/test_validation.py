@@ -264,6 +264,16 @@ def test_a_scan_that_is_not_a_regular_file_is_refused_without_opening_it(sim_roo
     assert "not a regular file" in str(outcome)
 
 
+@pytest.fixture(autouse=True)
+def _abandoned_frames_end_with_their_test():
+    """A frame abandoned at its time limit may still be running, and Open3D's iteration count
+    redirects sys.stdout for its call: it ends before the next test captures output."""
+    yield
+    for t in threading.enumerate():
+        if t.name.startswith("neucov-frame-"):
+            t.join(60)
+
+
 def _config(**generation):
     return build_config(
         {

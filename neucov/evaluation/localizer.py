@@ -171,7 +171,7 @@ class MapLocalizer:
         """A map-aware model's input at the measurement: the frame's prior map and the pose ICP
         returned, in the local map's frame (`neucov.learning.map_features.MapInput`); like the
         closed forms, the features depend only on the scan's pose relative to the map."""
-        from neucov.learning.map_features import MapInput, PriorMap
+        from neucov.learning import MapInput, PriorMap
 
         problem = self.problem(measurement.frame)
         if problem is None:

@@ -7,7 +7,7 @@ here: the start-distribution regime check, the one builder of a scan's ICP probl
 closed-form covariances (the evaluation computes them at each ICP result).
 """
 
-from neucov.generation.closed_forms import censi_covariance, hessian_covariance
+from neucov.generation.closed_forms import censi_covariance, hessian_covariance, icp_result_pose
 from neucov.generation.localmap import LocalMapConfig, ProblemBuilder, ScanProblem, mapping_pose
 from neucov.generation.regime import REGIMES, RegimeMismatchError, check_regime
 
@@ -20,5 +20,6 @@ __all__ = [
     "censi_covariance",
     "check_regime",
     "hessian_covariance",
+    "icp_result_pose",
     "mapping_pose",
 ]

@@ -208,3 +208,12 @@ def censi_covariance(
     H_inv, n_floored = _floored_inverse(H)
     cov = H_inv @ middle @ H_inv
     return ClosedFormCovariance(0.5 * (cov + cov.T), H, float(np.sqrt(var_p)), m, n_floored)
+
+
+def icp_result_pose(xi_err: np.ndarray) -> np.ndarray:
+    """(4, 4) the ICP result of a trial in the local map's frame, where the ground truth is the
+    identity: xi_err = log(T_gt^-1 T_hat) = log(T_hat). The closed forms "at the ICP result"
+    are computed at this pose of the scan's first trial."""
+    from neucov.lie import se3_exp
+
+    return se3_exp(np.asarray(xi_err, dtype=np.float64))

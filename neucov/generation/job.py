@@ -356,6 +356,8 @@ def check_rows_agree(
     from neucov.generation.splits import SplitPlanError
 
     wanted = {(s.sequence, f): sp for s in shards for f, sp in zip(s.frames, s.splits, strict=True)}
+    if not wanted:  # no frame to place (an empty isin list has no type to compare with)
+        return
     rows = tables.read(
         table_roots["covariances"],
         "covariances",
@@ -521,14 +523,6 @@ def one_blas_thread():
                 _blas_limits = None
 
 
-def icp_result_pose(xi_err: np.ndarray) -> np.ndarray:
-    """(4, 4) the ICP result of a trial in the local map's frame, where the ground truth is the
-    identity: xi_err = log(T_gt^-1 T_hat) = log(T_hat)."""
-    from neucov.lie import se3_exp
-
-    return se3_exp(np.asarray(xi_err, dtype=np.float64))
-
-
 def process_frame(
     frame: int,
     builder: ProblemBuilder,
@@ -579,7 +573,7 @@ def process_frame(
         cov_censi = baselines.censi_covariance(problem, T_gt, cfg.icp.max_correspondence_m)
         # As a deployed system has them: at the pose ICP returned from the first trial's start
         # (a draw of the regime's start law), never at the ground truth it does not know.
-        T_icp = icp_result_pose(mc.xi_err[0])
+        T_icp = baselines.icp_result_pose(mc.xi_err[0])
         cov_hessian_icp = baselines.hessian_covariance(problem, T_icp, cfg.icp.max_correspondence_m)
         cov_censi_icp = baselines.censi_covariance(problem, T_icp, cfg.icp.max_correspondence_m)
     except Exception as exc:

@@ -11,6 +11,8 @@ itself rather than re-derived. A count equal to max_iteration means the loop hit
 may also have converged on that last step; Open3D does not tell the two apart). sys.stdout is
 process-wide: whatever another thread prints during a call lands in the capture and is dropped,
 so run the engine where nothing else prints (a worker process), or pass count_iterations=False.
+Calls that count iterations take a process-wide lock, so threads of one process run their
+trials one at a time.
 
 Cost. registration_icp builds a KD-tree of the target and copies the source on every call; the
 legacy API gives no way to keep them between calls, so the engine only avoids rebuilding the
@@ -22,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import io
 import re
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -43,10 +46,18 @@ def _open3d():
     return o3d
 
 
+#: One capture at a time per process: the verbosity and sys.stdout are process-wide, so two
+#: interleaved blocks (two threads, or a frame abandoned at its time limit that is still
+#: running beside the next) would restore each other's state and leave Open3D at Debug level
+#: and sys.stdout redirected after both ended.
+_CAPTURE = threading.Lock()
+
+
 @contextlib.contextmanager
 def _debug_log_into(o3d, log: io.StringIO) -> Iterator[None]:
     """Open3D's log, at Debug level, into `log` for the duration of the block."""
     with (
+        _CAPTURE,
         contextlib.redirect_stdout(log),
         o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Debug),
     ):

@@ -27,6 +27,9 @@ _EXPORTS = {
         "neucov.learning.fit",
     ),
     "metrics_dict": "neucov.learning.inference",
+    # What the filter's map-aware prediction takes (neucov.evaluation.localizer).
+    "MapInput": "neucov.learning.map_features",
+    "PriorMap": "neucov.learning.map_features",
     "ScanCovarianceModel": "neucov.learning.predictor",
     "SequencePredictor": "neucov.learning.predictor",
     "Pretrained": "neucov.learning.pretrain",

@@ -210,9 +210,9 @@ def icp_result_poses(
 ) -> dict[tuple[str, int], np.ndarray]:
     """(sequence, frame) -> (4, 4) T_map_scan the first trial's ICP returned, in the local map's
     frame (where the ground truth is the identity): the pose generation computed the closed
-    forms at the ICP result from (`neucov.generation.job.icp_result_pose`), rebuilt from the
+    forms at the ICP result from (`neucov.generation.icp_result_pose`), rebuilt from the
     trials table's xi_err of trial 0 of ``config_hash`` and ``engine``."""
-    from neucov.generation.job import icp_result_pose
+    from neucov.generation import icp_result_pose
     from neucov.sql import connect, connection_errors
 
     con = connect({"trials": store.uri("trials")})
@@ -271,7 +271,7 @@ class MapFeatureStore:
 
     def prior(self, sequence: str, frame: int):
         """The prior map (draw 0) of a frame, in its local map frame."""
-        from neucov.generation.localmap import ProblemBuilder
+        from neucov.generation import ProblemBuilder
         from neucov.learning.map_features import PriorMap
 
         if sequence not in self._builders:
