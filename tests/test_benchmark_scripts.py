@@ -1,4 +1,4 @@
-"""Every benchmark script (and the study's script of more test sequences) still imports what it
+"""Every benchmark script (and the study's measurement scripts) still imports what it
 uses: each answers --help (a renamed library function once broke one unnoticed, since no test
 runs the benchmarks themselves)."""
 
@@ -12,7 +12,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted((REPO / "benchmarks").glob("*.py")) + [
-    REPO / "scripts/study_more_test_sequences.py"
+    REPO / "scripts/study_more_test_sequences.py",
+    REPO / "scripts/map_draws_noise.py",
 ]
 
 
