@@ -15,8 +15,12 @@ setting) give more. On a copy of the study's data root, with the models already 
         --model blend-s0=models:/m-... [--model ...] [--set KEY=VALUE ...] --out results.json
 
 The demo the same way (``--profile demo`` everywhere, its own test sequences in EXTRA, its
-hybrid's URI from the `model_uri` of its Table 3 rows in kf_results). The twelfth session's run
-had 05-07 held out by the demo and 08-15 simulated as extras; the demo now holds out 05-15 itself.
+hybrid's URI from the `model_uri` of its Table 3 rows in kf_results).
+
+Test drives are pre-registered now: `neucov generate` refuses a run whose split.test_sequences
+differ from those of the profile's rows already in the tables, so the recipe above applies only
+to tables made before that check (docs/results/*_2026-12-17.json); a profile's test drives are
+otherwise fixed in data_catalog.yaml before any run.
 
 (``--set`` as the CLI's, for a study generated with overrides such as local_map.map_draws=5:
 every command above then takes the same ``--set``.) Table 2 reports the median KL over scans,
