@@ -1,6 +1,7 @@
 """The plan's ETA on a fresh data root: timed on real scans of the run, or a labelled range."""
 
 import pytest
+from test_generate import TEST_CFG
 
 from neucov import tables
 from neucov.config import build_config, deep_update
@@ -8,19 +9,8 @@ from neucov.datasets import KittiOdometryReader
 from neucov.generation import eta
 from neucov.generation import job as generate
 
-CFG = {
-    "local_map": {
-        "n_prev": 4,
-        "n_next": 2,
-        "map_voxel_m": 1.0,
-        "scan_voxel_m": 0.5,
-        "edge_policy": "partial",
-    },
-    "perturbation": {"n_trials": 24},
-    "icp": {"max_iterations": 20},
-    "split": {"n_train": 6, "n_val": 2, "n_test": 2},
-    "generation": {"shard_size": 4, "task_runner": "sequential"},
-}
+# The generation tests' small config, with enough trials to time the per-trial cost.
+CFG = deep_update(TEST_CFG, {"perturbation": {"n_trials": 24}})
 
 
 def _roots(tmp_path):
