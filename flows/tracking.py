@@ -25,7 +25,7 @@ import pandas as pd
 from neucov.config import NeucovConfig, stable_hash
 from neucov.learning.data import ScanPreparer
 from neucov.learning.model import CovarianceNet
-from neucov.learning.predictor import RawScans, ScanCovarianceModel
+from neucov.learning.predictor import RawScans, ScanCovarianceModel, untrained_model
 
 log = logging.getLogger(__name__)
 
@@ -551,23 +551,8 @@ def _pyfunc_scan_model(model_uri: str) -> ScanCovarianceModel:
         ).reshape(-1, 6, 6),
         getattr(weights, "closed_form_input", None),
         getattr(weights, "calibration_scale", 1.0),
-        untrained_scan_model(model_uri, regime, weights),
+        untrained_model(weights, model_uri, regime),
         getattr(weights, "settings", None),
-    )
-
-
-def untrained_scan_model(model_uri: str, regime: str | None, weights) -> ScanCovarianceModel | None:
-    """The logged model as initialised (its weights file's initial state), or None."""
-    initial = weights.initial() if weights is not None and hasattr(weights, "initial") else None
-    if initial is None:
-        return None
-    return ScanCovarianceModel(
-        f"{model_uri} (as initialised)",
-        regime,
-        lambda raw, closed_forms=None: initial.predict(raw, closed_forms),
-        initial.closed_form_input,
-        initial.calibration_scale,
-        settings=initial.settings,
     )
 
 

@@ -251,25 +251,32 @@ def scan_model_from_folder(
     records."""
     weights = WeightsModel(folder, batch_size, uri)
     regime = regime or weights.settings.get("regime")
-    initial = weights.initial()
-    untrained = None
-    if initial is not None:
-        untrained = ScanCovarianceModel(
-            f"{uri or folder} (as initialised)",
-            regime,
-            initial.predict,
-            initial.closed_form_input,
-            initial.calibration_scale,
-            settings=initial.settings,
-            map_features=initial.map_features,
-        )
     return ScanCovarianceModel(
         uri or str(folder),
         regime,
         weights.predict,
         weights.closed_form_input,
         weights.calibration_scale,
-        untrained,
+        untrained_model(weights, uri or str(folder), regime),
         weights.settings,
         weights.map_features,
+    )
+
+
+def untrained_model(weights, uri: str, regime: str | None) -> ScanCovarianceModel | None:
+    """A logged model as initialised (the "untrained" row), from its WeightsModel; None when
+    its weights hold no initial state. A trusted pyfunc's ``weights`` come from the neucov copy
+    logged with the model, so the method is looked up, not the class checked."""
+    initial_of = getattr(weights, "initial", None)
+    initial = initial_of() if initial_of is not None else None
+    if initial is None:
+        return None
+    return ScanCovarianceModel(
+        f"{uri} (as initialised)",
+        regime,
+        initial.predict,
+        initial.closed_form_input,
+        initial.calibration_scale,
+        settings=initial.settings,
+        map_features=initial.map_features,
     )
