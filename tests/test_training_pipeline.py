@@ -180,15 +180,23 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
 
     ev = table2(catalog, cfg)
     methods = [r.method for r in ev.rows]
-    assert methods[:2] == ["Cylinder3D", "Cylinder3D pretrained"]
-    assert methods[2:7] == [
+    # Each model's starting point stands right after it, so training's gain is visible.
+    assert methods[:4] == [
+        "Cylinder3D", "Cylinder3D, untrained starting point",
+        "Cylinder3D pretrained", "Cylinder3D pretrained, untrained starting point",
+    ]  # fmt: skip
+    assert methods[4:9] == [
         "mean covariance (train)", "Hessian at the ICP result", "Censi at the ICP result",
         "Hessian at ground truth", "Censi at ground truth",
     ]  # fmt: skip
-    assert methods[7].startswith("Hessian at the ICP result x ")
-    assert methods[8].startswith("Censi at the ICP result x ")
-    assert methods[9:] == ["zero (the floor alone)", "noise reference (MC half vs half)"]
+    assert methods[9].startswith("Hessian at the ICP result x ")
+    assert methods[10].startswith("Censi at the ICP result x ")
+    assert methods[11:] == ["zero (the floor alone)", "noise reference (MC half vs half)"]
     by_name = {r.method: r for r in ev.rows}
+    untrained = by_name["Cylinder3D, untrained starting point"]
+    assert untrained.kind == "untrained" and untrained.model_uri is None  # no metrics logged on it
+    assert untrained.n_scans == by_name["Cylinder3D"].n_scans
+    assert untrained.kl != pytest.approx(by_name["Cylinder3D"].kl, rel=1e-6)
     noise = by_name["noise reference (MC half vs half)"]
     assert noise.kind == "reference" and np.isfinite(noise.kl_median) and noise.n_scans == 10
     assert "| method | KL median | KL mean | bare KL median |" in ev.markdown
@@ -201,7 +209,13 @@ def test_pretrained_run_champion_evaluation_and_predictor(world, small_run):
     assert ev.n_singular_targets == sum(e[0] < 1e-12 * e[-1] for e in eig)
     con = connect({"predictions": catalog.path("predictions")})
     rows = con.sql("SELECT model_name, frame, cov FROM predictions ORDER BY frame").fetchall()
-    assert len(rows) == 20 and len(ev.prediction_files) == 2
+    # Two models and their two starting points, ten test scans each.
+    assert len(rows) == 40 and len(ev.prediction_files) == 4
+    initial = con.execute(
+        "SELECT count(*) FROM predictions WHERE model_uri LIKE '%#untrained' "
+        "AND model_name LIKE '%, untrained starting point'"
+    ).fetchone()[0]
+    assert initial == 20
     # The Kalman stage's predictor gives what the champion predicts for those frames.
     frames = [f for name, f, _ in rows if name == "cylinder3d"]
     from neucov.flows import tracking

@@ -192,6 +192,7 @@ def write_report(sources: ReportSources, out_dir: str | Path) -> Report:
 
 
 def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
+    from neucov.learning.scoring import UNTRAINED_SUFFIX
     from neucov.sql import connect
 
     out_dir = Path(out_dir)
@@ -231,7 +232,10 @@ def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
         "mlflow_runs": [
             dict(info)
             for info in (
-                sources.model_info(m["model_uri"]) if sources.model_info else {} for m in models
+                sources.model_info(m["model_uri"])
+                if sources.model_info and not m["model_uri"].endswith(UNTRAINED_SUFFIX)
+                else {}
+                for m in models
             )
             if info
         ],

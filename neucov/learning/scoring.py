@@ -58,7 +58,7 @@ class Table2Row:
     """One method on the test split (KL and MAE as in `neucov.learning.loss`)."""
 
     method: str
-    kind: str  # "model", "baseline" or "reference"
+    kind: str  # "model", "untrained" (a model's starting point), "baseline" or "reference"
     kl: float  # mean, floored (the loss's regularisation)
     mae: float
     mae_x: float
@@ -234,6 +234,16 @@ def calibrated_closed_form_rows(
     return rows
 
 
+#: The predictions table's model URI of a model's starting point: the model's own URI + this.
+UNTRAINED_SUFFIX = "#untrained"
+
+
+def untrained_label(label: str) -> str:
+    """The Table 2 row of a model's starting point (its initialisation, for a hybrid the initial
+    blend of the calibrated closed form and the training mean)."""
+    return f"{label}, untrained starting point"
+
+
 #: Scans read and predicted at once by `evaluate_model`.
 PREDICT_BATCH = 64
 
@@ -300,33 +310,42 @@ def evaluate_model(
         raise DataError(f"no training rows for config hash {h_train} (mean baseline)", path=root)
     Y_gt = np.stack([t.Y for t in test])
     rows, files = [], []
-    for variant, model in models.items():
-        check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
+
+    def predict(model: ScanCovarianceModel) -> np.ndarray:
         # A hybrid's input is the closed form at the ICP result, never the one at ground truth.
         column = icp_closed_form(model.closed_form_input)
         C = None if column is None else closed_form(test, column)
-        Y_hat = np.concatenate(
+        # Raw float64 scans straight from the readers, a batch at a time: memory stays bounded
+        # by the batch whatever the size of the test split.
+        return np.concatenate(
             [
-                # Raw float64 scans straight from the readers, a batch at a time: memory stays
-                # bounded by the batch whatever the size of the test split.
                 predict_with_closed_forms(
                     model, raw, None if C is None else C[start : start + len(raw)]
                 )
                 for start, raw in _raw_batches(scans, test, PREDICT_BATCH)
             ]
         )
+
+    for variant, model in models.items():
+        check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
+        label = LABELS.get(variant, variant)
+        Y_hat = predict(model)
         rows.append(
             row_for(
-                LABELS.get(variant, variant),
-                "model",
-                Y_hat,
-                Y_gt,
-                paper_kl=PAPER_KL.get(variant),
-                model_uri=model.uri,
+                label, "model", Y_hat, Y_gt, paper_kl=PAPER_KL.get(variant), model_uri=model.uri
             )
         )
         if write:
             files += write_predictions(store.uri("predictions"), test, Y_hat, model.uri, variant, h)
+        # The model's starting point beside it: what training changed is the difference.
+        if model.untrained is not None:
+            Y_init = predict(model.untrained)
+            rows.append(row_for(untrained_label(label), "untrained", Y_init, Y_gt))
+            if write:
+                files += write_predictions(
+                    store.uri("predictions"), test, Y_init, model.uri + UNTRAINED_SUFFIX,
+                    untrained_label(variant), h,
+                )  # fmt: skip
     mean = np.stack([t.Y for t in train]).mean(axis=0)
     rows.append(
         row_for(
