@@ -384,3 +384,19 @@ def test_the_kalman_plots_write_the_per_frame_errors_the_report_reads(tmp_path):
         want = np.linalg.norm(r.poses[:, :3, 3] - T_gt[:, :3, 3], axis=1)
         np.testing.assert_allclose(err, want)
     assert frame_series(tmp_path / "kalman", "h1", "07", 0) == {}  # another seed's drive
+
+
+def test_a_models_starting_point_is_its_own_kind_of_row():
+    from neucov.evaluation.report_tables import table2_rows
+    from neucov.learning.scoring import untrained_label
+
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((4, 6, 6)) * 0.01
+    Y = A @ A.transpose(0, 2, 1) + 1e-4 * np.eye(6)
+    rows = table2_rows(Y, {"hybrid": Y, untrained_label("hybrid"): 2 * Y}, {})
+    assert [(r["method"], r["kind"]) for r in rows] == [
+        ("hybrid", "model"),
+        ("hybrid, untrained starting point", "untrained"),
+    ]
+    # 2 Y against Y: 0.5 (6 / 2 - 6 + 6 ln 2) without the floor, a little less with it.
+    assert 0 < rows[1]["kl_target_mean"] < 0.5 * (3 - 6 + 6 * math.log(2)) + 1e-9

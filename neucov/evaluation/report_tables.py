@@ -162,8 +162,13 @@ def table2_rows(
         median and mean of KL(Y||Y_hat).
     """
     from neucov.learning import row_for
+    from neucov.learning.scoring import untrained_label
 
-    methods = [(name, "model", Y, None) for name, Y in predictions.items()]
+    starting_point = untrained_label("")  # a model's starting point, stored beside the model
+    methods = [
+        (name, "untrained" if starting_point in name else "model", Y, None)
+        for name, Y in predictions.items()
+    ]
     methods += [(name, kind, Y, target) for name, (kind, Y, target) in baselines.items()]
     seg = np.asarray([s or "" for s in (segments or [None] * len(Y_gt))])
     names = sorted({s for s in seg if s})
