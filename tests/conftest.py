@@ -106,3 +106,21 @@ def _neucov_logger_restored():
         logger.removeHandler(handler)
     logger.propagate = True
     logger.setLevel(logging.NOTSET)
+
+
+@pytest.fixture
+def data_root(tmp_path) -> Path:
+    """A data root whose covariances table holds three rows of sequence 00 (the SQL tests')."""
+    import numpy as np
+    from test_tables_sql import _cov_row
+
+    from neucov import tables
+
+    root = tmp_path / "data"
+    covs = [np.diag(np.arange(1.0, 7.0)) * (f + 1) for f in range(3)]
+    tables.write(
+        root / "tables" / "covariances",
+        "covariances",
+        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)], "00"),
+    )
+    return root

@@ -7,13 +7,10 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
-from test_tables_sql import _cov_row
 from typer.testing import CliRunner
 
-from neucov import tables
 from neucov.flows.catalog import Catalog
 from neucov.flows.cli import app
 from neucov.sql import (
@@ -31,18 +28,6 @@ CROSS_JOIN = (
     "SELECT count(*) FROM covariances c, range(200000) a(i), range(20000) b(j) "
     "WHERE (a.i * 7 + b.j * 13 + c.frame) % 1000003 = 5"
 )
-
-
-@pytest.fixture
-def data_root(tmp_path) -> Path:
-    root = tmp_path / "data"
-    covs = [np.diag(np.arange(1.0, 7.0)) * (f + 1) for f in range(3)]
-    tables.write(
-        root / "tables" / "covariances",
-        "covariances",
-        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)], "00"),
-    )
-    return root
 
 
 def _sql(data_root: Path, *args: str, catalog: Path = REPO / "data_catalog.yaml"):

@@ -4,30 +4,15 @@ only the table roots, and a SELECT still works. Lists print compactly, markdown 
 from pathlib import Path
 
 import duckdb
-import numpy as np
 import pytest
-from test_tables_sql import _cov_row
 from typer.testing import CliRunner
 
-from neucov import tables
 from neucov.errors import ConfigError
 from neucov.flows.cli import _fmt, app
 from neucov.sql import check_read_only, open_read_only
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
-
-
-@pytest.fixture
-def data_root(tmp_path) -> Path:
-    root = tmp_path / "data"
-    covs = [np.diag(np.arange(1.0, 7.0)) * (f + 1) for f in range(3)]
-    tables.write(
-        root / "tables" / "covariances",
-        "covariances",
-        tables.to_table("covariances", [_cov_row(f, c) for f, c in enumerate(covs)], "00"),
-    )
-    return root
 
 
 def _sql(data_root: Path, query: str, *args: str):
