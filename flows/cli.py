@@ -1212,13 +1212,28 @@ def report(
         str | None,
         typer.Option(help="Kalman evaluation to report (default: the newest on these data)."),
     ] = None,
+    readme: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write the summary into this file's results block (between its "
+            "results:begin and results:end lines), e.g. README.md."
+        ),
+    ] = None,
 ) -> None:
-    """The results report from the tables: report.md, report.json and the figures."""
+    """The results report from the tables: report.md, report.json, summary.md and the
+    figures."""
     from neucov.flows.report import build_report
 
+    if readme is not None and not readme.is_file():
+        raise typer.BadParameter(f"{readme}: no such file", param_hint="--readme")
     result = build_report(_catalog(), _config(profile, overrides), dataset, output, kf_hash)
     for path in result.files:
         out.print(str(path))
+    if readme is not None:
+        from neucov.evaluation.report_build import splice_summary
+
+        splice_summary(readme, result.data)
+        out.print(f"{readme}: results block rewritten")
 
 
 @app.command()

@@ -400,3 +400,36 @@ def test_a_models_starting_point_is_its_own_kind_of_row():
     ]
     # 2 Y against Y: 0.5 (6 / 2 - 6 + 6 ln 2) without the floor, a little less with it.
     assert 0 < rows[1]["kl_target_mean"] < 0.5 * (3 - 6 + 6 * math.log(2)) + 1e-9
+
+
+def test_the_readme_block_is_the_reports_summary_and_rewrites_only_its_block(
+    report_tables, tmp_path
+):
+    from neucov.errors import DataError
+    from neucov.evaluation.report_build import SUMMARY_BEGIN, SUMMARY_END, splice_summary
+
+    roots, _ = report_tables
+    rep = write_report(_sources(roots), tmp_path / "out")
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    t3 = rep.data["table3"]["strategies"]
+    ade = t3["predicted"]["ade_m"]
+    # The summary's numbers are the report's: Table 3's ADE in cm and Table 2's medians.
+    assert f"{100 * ade['mean']:.3f} [{100 * ade['ci95_low']:.3f}, " in summary
+    assert rep.data["header"]["covariance_config_hash"] in summary
+    assert "FDE" not in summary.split("\n\n")[2]  # the table header has no FDE column
+    for r in rep.data["table2"]["rows"]:
+        assert f"| {r['method']} | {r['kind']} |" in summary
+    readme = tmp_path / "README.md"
+    block = f"{SUMMARY_BEGIN}\nold numbers\n{SUMMARY_END}"
+    readme.write_text(f"# Title\n\nbefore\n\n{block}\n\nafter\n")
+    splice_summary(readme, rep.data)
+    text = readme.read_text()
+    assert "old numbers" not in text and summary.strip() in text
+    assert text.startswith("# Title\n\nbefore\n\n") and text.endswith(f"{SUMMARY_END}\n\nafter\n")
+    splice_summary(readme, rep.data)
+    assert readme.read_text() == text  # idempotent
+    bare = tmp_path / "NOTES.md"
+    bare.write_text("no block here\n")
+    with pytest.raises(DataError, match="results:begin") as err:
+        splice_summary(bare, rep.data)
+    assert "NOTES.md" in str(err.value)

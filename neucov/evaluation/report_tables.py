@@ -118,22 +118,29 @@ def _ci(v: Mapping[str, float], scale: float = 1.0, fmt: str = ".3f") -> str:
     return f"{mean:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
 
 
-def table3_markdown(t3: Mapping[str, Any]) -> str:
-    """Table 3 in centimetres: ADE, FDE, NEES, then the paired comparison with ``fixed``."""
+def table3_markdown(t3: Mapping[str, Any], compact: bool = False) -> str:
+    """Table 3 in centimetres: ADE, FDE, NEES, then the paired comparison with ``fixed``;
+    ``compact`` (the README's summary) leaves out FDE and the floor-sensitivity rows."""
+    from neucov.evaluation.strategies import FLOOR_ROW_PREFIX
+
+    fde = "" if compact else " FDE (cm) [95% CI] |"
     lines = [
-        "| strategy | drives | ADE (cm) [95% CI] | FDE (cm) [95% CI] | NEES mean | drives with "
-        "NEES inside bounds | ADE - fixed (cm) [95% CI] | drives ahead of fixed | share of the "
-        "fixed -> honest-oracle gap |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| strategy | drives | ADE (cm) [95% CI] |{fde} NEES mean | drives with NEES inside "
+        "bounds | ADE - fixed (cm) [95% CI] | drives ahead of fixed | share of the fixed -> "
+        "honest-oracle gap |",
+        "|---|---|---|" + ("" if compact else "---|") + "---|---|---|---|---|",
     ]
-    for e in t3["strategies"].values():
+    for name, e in t3["strategies"].items():
+        if compact and name.startswith(FLOOR_ROW_PREFIX):
+            continue
         k, n = e["nees_drives_inside"]
         paired = e.get("ade_minus_fixed_m")
         gap = e.get("gap_share", math.nan)
         ahead = f"{paired['n_ahead']}/{paired['n_drives']}" if paired else "-"
         lines.append(
-            f"| {e['label']} | {e['n_drives']} | {_ci(e['ade_m'], 100)} | {_ci(e['fde_m'], 100)} "
-            f"| {'-' if not math.isfinite(e['nees_mean']) else format(e['nees_mean'], '.2f')} "
+            f"| {e['label']} | {e['n_drives']} | {_ci(e['ade_m'], 100)} "
+            + ("" if compact else f"| {_ci(e['fde_m'], 100)} ")
+            + f"| {'-' if not math.isfinite(e['nees_mean']) else format(e['nees_mean'], '.2f')} "
             f"| {f'{k}/{n}' if n else '-'} "
             f"| {_ci(paired, 100) if paired else '-'} "
             f"| {ahead} "
@@ -207,8 +214,20 @@ def _g(v: float) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:.4g}"
 
 
-def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Table 2, then (when the scans carry segment labels) the median KL(Y||Y_hat) per segment."""
+def table2_markdown(rows: Sequence[Mapping[str, Any]], compact: bool = False) -> str:
+    """Table 2, then (when the scans carry segment labels) the median KL(Y||Y_hat) per segment;
+    ``compact`` (the README's summary): both KL directions' centres, no segments."""
+    if compact:
+        lines = [
+            "| method | kind | KL(Y‖Ŷ) median | KL(Y‖Ŷ) mean | KL(Ŷ‖Y) median |",
+            "|---|---|---|---|---|",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r['method']} | {r['kind']} | {_g(r['kl_target_median'])} "
+                f"| {_g(r['kl_target_mean'])} | {_g(r['kl_median'])} |"
+            )
+        return "\n".join(lines)
     lines = [
         "| method | kind | scans (invalid) | KL(Y‖Ŷ) median | KL(Y‖Ŷ) mean | KL(Ŷ‖Y) median "
         "| KL(Ŷ‖Y) mean | MAE |",
