@@ -1,7 +1,7 @@
 """KITTI 00 (the sample's frames 0-40): deployment-regime covariances and Table 3, as library
 calls; docs/kitti.md's numbers come from this script.
 
-    .venv/bin/python scripts/kitti_deployment.py [KITTI_ROOT] [OUT_DIR]
+    .venv/bin/python scripts/kitti_deployment.py [KITTI_ROOT] [OUT_DIR] [--model URI]
 
 1. the filter's one-step prediction error on the frames (the ICP chain's starts against ground
    truth) becomes the deployment regime's start sigmas;
@@ -16,8 +16,18 @@ calls; docs/kitti.md's numbers come from this script.
 
 Writes docs/results/kitti_deployment_<date>.json (rows per seed and strategy, the summary, the
 config hash, commit, date and machine).
+
+With ``--model URI`` (an MLflow model URI such as models:/neucov-covariance-hybrid/1, tracking
+URI from --tracking-uri or MLFLOW_TRACKING_URI; or a model folder) the filter also runs the
+logged covariance model's rows predicted (calibrated), predicted_uncalibrated and untrained (its
+starting point). The model is loaded from its plain files (flows.tracking.load_scan_model) and
+the local-map and ICP settings become the ones its model.json records, the settings its inputs
+(the scan's reduction, a hybrid's closed form at the ICP result) were computed with in
+training; every row then uses them. A model trained on simulated drives evaluated here is
+sim-to-real, and the result file, docs/results/kitti_sim_to_real_<date>.json, says so.
 """
 
+import argparse
 import datetime as dt
 import json
 import os
@@ -48,11 +58,17 @@ from neucov.evaluation import (
 )
 from neucov.evaluation.strategies import StrategyCovariances
 from neucov.generation import job as generate
+from neucov.learning.predictor import ScanCovarianceModel, SequencePredictor
 from neucov.learning.table2 import kl_per_scan, trial_halves
 from neucov.sql import connect
 from neucov.store import CovarianceStore
 
 DRAWS = 5
+#: The rows of a logged covariance model (neucov.evaluation.strategies.MODEL_STRATEGIES).
+MODEL_ROWS = ["untrained", "predicted_uncalibrated", "predicted"]
+#: The row of the trials on the filter's own map alone (draw 0): the library's oracle_own_map is
+#: the table's Y over all draws.
+DRAW0_ROW = "oracle_draw0"
 
 BASE = {
     "local_map": {"n_prev": 10, "n_next": 5, "map_voxel_m": 1.0, "scan_voxel_m": 0.2,
@@ -65,11 +81,19 @@ BASE = {
 }  # fmt: skip
 
 
-def main(kitti: Path, out: Path) -> None:
+def main(
+    kitti: Path,
+    out: Path,
+    model: ScanCovarianceModel | None = None,
+    seeds: int = 5,
+    trained_on: str | None = None,
+) -> None:
+    """``trained_on``: the dataset the model was trained on (its run's neucov.dataset tag)."""
     reader = KittiOdometryReader(kitti, "00")
     frames = [f for f in reader.frames if reader.has_scan(f)]
     print("frames", frames[0], frames[-1], len(frames))
-    cfg0 = build_config(BASE)
+    base = BASE if model is None else model_settings(BASE, model)
+    cfg0 = build_config(base)
     t0 = time.perf_counter()
     motion = motion_input(reader, frames, cfg0.kalman, seed=0)
     err = chain_prediction_errors(
@@ -82,11 +106,13 @@ def main(kitti: Path, out: Path) -> None:
     perturbation = {"regime": "deployment", "n_trials": 30, "sigma_m": sigma_m,
                     "sigma_deg": sigma_deg}  # fmt: skip
     kalman = {
-        "strategies": ["fixed_test_mean", "oracle_own_map", "hessian", "hessian_icp"],
+        "strategies": ["fixed_test_mean", "oracle_own_map", "hessian", "hessian_icp"]
+        + (MODEL_ROWS if model is not None else []),
         "floor_sensitivity": [0.25, 4.0],
-        "seeds": [0, 1, 2, 3, 4],
+        "seeds": list(range(seeds)),
     }
-    cfg = build_config(deep_update(BASE, {"perturbation": perturbation, "kalman": kalman}))
+    cfg = build_config(deep_update(base, {"perturbation": perturbation, "kalman": kalman}))
+    predictor = None if model is None else SequencePredictor(model, lambda seq: reader)
     roots = {name: out / name for name in generate.TABLES}
     shard = generate.Shard("00", tuple(frames), ("test",) * len(frames))
     report = generate.process_shard(reader, shard, cfg, roots)
@@ -108,10 +134,11 @@ def main(kitti: Path, out: Path) -> None:
         prepared = prepare(
             reader, localizer, settings,
             store=store, config_hash=h, engine_name=engine, seed=seed, regime="deployment",
+            predictor=predictor,
         )  # fmt: skip
         prepared = with_draw_oracles(prepared, table.frames, own, other, settings)
         ev = replace(filter_sequence(prepared, settings), seed=seed)
-        rows += [{**r, "sequence": "00"} for r in kf_rows(ev, h)]
+        rows += [{**r, "sequence": "00"} for r in kf_rows(ev, h, model_uri(model))]
         ev = replace(filter_sequence(prepared, cfg.kalman), seed=seed)
         rows += [
             {**r, "sequence": "00", "strategy": "fixed_configured_imu_model"}
@@ -123,7 +150,30 @@ def main(kitti: Path, out: Path) -> None:
     print(summary_markdown(summary))
     print()
     print(table_markdown(rows))
-    write_result(cfg, h, err, summary, rows, noise_models)
+    if model is not None:
+        for name in MODEL_ROWS:
+            if name in summary:
+                summary[name] = {
+                    **summary[name],
+                    "model_trained_on": trained_on,
+                    "evaluated_on": "kitti",
+                    "sim_to_real": trained_on == "sim",
+                }
+    write_result(cfg, h, err, summary, rows, noise_models, model, trained_on)
+
+
+def model_settings(base: dict, model: ScanCovarianceModel) -> dict:
+    """``base`` with the local-map and ICP settings the model records (those its inputs were
+    computed with in training), but this script's number of map draws (the oracles' design);
+    ``base`` as it is where the model records none."""
+    recorded = model.settings or {}
+    settings = {k: dict(recorded[k]) for k in ("local_map", "icp") if k in recorded}
+    settings.get("local_map", {}).pop("map_draws", None)
+    return deep_update(base, settings)
+
+
+def model_uri(model: ScanCovarianceModel | None) -> str | None:
+    return None if model is None else model.uri
 
 
 def draw_covariances(trials_root: Path, config_hash: str, frames) -> tuple[np.ndarray, np.ndarray]:
@@ -149,14 +199,14 @@ def draw_covariances(trials_root: Path, config_hash: str, frames) -> tuple[np.nd
 
 
 def with_draw_oracles(prepared, table_frames, own, other, settings):
-    """The prepared sequence with two more strategies: oracle_own_map and oracle_other_draws
-    (floored like every strategy), per measured frame."""
+    """The prepared sequence with two more strategies: oracle_draw0 (the trials on the filter's
+    own map) and oracle_other_draws (floored like every strategy), per measured frame."""
     row = {int(f): i for i, f in enumerate(table_frames)}
     idx = np.flatnonzero(prepared.measured)
     measured = [int(prepared.frames[k]) for k in idx]
     floor = np.diag(settings.floor_variances())
     strategies, sigmas = list(prepared.strategies), list(prepared.sigmas)
-    for name, Y in (("oracle_own_map", own), ("oracle_other_draws", other)):
+    for name, Y in ((DRAW0_ROW, own), ("oracle_other_draws", other)):
         C = check_positive_definite(name, "00", measured, Y[[row[f] for f in measured]] + floor)
         sig = np.full((len(prepared.frames), 6, 6), np.nan)
         sig[idx] = C
@@ -166,16 +216,28 @@ def with_draw_oracles(prepared, table_frames, own, other, settings):
                    covariance_at=prepared.covariance_at + (None, None))  # fmt: skip
 
 
-def write_result(cfg, config_hash, err, summary, rows, noise_models) -> Path:
+def write_result(
+    cfg, config_hash, err, summary, rows, noise_models, model=None, trained_on=None
+) -> Path:
     repo = Path(__file__).resolve().parents[1]
     commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
                             text=True).stdout.strip()  # fmt: skip
     dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--", "neucov",
                             "scripts"], capture_output=True, text=True).stdout.strip()  # fmt: skip
     now = dt.datetime.now(dt.UTC)
-    out = repo / "docs" / "results" / f"kitti_deployment_{now:%Y-%m-%d}.json"
+    name = "kitti_deployment" if model is None else "kitti_sim_to_real"
+    out = repo / "docs" / "results" / f"{name}_{now:%Y-%m-%d}.json"
+    n_seeds = len(cfg.kalman.seeds)
+    what = f"KITTI 00 frames 0-40, deployment regime, Kalman filter over {n_seeds} IMU seeds"
+    if model is not None:
+        what += (
+            f"; rows {', '.join(MODEL_ROWS)} from the logged model {model.uri}, trained on the "
+            f"{trained_on!r} dataset"
+            + (" (simulated drives: sim-to-real)" if trained_on == "sim" else "")
+            + ", evaluated with the local-map and ICP settings its model.json records"
+        )
     doc = {
-        "what": "KITTI 00 frames 0-40, deployment regime, Kalman filter over five IMU seeds",
+        "what": what,
         "script": "scripts/kitti_deployment.py",
         "config_hash": config_hash,
         "commit": commit + (" (uncommitted changes)" if dirty else ""),
@@ -193,14 +255,64 @@ def write_result(cfg, config_hash, err, summary, rows, noise_models) -> Path:
         "summary": summary,
         "rows": rows,
     }
+    if model is not None:
+        doc["model"] = {
+            "uri": model.uri,
+            "trained_on": trained_on,
+            "evaluated_on": "kitti",
+            "sim_to_real": trained_on == "sim",
+            "regime": model.regime,
+            "closed_form_input": model.closed_form_input,
+            "calibration_scale": model.calibration_scale,
+            "recorded_settings": model.settings,
+            "rows": MODEL_ROWS,
+        }
     out.write_text(json.dumps(doc, indent=1, default=str) + "\n")
     print("wrote", out)
     return out
 
 
-if __name__ == "__main__":
-    default = Path(__file__).resolve().parents[2] / "shared" / "kitti"
-    main(
-        Path(sys.argv[1]) if len(sys.argv) > 1 else default,
-        Path(sys.argv[2]) if len(sys.argv) > 2 else Path("data/kitti_deployment"),
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    p.add_argument("kitti", nargs="?", type=Path,
+                   default=Path(__file__).resolve().parents[2] / "shared" / "kitti",
+                   help="the KITTI odometry root (sequences/00, poses/00.txt)")  # fmt: skip
+    p.add_argument("out", nargs="?", type=Path, default=Path("data/kitti_deployment"),
+                   help="scratch data root of the generated tables")  # fmt: skip
+    p.add_argument("--model", default=None,
+                   help="a logged covariance model (MLflow model URI or model folder)")  # fmt: skip
+    p.add_argument("--tracking-uri", default=None,
+                   help="its MLflow tracking URI (default: MLFLOW_TRACKING_URI)")  # fmt: skip
+    p.add_argument("--seeds", type=int, default=5, help="IMU-noise seeds 0..N-1 (default 5)")
+    return p.parse_args(argv)
+
+
+def load_model(uri: str, tracking_uri: str | None) -> ScanCovarianceModel:
+    """The logged model from its plain files (nothing it ships runs)."""
+    if tracking_uri:
+        os.environ["MLFLOW_TRACKING_URI"] = tracking_uri
+    from neucov.flows import tracking
+
+    return tracking.load_scan_model(uri)
+
+
+def training_dataset(uri: str) -> str | None:
+    """The dataset a logged model was trained on (its run's neucov.dataset tag: "sim" for
+    simulated drives), None when the model has no run here (a bare folder)."""
+    import mlflow
+
+    try:
+        info = mlflow.models.get_model_info(uri)
+        return mlflow.MlflowClient().get_run(info.run_id).data.tags.get("neucov.dataset")
+    except Exception:  # MLflow raises several types for a folder outside any run
+        return None
+
+
+if __name__ == "__main__":
+    args = parse_args(sys.argv[1:])
+    model = None if args.model is None else load_model(args.model, args.tracking_uri)
+    trained_on = None if args.model is None else training_dataset(args.model)
+    print("model", args.model, "trained on", trained_on)
+    main(args.kitti, args.out, model, args.seeds, trained_on)
