@@ -14,6 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted((REPO / "benchmarks").glob("*.py")) + [
     REPO / "scripts/study_more_test_sequences.py",
     REPO / "scripts/map_draws_noise.py",
+    REPO / "scripts/kitti_deployment.py",
 ]
 
 
@@ -24,3 +25,14 @@ def test_benchmark_script_answers_help(script):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "usage" in proc.stdout.lower()
+
+
+def test_kitti_deployment_takes_a_logged_model():
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "scripts/kitti_deployment.py"), "--help"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "--model" in proc.stdout and "--tracking-uri" in proc.stdout
