@@ -143,7 +143,7 @@ def main(
         rows += [
             {**r, "sequence": "00", "strategy": "fixed_configured_imu_model"}
             for r in kf_rows(ev, h)
-            if r["strategy"] == "fixed"
+            if r["strategy"] == "fixed_test_mean"
         ]
     summary = run_summary(rows)
     print(f"filter IMU model (matched) per seed, gyro rad/s / accel m/s^2: {noise_models}")
