@@ -87,8 +87,11 @@ def main(
     model: ScanCovarianceModel | None = None,
     seeds: int = 5,
     trained_on: str | None = None,
+    result_name: str | None = None,
 ) -> None:
-    """``trained_on``: the dataset the model was trained on (its run's neucov.dataset tag)."""
+    """``trained_on``: the dataset the model was trained on (its run's neucov.dataset tag);
+    ``result_name``: the result file's name before its date (default kitti_deployment, or
+    kitti_sim_to_real with a model)."""
     reader = KittiOdometryReader(kitti, "00")
     frames = [f for f in reader.frames if reader.has_scan(f)]
     print("frames", frames[0], frames[-1], len(frames))
@@ -159,7 +162,7 @@ def main(
                     "evaluated_on": "kitti",
                     "sim_to_real": trained_on == "sim",
                 }
-    write_result(cfg, h, err, summary, rows, noise_models, model, trained_on)
+    write_result(cfg, h, err, summary, rows, noise_models, model, trained_on, result_name)
 
 
 def model_settings(base: dict, model: ScanCovarianceModel) -> dict:
@@ -217,7 +220,15 @@ def with_draw_oracles(prepared, table_frames, own, other, settings):
 
 
 def write_result(
-    cfg, config_hash, err, summary, rows, noise_models, model=None, trained_on=None
+    cfg,
+    config_hash,
+    err,
+    summary,
+    rows,
+    noise_models,
+    model=None,
+    trained_on=None,
+    result_name=None,
 ) -> Path:
     repo = Path(__file__).resolve().parents[1]
     commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
@@ -225,7 +236,7 @@ def write_result(
     dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--", "neucov",
                             "scripts"], capture_output=True, text=True).stdout.strip()  # fmt: skip
     now = dt.datetime.now(dt.UTC)
-    name = "kitti_deployment" if model is None else "kitti_sim_to_real"
+    name = result_name or ("kitti_deployment" if model is None else "kitti_sim_to_real")
     out = repo / "docs" / "results" / f"{name}_{now:%Y-%m-%d}.json"
     n_seeds = len(cfg.kalman.seeds)
     what = f"KITTI 00 frames 0-40, deployment regime, Kalman filter over {n_seeds} IMU seeds"
@@ -286,6 +297,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--tracking-uri", default=None,
                    help="its MLflow tracking URI (default: MLFLOW_TRACKING_URI)")  # fmt: skip
     p.add_argument("--seeds", type=int, default=5, help="IMU-noise seeds 0..N-1 (default 5)")
+    p.add_argument("--result-name", default=None,
+                   help="result file docs/results/NAME_<date>.json (default kitti_deployment, "
+                   "with --model kitti_sim_to_real)")  # fmt: skip
     return p.parse_args(argv)
 
 
@@ -315,4 +329,4 @@ if __name__ == "__main__":
     model = None if args.model is None else load_model(args.model, args.tracking_uri)
     trained_on = None if args.model is None else training_dataset(args.model)
     print("model", args.model, "trained on", trained_on)
-    main(args.kitti, args.out, model, args.seeds, trained_on)
+    main(args.kitti, args.out, model, args.seeds, trained_on, args.result_name)
