@@ -14,6 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted((REPO / "benchmarks").glob("*.py")) + [
     REPO / "scripts/study_more_test_sequences.py",
     REPO / "scripts/map_draws_noise.py",
+    REPO / "scripts/paper_ablation.py",
 ]
 
 
