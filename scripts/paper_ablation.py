@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/paper_ablation.py [--data-root /tmp/ablation_data]
         [--seeds 0 1 2] [--out docs/results/paper_ablation_<date>.json]
+    .venv/bin/python scripts/paper_ablation.py --table docs/results/paper_ablation_<date>.json
 
 Runs the `neucov` CLI, as a user would, on the `demo-paper` profile (the paper's start
 distribution, 1 m / 5 deg): simulates its drives and generates their covariances (each skipped
@@ -167,15 +168,70 @@ def score(data_root: Path, cfg, uris: dict[str, str]):
     )
 
 
+#: The markdown table's columns: (header, metric)
+TABLE_COLUMNS = (
+    ("KL median", "kl_median"),
+    ("KL mean", "kl"),
+    ("KL(Y‖Ŷ) median", "kl_target_median"),
+    ("KL(Y‖Ŷ) mean", "kl_target_mean"),
+    ("MAE", "mae"),
+)
+
+
+def markdown(doc: dict) -> str:
+    """The result file as a table: each variant's mean over seeds with its 95% interval, then
+    the baselines and the noise reference, the paper's KL on the side."""
+
+    def g(v: float) -> str:
+        return "nan" if v != v else f"{v:.4g}"
+
+    lines = [
+        "| method | " + " | ".join(h for h, _ in TABLE_COLUMNS) + " | paper KL |",
+        "|---|" + "---|" * (len(TABLE_COLUMNS) + 1),
+    ]
+    for v in doc["variants"].values():
+        cells = [f"{g(v[m]['mean'])} [{g(v[m]['lo'])}, {g(v[m]['hi'])}]" for _, m in TABLE_COLUMNS]
+        lines.append(
+            f"| {v['label']} ({len(v['seeds'])} seeds) | "
+            + " | ".join(cells)
+            + f" | {v['paper_kl']} |"
+        )
+    for b in doc["baselines"].values():
+        lines.append(f"| {b['method']} | " + " | ".join(g(b[m]) for _, m in TABLE_COLUMNS) + " | |")
+    return "\n".join(lines)
+
+
+def code_commit() -> str:
+    """HEAD, marked when neucov/, flows/ or scripts/ differ from it."""
+    git = ["git", "-C", str(REPO)]
+    commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(
+        [*git, "status", "--porcelain", "--", "neucov", "flows", "scripts"],
+        capture_output=True,
+        text=True,
+    )
+    return commit.stdout.strip() + (" (uncommitted changes)" if dirty.stdout.strip() else "")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data-root", type=Path, default=Path("/tmp/ablation_data"))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument(
+        "--table",
+        type=Path,
+        default=None,
+        help="Print a result file's markdown table; run nothing.",
+    )
     args = ap.parse_args()
+    if args.table is not None:
+        print(markdown(json.loads(args.table.read_text())))
+        return
 
     from neucov.flows.catalog import Catalog
 
+    commit = code_commit()  # the code that runs, before any of it does
     data_root = args.data_root.resolve()
     cfg = Catalog.load(None, data_root).config(PROFILE)
     t_start = time.perf_counter()
@@ -235,14 +291,6 @@ def main() -> None:
                 baselines[name] = {"method": row.method, **row_numbers(row)}
     wrong = wrong_minimum_share(data_root, cfg, table.keys)
 
-    commit = subprocess.run(
-        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
-    dirty = subprocess.run(
-        ["git", "-C", str(REPO), "status", "--porcelain", "--", "neucov", "flows", "scripts"],
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
     now = dt.datetime.now(dt.UTC)
     out = args.out or REPO / "docs" / "results" / f"paper_ablation_{now:%Y-%m-%d}.json"
     doc = {
@@ -256,7 +304,7 @@ def main() -> None:
         "upper triangle (neucov.learning.scoring.Table2Row). Intervals: mean over seeds and "
         "95% Student-t interval of that mean.",
         "date": now.isoformat(timespec="seconds"),
-        "commit": commit + (" (uncommitted changes)" if dirty else ""),
+        "commit": commit,
         "machine": {
             "node": platform.node(),
             "cpus": os.cpu_count(),
@@ -281,6 +329,7 @@ def main() -> None:
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1, default=str) + "\n")
+    print(markdown(doc))
     print("wrote", out)
 
 
