@@ -249,8 +249,8 @@ def main() -> None:
         }
         cache_file.write_text(json.dumps(cache, indent=1))
     runs = cache.setdefault("runs", {})
-    for variant, (_, sets, pretrained) in VARIANTS.items():
-        for seed in args.seeds:
+    for seed in args.seeds:  # seed-major: a run cut short still has every variant
+        for variant, (_, sets, pretrained) in VARIANTS.items():
             key = f"{variant}/seed{seed}"
             if key in runs:
                 continue
