@@ -13,9 +13,9 @@ the test split by Table 2 (neucov.learning.scoring.evaluate_model, as `neucov ev
 beside the baselines that table computes: the zero matrix (the floor alone), the calibrated
 Hessian at the ICP result, the training mean covariance and the Monte Carlo noise reference.
 The result file holds every run, each variant's mean and 95% t-interval over seeds, the
-baselines, the share of test trials that ended in a wrong minimum, the config hash, commit,
-date and machine. Finished trainings are kept in ``<data-root>/paper_ablation_runs.json`` and
-not run again.
+baselines, what the test targets are made of (wrong minima; the trials' spread against their
+mean's b b^T), the config hash, commit, date and machine. Finished trainings are kept in
+``<data-root>/paper_ablation_runs.json`` and not run again.
 """
 
 from __future__ import annotations
@@ -112,9 +112,13 @@ def t_interval(values: list[float]) -> dict[str, float]:
     return {"n": n, "mean": mean, "lo": mean - half, "hi": mean + half}
 
 
-def wrong_minimum_share(data_root: Path, cfg, keys) -> dict[str, float]:
-    """Share of the test scans' trials whose translation error exceeds WRONG_MINIMUM_M, and the
-    share of test scans with at least one such trial."""
+def target_structure(data_root: Path, cfg, keys) -> dict[str, float]:
+    """What the test targets are made of, from their trials: the share of trials whose
+    translation error exceeds WRONG_MINIMUM_M (a wrong minimum) and of scans with one; over the
+    other (converged) trials, the translation RMS error, the share of Y's translation trace
+    that is the trials' spread about their mean (the rest is the mean's b b^T, the scan's error
+    against its map), and the share of the largest eigenvalue in Y's trace (medians over
+    scans)."""
     import numpy as np
 
     from neucov.flows.catalog import Catalog
@@ -123,21 +127,42 @@ def wrong_minimum_share(data_root: Path, cfg, keys) -> dict[str, float]:
     catalog = Catalog.load(None, data_root)
     con = connect({"trials": catalog.table_uri("trials")})
     rows = con.execute(
-        "SELECT sequence, frame, xi_err FROM trials WHERE config_hash = ?", [cfg.result_hash()]
+        "SELECT sequence, frame, xi_err FROM trials WHERE config_hash = ? "
+        "ORDER BY sequence, frame, trial",
+        [cfg.result_hash()],
     ).fetchall()
     con.close()
     wanted = {(str(s), int(f)) for s, f in keys}
-    per_scan: dict[tuple[str, int], list[bool]] = {}
+    per_scan: dict[tuple[str, int], list] = {}
     for seq, frame, xi in rows:
-        key = (str(seq), int(frame))
-        if key in wanted:
-            per_scan.setdefault(key, []).append(float(np.linalg.norm(xi[:3])) > WRONG_MINIMUM_M)
-    flags = [b for v in per_scan.values() for b in v]
+        if (str(seq), int(frame)) in wanted:
+            per_scan.setdefault((str(seq), int(frame)), []).append(xi)
+    n_trials = n_wrong = n_scans_wrong = 0
+    rms_m, spread_share, top_share = [], [], []
+    for xi in per_scan.values():
+        xi = np.asarray(xi, dtype=np.float64)
+        wrong = np.linalg.norm(xi[:, :3], axis=1) > WRONG_MINIMUM_M
+        n_trials, n_wrong = n_trials + len(xi), n_wrong + int(wrong.sum())
+        n_scans_wrong += bool(wrong.any())
+        ok = xi[~wrong]
+        if len(ok) < 3:
+            continue
+        Y = ok.T @ ok / (len(ok) - 1)
+        centred = np.cov(ok.T)
+        rms_m.append(np.sqrt(np.trace(Y[:3, :3]) / 3))
+        spread_share.append(np.trace(centred[:3, :3]) / np.trace(Y[:3, :3]))
+        eig = np.linalg.eigvalsh(Y)
+        top_share.append(eig[-1] / eig.sum())
     return {
-        "threshold_m": WRONG_MINIMUM_M,
-        "n_trials": len(flags),
-        "trial_share": float(np.mean(flags)) if flags else float("nan"),
-        "scan_share": float(np.mean([any(v) for v in per_scan.values()])) if flags else 0.0,
+        "wrong_minimum_threshold_m": WRONG_MINIMUM_M,
+        "n_scans": len(per_scan),
+        "n_trials": n_trials,
+        "wrong_minimum_trial_share": n_wrong / n_trials if n_trials else float("nan"),
+        "wrong_minimum_scan_share": n_scans_wrong / len(per_scan) if per_scan else float("nan"),
+        "converged_translation_rms_m_median": float(np.median(rms_m)),
+        "converged_translation_rms_m_p10_p90": np.percentile(rms_m, [10, 90]).tolist(),
+        "converged_spread_share_of_translation_trace_median": float(np.median(spread_share)),
+        "converged_largest_eigenvalue_share_median": float(np.median(top_share)),
     }
 
 
@@ -289,7 +314,7 @@ def main() -> None:
         for prefix, name in BASELINES.items():
             if row.method.startswith(prefix):
                 baselines[name] = {"method": row.method, **row_numbers(row)}
-    wrong = wrong_minimum_share(data_root, cfg, table.keys)
+    targets = target_structure(data_root, cfg, table.keys)
 
     now = dt.datetime.now(dt.UTC)
     out = args.out or REPO / "docs" / "results" / f"paper_ablation_{now:%Y-%m-%d}.json"
@@ -315,7 +340,7 @@ def main() -> None:
         "config": json.loads(cfg.model_dump_json()),
         "n_test_scans": len(table.keys),
         "n_singular_targets": table.n_singular_targets,
-        "wrong_minimum": wrong,
+        "targets": targets,
         "seconds": {
             **seconds,
             "pretrain": cache["pretrain"]["seconds"],
