@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from neucov.config import NeucovConfig, stable_hash
+from neucov.errors import DataError
 from neucov.icp.factory import engine_name
 from neucov.learning import checkpoint as ckpt
 from neucov.learning.calibration import Calibration, fit_calibration
@@ -286,14 +287,24 @@ def calibrate(
         log.warning("%s", none.source)
         return none, none
     source = "validation ICP errors on the filter's map (draw 0 trials)"
+
+    def fitted(Y: np.ndarray) -> Calibration:
+        # A model whose covariances collapsed below float64's resolution cannot be calibrated;
+        # it is still a trained model, scored as it predicts (Table 2 counts what is invalid).
+        try:
+            return fit_calibration(Y, errors, source)
+        except DataError as exc:
+            log.warning("not calibrated: %s", exc)
+            return Calibration(source=f"not calibrated: {exc}")
+
     _, _, Y_val = evaluate_split(result.model, val, preparer, settings)
-    trained = fit_calibration(Y_val, errors, source)
+    trained = fitted(Y_val)
     initial = Calibration(source="not calibrated: no initial state")
     if result.initial_state is not None:
         start = copy.deepcopy(result.model)
         start.load_state_dict(result.initial_state)
         _, _, Y_init = evaluate_split(start, val, preparer, settings)
-        initial = fit_calibration(Y_init, errors, source)
+        initial = fitted(Y_init)
     log.info(
         "calibration on %d validation scans (%d ICP errors): scale %.4g (mean NEES %.3g -> 6); "
         "as initialised: scale %.4g (mean NEES %.3g)",
