@@ -111,3 +111,33 @@ def _check_the_model_folder_carries_them_too(trained, start, sim_root, folder):
     np.testing.assert_allclose(
         model.predict(raw), predict_covariances(trained, [prep(*r) for r in raw]), rtol=1e-6
     )
+
+
+def test_a_model_whose_covariances_collapsed_is_left_uncalibrated_not_failed(monkeypatch):
+    """A rank-deficient prediction (a model that learnt to predict nothing, as in the paper
+    regime) cannot be calibrated: training keeps the model, at scale 1, with the reason."""
+    from types import SimpleNamespace
+
+    from neucov.learning import fit
+
+    rng = np.random.default_rng(1)
+    good = np.stack([_spd(rng, 1e-4) for _ in range(3)])
+    collapsed = good.copy()
+    collapsed[1] = np.outer(np.ones(6), np.ones(6)) * 1e-30  # rank 1: no Cholesky factor
+    errors = [rng.standard_normal((2, 6)) * 1e-2 for _ in range(3)]
+
+    class Data(SimpleNamespace):
+        def __getitem__(self, name):
+            return self.splits[name]
+
+    data = Data(splits={"val": [0, 1, 2]}, val_icp_errors=errors)
+    for Y, calibrated in ((good, True), (collapsed, False)):
+        monkeypatch.setattr(fit, "evaluate_split", lambda *a, Y=Y: (None, None, Y))
+        result = SimpleNamespace(model=None, initial_state=None)
+        trained, _ = fit.calibrate(result, data, None, None)
+        if calibrated:
+            assert trained.scale == pytest.approx(fit_calibration(good, errors).scale, rel=1e-12)
+        else:
+            assert trained.scale == 1.0 and trained.source.startswith("not calibrated")
+            with pytest.raises(DataError, match="not positive definite"):
+                fit_calibration(collapsed, errors)
