@@ -16,6 +16,7 @@ SCRIPTS = sorted((REPO / "benchmarks").glob("*.py")) + [
     REPO / "scripts/map_draws_noise.py",
     REPO / "scripts/error_sources.py",
     REPO / "scripts/kitti_deployment.py",
+    REPO / "scripts/paper_ablation.py",
 ]
 
 
