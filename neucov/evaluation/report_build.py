@@ -193,7 +193,7 @@ def write_report(sources: ReportSources, out_dir: str | Path) -> Report:
 
 
 def _write_report(sources: ReportSources, out_dir: str | Path) -> Report:
-    from neucov.learning.scoring import UNTRAINED_SUFFIX
+    from neucov.learning import UNTRAINED_SUFFIX
     from neucov.sql import connect
 
     out_dir = Path(out_dir)

@@ -168,8 +168,7 @@ def table2_rows(
     segments : each scan's segment of the drive (None: unlabelled), for the per-segment
         median and mean of KL(Y||Y_hat).
     """
-    from neucov.learning import row_for
-    from neucov.learning.scoring import untrained_label
+    from neucov.learning import row_for, untrained_label
 
     starting_point = untrained_label("")  # a model's starting point, stored beside the model
     methods = [

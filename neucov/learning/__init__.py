@@ -40,6 +40,8 @@ _EXPORTS = {
     # What a report of Table 2 scores with (neucov.evaluation.report_build).
     "CLOSED_FORM_ROWS": "neucov.learning.scoring",
     "row_for": "neucov.learning.scoring",
+    "UNTRAINED_SUFFIX": "neucov.learning.scoring",
+    "untrained_label": "neucov.learning.scoring",
     "trial_halves": "neucov.learning.table2",
     "fit_closed_form_scale": "neucov.learning.loss",
 }
