@@ -21,11 +21,12 @@ import argparse
 import datetime as dt
 import json
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
+
+from neucov.evaluation.report_header import commit_label
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -202,9 +203,7 @@ def main() -> None:
         summary[name] = {
             k: float(np.median([d[k] for d in rows])) for k in rows[0] if k.endswith("_s")
         }
-    commit = subprocess.run(
-        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = commit_label()
     out = {
         "benchmark": "map_draws",
         "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

@@ -32,7 +32,6 @@ import argparse
 import datetime as dt
 import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from neucov.draws import FILTER_DRAW, load_trial_errors, map_draw
+from neucov.evaluation.report_header import commit_label
 from neucov.flows.catalog import Catalog
 from neucov.generation.localmap import ProblemBuilder, build_local_map, voxel_down_sample
 from neucov.icp.engine import IcpProblem
@@ -195,9 +195,7 @@ def main(argv=None) -> int:
         _row("all", pooled),
     ]
     print("\n".join(lines))
-    commit = subprocess.run(
-        ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False
-    ).stdout.strip()
+    commit = commit_label()
     today = dt.date.today().isoformat()
     out = Path(args.out or f"docs/results/error_sources_{today}.json")
     strip = lambda r: {k: v for k, v in r.items() if not k.startswith("_")}  # noqa: E731

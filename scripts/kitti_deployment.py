@@ -32,7 +32,6 @@ import datetime as dt
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -56,6 +55,7 @@ from neucov.evaluation import (
     summary_markdown,
     table_markdown,
 )
+from neucov.evaluation.report_header import commit_label
 from neucov.evaluation.strategies import StrategyCovariances
 from neucov.generation import job as generate
 from neucov.learning.predictor import ScanCovarianceModel, SequencePredictor
@@ -231,10 +231,7 @@ def write_result(
     result_name=None,
 ) -> Path:
     repo = Path(__file__).resolve().parents[1]
-    commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()  # fmt: skip
-    dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--", "neucov",
-                            "scripts"], capture_output=True, text=True).stdout.strip()  # fmt: skip
+    commit = commit_label()
     now = dt.datetime.now(dt.UTC)
     name = result_name or ("kitti_deployment" if model is None else "kitti_sim_to_real")
     out = repo / "docs" / "results" / f"{name}_{now:%Y-%m-%d}.json"
@@ -251,7 +248,7 @@ def write_result(
         "what": what,
         "script": "scripts/kitti_deployment.py",
         "config_hash": config_hash,
-        "commit": commit + (" (uncommitted changes)" if dirty else ""),
+        "commit": commit,
         "date": now.isoformat(timespec="seconds"),
         "machine": {
             "node": platform.node(),

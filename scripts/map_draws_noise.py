@@ -23,11 +23,12 @@ import argparse
 import datetime as dt
 import json
 import platform
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from neucov.evaluation.report_header import commit_label
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -182,9 +183,7 @@ def main() -> None:
         print(D, results[str(D)])
     for name in ("icp_only", "fixed"):
         print(name, np.mean([per_sequence[s][name] for s in args.sequences]) * 100, "cm")
-    commit = subprocess.run(
-        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = commit_label()
     out = {
         "what": "noise reference KL and honest-oracle ADE against the number of map draws",
         "command": "python scripts/map_draws_noise.py " + " ".join(sys.argv[1:]),

@@ -226,18 +226,6 @@ def markdown(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def code_commit() -> str:
-    """HEAD, marked when neucov/, flows/ or scripts/ differ from it."""
-    git = ["git", "-C", str(REPO)]
-    commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True)
-    dirty = subprocess.run(
-        [*git, "status", "--porcelain", "--", "neucov", "flows", "scripts"],
-        capture_output=True,
-        text=True,
-    )
-    return commit.stdout.strip() + (" (uncommitted changes)" if dirty.stdout.strip() else "")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data-root", type=Path, default=Path("/tmp/ablation_data"))
@@ -254,9 +242,10 @@ def main() -> None:
         print(markdown(json.loads(args.table.read_text())))
         return
 
+    from neucov.evaluation.report_header import commit_label
     from neucov.flows.catalog import Catalog
 
-    commit = code_commit()  # the code that runs, before any of it does
+    commit = commit_label()  # the code that runs, before any of it does
     data_root = args.data_root.resolve()
     cfg = Catalog.load(None, data_root).config(PROFILE)
     t_start = time.perf_counter()

@@ -433,3 +433,13 @@ def test_the_readme_block_is_the_reports_summary_and_rewrites_only_its_block(
     with pytest.raises(DataError, match="results:begin") as err:
         splice_summary(bare, rep.data)
     assert "NOTES.md" in str(err.value)
+
+
+def test_commit_label_marks_uncommitted_changes_and_shortens_only_a_git_commit():
+    from neucov.evaluation.report_header import commit_label
+
+    git = {"commit": "0123456789abcdef", "source": "git", "dirty": True}
+    assert commit_label(git) == "0123456789abcdef (with uncommitted changes)"
+    assert commit_label(git, short=True) == "0123456 (with uncommitted changes)"
+    package = {"commit": "neucov 1.2.3", "source": "package", "dirty": False}
+    assert commit_label(package, short=True) == "neucov 1.2.3"

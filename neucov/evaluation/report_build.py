@@ -29,6 +29,7 @@ from neucov.evaluation.report_header import (
     TABLES,
     choose_kf_hash,
     code_version,
+    commit_label,
     config_summary,
     header_markdown,
     machine,
@@ -320,7 +321,7 @@ def summary_markdown(data: Mapping[str, Any]) -> str:
     code, m = h["code"], h["machine"]
     drives = sorted({s for s, _ in t3["drives"]})
     seeds = sorted({k for _, k in t3["drives"]})
-    commit = code["commit"][:7] + (" (with uncommitted changes)" if code.get("dirty") else "")
+    commit = commit_label(code, short=True)
     return "\n".join(
         [
             f"Profile `{h['profile']}`, covariances config `{h['covariance_config_hash']}`, "

@@ -46,6 +46,14 @@ def code_version() -> dict[str, Any]:
     return {"commit": f"neucov {neucov.__version__}", "source": "package", "dirty": False}
 
 
+def commit_label(code: Mapping[str, Any] | None = None, short: bool = False) -> str:
+    """The commit of `code_version` (default: this checkout's) as results record it, marked
+    " (with uncommitted changes)" when tracked files differ from it; ``short``: 7 characters."""
+    code = code_version() if code is None else code
+    commit = code["commit"][:7] if short and code["source"] == "git" else code["commit"]
+    return commit + (" (with uncommitted changes)" if code.get("dirty") else "")
+
+
 def machine() -> dict[str, Any]:
     """Processor name, logical cores, memory (GiB) and platform of this machine."""
     name = platform.processor() or platform.machine()
@@ -124,7 +132,7 @@ def choose_kf_hash(
 
 def header_markdown(h: Mapping[str, Any]) -> str:
     code, m = h["code"], h["machine"]
-    commit = code["commit"] + (" (with uncommitted changes)" if code.get("dirty") else "")
+    commit = commit_label(code)
     versions = ", ".join(
         f"{n} v{t['version']}" if t["version"] is not None else f"{n} (none)"
         for n, t in h["tables"].items()
