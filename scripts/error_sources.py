@@ -122,10 +122,6 @@ def measure_sequence(catalog, cfg, sequence: str, rerender_stride: int) -> dict:
     return out
 
 
-_ARRAYS = ("within", "common", "changing", "total", "draw_mean", "b_true", "rerendered",
-           "rerender_ref")  # fmt: skip
-
-
 def summarise(a: dict[str, np.ndarray], n_frames: int) -> dict:
     def parts(v):  # per-frame component energies -> [translation m^2, rotation rad^2]
         return [float(np.mean(v[:, :3].sum(1))), float(np.mean(v[:, 3:].sum(1)))]
@@ -146,7 +142,8 @@ def summarise(a: dict[str, np.ndarray], n_frames: int) -> dict:
 
 
 def _pool(results: dict[str, dict]) -> dict:
-    arrays = {n: np.concatenate([r["_per_frame"][n] for r in results.values()]) for n in _ARRAYS}
+    per_frame = [r["_per_frame"] for r in results.values()]
+    arrays = {n: np.concatenate([a[n] for a in per_frame]) for n in per_frame[0]}
     out = summarise(arrays, sum(r["frames"] for r in results.values()))
     lag = [r["lag1_autocorr_true_mapping_poses"] for r in results.values()]
     out["lag1_autocorr_true_mapping_poses"] = {
