@@ -311,25 +311,29 @@ def evaluate_model(
     Y_gt = np.stack([t.Y for t in test])
     rows, files = [], []
 
-    def predict(model: ScanCovarianceModel) -> np.ndarray:
+    def predict(*nets: ScanCovarianceModel) -> list[np.ndarray]:
+        """Each net's (B, 6, 6) covariances of the test scans, every batch read once for all."""
         # A hybrid's input is the closed form at the ICP result, never the one at ground truth.
-        column = icp_closed_form(model.closed_form_input)
-        C = None if column is None else closed_form(test, column)
+        columns = [icp_closed_form(net.closed_form_input) for net in nets]
+        forms = [None if c is None else closed_form(test, c) for c in columns]
+        out: list[list[np.ndarray]] = [[] for _ in nets]
         # Raw float64 scans straight from the readers, a batch at a time: memory stays bounded
         # by the batch whatever the size of the test split.
-        return np.concatenate(
-            [
-                predict_with_closed_forms(
-                    model, raw, None if C is None else C[start : start + len(raw)]
+        for start, raw in _raw_batches(scans, test, PREDICT_BATCH):
+            for net, C, parts in zip(nets, forms, out, strict=True):
+                parts.append(
+                    predict_with_closed_forms(
+                        net, raw, None if C is None else C[start : start + len(raw)]
+                    )
                 )
-                for start, raw in _raw_batches(scans, test, PREDICT_BATCH)
-            ]
-        )
+        return [np.concatenate(parts) for parts in out]
 
     for variant, model in models.items():
         check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
         label = LABELS.get(variant, variant)
-        Y_hat = predict(model)
+        # The model's starting point beside it: what training changed is the difference.
+        start = [] if model.untrained is None else [model.untrained]
+        Y_hat, *initial = predict(model, *start)
         rows.append(
             row_for(
                 label, "model", Y_hat, Y_gt, paper_kl=PAPER_KL.get(variant), model_uri=model.uri
@@ -337,9 +341,7 @@ def evaluate_model(
         )
         if write:
             files += write_predictions(store.uri("predictions"), test, Y_hat, model.uri, variant, h)
-        # The model's starting point beside it: what training changed is the difference.
-        if model.untrained is not None:
-            Y_init = predict(model.untrained)
+        for Y_init in initial:
             rows.append(row_for(untrained_label(label), "untrained", Y_init, Y_gt))
             if write:
                 files += write_predictions(
