@@ -332,8 +332,8 @@ def evaluate_model(
         check_regime(cfg.perturbation.regime, model.regime, f"model {model.uri}")
         label = LABELS.get(variant, variant)
         # The model's starting point beside it: what training changed is the difference.
-        start = [] if model.untrained is None else [model.untrained]
-        Y_hat, *initial = predict(model, *start)
+        starting_point = [] if model.untrained is None else [model.untrained]
+        Y_hat, *initial = predict(model, *starting_point)
         rows.append(
             row_for(
                 label, "model", Y_hat, Y_gt, paper_kl=PAPER_KL.get(variant), model_uri=model.uri
