@@ -76,6 +76,12 @@ class CovariancePyfunc(PythonModel):
                     "'closed_form' (36 doubles, the closed form at the scan's ICP result) or "
                     "'map_points' (the prior map, world frame, flattened (M, 3))"
                 )
+            if self.weights.closed_form_input != "hessian":
+                raise DataError(
+                    f"model input row {i}: this model takes the "
+                    f"{self.weights.closed_form_input!r} covariance at the ICP result, which "
+                    "map_points cannot give: pass it as 'closed_form'"
+                )
             out.append(self._closed_form_from_map(i, points, maps[i], inits[i] if inits else None))
         return np.stack(out)
 

@@ -188,7 +188,7 @@ def log_covariance_model(
             code_paths=[str(package)],
             artifacts={key: str(path) for key, path in files.items()},
             signature=signature(variant),
-            input_example=input_example(preparer, closed_form=variant == "hybrid"),
+            input_example=input_example(preparer, closed_form=variant != "scan"),
             registered_model_name=registered_name,
             pip_requirements=model_requirements(),
             metadata={"neucov.variant": variant},
@@ -428,7 +428,7 @@ def signature(variant: str = "scan"):
         ColSpec(Array("double"), "points"),
         ColSpec(Array("double"), "reflectance", required=False),
     ]
-    if variant == "hybrid":
+    if variant != "scan":
         columns += [
             ColSpec(Array("double"), "closed_form"),
             ColSpec(Array("double"), "map_points", required=False),
@@ -440,8 +440,11 @@ def signature(variant: str = "scan"):
 
 
 def model_variant(cfg: NeucovConfig) -> str:
-    """ "hybrid" when the configured model takes a closed form beside the scan, else "scan"."""
-    return "scan" if cfg.model.closed_form_input == "none" else "hybrid"
+    """The configured model's variant: "scan", "hybrid" (the Hessian's covariance beside the
+    scan) or "regrid" (the shifted grids')."""
+    from neucov.learning.model_files import variant_name
+
+    return variant_name(cfg.model.closed_form_input)
 
 
 def model_regime(model_uri: str) -> str | None:

@@ -159,12 +159,16 @@ class NeucovConfig(_Section):
         relevant = {
             "seed": self.seed,
             # One map draw is how every row was made before the field existed: its hash stays
-            # (and likewise without rerender_noise).
+            # (and likewise without rerender_noise or grid shifts).
             "local_map": self.local_map.model_dump(
                 mode="json",
                 exclude={
                     name
-                    for name, default in (("map_draws", 1), ("rerender_noise", False))
+                    for name, default in (
+                        ("map_draws", 1),
+                        ("rerender_noise", False),
+                        ("grid_shifts", 0),
+                    )
                     if getattr(self.local_map, name) == default
                 },
             ),

@@ -31,10 +31,11 @@ STRATEGY_STYLES: dict[str, tuple[str, str]] = {
     "censi": ("tab:brown", ":"),
     "hessian_icp": ("tab:purple", "-"),
     "censi_icp": ("tab:brown", "-"),
+    "regrid_icp": ("tab:cyan", "-"),
 }
 #: The Monte Carlo covariance (the dataset's ground truth) and the ground-truth path.
 REFERENCE_STYLE = ("black", "-")
-_EXTRA_COLOURS = ("tab:olive", "tab:cyan", "tab:pink", "black", "tab:gray")
+_EXTRA_COLOURS = ("tab:olive", "tab:pink", "black", "tab:gray")
 _LINE_STYLES = ("-", "--", ":", "-.")
 
 

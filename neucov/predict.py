@@ -210,6 +210,12 @@ def predict_covariance(
     cov_model = None
     if model is not None:
         refl = None if reflectance is None else np.clip(reflectance, 0.0, 1.0)
+        if model.closed_form_input not in (None, "hessian"):
+            raise DataError(
+                f"the model takes the {model.closed_form_input!r} covariance at the ICP result, "
+                "which needs the map's scans (neucov.generation.regrid); neucov predict has the "
+                "reduced prior map only: use a scan-only or Hessian hybrid model here"
+            )
         C = hessian[None] if model.closed_form_input is not None else None
         cov_model = np.asarray(model.predict([(scan, refl)], C), dtype=np.float64)[0]
     return PredictionResult(

@@ -36,21 +36,24 @@ class CovarianceRow:
     regime: str | None = None
     Y_hessian_icp: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
     Y_censi_icp: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
+    Y_regrid_icp: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan), repr=False)
 
     def closed_form(self, method: str) -> np.ndarray:
-        """(6, 6) the closed form ``method``: "hessian", "censi", "hessian_icp", "censi_icp"."""
+        """(6, 6) the closed form ``method``: "hessian", "censi", "hessian_icp", "censi_icp",
+        "regrid_icp" (shifted voxel grids at the ICP result, neucov.generation.regrid)."""
         if method not in CLOSED_FORMS:
             raise DataError(f"unknown closed form {method!r}; expected one of {CLOSED_FORMS}")
         return getattr(self, f"Y_{method}")
 
 
-#: The closed-form columns of a covariance row, at ground truth and at the ICP result.
-CLOSED_FORMS = ("hessian", "censi", "hessian_icp", "censi_icp")
+#: The closed-form columns of a covariance row, at ground truth and at the ICP result (the
+#: shifted grids' "regrid_icp" beside the closed forms proper: a hybrid may take it alike).
+CLOSED_FORMS = ("hessian", "censi", "hessian_icp", "censi_icp", "regrid_icp")
 
 
 def icp_closed_form(method: str | None) -> str | None:
-    """The closed form a hybrid taking ``method`` ("hessian") reads from a covariance row: the
-    one at the ICP result ("hessian_icp"), never the one at ground truth; None stays None."""
+    """The closed form a hybrid taking ``method`` ("hessian", "regrid") reads from a covariance
+    row: the one at the ICP result ("hessian_icp"), never one at ground truth; None stays None."""
     return None if method is None else f"{method}_icp"
 
 

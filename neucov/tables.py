@@ -84,6 +84,7 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("cov_censi", _fixed(36)),
             ("cov_hessian_icp", _fixed(36)),
             ("cov_censi_icp", _fixed(36)),
+            ("cov_regrid_icp", _fixed(36)),
             ("regime", pa.string()),
             ("cov_converged", _fixed(36)),
             ("n_converged", pa.int32()),
@@ -199,7 +200,14 @@ KEYS: dict[str, tuple[str, ...]] = {
 #: Columns a row may leave out (they are null then): bookkeeping, not results.
 OPTIONAL_COLUMNS: dict[str, frozenset[str]] = {
     "covariances": frozenset(
-        {"inputs_hash", "engine_backend", "frame_seconds", "cov_hessian_icp", "cov_censi_icp"}
+        {
+            "inputs_hash",
+            "engine_backend",
+            "frame_seconds",
+            "cov_hessian_icp",
+            "cov_censi_icp",
+            "cov_regrid_icp",
+        }  # fmt: skip
     ),
     "trials": frozenset({"inputs_hash"}),
     "failures": frozenset({"inputs_hash", "attempts", "resolved_at"}),

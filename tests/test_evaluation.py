@@ -546,9 +546,9 @@ def test_oracle_beats_the_fixed_mean_on_generated_covariances(reader, localizer,
     # readings of "fixed" agree when the predictor is perfect.
     assert ade["fixed_predicted"] == pytest.approx(ade["fixed_test_mean"], rel=1e-9)
     # Every row here is a test row: the deployable fixed covariance has nothing to read; the
-    # trials were not stored and the model carries no initial weights.
+    # trials were not stored, the model carries no initial weights and the maps no grid shifts.
     skipped = {r.strategy for r in ev.results if r.skipped is not None}
-    assert skipped == {"fixed", "untrained", "oracle_other_draws"}
+    assert skipped == {"fixed", "untrained", "oracle_other_draws", "regrid_icp"}
     for r in ev.results[1:]:
         if r.skipped is None:
             assert r.nees is not None and np.isfinite(r.nees.mean_nees) and r.nis.n_steps == 35

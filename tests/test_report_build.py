@@ -309,7 +309,8 @@ def test_every_strategy_has_its_own_colour_and_line_style():
     names = [
         "icp_only", "fixed", "fixed_test_mean", "fixed_predicted", "untrained", "predicted",
         "predicted_uncalibrated", "oracle_own_map", "oracle_other_draws", "oracle_floor_x0.25",
-        "oracle_floor_x4", "hessian", "censi", "hessian_icp", "censi_icp", "new_a", "new_b",
+        "oracle_floor_x4", "hessian", "censi", "hessian_icp", "censi_icp", "regrid_icp", "new_a",
+        "new_b",
     ]  # fmt: skip
     assert set(STRATEGY_STYLES) <= set(names)
     styles = strategy_styles(names)

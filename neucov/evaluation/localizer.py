@@ -28,12 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from neucov.datasets.reader import SequenceReader
-from neucov.errors import DataError
+from neucov.errors import ConfigError, DataError
 from neucov.generation import (
     LocalMapConfig,
     ProblemBuilder,
     censi_covariance,
     hessian_covariance,
+    regrid_covariance,
+    regrid_offsets,
 )
 from neucov.icp.engine import IcpEngine, IcpProblem
 from neucov.lie import se3_inv
@@ -89,6 +91,7 @@ class MapLocalizer:
         self.builder = ProblemBuilder(reader, settings, seed)
         self._problems: dict[int, IcpProblem | None] = {}
         self._prior = None  # (frame, PriorMap) of the last map-aware prediction
+        self._regrid = None  # ((frame, pose), covariance) of the last regrid covariance
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
@@ -150,21 +153,36 @@ class MapLocalizer:
         )
 
     def closed_form(self, measurement: IcpMeasurement, method: str) -> np.ndarray:
-        """(6, 6) the closed-form covariance ("hessian" or "censi",
-        neucov.generation.closed_forms) at the measurement's ICP result, scan frame, [u; omega].
+        """(6, 6) a covariance at the measurement's ICP result, scan frame, [u; omega]: the
+        closed form "hessian" or "censi" (neucov.generation.closed_forms), or "regrid", the
+        grid-specific part of the error from ICP on local_map.grid_shifts shifted voxel grids of
+        the same map (neucov.generation.regrid; the last frame's is kept, as the strategies of
+        shared measurements ask for the same one).
 
         Only what a deployed system has enters: the scan, its map and the pose ICP returned. The
-        map frame is anchored at the true pose, but the closed forms depend on the scan's pose
-        relative to the map alone, so they equal those computed in world coordinates at
-        T_world_velo.
+        map frame is anchored at the true pose, but these depend on the scan's pose relative to
+        the map alone, so they equal those computed in world coordinates at T_world_velo.
         """
         methods = {"hessian": hessian_covariance, "censi": censi_covariance}
-        if method not in methods:
-            raise ValueError(f"closed_form: method must be one of {sorted(methods)}, got {method}")
+        if method not in {*methods, "regrid"}:
+            raise ValueError(
+                f"closed_form: method must be one of {sorted({*methods, 'regrid'})}, got {method}"
+            )
         problem = self.problem(measurement.frame)
         if problem is None:
             raise DataError("no local map for the closed form", frame=measurement.frame)
         T_local = se3_inv(self.reader.pose(measurement.frame)) @ measurement.T_world_velo
+        if method == "regrid":
+            key = (measurement.frame, T_local.tobytes())
+            if self._regrid is None or self._regrid[0] != key:
+                shifts = self.settings.grid_shifts
+                if shifts < 1:
+                    raise ConfigError("the regrid covariance needs local_map.grid_shifts >= 1")
+                offsets = regrid_offsets(
+                    self.builder, measurement.frame, T_local, self.engine, shifts, self.seed
+                )
+                self._regrid = (key, regrid_covariance(offsets))
+            return self._regrid[1].copy()
         return methods[method](problem, T_local, self.max_correspondence_m).cov
 
     def map_input(self, measurement: IcpMeasurement):

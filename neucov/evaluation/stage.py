@@ -145,7 +145,10 @@ def prepare(
             f"covariances table {store.uri('covariances')} ({reader.sequence})",
         )
     floor = settings.floor_variances()
-    built = build_strategies(strategies, reader.sequence, measured, table, predictor, floor)
+    residual = settings.regrid_residual if localizer.settings.grid_shifts else None
+    built = build_strategies(
+        strategies, reader.sequence, measured, table, predictor, floor, residual
+    )
     scales = settings.covariance_scale
     covariances = [
         scale_strategy(s, scales.get(s.name, 1.0), reader.sequence, measured, floor) for s in built

@@ -30,6 +30,10 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
     hessian_icp, censi_icp  the same closed forms at each ICP result, as a deployed system has
                them (the scan, its map and the pose ICP returned; computed while the filter runs,
                neucov.evaluation.localizer.MapLocalizer.closed_form)
+    regrid_icp the grid-specific part of each ICP result's error, d d^T from ICP on shifted voxel
+               grids of the same map (neucov.generation.regrid, computed while the filter runs),
+               plus ``regrid_residual`` times the fixed covariance (the training mean) for the
+               part no scan shows; skipped without training rows
 
 Per-frame strategies need a row for every measured frame: when some are missing the strategy is
 skipped and the reason lists them (a partial oracle would not be comparable with the others). A
@@ -65,7 +69,7 @@ _TABLE_COLUMNS = {
     "censi": "cov_censi",
 }
 #: Strategies computed at each ICP result while the filter runs: name -> closed-form method.
-AT_ICP_RESULT = {"hessian_icp": "hessian", "censi_icp": "censi"}
+AT_ICP_RESULT = {"hessian_icp": "hessian", "censi_icp": "censi", "regrid_icp": "regrid"}
 #: Strategies the learned model gives: name -> (which model, calibrated).
 MODEL_STRATEGIES = {
     "predicted": ("trained", True),
@@ -91,6 +95,7 @@ LABELS = {
     "censi": "Censi at ground truth (reference)",
     "hessian_icp": "Hessian at the ICP result",
     "censi_icp": "Censi at the ICP result",
+    "regrid_icp": "Shifted voxel grids at the ICP result, plus part of fixed",
 }
 
 
@@ -494,10 +499,13 @@ def build_strategies(
     table: TableCovariances | None,
     predictor: CovariancePredictor | None,
     floor: np.ndarray | None = None,
+    regrid_residual: float | None = 0.25,
 ) -> list[StrategyCovariances]:
     """Covariances of each named strategy for the measured frames, in the given order.
 
     floor : (6,) variances added to every strategy's covariances (module docstring), or None.
+    regrid_residual : the share of the fixed covariance ``regrid_icp`` adds (kalman section);
+        None: the localizer has no grid shifts (local_map.grid_shifts 0), regrid_icp is skipped.
     """
     unknown = [n for n in names if n not in STRATEGIES]
     if unknown:
@@ -509,6 +517,8 @@ def build_strategies(
             out.append(predicted_strategy(predictor, sequence, frames, floor, name, cache))
         elif name == "fixed_predicted":
             out.append(_fixed_predicted(predictor, sequence, frames, floor, cache))
+        elif name == "regrid_icp":
+            out.append(_regrid_strategy(table, floor, regrid_residual))
         elif name in AT_ICP_RESULT:
             out.append(StrategyCovariances(name, None, at_icp_result=AT_ICP_RESULT[name],
                                            floor=floor))  # fmt: skip
@@ -517,6 +527,22 @@ def build_strategies(
         else:
             out.append(table_strategy(name, table, sequence, frames, floor))
     return out
+
+
+def _regrid_strategy(
+    table: TableCovariances | None, floor: np.ndarray | None, residual: float | None
+) -> StrategyCovariances:
+    name = "regrid_icp"
+    if residual is None:
+        return StrategyCovariances(name, None, "local_map.grid_shifts is 0: no shifted grids")
+    if table is None:
+        return StrategyCovariances(name, None, "no covariances table given")
+    if table.train_mean is None:
+        return StrategyCovariances(name, None, table.train_skipped)
+    part = residual * table.train_mean
+    return StrategyCovariances(
+        name, None, at_icp_result="regrid", floor=floor, correction=lambda frame, C: C + part
+    )
 
 
 def _fixed_predicted(

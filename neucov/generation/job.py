@@ -533,6 +533,7 @@ def process_frame(
     (without split) and the trial rows. Raises on failure; `stage` is set on the exception."""
     from neucov.generation import closed_forms as baselines
     from neucov.generation import montecarlo, perturb
+    from neucov.generation.regrid import regrid_covariance, regrid_offsets
 
     lm_cfg, pt_cfg = cfg.local_map, cfg.perturbation
     t_frame = time.perf_counter()
@@ -576,6 +577,11 @@ def process_frame(
         T_icp = baselines.icp_result_pose(mc.xi_err[0])
         cov_hessian_icp = baselines.hessian_covariance(problem, T_icp, cfg.icp.max_correspondence_m)
         cov_censi_icp = baselines.censi_covariance(problem, T_icp, cfg.icp.max_correspondence_m)
+        cov_regrid_icp = None
+        if lm_cfg.grid_shifts:
+            stage = "regrid"
+            offsets = regrid_offsets(builder, frame, T_icp, engine, lm_cfg.grid_shifts, cfg.seed)
+            cov_regrid_icp = regrid_covariance(offsets)
     except Exception as exc:
         exc.neucov_stage = stage  # type: ignore[attr-defined]
         raise
@@ -592,6 +598,7 @@ def process_frame(
         "cov_censi": np.asarray(cov_censi.cov),
         "cov_hessian_icp": np.asarray(cov_hessian_icp.cov),
         "cov_censi_icp": np.asarray(cov_censi_icp.cov),
+        "cov_regrid_icp": cov_regrid_icp,
         "regime": pt_cfg.regime,
         "cov_converged": est.cov_converged,
         "n_converged": est.n_converged,

@@ -60,6 +60,11 @@ class LocalMapConfig(_Section):
     (`neucov.sim.ScanRenderer`), since a real scan's noise is as unknown to a predictor as its
     map's error; draw 0 keeps the scan on disk. Needs map_draws > 1 and a sequence written by
     the simulator.
+
+    ``grid_shifts``: at each scan's ICP result (draw 0, the filter's map), ICP on this many
+    shifted phases of the map's and the scan's voxel grids, whose offsets give the covariance
+    column ``cov_regrid_icp`` and the filter's ``regrid_icp`` strategy
+    (`neucov.generation.regrid`); 0 (the default) computes neither, else at least 2.
     """
 
     n_prev: int = Field(20, ge=0)
@@ -73,6 +78,7 @@ class LocalMapConfig(_Section):
     pose_noise_deg: float = Field(0.0, ge=0)
     map_draws: int = Field(1, ge=1)
     rerender_noise: bool = False
+    grid_shifts: int = Field(0, ge=0)
 
     @model_validator(mode="after")
     def _draws_need_noise(self) -> LocalMapConfig:
@@ -85,6 +91,8 @@ class LocalMapConfig(_Section):
             raise ValueError(
                 "rerender_noise redraws the scan's noise for map draws 1..: it needs map_draws > 1"
             )
+        if self.grid_shifts == 1:
+            raise ValueError("grid_shifts must be 0 (none) or >= 2: one offset has no spread")
         return self
 
     @property
@@ -137,16 +145,23 @@ def _as_points(points: np.ndarray, what: str) -> np.ndarray:
     return points
 
 
-def voxel_down_sample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+def voxel_down_sample(
+    points: np.ndarray, voxel_m: float, grid_shift_m: np.ndarray | None = None
+) -> np.ndarray:
     """Open3D's voxel_down_sample: one point per occupied voxel, the centroid of its points.
 
-    Open3D anchors the grid at the cloud's minimum corner, so the result depends on the frame
-    the points are given in; the pipeline always reduces in the map frame (scan k's frame).
+    Open3D anchors the grid at the cloud's minimum corner less half a voxel, so the result
+    depends on the frame the points are given in; the pipeline always reduces in the map frame
+    (scan k's frame).
 
     Parameters
     ----------
     points : (N, 3) float64 metres.
     voxel_m : voxel edge length in metres, > 0.
+    grid_shift_m : (3,) optional: put the voxel faces at x = shift + n * voxel_m (per axis)
+        instead of Open3D's anchor (`neucov.generation.regrid`). Open3D still does the work: one
+        extra point, more than a voxel below the cloud and alone in its voxel, sets the anchor,
+        and its own voxel is dropped from the result.
 
     Returns
     -------
@@ -159,8 +174,18 @@ def voxel_down_sample(points: np.ndarray, voxel_m: float) -> np.ndarray:
         raise ValueError(f"voxel_down_sample: voxel_m must be > 0, got {voxel_m}")
     if len(points) == 0:
         return points.copy()
+    anchor = None
+    if grid_shift_m is not None:
+        shift = np.asarray(grid_shift_m, dtype=np.float64).reshape(3)
+        # Faces at anchor - voxel/2 + n voxel = shift + m voxel, at least 2 voxels below the cloud.
+        low = points.min(axis=0) - 2 * voxel_m
+        anchor = shift + 0.5 * voxel_m + voxel_m * np.floor((low - shift - 0.5 * voxel_m) / voxel_m)
+        points = np.vstack([anchor[None], points])
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    return np.asarray(cloud.voxel_down_sample(voxel_m).points, dtype=np.float64)
+    out = np.asarray(cloud.voxel_down_sample(voxel_m).points, dtype=np.float64)
+    if anchor is not None:
+        out = out[~(out == anchor).all(axis=1)]  # the anchor's voxel holds the anchor alone
+    return out
 
 
 def mapping_pose(
@@ -234,6 +259,7 @@ def build_local_map(
     T_world_velo: Mapping[int, np.ndarray],
     frames: Sequence[int],
     settings: LocalMapConfig,
+    grid_shift_m: np.ndarray | None = None,
 ) -> LocalMap:
     """Merge the scans of `frames` in scan k's frame, voxel-down-sample, estimate normals.
 
@@ -246,6 +272,8 @@ def build_local_map(
     settings : map_voxel_m (applied to the merged cloud), normal_radius_m and normal_max_nn (the
         normals), edge_policy (recorded in the result); the map is `partial` when it merges
         fewer than n_prev + n_next frames. The scan voxel and the pose noise are not read here.
+    grid_shift_m : (3,) the map's voxel grid at this phase (:func:`voxel_down_sample`); None:
+        Open3D's own anchor.
 
     Returns
     -------
@@ -279,8 +307,12 @@ def build_local_map(
     if len(merged) == 0:
         raise DataError(f"build_local_map: the scans of frames {frames} are empty", frame=k)
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
-    cloud = cloud.voxel_down_sample(settings.map_voxel_m)
+    if grid_shift_m is None:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
+        cloud = cloud.voxel_down_sample(settings.map_voxel_m)
+    else:
+        reduced = voxel_down_sample(merged, settings.map_voxel_m, grid_shift_m)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reduced))
     cloud.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(settings.normal_radius_m, settings.normal_max_nn)
     )
@@ -385,9 +417,13 @@ class ProblemBuilder:
         lm = self.settings
         return local_map_frames(frame, self.available, lm.n_prev, lm.n_next, lm.edge_policy)
 
-    def build(self, frame: int, draw: int = 0) -> ScanProblem:
+    def build(
+        self, frame: int, draw: int = 0, grid: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> ScanProblem:
         """The reduced scan and its local map (map frame = scan k's LiDAR frame) in prior-map
-        realisation ``draw`` (0: the map the filter uses).
+        realisation ``draw`` (0: the map the filter uses); ``grid`` (optional): the phases
+        (map grid, scan grid), each (3,) metres, of the two voxel grids (`voxel_down_sample`,
+        `neucov.generation.regrid`), else Open3D's anchors.
 
         Raises the reader's error when the reference scan does not read, and DataError naming
         the frame when it has no map or too few points."""
@@ -409,10 +445,13 @@ class ProblemBuilder:
             raise DataError("the reference scan has no finite point", frame=frame)
         poses = {f: self.map_pose(f, draw) for f in scans}
         poses[frame] = self.reader.pose(frame)
-        lmap = build_local_map(frame, scans, poses, list(scans), lm)
+        map_shift, scan_shift = (None, None) if grid is None else grid
+        lmap = build_local_map(frame, scans, poses, list(scans), lm, map_shift)
         if lm.rerender_noise and draw > 0:
             scan = self.rendered(frame, draw)
-            reduced = voxel_down_sample(scan, lm.scan_voxel_m)
+            reduced = voxel_down_sample(scan, lm.scan_voxel_m, scan_shift)
+        elif scan_shift is not None:
+            reduced = voxel_down_sample(scan, lm.scan_voxel_m, scan_shift)
         else:
             # The reduced scan is the same for every map draw of the frame: reduced once.
             if self._reduced is None or self._reduced[0] != frame:

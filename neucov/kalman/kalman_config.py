@@ -21,7 +21,7 @@ MeasurementMode = Literal["shared", "closed_loop"]
 Strategy = Literal[
     "fixed", "fixed_test_mean", "fixed_predicted", "predicted", "predicted_uncalibrated",
     "untrained", "oracle_own_map", "oracle_other_draws", "hessian", "censi", "hessian_icp",
-    "censi_icp",
+    "censi_icp", "regrid_icp",
 ]  # fmt: skip
 
 
@@ -70,7 +70,10 @@ class KalmanConfig(ImuNoise, _Measurements):
     -> a factor on its covariances before the floor (default 1), a filter setting to choose on
     a validation sequence like the IMU noise (a covariance that describes ICP's error is not the
     one a filter with white measurement noise does best with when the errors are correlated
-    from scan to scan). ``alpha``: significance level of
+    from scan to scan). ``regrid_residual``: the share of the fixed covariance the ``regrid_icp``
+    strategy adds to its d d^T (neucov.generation.regrid; its grid phases are
+    local_map.grid_shifts; the share is chosen on training drives, scripts/voxel_grids.py).
+    ``alpha``: significance level of
     the NEES and NIS chi-square bounds. ``use_reader_imu``: False forces an IMU simulated from
     ground truth even when the reader has records; ``sim_imu_*``: that IMU's white noise (per
     record) and constant biases, body frame (neucov.evaluation.motion). The prior map's pose
@@ -86,6 +89,7 @@ class KalmanConfig(ImuNoise, _Measurements):
     cov_floor_rad: float = Field(0.001, ge=0)
     floor_sensitivity: tuple[float, ...] = ()
     covariance_scale: dict[Strategy, float] = Field(default_factory=dict)
+    regrid_residual: float = Field(0.25, ge=0)
     alpha: float = Field(0.05, gt=0, lt=1)
     use_reader_imu: bool = True
     sim_imu_accel_noise_mps2: float = Field(0.05, ge=0)

@@ -79,9 +79,12 @@ def preparer_for(cfg: NeucovConfig) -> ScanPreparer:
 
 def variant_name(cfg: NeucovConfig) -> str:
     """pointnet2, cylinder3d or cylinder3d-pretrained (the rows of the paper's Table 2), with
-    "-hybrid" after the backbone for the closed-form correction (cylinder3d-hybrid, ...) and
-    "-map" after that for a map-aware model (cylinder3d-map, cylinder3d-hybrid-map, ...)."""
-    hybrid = "-hybrid" if cfg.model.closed_form_input != "none" else ""
+    "-hybrid" after the backbone for the Hessian's correction (cylinder3d-hybrid, ...) or
+    "-regrid" for the shifted grids', and "-map" after that for a map-aware model
+    (cylinder3d-map, cylinder3d-hybrid-map, ...)."""
+    hybrid = {"none": "", "hessian": "-hybrid"}.get(
+        cfg.model.closed_form_input, f"-{cfg.model.closed_form_input}"
+    )
     hybrid += "-map" if cfg.model.map_features else ""
     return cfg.model.backbone + hybrid + ("-pretrained" if cfg.train.init_from else "")
 

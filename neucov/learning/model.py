@@ -28,8 +28,10 @@ class CovarianceNet(nn.Module):
     predicted covariance is Y_hat = L L^T in [m^2, rad^2], twist order [u; omega].
     """
 
-    def __init__(self, backbone_name: str, net_config: Any):
+    def __init__(self, backbone_name: str, net_config: Any, closed_form: str = "hessian"):
         super().__init__()
+        # The closed form a hybrid takes ("hessian" or "regrid"); a scan-only network takes none.
+        self.closed_form = closed_form
         self.registered = backbone(backbone_name)
         self.backbone = self.registered.name
         self.net_config = net_config
@@ -47,8 +49,9 @@ class CovarianceNet(nn.Module):
     @property
     def closed_form_input(self) -> str | None:
         """The closed form a hybrid network takes beside each scan ("hessian": the point-to-plane
-        Hessian's covariance at the ICP result), None for a scan-only network."""
-        return "hessian" if getattr(self.net_config, "closed_form_input", False) else None
+        Hessian's covariance at the ICP result; "regrid": the shifted voxel grids' there), None
+        for a scan-only network."""
+        return self.closed_form if getattr(self.net_config, "closed_form_input", False) else None
 
     @property
     def map_features(self) -> bool:
@@ -67,7 +70,10 @@ class CovarianceNet(nn.Module):
 
     def spec(self) -> dict[str, Any]:
         """What rebuilds this network: backbone name and its dataclass config (JSON-able)."""
-        return {"backbone": self.backbone, "net_config": dataclasses.asdict(self.net_config)}
+        spec = {"backbone": self.backbone, "net_config": dataclasses.asdict(self.net_config)}
+        if self.closed_form_input not in (None, "hessian"):  # a Hessian hybrid's spec stays
+            spec["closed_form"] = self.closed_form_input
+        return spec
 
 
 def build_model(cfg: ModelConfig) -> CovarianceNet:
@@ -77,13 +83,16 @@ def build_model(cfg: ModelConfig) -> CovarianceNet:
         net_config = dataclasses.replace(net_config, closed_form_input=True)
     if cfg.map_features:
         net_config = dataclasses.replace(net_config, map_features=True)
-    return CovarianceNet(cfg.backbone, net_config)
+    closed_form = "hessian" if cfg.closed_form_input == "none" else cfg.closed_form_input
+    return CovarianceNet(cfg.backbone, net_config, closed_form)
 
 
 def model_from_spec(spec: dict[str, Any]) -> CovarianceNet:
     """Inverse of `CovarianceNet.spec`."""
     b = backbone(spec["backbone"])
-    return CovarianceNet(b.name, b.config_from_json(dict(spec["net_config"])))
+    return CovarianceNet(
+        b.name, b.config_from_json(dict(spec["net_config"])), spec.get("closed_form", "hessian")
+    )
 
 
 def backbone_state(state_dict: dict[str, Tensor]) -> dict[str, Tensor]:

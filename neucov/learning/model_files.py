@@ -47,8 +47,16 @@ class UntrustedModelError(DataError):
 
 
 def variant_of(model) -> str:
-    """ "hybrid" for a network that takes a closed form beside the scan, else "scan"."""
-    return "scan" if model.closed_form_input is None else "hybrid"
+    """ "hybrid" for a network that takes the Hessian's covariance beside the scan, "regrid" for
+    one that takes the shifted grids' (each its own input contract), else "scan"."""
+    return variant_name(model.closed_form_input)
+
+
+def variant_name(closed_form_input: str | None) -> str:
+    """The variant of a network taking ``closed_form_input`` (None or "none": scan-only)."""
+    return {None: "scan", "none": "scan", "hessian": "hybrid"}.get(
+        closed_form_input, str(closed_form_input)
+    )
 
 
 def write_model_files(

@@ -30,18 +30,29 @@ from neucov.store import CovarianceStore, icp_closed_form
 
 SINGULAR_RATIO = 1e-12
 #: Table 2's variants: the paper's (every backbone, then the pre-trained ones), then the hybrids
-#: (scan and the closed form at the ICP result, `neucov.models.head.ClosedFormCorrectionHead`).
+#: (scan and the closed form at the ICP result, `neucov.models.head.ClosedFormCorrectionHead`:
+#: the Hessian's, then the shifted grids').
 VARIANTS = (
     [b.name for b in BACKBONES.values()]
     + [f"{b.name}-pretrained" for b in BACKBONES.values() if b.segmentation]
-    + [f"{b.name}-hybrid" for b in BACKBONES.values()]
-    + [f"{b.name}-hybrid-pretrained" for b in BACKBONES.values() if b.segmentation]
+    + [f"{b.name}-{kind}" for kind in ("hybrid", "regrid") for b in BACKBONES.values()]
+    + [
+        f"{b.name}-{kind}-pretrained"
+        for kind in ("hybrid", "regrid")
+        for b in BACKBONES.values()
+        if b.segmentation
+    ]
 )
+_KIND_LABELS = {"hybrid": "hybrid", "regrid": "hybrid on the shifted grids"}
 LABELS = {
     **{b.name: b.label for b in BACKBONES.values()},
     **{f"{b.name}-pretrained": f"{b.label} pretrained" for b in BACKBONES.values()},
-    **{f"{b.name}-hybrid": f"{b.label} hybrid" for b in BACKBONES.values()},
-    **{f"{b.name}-hybrid-pretrained": f"{b.label} hybrid pretrained" for b in BACKBONES.values()},
+    **{
+        f"{b.name}-{kind}{tail}": f"{b.label} {label}{tail.replace('-', ' ')}"
+        for kind, label in _KIND_LABELS.items()
+        for tail in ("", "-pretrained")
+        for b in BACKBONES.values()
+    },
 }
 PAPER_KL = {
     **{b.name: b.paper_kl for b in BACKBONES.values() if b.paper_kl is not None},

@@ -26,7 +26,10 @@ class ModelConfig(_Section):
     fixed point count of a PointNet++ input (scans are sub-sampled or padded to it).
     ``closed_form_input`` "hessian" makes the hybrid variant: the head also takes the
     point-to-plane Hessian's covariance at the ICP result and predicts a learned correction of
-    it (`neucov.models.head.ClosedFormCorrectionHead`); "none" is the paper's scan-only model.
+    it (`neucov.models.head.ClosedFormCorrectionHead`); "regrid" the same with the shifted
+    voxel grids' covariance at the ICP result (`neucov.generation.regrid`, the covariance
+    column ``cov_regrid_icp``: needs local_map.grid_shifts); "none" is the paper's scan-only
+    model.
     ``hybrid_base``: what the hybrid's correction starts from, fitted on the training split
     before the first epoch: "closed_form", the closed form times the scale of least mean KL
     (`fit_closed_form_scale`), or "mean_blend", the log-Euclidean blend of that with the
@@ -42,7 +45,7 @@ class ModelConfig(_Section):
     covariance_from: Literal["decoder", "bottleneck"] = "decoder"
     scan_voxel_m: float = Field(0.1, ge=0)
     n_points: int = Field(16384, ge=16)
-    closed_form_input: Literal["none", "hessian"] = "none"
+    closed_form_input: Literal["none", "hessian", "regrid"] = "none"
     hybrid_base: Literal["closed_form", "mean_blend"] = "mean_blend"
     map_features: bool = False
 
@@ -97,7 +100,7 @@ class TrainConfig(_Section):
     pretrain_epochs: int = Field(10, ge=1)
     pretrain_lr: float = Field(1e-3, gt=0)
     pretrain_val_frac: float = Field(0.2, ge=0, lt=1)
-    compare_closed_form_inputs: tuple[Literal["none", "hessian"], ...] = ()
+    compare_closed_form_inputs: tuple[Literal["none", "hessian", "regrid"], ...] = ()
 
     @property
     def augment_spec(self) -> AugmentSpec | None:
