@@ -71,6 +71,7 @@ datasets:
     names:
       scan: neucov-covariance-scan      # input: the scan's points
       hybrid: neucov-covariance-hybrid  # input: the points and the closed form at the ICP result
+      regrid: neucov-covariance-regrid  # input: the points and the shifted grids' covariance there
     alias: champion
     # Registries whose models may run their own code when they load (an MLflow tracking URI,
     # whose models:/ and runs:/ URIs it covers, or an artifact URI prefix). Empty: neucov reads
@@ -126,8 +127,11 @@ profiles:
     sim: {sequences: ["00", "01", "02", "03", "04", "p00", "p01", "p02", "p03", "p04", "p05"],
           seed: 0, n_scans: 40,
           scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
+    # Eight shifted voxel grids at each ICP result (the hybrid's input and the regrid_icp
+    # strategy, neucov.generation.regrid): on training drives 00-03 the mean of 8 grids' results
+    # errs 1.14 cm^2 against 2.41 for one grid (scripts/voxel_grids.py; docs/science.md).
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
-                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5}
+                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5, grid_shifts: 8}
     perturbation: {regime: deployment, n_trials: 30, sigma_m: [0.018, 0.013, 0.009],
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
@@ -140,10 +144,11 @@ profiles:
     # single-threaded (sequences 05 and 06, 120 scans: 110 / 103 s against 136 / 128 s for one
     # shard on two kernel threads, rows bit-identical).
     generation: {shard_size: 20, task_runner: threads, max_workers: 2, icp_threads: 1}
-    # The filter's "predicted" is the hybrid (the scan and the Hessian at the ICP result); the
-    # paper's scan-only Cylinder3D is trained beside it for Table 2.
+    # The filter's "predicted" is the hybrid on the shifted grids (the scan and the grids'
+    # covariance at the ICP result); the paper's scan-only Cylinder3D and the Hessian hybrid are
+    # trained beside it for Table 2.
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
-            n_points: 2048, closed_form_input: hessian}
+            n_points: 2048, closed_form_input: regrid}
     # Uniform sampling and lr 1e-3: with the tempered law (draws ~ max|Y|^0.5) the loss is a
     # reweighted KL whose optimum is not the uniform one that validation and the hybrid's fitted
     # starting blend measure, and at lr 3e-3 Adam's steps soon undo that blend: on 4 small
@@ -153,10 +158,13 @@ profiles:
     train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 1.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
             early_stopping: median_kl, kl_direction: target_to_prediction,
-            compare_closed_form_inputs: [none]}
+            compare_closed_form_inputs: [none, hessian]}
+    # regrid_residual 0.25: the least NLL per scan of the filter's errors on training drives
+    # 00-03 among 0.25-1 (scripts/voxel_grids.py).
     kalman: {strategies: [fixed, fixed_test_mean, untrained, predicted, predicted_uncalibrated,
-                          oracle_own_map, oracle_other_draws, hessian, hessian_icp, censi_icp],
-             gyro_noise_radps: 0.03,
+                          regrid_icp, oracle_own_map, oracle_other_draws, hessian, hessian_icp,
+                          censi_icp],
+             regrid_residual: 0.25, gyro_noise_radps: 0.03,
              accel_noise_mps2: 0.3, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # The same data in the paper's regime (1 m / 5 deg starts, wrong minima included): its Table 2
@@ -202,7 +210,7 @@ profiles:
     # stopped improving (docs/science.md, "Targets against the number of map draws"). Map builds
     # are single-threaded, so two shards run at once, one kernel thread each.
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
-                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 20}
+                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 20, grid_shifts: 8}
     perturbation: {regime: deployment, n_trials: 40, sigma_m: [0.018, 0.013, 0.009],
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
@@ -212,19 +220,20 @@ profiles:
                              "p10", "p11", "p12", "p13", "p14", "p15", "p16", "p17", "p18", "p19"]}
     generation: {shard_size: 25, task_runner: threads, max_workers: 2, icp_threads: 1}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
-            n_points: 2048, closed_form_input: hessian}
+            n_points: 2048, closed_form_input: regrid}
     # Uniform sampling and lr 1e-3, as the demo's (the demo profile says why).
     train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 1.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
             early_stopping: median_kl, kl_direction: target_to_prediction,
-            compare_closed_form_inputs: [none]}
+            compare_closed_form_inputs: [none, hessian]}
     # The filter's IMU noise, chosen as the demo's is: the best mean ADE of the fixed strategy
     # (no learned model) over the nine non-test sequences 00-08 (`neucov tune-kalman --profile
     # study -s 00 ... -s 08`, 4 x 5 grid, five map draws: 1.338 cm, ICP only 1.508). Validation
     # sequence 08 alone had picked 0.1 / 1 (1.349 cm over 00-08).
     kalman: {strategies: [fixed, fixed_test_mean, untrained, predicted, predicted_uncalibrated,
-                          oracle_own_map, oracle_other_draws, hessian, hessian_icp, censi_icp],
-             gyro_noise_radps: 0.1,
+                          regrid_icp, oracle_own_map, oracle_other_draws, hessian, hessian_icp,
+                          censi_icp],
+             regrid_residual: 0.25, gyro_noise_radps: 0.1,
              accel_noise_mps2: 0.3, cov_floor_m: 0.002, cov_floor_rad: 0.0002,
              floor_sensitivity: [0.25, 4.0]}
   # Tiny runs for the test suite.
