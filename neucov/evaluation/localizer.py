@@ -91,7 +91,7 @@ class MapLocalizer:
         self.builder = ProblemBuilder(reader, settings, seed)
         self._problems: dict[int, IcpProblem | None] = {}
         self._prior = None  # (frame, PriorMap) of the last map-aware prediction
-        self._regrid = None  # ((frame, pose), covariance) of the last regrid covariance
+        self._regrid: dict[tuple[int, bytes], np.ndarray] = {}  # (frame, pose) -> regrid
 
     def map_pose(self, frame: int) -> np.ndarray:
         """(4, 4) the mapping pose T_world_velo of a scan: ground truth, with the configured
@@ -156,8 +156,8 @@ class MapLocalizer:
         """(6, 6) a covariance at the measurement's ICP result, scan frame, [u; omega]: the
         closed form "hessian" or "censi" (neucov.generation.closed_forms), or "regrid", the
         grid-specific part of the error from ICP on local_map.grid_shifts shifted voxel grids of
-        the same map (neucov.generation.regrid; the last frame's is kept, as the strategies of
-        shared measurements ask for the same one).
+        the same map (neucov.generation.regrid; kept per frame and pose, as every strategy of
+        the shared measurements asks for the same ones).
 
         Only what a deployed system has enters: the scan, its map and the pose ICP returned. The
         map frame is anchored at the true pose, but these depend on the scan's pose relative to
@@ -174,15 +174,15 @@ class MapLocalizer:
         T_local = se3_inv(self.reader.pose(measurement.frame)) @ measurement.T_world_velo
         if method == "regrid":
             key = (measurement.frame, T_local.tobytes())
-            if self._regrid is None or self._regrid[0] != key:
+            if key not in self._regrid:
                 shifts = self.settings.grid_shifts
-                if shifts < 1:
-                    raise ConfigError("the regrid covariance needs local_map.grid_shifts >= 1")
+                if shifts < 2:
+                    raise ConfigError("the regrid covariance needs local_map.grid_shifts >= 2")
                 offsets = regrid_offsets(
                     self.builder, measurement.frame, T_local, self.engine, shifts, self.seed
                 )
-                self._regrid = (key, regrid_covariance(offsets))
-            return self._regrid[1].copy()
+                self._regrid[key] = regrid_covariance(offsets)
+            return self._regrid[key].copy()
         return methods[method](problem, T_local, self.max_correspondence_m).cov
 
     def map_input(self, measurement: IcpMeasurement):

@@ -253,34 +253,14 @@ def local_map_frames(
     return present or None
 
 
-def build_local_map(
+def merge_scans(
     k: int,
     scans_velo: Mapping[int, np.ndarray],
     T_world_velo: Mapping[int, np.ndarray],
     frames: Sequence[int],
-    settings: LocalMapConfig,
-    grid_shift_m: np.ndarray | None = None,
-) -> LocalMap:
-    """Merge the scans of `frames` in scan k's frame, voxel-down-sample, estimate normals.
-
-    Parameters
-    ----------
-    k : reference frame; needs a pose, its scan is not used.
-    scans_velo : frame -> (N_j, 3) float64 points in that scan's LiDAR frame, metres.
-    T_world_velo : frame -> (4, 4) LiDAR pose in the world frame.
-    frames : frames to merge (from :func:`local_map_frames`); must not contain k.
-    settings : map_voxel_m (applied to the merged cloud), normal_radius_m and normal_max_nn (the
-        normals), edge_policy (recorded in the result); the map is `partial` when it merges
-        fewer than n_prev + n_next frames. The scan voxel and the pose noise are not read here.
-    grid_shift_m : (3,) the map's voxel grid at this phase (:func:`voxel_down_sample`); None:
-        Open3D's own anchor.
-
-    Returns
-    -------
-    LocalMap in scan k's frame.
-    """
-    import open3d as o3d
-
+) -> np.ndarray:
+    """(N, 3) the scans of `frames` merged in scan k's frame, metres (arguments as in
+    :func:`build_local_map`, which reduces this cloud)."""
     frames = sorted(int(f) for f in frames)
     if k in frames:
         raise ValueError(f"build_local_map: the reference frame {k} must not be in its own map")
@@ -306,7 +286,42 @@ def build_local_map(
         at += len(p_j)
     if len(merged) == 0:
         raise DataError(f"build_local_map: the scans of frames {frames} are empty", frame=k)
+    return merged
 
+
+def build_local_map(
+    k: int,
+    scans_velo: Mapping[int, np.ndarray],
+    T_world_velo: Mapping[int, np.ndarray],
+    frames: Sequence[int],
+    settings: LocalMapConfig,
+    grid_shift_m: np.ndarray | None = None,
+    merged: np.ndarray | None = None,
+) -> LocalMap:
+    """Merge the scans of `frames` in scan k's frame, voxel-down-sample, estimate normals.
+
+    Parameters
+    ----------
+    k : reference frame; needs a pose, its scan is not used.
+    scans_velo : frame -> (N_j, 3) float64 points in that scan's LiDAR frame, metres.
+    T_world_velo : frame -> (4, 4) LiDAR pose in the world frame.
+    frames : frames to merge (from :func:`local_map_frames`); must not contain k.
+    settings : map_voxel_m (applied to the merged cloud), normal_radius_m and normal_max_nn (the
+        normals), edge_policy (recorded in the result); the map is `partial` when it merges
+        fewer than n_prev + n_next frames. The scan voxel and the pose noise are not read here.
+    grid_shift_m : (3,) the map's voxel grid at this phase (:func:`voxel_down_sample`); None:
+        Open3D's own anchor.
+    merged : :func:`merge_scans` of these arguments, when the caller has it already.
+
+    Returns
+    -------
+    LocalMap in scan k's frame.
+    """
+    import open3d as o3d
+
+    frames = sorted(int(f) for f in frames)
+    if merged is None:
+        merged = merge_scans(k, scans_velo, T_world_velo, frames)
     if grid_shift_m is None:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
         cloud = cloud.voxel_down_sample(settings.map_voxel_m)
@@ -379,6 +394,7 @@ class ProblemBuilder:
         self.paths: dict[int, object] = {}  # where each scan came from, for error messages
         self.errors: dict[int, Exception] = {}
         self._reduced: tuple[int, np.ndarray] | None = None  # the last frame's reduced scan
+        self._merged: tuple[tuple[int, int], np.ndarray] | None = None  # the last map's cloud
         self._renderer = None  # neucov.sim.ScanRenderer, made on first use (rerender_noise)
 
     def scan(self, frame: int) -> np.ndarray | None:
@@ -446,7 +462,12 @@ class ProblemBuilder:
         poses = {f: self.map_pose(f, draw) for f in scans}
         poses[frame] = self.reader.pose(frame)
         map_shift, scan_shift = (None, None) if grid is None else grid
-        lmap = build_local_map(frame, scans, poses, list(scans), lm, map_shift)
+        # The shifted grids of a frame re-reduce one merged cloud: it is merged once per draw.
+        if self._merged is None or self._merged[0] != (frame, draw):
+            self._merged = ((frame, draw), merge_scans(frame, scans, poses, list(scans)))
+        lmap = build_local_map(
+            frame, scans, poses, list(scans), lm, map_shift, merged=self._merged[1]
+        )
         if lm.rerender_noise and draw > 0:
             scan = self.rendered(frame, draw)
             reduced = voxel_down_sample(scan, lm.scan_voxel_m, scan_shift)
