@@ -223,11 +223,13 @@ def registered_name(catalog, variant: str) -> str:
 
 
 def model_data_key(cfg: NeucovConfig) -> str:
-    """What makes two runs' validation KLs comparable: the data hash, and the KL direction they
+    """What makes two runs' validation KLs comparable: the data hash, the KL direction they
     were scored in when it is not the paper's (a KL(Y || Y_hat) of 9 and a KL(Y_hat || Y) of 2.3
-    measure different things). The per-data champion alias is keyed by it."""
+    measure different things) and the targets when they are not the table's Y
+    (``train.target``). The per-data champion alias is keyed by it."""
     direction = cfg.train.kl_direction
-    return cfg.result_hash() + ("" if direction == "prediction_to_target" else "-kl-target")
+    key = cfg.result_hash() + ("" if direction == "prediction_to_target" else "-kl-target")
+    return key + ("" if cfg.train.target == "all_draws" else "-filter-draw")
 
 
 def champion_metric(client, name: str, alias: str) -> tuple[str | None, float, str | None]:

@@ -171,3 +171,48 @@ def test_gap_shares_are_the_closed_form_over_paired_runs():
     assert shares["fixed"].share == 0.0 and shares["oracle_other_draws"].share == 1.0
     assert shares["oracle_own_map"].share > 1.0
     assert np.isnan(gap_share(1.0, 1.0, 1.0))  # no gap: nothing to share
+
+
+def test_filter_draw_targets_are_the_trials_on_the_filters_map_and_test_keeps_y(tmp_path):
+    """train.target filter_draw: training and validation scans are fitted to their trials on
+    draw 0 (trial i on draw i mod map_draws), never to the other draws'; the test split keeps
+    the table's Y, which Table 2 scores against."""
+    from neucov.config import build_config
+    from neucov.learning.data import SplitData, TrainingData
+    from neucov.learning.fit import filter_draw_targets
+    from neucov.learning.trainset import SkipReport
+
+    cfg = build_config({
+        "local_map": {"pose_noise_m": 0.01, "map_draws": DRAWS},
+        "icp": {"engine": "fast"}, "train": {"target": "filter_draw"},
+    })  # fmt: skip
+    h = cfg.result_hash()
+    rng = np.random.default_rng(4)
+    errors = {f: rng.normal(0, 0.01, (N_TRIALS, 6)) for f in FRAMES}
+    trials = [
+        {"frame": f, "trial": i, "xi_init": np.zeros(6), "xi_err": xi[i], "fitness": 1.0,
+         "inlier_rmse": 0.0, "iterations": 3, "engine": "fast", "config_hash": h}
+        for f, xi in errors.items() for i in range(len(xi))
+    ]  # fmt: skip
+    tables.write(tmp_path / "trials", "trials", tables.to_table("trials", trials, "00"))
+    split_of = {10: "train", 11: "train", 12: "val", 13: "test"}
+    rows = [{**_cov_row(f, _uncentred(xi), split_of[f]), "config_hash": h}
+            for f, xi in errors.items()]  # fmt: skip
+    tables.write(tmp_path / "cov", "covariances", tables.to_table("covariances", rows, "00"))
+    store = CovarianceStore(
+        {"covariances": str(tmp_path / "cov"), "trials": str(tmp_path / "trials")}
+    )
+    splits = {
+        s: SplitData(s, store.rows(h, "fast", split=s), None) for s in ("train", "val", "test")
+    }
+    data = TrainingData(splits, {s: SkipReport() for s in splits}, h)
+    out = filter_draw_targets(store, cfg, data)
+    own = map_draw(np.arange(N_TRIALS), DRAWS) == 0
+    for split in ("train", "val"):
+        for t in out[split].targets:
+            np.testing.assert_allclose(t.Y, _uncentred(errors[t.frame][own]), rtol=1e-12)
+            assert not np.allclose(t.Y, _uncentred(errors[t.frame]))
+    np.testing.assert_allclose(out["test"].Y[0], _uncentred(errors[13]), rtol=1e-12)
+    without = CovarianceStore({"covariances": str(tmp_path / "cov")})
+    with pytest.raises(Exception, match="trials"):
+        filter_draw_targets(without, cfg, data)

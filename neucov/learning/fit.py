@@ -23,7 +23,7 @@ from neucov.errors import DataError
 from neucov.icp.factory import engine_name
 from neucov.learning import checkpoint as ckpt
 from neucov.learning.calibration import Calibration, fit_calibration
-from neucov.learning.data import ScanPreparer, TrainingData, load_training_data
+from neucov.learning.data import ScanPreparer, SplitData, TrainingData, load_training_data
 from neucov.learning.inference import choose_device, predict_covariances
 from neucov.learning.loop import EpochRecord, evaluate_split, fit
 from neucov.learning.loss import CovarianceMetrics
@@ -92,10 +92,10 @@ def variant_name(cfg: NeucovConfig) -> str:
 def training_key(cfg: NeucovConfig) -> str:
     """Hash of what a checkpoint may be resumed under: data, model and training settings
     except those that only stop or observe the run (epochs, threads, device, plots)."""
-    train = cfg.train.model_dump(
-        mode="json",
-        exclude={"epochs", "num_threads", "device", "n_plot_scans", "compare_closed_form_inputs"},
-    )
+    exclude = {"epochs", "num_threads", "device", "n_plot_scans", "compare_closed_form_inputs"}
+    if cfg.train.target == "all_draws":  # runs made before the field existed: their key stays
+        exclude.add("target")
+    train = cfg.train.model_dump(mode="json", exclude=exclude)
     return stable_hash(
         {
             "data": cfg.result_hash(),
@@ -127,10 +127,42 @@ def load_data(
         closed_form=closed_form_column(cfg),
         map_store=map_store_for(store, reader_for, cfg) if cfg.model.map_features else None,
     )
+    if cfg.train.target == "filter_draw":
+        data = filter_draw_targets(store, cfg, data)
     if "val" not in data.splits:
         return data
     errors = validation_icp_errors(store, cfg, data["val"].targets)
     return dataclasses.replace(data, val_icp_errors=errors)
+
+
+def filter_draw_targets(store: CovarianceStore, cfg: NeucovConfig, data: TrainingData):
+    """``train.target`` "filter_draw": each training and validation target becomes the scan's
+    uncentred Monte Carlo covariance over its trials on the filter's own map (draw 0); a scan
+    with fewer than two such trials is left out and counted (``missing_icp_result``). The test
+    split keeps the table's Y, which Table 2 scores against.
+
+    Raises DataError when the store has no trials of this configuration."""
+    splits = dict(data.splits)
+    for name in ("train", "val"):
+        if name not in splits:
+            continue
+        split = splits[name]
+        errors = validation_icp_errors(store, cfg, split.targets)
+        if errors is None:
+            raise DataError(
+                f"train.target filter_draw needs the trials table's rows of config hash "
+                f"{cfg.result_hash()} (generation.store_trials)",
+                path=store.uri("trials") if "trials" in store.tables else None,
+            )
+        kept = []
+        for target, xi in zip(split.targets, errors, strict=True):
+            if len(xi) < 2:
+                data.skipped[name].missing_icp_result.append((target.sequence, target.frame))
+                continue
+            Y = xi.T @ xi / (len(xi) - 1)
+            kept.append(dataclasses.replace(target, Y=0.5 * (Y + Y.T)))
+        splits[name] = SplitData(name, kept, split.store, split.closed_form, split.map_store)
+    return dataclasses.replace(data, splits=splits)
 
 
 def validation_icp_errors(

@@ -72,6 +72,12 @@ class TrainConfig(_Section):
     model stays the one the filter uses. ``num_threads`` 0 leaves torch's default.
     ``table_version`` reads the covariances table
     as it was at that Delta version (None: the newest; the version read is logged either way).
+    ``target``: what the training and validation scans are fitted to: "all_draws", the table's
+    Y over every map draw (the paper's target; Table 2 scores against it), or "filter_draw",
+    each scan's Monte Carlo covariance over its trials on the filter's own map (draw 0, from
+    the trials table): the error the filter meets, part of which an input computed from that
+    map shows (the shifted grids', `neucov.generation.regrid`), where the other draws' maps
+    would only blur it.
     """
 
     seed: int = 0
@@ -101,6 +107,7 @@ class TrainConfig(_Section):
     pretrain_lr: float = Field(1e-3, gt=0)
     pretrain_val_frac: float = Field(0.2, ge=0, lt=1)
     compare_closed_form_inputs: tuple[Literal["none", "hessian", "regrid"], ...] = ()
+    target: Literal["all_draws", "filter_draw"] = "all_draws"
 
     @property
     def augment_spec(self) -> AugmentSpec | None:
