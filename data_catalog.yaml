@@ -127,11 +127,12 @@ profiles:
     sim: {sequences: ["00", "01", "02", "03", "04", "p00", "p01", "p02", "p03", "p04", "p05"],
           seed: 0, n_scans: 40,
           scan_rate_hz: 10.0, speed_mps: 10.0, n_azimuth: 1024, varied_routes: true}
-    # Eight shifted voxel grids at each ICP result (the hybrid's input and the regrid_icp
-    # strategy, neucov.generation.regrid): on training drives 00-03 the mean of 8 grids' results
-    # errs 1.14 cm^2 against 2.41 for one grid (scripts/voxel_grids.py; docs/science.md).
+    # Four shifted voxel grids at each ICP result (the hybrid's input and the regrid_icp
+    # strategy, neucov.generation.regrid): on training drives 00-03 the mean of 4 grids' results
+    # errs 1.45 cm^2 against 2.41 for one grid, of 8 grids 1.14 (scripts/voxel_grids.py;
+    # docs/science.md); the study takes 8, the demo 4 for its time budget.
     local_map: {n_prev: 10, n_next: 5, map_voxel_m: 1.0, scan_voxel_m: 0.3, edge_policy: partial,
-                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5, grid_shifts: 8}
+                pose_noise_m: 0.01, pose_noise_deg: 0.05, map_draws: 5, grid_shifts: 4}
     perturbation: {regime: deployment, n_trials: 30, sigma_m: [0.018, 0.013, 0.009],
                    sigma_deg: [0.03, 0.02, 0.03]}
     icp: {engine: fast, max_correspondence_m: 1.0, max_iterations: 30}
@@ -146,7 +147,8 @@ profiles:
     generation: {shard_size: 20, task_runner: threads, max_workers: 2, icp_threads: 1}
     # The filter's "predicted" is the hybrid on the shifted grids (the scan and the grids'
     # covariance at the ICP result); the paper's scan-only Cylinder3D and the Hessian hybrid are
-    # trained beside it for Table 2.
+    # trained beside it for Table 2. Every model is fitted to its scans' errors on the filter's
+    # own map (train.target filter_draw), the error the grids' covariance describes.
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
             n_points: 2048, closed_form_input: regrid}
     # Uniform sampling and lr 1e-3: with the tempered law (draws ~ max|Y|^0.5) the loss is a
@@ -158,7 +160,7 @@ profiles:
     train: {epochs: 3, batch_size: 8, samples_per_epoch: 64, lr: 1.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
             early_stopping: median_kl, kl_direction: target_to_prediction,
-            compare_closed_form_inputs: [none, hessian]}
+            compare_closed_form_inputs: [none, hessian], target: filter_draw}
     # regrid_residual 0.25: the least NLL per scan of the filter's errors on training drives
     # 00-03 among 0.25-1 (scripts/voxel_grids.py).
     kalman: {strategies: [fixed, fixed_test_mean, untrained, predicted, predicted_uncalibrated,
@@ -225,7 +227,7 @@ profiles:
     train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 1.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
             early_stopping: median_kl, kl_direction: target_to_prediction,
-            compare_closed_form_inputs: [none, hessian]}
+            compare_closed_form_inputs: [none, hessian], target: filter_draw}
     # The filter's IMU noise, chosen as the demo's is: the best mean ADE of the fixed strategy
     # (no learned model) over the nine non-test sequences 00-08 (`neucov tune-kalman --profile
     # study -s 00 ... -s 08`, 4 x 5 grid, five map draws: 1.338 cm, ICP only 1.508). Validation
