@@ -180,7 +180,7 @@ def test_an_untrained_blended_hybrid_predicts_the_blend_and_old_models_the_close
     with torch.no_grad():
         old.out.weight.zero_()
     state = {k: v for k, v in old.state_dict().items() if not k.startswith("prior_")}
-    assert len(state) == len(old.state_dict()) - 3
+    assert len(state) == len(old.state_dict()) - 4
     fresh = ClosedFormCorrectionHead(8, (16,))
     fresh.set_mean_blend(3.0, 0.9, torch.as_tensor(M))  # overwritten by the load
     fresh.load_state_dict(state)
@@ -207,3 +207,38 @@ def test_the_blend_weight_follows_what_the_closed_form_tells():
     weight, mean = fit_mean_blend(Y, torch.as_tensor(C), 1.0, axis, "target_to_prediction")
     assert weight >= 0.9
     np.testing.assert_allclose(mean.numpy(), Y.mean(0).numpy())
+
+
+def test_the_summed_base_is_c_times_the_closed_form_plus_w_times_the_mean_and_fits_them():
+    """mean_sum: an untrained hybrid predicts c C + w M exactly; fitted on errors drawn from
+    that sum, fit_mean_sum finds c and w again (the negative log-likelihood's minimum)."""
+    from neucov.learning.loss import fit_mean_sum
+
+    rng = np.random.default_rng(10)
+    axis = torch.as_tensor(SCALE)
+    d = rng.normal(size=(4, 6)) * SCALE  # low-rank closed forms, as the shifted grids' d d^T
+    C = torch.as_tensor(d[:, :, None] * d[:, None, :])
+    M = _spd(rng, SCALE)
+    head = ClosedFormCorrectionHead(8, (16,), axis_scale=axis)
+    head.set_mean_sum(2.5, 0.3, torch.as_tensor(M))
+    with torch.no_grad():
+        head.out.weight.zero_()
+    L = head(torch.randn(4, 8), C).double()
+    np.testing.assert_allclose(
+        (L @ L.mT).detach().numpy(), 2.5 * C.numpy() + 0.3 * M, rtol=1e-6, atol=1e-14
+    )
+    # The mean the sum adds is the targets' mean (4 E[C] + 0.5 M here): the scale on each scan's
+    # own C is what the fit identifies.
+    n = 800
+    d = rng.normal(size=(n, 6)) * SCALE * 10 ** rng.uniform(-0.5, 0.5, (n, 1))
+    C = d[:, :, None] * d[:, None, :]
+    b = np.stack([rng.multivariate_normal(np.zeros(6), 4.0 * c + 0.5 * M) for c in C])
+    Y = torch.as_tensor(b[:, :, None] * b[:, None, :])
+    c, w, mean = fit_mean_sum(Y, torch.as_tensor(C), axis, "target_to_prediction")
+    assert c == pytest.approx(4.0, rel=0.35) and 0.1 < w < 1.0
+    np.testing.assert_allclose(mean.numpy(), Y.mean(0).numpy())
+    # Errors that ignore the closed form: the sum keeps almost nothing of it.
+    b = rng.multivariate_normal(np.zeros(6), M, size=n)
+    Y = torch.as_tensor(b[:, :, None] * b[:, None, :])
+    c_none, w_none, _ = fit_mean_sum(Y, torch.as_tensor(C), axis, "target_to_prediction")
+    assert c_none < 0.1 and w_none > 0.8

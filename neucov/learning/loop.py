@@ -24,6 +24,7 @@ from neucov.learning.loss import (
     covariance_loss,
     fit_closed_form_scale,
     fit_mean_blend,
+    fit_mean_sum,
 )
 from neucov.learning.progress import StepProgress, eta_s
 from neucov.learning.train_config import TrainConfig
@@ -148,7 +149,18 @@ def fit(
         model.head.set_axis_scale(fit_axis_scale(torch.as_tensor(train.Y)))
         if train.C is not None and hasattr(model.head, "set_correction_scale"):
             scale = fit_closed_form_scale(train.Y, train.C, s.kl_direction)
-            if hybrid_base == "mean_blend":
+            if hybrid_base == "mean_sum":
+                scale, weight, mean = fit_mean_sum(
+                    train.Y, train.C, model.head.axis_scale, s.kl_direction
+                )
+                model.head.set_mean_sum(scale, weight, mean)
+                log.info(
+                    "hybrid head starts at %.4g x the closed form + %.2f x the mean covariance "
+                    "(fitted on train)",
+                    scale,
+                    weight,
+                )
+            elif hybrid_base == "mean_blend":
                 weight, mean = fit_mean_blend(
                     train.Y, train.C, scale, model.head.axis_scale, s.kl_direction
                 )

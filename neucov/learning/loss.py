@@ -242,6 +242,38 @@ def fit_mean_blend(
     return float(weights[int(torch.argmin(torch.stack(means)))]), mean
 
 
+def fit_mean_sum(
+    Y: Tensor,
+    C: Tensor,
+    axis_scale: Tensor,
+    direction: str = "prediction_to_target",
+    log10_range: tuple[float, float] = (-2.0, 3.0),
+    step: float = 0.05,
+) -> tuple[float, float, Tensor]:
+    """(c, w, the training mean covariance (6, 6)) of the hybrid's summed base c C + w mean
+    (`neucov.models.head.closed_form_features`) that minimise the mean KL (in ``direction``)
+    over a set of scans: c on a log grid over ``log10_range`` (steps of 0.1), w in
+    [step, 1] (w > 0 keeps a closed form of low rank, such as the shifted grids' d d^T,
+    factorisable)."""
+    from neucov.models.head import closed_form_features
+
+    Y, C = torch.as_tensor(Y, dtype=torch.float64), torch.as_tensor(C, dtype=torch.float64)
+    finite = torch.isfinite(Y).all(dim=(-2, -1)) & torch.isfinite(C).all(dim=(-2, -1))
+    if not bool(finite.any()):
+        raise DataError("fit_mean_sum: no scan with a finite target and closed form")
+    Y, C = Y[finite], C[finite]
+    mean = Y.mean(dim=0)
+    best = (float("inf"), 1.0, 1.0)
+    for log10_c in torch.arange(log10_range[0], log10_range[1] + 1e-9, 0.1, dtype=torch.float64):
+        for w in torch.arange(step, 1.0 + step / 2, step, dtype=torch.float64):
+            c = float(10.0**log10_c)
+            _, factor = closed_form_features(C, axis_scale, math.log(c), w, mean_sum=mean)
+            kl = float(directed_kl(factor @ factor.mT, Y, direction).mean())
+            if kl < best[0]:
+                best = (kl, c, float(w))
+    return best[1], best[2], mean
+
+
 @dataclass(frozen=True)
 class CovarianceMetrics:
     """Batch averages: KL(N(0, Y_hat) || N(0, Y_gt)), MAE (upper triangle), MAE of x, y, yaw;

@@ -33,7 +33,9 @@ class ModelConfig(_Section):
     ``hybrid_base``: what the hybrid's correction starts from, fitted on the training split
     before the first epoch: "closed_form", the closed form times the scale of least mean KL
     (`fit_closed_form_scale`), or "mean_blend", the log-Euclidean blend of that with the
-    training mean covariance, its weight of least mean KL (`fit_mean_blend`).
+    training mean covariance, its weight of least mean KL (`fit_mean_blend`), or "mean_sum",
+    c C + w mean with c and w of least mean KL (`fit_mean_sum`: the form for the shifted grids'
+    covariance, which holds one part of the error and leaves the rest to the mean).
     ``map_features``: every scan point also carries its features against the prior map (draw
     0, the filter's) at the ICP result (`neucov.learning.map_features`: nearest-map distance,
     point-to-plane residual, map normal, inlier flag), so the network sees what the error
@@ -46,7 +48,7 @@ class ModelConfig(_Section):
     scan_voxel_m: float = Field(0.1, ge=0)
     n_points: int = Field(16384, ge=16)
     closed_form_input: Literal["none", "hessian", "regrid"] = "none"
-    hybrid_base: Literal["closed_form", "mean_blend"] = "mean_blend"
+    hybrid_base: Literal["closed_form", "mean_blend", "mean_sum"] = "mean_blend"
     map_features: bool = False
 
 

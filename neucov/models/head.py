@@ -157,6 +157,7 @@ def closed_form_features(
     log_scale: float | Tensor = 0.0,
     weight: float | Tensor = 0.0,
     log_mean: Tensor | None = None,
+    mean_sum: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The hybrid head's view of a closed-form covariance C (B, 6, 6) [m^2, rad^2].
 
@@ -168,6 +169,10 @@ def closed_form_features(
     log(S^-1 . S^-1) is ``log_mean`` (the training mean, `mean_blend`):
 
         S expm((1 - w) log(S^-1 c C S^-1) + w log_mean) S
+
+    or, with ``mean_sum`` (a covariance, (6, 6) [m^2, rad^2]), the sum c C + w mean_sum: the form
+    of a covariance that carries one part of the error the mean does not (`regrid_covariance`'s
+    d d^T), which a geometric blend would shrink towards the mean.
 
     Raises DataError when C is not finite.
     """
@@ -182,7 +187,11 @@ def closed_form_features(
     rows, cols = _tril(C.device)
     tri_weight = torch.where(rows == cols, 1.0, math.sqrt(2.0)).to(C)
     features = log_C[..., rows, cols] * tri_weight / LOG_FEATURE_SCALE
-    if float(weight) == 0.0 and float(log_scale) == 0.0:
+    if mean_sum is not None:
+        c = torch.exp(torch.as_tensor(log_scale).to(C))
+        base = c * (s[:, None] * (V @ torch.diag_embed(w) @ V.mT) * s[None, :])
+        base = (base + torch.as_tensor(weight).to(C) * mean_sum.to(C)) / (s[:, None] * s[None, :])
+    elif float(weight) == 0.0 and float(log_scale) == 0.0:
         base = V @ torch.diag_embed(w) @ V.mT
     else:
         mean = torch.zeros_like(log_C) if log_mean is None else log_mean.to(C)
@@ -240,9 +249,17 @@ class ClosedFormCorrectionHead(CovarianceHead):
         self.register_buffer("prior_log_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("prior_weight", torch.zeros((), dtype=torch.float64))
         self.register_buffer("prior_log_mean", torch.zeros(DIM, DIM, dtype=torch.float64))
+        # `set_mean_sum`: the base is c C + w mean; NaN (the default): the log-Euclidean blend.
+        self.register_buffer(
+            "prior_mean_sum", torch.full((DIM, DIM), torch.nan, dtype=torch.float64)
+        )
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # Models saved before the blend existed have no prior buffers: their base is C.
+        # Models saved before the blend existed have no prior buffers: their base is C; before
+        # the sum existed, no prior_mean_sum: their base is the blend.
+        state_dict.setdefault(
+            prefix + "prior_mean_sum", torch.full_like(self.prior_mean_sum, torch.nan)
+        )
         for name in ("prior_log_scale", "prior_weight", "prior_log_mean"):
             state_dict.setdefault(prefix + name, torch.zeros_like(getattr(self, name)))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -257,6 +274,19 @@ class ClosedFormCorrectionHead(CovarianceHead):
             self.prior_log_scale.fill_(math.log(scale))
             self.prior_weight.fill_(float(weight))
             self.prior_log_mean.copy_(scaled_log(torch.as_tensor(mean_covariance), self.axis_scale))
+            identity = cholesky_to_raw(torch.eye(DIM, dtype=torch.float64), torch.ones(DIM))
+            self.out.bias.copy_(identity.to(self.out.bias))
+
+    def set_mean_sum(self, scale: float, weight: float, mean_covariance: Tensor) -> None:
+        """Start from scale * C + weight * the training mean covariance
+        (`neucov.learning.loss.fit_mean_sum`); the correction starts at M = I, so an untrained
+        hybrid predicts that sum. Call after `set_axis_scale`."""
+        if not scale > 0 or not weight >= 0:
+            raise ValueError(f"sum needs scale > 0 and weight >= 0, got {scale}, {weight}")
+        with torch.no_grad():
+            self.prior_log_scale.fill_(math.log(scale))
+            self.prior_weight.fill_(float(weight))
+            self.prior_mean_sum.copy_(torch.as_tensor(mean_covariance, dtype=torch.float64))
             identity = cholesky_to_raw(torch.eye(DIM, dtype=torch.float64), torch.ones(DIM))
             self.out.bias.copy_(identity.to(self.out.bias))
 
@@ -282,12 +312,14 @@ class ClosedFormCorrectionHead(CovarianceHead):
                 f"closed forms must be ({len(features)}, 6, 6), got {tuple(closed_form.shape)}"
             )
         with torch.no_grad():
+            summed = bool(torch.isfinite(self.prior_mean_sum).all())
             cf_features, factor = closed_form_features(
                 closed_form,
                 self.axis_scale,
                 self.prior_log_scale,
                 self.prior_weight,
                 self.prior_log_mean,
+                self.prior_mean_sum if summed else None,
             )
         raw = self.out(self.mlp(torch.cat((features, cf_features.to(features)), dim=1)))
         M = raw_to_cholesky(raw, torch.ones_like(self.axis_scale), self.diag_floor)
