@@ -148,9 +148,11 @@ profiles:
     # The filter's "predicted" is the hybrid on the shifted grids (the scan and the grids'
     # covariance at the ICP result); the paper's scan-only Cylinder3D and the Hessian hybrid are
     # trained beside it for Table 2. Every model is fitted to its scans' errors on the filter's
-    # own map (train.target filter_draw), the error the grids' covariance describes.
+    # own map (train.target filter_draw), the error the grids' covariance describes; a hybrid
+    # starts at c C + w mean (hybrid_base mean_sum): the log-Euclidean blend, fitted on the
+    # training drives, put 0.95 of its weight on the mean and kept 5% of fixed -> predicted.
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
-            n_points: 2048, closed_form_input: regrid}
+            n_points: 2048, closed_form_input: regrid, hybrid_base: mean_sum}
     # Uniform sampling and lr 1e-3: with the tempered law (draws ~ max|Y|^0.5) the loss is a
     # reweighted KL whose optimum is not the uniform one that validation and the hybrid's fitted
     # starting blend measure, and at lr 3e-3 Adam's steps soon undo that blend: on 4 small
@@ -222,7 +224,7 @@ profiles:
                              "p10", "p11", "p12", "p13", "p14", "p15", "p16", "p17", "p18", "p19"]}
     generation: {shard_size: 25, task_runner: threads, max_workers: 2, icp_threads: 1}
     model: {backbone: cylinder3d, size: small, covariance_from: bottleneck, scan_voxel_m: 0.5,
-            n_points: 2048, closed_form_input: regrid}
+            n_points: 2048, closed_form_input: regrid, hybrid_base: mean_sum}
     # Uniform sampling and lr 1e-3, as the demo's (the demo profile says why).
     train: {epochs: 12, batch_size: 8, samples_per_epoch: 200, lr: 1.0e-3, patience: 4,
             max_translation_m: 2.0, max_yaw_deg: 180.0, pretrain_epochs: 4, sampling: uniform,
