@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_evaluation import DoublingHybrid
 
 from neucov.config import KalmanConfig, build_config
 from neucov.datasets import KittiOdometryReader
@@ -169,20 +170,10 @@ def test_generation_stores_the_shifted_grids_at_the_icp_result_of_the_filters_ma
         build_config({"local_map": {"grid_shifts": 1}})
 
 
-class DoublingRegridHybrid:
+class DoublingRegridHybrid(DoublingHybrid):
     """A hybrid on the shifted grids: records what it is given and returns twice it."""
 
     closed_form_input = "regrid"
-
-    def __init__(self):
-        self.seen: dict[int, np.ndarray] = {}
-
-    def predict_at(self, sequence, frame, closed_form):
-        self.seen[int(frame)] = np.array(closed_form)
-        return 2.0 * closed_form
-
-    def predict(self, sequence, frames):
-        raise AssertionError("a hybrid is never asked for predictions from the scans alone")
 
 
 def test_a_regrid_hybrid_gets_the_shifted_grids_at_each_icp_result(localizer):

@@ -30,8 +30,9 @@ scan frame, T_meas = T_true Exp(n), n ~ N(0, Sigma): the covariances table's con
     hessian_icp, censi_icp  the same closed forms at each ICP result, as a deployed system has
                them (the scan, its map and the pose ICP returned; computed while the filter runs,
                neucov.evaluation.localizer.MapLocalizer.closed_form)
-    regrid_icp the grid-specific part of each ICP result's error, d d^T from ICP on shifted voxel
-               grids of the same map (neucov.generation.regrid, computed while the filter runs),
+    regrid_icp the grid-specific part of each ICP result's error, d d^T + S / n from ICP on n
+               shifted voxel grids of the same map (neucov.generation.regrid, computed while the
+               filter runs),
                plus ``regrid_residual`` times the fixed covariance (the training mean) for the
                part no scan shows; skipped without training rows
 

@@ -71,7 +71,7 @@ class KalmanConfig(ImuNoise, _Measurements):
     a validation sequence like the IMU noise (a covariance that describes ICP's error is not the
     one a filter with white measurement noise does best with when the errors are correlated
     from scan to scan). ``regrid_residual``: the share of the fixed covariance the ``regrid_icp``
-    strategy adds to its d d^T (neucov.generation.regrid; its grid phases are
+    strategy adds to the shifted grids' covariance (neucov.generation.regrid; its grid phases are
     local_map.grid_shifts; the share is chosen on training drives, scripts/voxel_grids.py).
     ``alpha``: significance level of
     the NEES and NIS chi-square bounds. ``use_reader_imu``: False forces an IMU simulated from

@@ -211,6 +211,16 @@ def fit_closed_form_scale(
 
 
 @torch.no_grad()
+def _finite_pairs(Y: Tensor, C: Tensor, what: str) -> tuple[Tensor, Tensor]:
+    """The (target, closed form) pairs of float64 (B, 6, 6) that are both finite; DataError
+    naming ``what`` when none is."""
+    Y, C = torch.as_tensor(Y, dtype=torch.float64), torch.as_tensor(C, dtype=torch.float64)
+    finite = torch.isfinite(Y).all(dim=(-2, -1)) & torch.isfinite(C).all(dim=(-2, -1))
+    if not bool(finite.any()):
+        raise DataError(f"{what}: no scan with a finite target and closed form")
+    return Y[finite], C[finite]
+
+
 def fit_mean_blend(
     Y: Tensor,
     C: Tensor,
@@ -227,11 +237,7 @@ def fit_mean_blend(
     8.44 / 8.08 for the calibrated Hessian and 8.38 / 7.67 for the mean covariance."""
     from neucov.models.head import closed_form_features, scaled_log
 
-    Y, C = torch.as_tensor(Y, dtype=torch.float64), torch.as_tensor(C, dtype=torch.float64)
-    finite = torch.isfinite(Y).all(dim=(-2, -1)) & torch.isfinite(C).all(dim=(-2, -1))
-    if not bool(finite.any()):
-        raise DataError("fit_mean_blend: no scan with a finite target and closed form")
-    Y, C = Y[finite], C[finite]
+    Y, C = _finite_pairs(Y, C, "fit_mean_blend")
     mean = Y.mean(dim=0)
     log_mean = scaled_log(mean, axis_scale)
     weights = torch.arange(0.0, 1.0 + step / 2, step, dtype=torch.float64).clamp(max=1.0)
@@ -257,11 +263,7 @@ def fit_mean_sum(
     factorisable)."""
     from neucov.models.head import closed_form_features
 
-    Y, C = torch.as_tensor(Y, dtype=torch.float64), torch.as_tensor(C, dtype=torch.float64)
-    finite = torch.isfinite(Y).all(dim=(-2, -1)) & torch.isfinite(C).all(dim=(-2, -1))
-    if not bool(finite.any()):
-        raise DataError("fit_mean_sum: no scan with a finite target and closed form")
-    Y, C = Y[finite], C[finite]
+    Y, C = _finite_pairs(Y, C, "fit_mean_sum")
     mean = Y.mean(dim=0)
     best = (float("inf"), 1.0, 1.0)
     for log10_c in torch.arange(log10_range[0], log10_range[1] + 1e-9, 0.1, dtype=torch.float64):
