@@ -11,8 +11,8 @@ is worth to the filter; docs/science.md's "The voxel grids' share of the error" 
    Error energies E|u|^2 (cm^2) and E|omega|^2 of one grid and of the mean over 2, 4, ... grids.
 2. The Gaussian negative log-likelihood per scan of the standard grid's error under: the fixed
    covariance (the training split's mean Y), the honest oracle (Y of the other map draws) and
-   the regrid covariance d d^T + a * fixed for several a, each with the filter's floor; the a of
-   the lowest NLL is the ``kalman.regrid_residual`` to use.
+   the regrid covariance (d d^T + S / n) + a * fixed for several a, each with the filter's
+   floor; the a of the lowest NLL is the ``kalman.regrid_residual`` to use.
 3. The Kalman filter (the pipeline's own evaluation, with that a) on ``--filter-sequence``
    (default: the training and validation sequences): ADE and NEES of fixed, regrid_icp,
    hessian_icp and the two oracles, and regrid_icp - fixed per sequence.
@@ -35,7 +35,7 @@ import numpy as np
 from neucov.evaluation import evaluate, load_table_covariances, make_localizer
 from neucov.evaluation.report_header import commit_label
 from neucov.flows.catalog import Catalog
-from neucov.generation import ProblemBuilder, regrid_offsets
+from neucov.generation import ProblemBuilder, regrid_covariance, regrid_offsets
 from neucov.icp.factory import engine_name, make_engine
 from neucov.lie import se3_exp, se3_log
 
@@ -64,10 +64,12 @@ def _energies(xi: np.ndarray) -> list[float]:
 
 
 def grid_errors(builder: ProblemBuilder, engine, frame: int, shifts: int, seed: int):
-    """(6,) the standard grids' error and (shifts, 6) the shifted grids' errors, from the truth."""
+    """From the truth: (6,) the standard grids' error, (shifts, 6) the shifted grids' errors and
+    the (6, 6) regrid covariance at the standard grids' result (what the filter would get)."""
     T_std = engine.register(builder.build(frame).problem, np.eye(4)[None]).T_map_scan[0]
     offsets = regrid_offsets(builder, frame, T_std, engine, shifts, seed)
-    return se3_log(T_std), np.array([se3_log(T_std @ se3_exp(d)) for d in offsets])
+    errors = np.array([se3_log(T_std @ se3_exp(d)) for d in offsets])
+    return se3_log(T_std), errors, regrid_covariance(offsets)
 
 
 def _nll(C: np.ndarray, e: np.ndarray) -> float:
@@ -83,7 +85,7 @@ def measure_grids(catalog, cfg, sequences, stride, shifts):
     h, engine_id = cfg.result_hash(), engine_name(cfg.icp)
     engine = make_engine(cfg.icp, 1)
     floor = np.diag(cfg.kalman.floor_variances())
-    e_std, e_grid, t_std, t_grid, honest, fixed = [], [], [], [], [], None
+    e_std, e_grid, t_std, t_grid, honest, regrid, fixed = [], [], [], [], [], [], None
     for s in sequences:
         reader = catalog.open_sequence("sim", s)
         noisy = ProblemBuilder(reader, lm, cfg.seed)
@@ -93,10 +95,11 @@ def measure_grids(catalog, cfg, sequences, stride, shifts):
         fixed = table.train_mean
         index = {int(f): i for i, f in enumerate(table.frames)}
         for frame in [int(f) for f in table.frames][::stride]:
-            a, b = grid_errors(noisy, engine, frame, shifts, cfg.seed)
+            a, b, C = grid_errors(noisy, engine, frame, shifts, cfg.seed)
             e_std.append(a)
             e_grid.append(b)
-            a, b = grid_errors(true, engine, frame, shifts, cfg.seed)
+            regrid.append(C)
+            a, b, _ = grid_errors(true, engine, frame, shifts, cfg.seed)
             t_std.append(a)
             t_grid.append(b)
             honest.append(table.cov_other_draws[index[frame]])
@@ -117,7 +120,7 @@ def measure_grids(catalog, cfg, sequences, stride, shifts):
 
     n = len(e_std)
     d = e_std - e_grid.mean(1)  # where the measurement sits from the grids' mean
-    dd = np.einsum("ni,nj->nij", d, d)
+    dd = np.array(regrid)
     nll = {
         "fixed (training mean)": _nll(np.broadcast_to(fixed + floor, (n, 6, 6)), e_std),
         "honest oracle (other map draws)": _nll(np.array(honest) + floor, e_std),
