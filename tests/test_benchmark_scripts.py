@@ -17,6 +17,7 @@ SCRIPTS = sorted((REPO / "benchmarks").glob("*.py")) + [
     REPO / "scripts/error_sources.py",
     REPO / "scripts/kitti_deployment.py",
     REPO / "scripts/paper_ablation.py",
+    REPO / "scripts/voxel_grids.py",
 ]
 
 
