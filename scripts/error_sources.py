@@ -30,16 +30,13 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
-import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 from neucov.draws import FILTER_DRAW, load_trial_errors, map_draw
-from neucov.evaluation.report_header import commit_label
+from neucov.evaluation.report_header import result_header, write_result
 from neucov.flows.catalog import Catalog
 from neucov.generation.localmap import ProblemBuilder, build_local_map, voxel_down_sample
 from neucov.icp.engine import IcpProblem
@@ -179,6 +176,12 @@ def main(argv=None) -> int:
     if held_out:
         print(f"error: {held_out} are test sequences of profile {args.profile}", file=sys.stderr)
         return 2
+    header = result_header(
+        "scripts/error_sources.py",
+        f"sources of ICP's error against the prior map, profile {args.profile}, sequences "
+        f"{sequences}",
+        cfg.result_hash(),
+    )
     t0 = time.perf_counter()
     results = {s: measure_sequence(catalog, cfg, s, args.rerender_stride) for s in sequences}
     pooled = _pool(results)
@@ -192,31 +195,17 @@ def main(argv=None) -> int:
         _row("all", pooled),
     ]
     print("\n".join(lines))
-    commit = commit_label()
     today = dt.date.today().isoformat()
-    out = Path(args.out or f"docs/results/error_sources_{today}.json")
     strip = lambda r: {k: v for k, v in r.items() if not k.startswith("_")}  # noqa: E731
-    out.write_text(
-        json.dumps(
-            {
-                "what": f"sources of ICP's error against the prior map, profile {args.profile}, "
-                f"sequences {sequences}",
-                "script": "scripts/error_sources.py",
-                "config_hash": cfg.result_hash(),
-                "commit": commit,
-                "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-                "machine": {"node": platform.node(), "python": platform.python_version()},
-                "seconds": round(time.perf_counter() - t0, 1),
-                "units": "translation m^2, rotation rad^2 (per frame, averaged over frames)",
-                "per_sequence": {s: strip(r) for s, r in results.items()},
-                "pooled": strip(pooled),
-                "markdown": "\n".join(lines),
-            },
-            indent=1,
-        )
-        + "\n"
+    write_result(
+        args.out or f"docs/results/error_sources_{today}.json",
+        header,
+        time.perf_counter() - t0,
+        units="translation m^2, rotation rad^2 (per frame, averaged over frames)",
+        per_sequence={s: strip(r) for s, r in results.items()},
+        pooled=strip(pooled),
+        markdown="\n".join(lines),
     )
-    print(f"wrote {out}")
     return 0
 
 

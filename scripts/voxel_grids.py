@@ -24,16 +24,13 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
-import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 from neucov.evaluation import evaluate, load_table_covariances, make_localizer
-from neucov.evaluation.report_header import commit_label
+from neucov.evaluation.report_header import result_header, write_result
 from neucov.flows.catalog import Catalog
 from neucov.generation import ProblemBuilder, regrid_covariance, regrid_offsets
 from neucov.icp.factory import engine_name, make_engine
@@ -207,33 +204,25 @@ def main(argv=None) -> int:
     if held_out:
         print(f"error: {held_out} are test sequences of profile {args.profile}", file=sys.stderr)
         return 2
+    header = result_header(
+        "scripts/voxel_grids.py",
+        f"the voxel grids' share of ICP's error, profile {args.profile}: grids on {sequences} "
+        f"(every {args.stride}th frame, {args.shifts} phases), the filter on {filtered}",
+        cfg.result_hash(),
+    )
     t0 = time.perf_counter()
     grids = measure_grids(catalog, cfg, sequences, args.stride, args.shifts)
     runs = filter_runs(catalog, cfg, filtered, grids["best_regrid_residual"], args.shifts)
     text = markdown(grids, runs)
     print(text)
-    out = Path(args.out or f"docs/results/voxel_grids_{dt.date.today().isoformat()}.json")
-    out.write_text(
-        json.dumps(
-            {
-                "what": f"the voxel grids' share of ICP's error, profile {args.profile}: grids "
-                f"on {sequences} (every {args.stride}th frame, {args.shifts} phases), the "
-                f"filter on {filtered}",
-                "script": "scripts/voxel_grids.py",
-                "config_hash": cfg.result_hash(),
-                "commit": commit_label(),
-                "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-                "machine": {"node": platform.node(), "python": platform.python_version()},
-                "seconds": round(time.perf_counter() - t0, 1),
-                "grids": grids,
-                "filter": runs,
-                "markdown": text,
-            },
-            indent=1,
-        )
-        + "\n"
+    write_result(
+        args.out or f"docs/results/voxel_grids_{dt.date.today().isoformat()}.json",
+        header,
+        time.perf_counter() - t0,
+        grids=grids,
+        filter=runs,
+        markdown=text,
     )
-    print(f"wrote {out}")
     return 0
 
 

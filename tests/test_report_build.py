@@ -444,3 +444,21 @@ def test_commit_label_marks_uncommitted_changes_and_shortens_only_a_git_commit()
     assert commit_label(git, short=True) == "0123456 (with uncommitted changes)"
     package = {"commit": "neucov 1.2.3", "source": "package", "dirty": False}
     assert commit_label(package, short=True) == "neucov 1.2.3"
+
+
+def test_a_result_file_is_its_header_taken_before_the_run_then_its_body(tmp_path, monkeypatch):
+    """The commit is read when the header is made: a tree that changes during the run (a result
+    file rewritten in place) does not mark the result's code as uncommitted."""
+    import json
+
+    from neucov.evaluation import report_header
+
+    versions = iter([{"commit": "abc", "source": "git", "dirty": False}])
+    monkeypatch.setattr(report_header, "code_version", lambda: next(versions))
+    header = report_header.result_header("scripts/x.py", "a measurement", "h1")
+    out = report_header.write_result(tmp_path / "r.json", header, 12.34, rows=[1, 2])
+    record = json.loads(out.read_text())
+    assert list(record)[:7] == ["what", "script", "config_hash", "commit", "date", "machine",
+                                "seconds"]  # fmt: skip
+    assert record["commit"] == "abc" and record["seconds"] == 12.3 and record["rows"] == [1, 2]
+    assert record["config_hash"] == "h1" and record["script"] == "scripts/x.py"

@@ -54,6 +54,32 @@ def commit_label(code: Mapping[str, Any] | None = None, short: bool = False) -> 
     return commit + (" (with uncommitted changes)" if code.get("dirty") else "")
 
 
+def result_header(script: str, what: str, config_hash: str) -> dict[str, Any]:
+    """The fields a measurement script's result file opens with: what it measured, the script,
+    the covariances' config hash, the commit of the code (taken now: call it before measuring,
+    so a file edited during a long run cannot mark it), the date (UTC) and the machine."""
+    import datetime as dt
+
+    return {
+        "what": what,
+        "script": script,
+        "config_hash": config_hash,
+        "commit": commit_label(),
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "machine": {"node": platform.node(), "python": platform.python_version()},
+    }
+
+
+def write_result(path: str | Path, header: Mapping[str, Any], seconds: float, **body: Any) -> Path:
+    """Write a measurement script's result file: `result_header`'s fields, the run's seconds,
+    then ``body``, as indented JSON."""
+    path = Path(path)
+    record = {**header, "seconds": round(seconds, 1), **body}
+    path.write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {path}")
+    return path
+
+
 def machine() -> dict[str, Any]:
     """Processor name, logical cores, memory (GiB) and platform of this machine."""
     name = platform.processor() or platform.machine()
