@@ -164,10 +164,9 @@ class MapLocalizer:
         the map alone, so they equal those computed in world coordinates at T_world_velo.
         """
         methods = {"hessian": hessian_covariance, "censi": censi_covariance}
-        if method not in {*methods, "regrid"}:
-            raise ValueError(
-                f"closed_form: method must be one of {sorted({*methods, 'regrid'})}, got {method}"
-            )
+        known = sorted([*methods, "regrid"])
+        if method not in known:
+            raise ValueError(f"closed_form: method must be one of {known}, got {method}")
         problem = self.problem(measurement.frame)
         if problem is None:
             raise DataError("no local map for the closed form", frame=measurement.frame)
